@@ -1,0 +1,46 @@
+# hairfield: two commands on a fresh machine.
+#   make demo   build .venv (Python from .python-version), install, run the default scene
+#   make test   same environment, then the whole test suite
+SHELL := /bin/bash
+PYVER := $(shell cat .python-version)
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+OUT ?= out/demo
+PYTEST_ARGS ?=
+
+# The interpreter that .python-version selects: pyenv when present, else pythonX.Y on PATH.
+find_python = $(shell (command -v pyenv >/dev/null 2>&1 && pyenv which python 2>/dev/null) \
+	|| command -v python$(PYVER) 2>/dev/null || command -v python3 2>/dev/null)
+
+.PHONY: demo test venv clean check lint bench
+
+venv: $(STAMP)
+
+$(STAMP): pyproject.toml .python-version
+	@py="$(find_python)"; \
+	if [ -z "$$py" ]; then echo "error: no Python $(PYVER) found (install it, e.g. 'pyenv install $(PYVER)')" >&2; exit 2; fi; \
+	ver=$$("$$py" -c 'import sys; print("%d.%d" % sys.version_info[:2])'); \
+	if [ "$$ver" != "$(PYVER)" ]; then echo "error: $$py is Python $$ver, .python-version asks for $(PYVER)" >&2; exit 2; fi; \
+	if [ ! -x $(PY) ]; then echo "creating $(VENV) with $$py ($$ver)"; "$$py" -m venv $(VENV); fi
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -e ".[fem,dev]"
+	@touch $(STAMP)
+
+demo: $(STAMP)
+	$(VENV)/bin/hairfield run -o $(OUT)
+
+test: $(STAMP)
+	$(PY) -m pytest $(PYTEST_ARGS)
+
+check: $(STAMP)
+	$(VENV)/bin/hairfield check hairfield/scenes/tress.toml
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check hairfield tests validation
+
+bench: $(STAMP)
+	$(PY) validation/bench_rod.py
+
+clean:
+	rm -rf $(VENV) out .pytest_cache

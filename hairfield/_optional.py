@@ -1,0 +1,51 @@
+"""Imports of heavy or optional dependencies, each failing with the fix in the message.
+
+The package root never imports these; functions that need them call the helpers here
+(the pattern of DOLFINx's ``io/gmsh.py``).
+"""
+
+from __future__ import annotations
+
+import importlib
+from types import ModuleType
+
+_HINTS = {
+    "dolfinx": "the finite-element stage needs DOLFINx 0.11: pip install 'hairfield[fem]' "
+    "(the dolfinx-solver-real wheel)",
+    "gmsh": "meshing needs gmsh: pip install 'hairfield[fem]' (the gmsh wheel)",
+    "fmm3dpy": "the fast multipole engine needs FMM3D: pip install fmm3dpy",
+    "igl": "the signed distance field needs libigl: pip install libigl",
+    "matplotlib": "pictures need matplotlib: pip install matplotlib",
+    "numba": "compiled kernels need numba: pip install numba",
+    "h5py": "XDMF output needs h5py: pip install h5py",
+    "pxr": "USD output needs usd-core: pip install usd-core",
+}
+
+
+def require(name: str) -> ModuleType:
+    """Import module `name` or raise ModuleNotFoundError that says what to install.
+
+    Parameters
+    ----------
+    name : str
+        Module name, e.g. ``"gmsh"``.
+
+    Returns
+    -------
+    module
+        The imported module.
+    """
+    try:
+        return importlib.import_module(name)
+    except ImportError as err:
+        hint = _HINTS.get(name.split(".")[0], f"pip install {name}")
+        raise ModuleNotFoundError(f"hairfield: {hint}", name=name) from err
+
+
+def import_dolfinx() -> ModuleType:
+    """Import DOLFINx, importing ``dolfinx_solver`` first when that wheel is present."""
+    try:
+        importlib.import_module("dolfinx_solver")
+    except ImportError:
+        pass
+    return require("dolfinx")

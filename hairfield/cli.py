@@ -1,0 +1,111 @@
+"""The command line: a thin layer over the library (meshio's ``_cli`` pattern).
+
+    hairfield run [SCENE] [-o OUT]   run a scene (default: the paper's curly tress)
+    hairfield check SCENE            validate and print the plan
+    hairfield keys                   list every scene key with its default
+    hairfield --version
+
+Exit status: 0 on success, 1 when a stage did not converge or failed at run time,
+2 for invalid input.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import warnings
+from collections.abc import Sequence
+from pathlib import Path
+
+from . import __version__
+from .errors import ConvergenceWarning, HairfieldError, SceneError
+
+EXIT_OK, EXIT_FAILED, EXIT_INVALID = 0, 1, 2
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="hairfield", description="Static electricity on human hair.")
+    p.add_argument("--version", action="version", version=f"hairfield {__version__}")
+    p.add_argument("-v", "--verbose", action="store_true", help="log more")
+    sub = p.add_subparsers(dest="command", required=True)
+    r = sub.add_parser("run", help="run a scene (default: the paper's curly tress)")
+    r.add_argument("scene", nargs="?", help="scene file (TOML); default: the built-in tress")
+    r.add_argument("-o", "--out", help="output folder (default: [output] directory)")
+    r.add_argument("-q", "--quiet", action="store_true", help="no progress display")
+    c = sub.add_parser("check", help="validate a scene and print the plan")
+    c.add_argument("scene", nargs="?", help="scene file (TOML); default: the built-in tress")
+    sub.add_parser("keys", help="list every scene key with its default")
+    return p
+
+
+def _console(stderr: bool = False):  # type: ignore[no-untyped-def]
+    from rich.console import Console
+
+    return Console(stderr=stderr, highlight=False, soft_wrap=True)
+
+
+def _cmd_check(args: argparse.Namespace) -> int:
+    from .pipeline import plan
+
+    pl = plan(args.scene)
+    print(pl.format())
+    return EXIT_OK
+
+
+def _cmd_keys(args: argparse.Namespace) -> int:
+    from .scene import schema_rows
+
+    for key, default, doc in schema_rows():
+        print(f"{key:<28} {default:<28} {doc}")
+    return EXIT_OK
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from .pipeline import plan, run
+
+    pl = plan(args.scene)  # invalid input fails here, before any work or file
+    out = Path(args.out) if args.out else Path(pl.scene.output.directory)
+    err = _console(stderr=True)
+    show = not args.quiet and sys.stderr.isatty()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        if show:
+            from rich.progress import Progress
+
+            with Progress(console=err, transient=True) as prog:
+                tasks: dict[str, int] = {}
+
+                def progress(stage: str, done: int, total: int) -> None:
+                    if stage not in tasks:
+                        tasks[stage] = prog.add_task(stage, total=total)
+                    prog.update(tasks[stage], completed=done)
+
+                result = run(pl.scene, out, progress=progress)
+        else:
+            result = run(pl.scene, out)
+    s = result.summary
+    tips = s["tips"]
+    print(result.message)
+    print(f"  fibers {s['counts']['fibers']:,}, nodes {s['counts']['nodes']:,}, "
+          f"iterations {s['solver']['iterations']}, residual {s['solver']['residual']:.2e}")
+    print(f"  mean tip at ({', '.join(f'{v * 100:.2f}' for v in tips['mean'])}) cm, "
+          f"spread {tips['spread'][0] * 100:.2f} x {tips['spread'][1] * 100:.2f} cm")
+    print(f"  time {s['timings']['total']:.2f} s; files in {out}/ (summary.json, fibers.npz"
+          + (", fibers.vtp" if pl.scene.output.vtp else "") + (", fibers.png" if pl.scene.output.png else "") + ")")
+    return EXIT_OK if result.converged else EXIT_FAILED
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the command line; returns the exit status (never calls sys.exit)."""
+    args = _parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    handlers = {"run": _cmd_run, "check": _cmd_check, "keys": _cmd_keys}
+    try:
+        return handlers[args.command](args)
+    except SceneError as e:
+        print(f"hairfield: invalid input: {e}", file=sys.stderr)
+        return EXIT_INVALID
+    except HairfieldError as e:
+        print(f"hairfield: {e}", file=sys.stderr)
+        return EXIT_FAILED

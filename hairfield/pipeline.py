@@ -1,0 +1,322 @@
+"""The run of a scene: the plan (which stages, why, how big) and its execution.
+
+A stage runs only when the scene needs it: no head, no distance field; no charge, no
+Coulomb; no probes or field maps, no FEM. `plan` says which stages run and why, with
+sizes and a rough cost, before any work (``hairfield check``); `run` executes them and
+returns a `RunResult` with the same figures as ``summary.json``.
+"""
+
+from __future__ import annotations
+
+import logging
+import platform
+import time
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from . import __version__
+from .errors import ConvergenceWarning, SceneError
+from .material import FiberMaterial, from_scene
+from .scene import Scene, builtin_scene_path, load_scene, scene_to_dict
+
+log = logging.getLogger(__name__)
+FloatArray = NDArray[np.float64]
+
+#: measured cost of one rod energy+gradient evaluation per joint (s), see validation/bench_rod.py
+ROD_SECONDS_PER_JOINT_EVAL = 1.5e-7
+#: typical number of evaluations of an L-BFGS equilibrium solve
+ROD_TYPICAL_EVALS = 60
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One stage of a run: whether it runs, why, and an estimated cost."""
+
+    name: str
+    runs: bool
+    reason: str
+    seconds: float = 0.0
+
+
+@dataclass(frozen=True)
+class Plan:
+    """What a run of a scene will do."""
+
+    scene: Scene
+    material: FiberMaterial
+    stages: tuple[Stage, ...]
+    sizes: dict[str, int]
+    notes: tuple[str, ...] = ()
+
+    @property
+    def seconds(self) -> float:
+        """Estimated total cost, s (rough)."""
+        return sum(s.seconds for s in self.stages if s.runs)
+
+    def stage(self, name: str) -> Stage:
+        """The stage called `name`."""
+        for s in self.stages:
+            if s.name == name:
+                return s
+        raise KeyError(name)
+
+    def format(self) -> str:
+        """The plan as text (``hairfield check``)."""
+        sc = self.scene
+        m = self.material
+        lines = [f"scene: {sc.source}", "", "sizes:"]
+        for k, v in self.sizes.items():
+            lines.append(f"  {k:<22} {v:,}")
+        lines += [
+            "",
+            f"material at {sc.environment.humidity * 100:.0f} % RH, {sc.environment.temperature - 273.15:.0f} degC:",
+            f"  E = {m.youngs_modulus / 1e9:.3g} GPa, G = {m.shear_modulus / 1e9:.3g} GPa, "
+            f"d = {m.diameter * 1e6:.3g} um, mass = {m.linear_mass * 1e7:.3g} ug/cm",
+            "",
+            "stages:",
+        ]
+        for s in self.stages:
+            mark = "run " if s.runs else "skip"
+            cost = f"  ~{_fmt_seconds(s.seconds)}" if s.runs and s.seconds > 0 else ""
+            lines.append(f"  [{mark}] {s.name:<14} {s.reason}{cost}")
+        lines += ["", f"estimated cost: ~{_fmt_seconds(self.seconds)} (rough, 2 cores)"]
+        for n in self.notes:
+            lines.append(f"note: {n}")
+        return "\n".join(lines)
+
+
+def _fmt_seconds(s: float) -> str:
+    if s < 1:
+        return f"{s * 1000:.0f} ms"
+    if s < 120:
+        return f"{s:.1f} s"
+    return f"{s / 60:.1f} min"
+
+
+def resolve_scene(scene: Any = None) -> Scene:
+    """A Scene from None (the built-in default), a path, a mapping or a Scene."""
+    if scene is None:
+        return load_scene(builtin_scene_path("tress"))
+    return load_scene(scene)
+
+
+def plan(scene: Any = None) -> Plan:
+    """Validate a scene and say what a run will do, without doing it.
+
+    Parameters
+    ----------
+    scene : path, mapping, Scene or None
+        None runs the built-in default (the paper's curly tress).
+    """
+    sc = resolve_scene(scene)
+    mat = from_scene(sc.environment.humidity, sc.material)
+    hair = sc.hair
+    fibers = 1 if hair.layout == "single" else hair.count
+    segs = hair.n_segments
+    sizes = {"fibers": fibers, "segments per fiber": segs, "nodes": fibers * (segs + 1), "unknowns": fibers * segs * 3}
+    notes = []
+    if abs(sc.environment.temperature - 298.15) > 0.5:
+        notes.append(
+            f"temperature {sc.environment.temperature - 273.15:.1f} degC: the material model is the 25 degC "
+            "isotherm; the temperature is recorded but does not change the material"
+        )
+    stages = [
+        Stage("material", True, f"humidity model at {sc.environment.humidity * 100:.0f} % RH"
+              + (" with [material] overrides" if any(getattr(sc.material, k) for k in ("youngs_modulus", "shear_modulus", "density", "diameter")) else "")),
+        Stage("layout", True, f"layout = {hair.layout!r}: {fibers} fiber(s), {segs} segments, "
+              f"{'helical' if hair.curl else 'straight'} rest shape"),
+    ]
+    stages.append(Stage("head", False, "no [head] section: no distance field, no scalp repulsion"))
+    if sc.charged:
+        assert sc.charge is not None
+        ntr = int(fibers * max(1, round(sc.charge.tracer_density * hair.length)))
+        sizes["tracers"] = ntr
+        stages.append(Stage("coulomb", True, f"{ntr:,} tracer charges"))
+    else:
+        why = "no [charge] section" if sc.charge is None else "charge.line_density = 0"
+        stages.append(Stage("coulomb", False, f"{why}: no tracers, no Coulomb forces"))
+    g = np.linalg.norm(sc.environment.gravity)
+    eq_cost = ROD_SECONDS_PER_JOINT_EVAL * fibers * segs * ROD_TYPICAL_EVALS + 0.05
+    stages.append(Stage("equilibrium", True, f"rods under gravity {g:.3g} m/s^2" if g else "rods, gravity off", eq_cost))
+    stages.append(Stage("probes", bool(sc.probes), f"{len(sc.probes)} probe(s)" if sc.probes else "no [[probe]] points"))
+    stages.append(Stage("field map", sc.output.grid is not None, "[output] grid" if sc.output.grid else "no [output] grid"))
+    stages.append(Stage("fem", sc.fem is not None, "[fem] section" if sc.fem else "no [fem] section: no gmsh, no DOLFINx"))
+    stages.append(Stage("write", True, "summary.json, fibers.npz" + (", fibers.vtp" if sc.output.vtp else "")
+                        + (", fibers.png" if sc.output.png else ""), 0.01 * fibers * segs / 3e4))
+    return Plan(sc, mat, tuple(stages), sizes, tuple(notes))
+
+
+@dataclass
+class RunResult:
+    """Result of `run`: the figures of ``summary.json`` plus the arrays.
+
+    Attributes
+    ----------
+    converged : bool
+        Whether every stage that iterates converged.
+    status : str
+        ``"converged"`` or ``"not converged"``.
+    message : str
+    summary : dict
+        Exactly what ``summary.json`` holds.
+    nodes : (F, n+1, 3) float64
+        Node positions, m, node 0 at the root.
+    out : Path or None
+        Output folder, when files were written.
+    """
+
+    converged: bool
+    status: str
+    message: str
+    summary: dict[str, Any]
+    nodes: FloatArray
+    out: Path | None = None
+    timings: dict[str, float] = field(default_factory=dict)
+
+    def __getitem__(self, key: str) -> Any:
+        return self.summary[key]
+
+
+def tip_statistics(nodes: FloatArray, direction: FloatArray) -> dict[str, Any]:
+    """Tip positions summary and the tress spread about its mean tip.
+
+    ``spread`` is the RMS distance of the tips from their mean in the two directions
+    across `direction` (e1, e2 as in `hairfield.layouts.orthonormal_basis`), m.
+    """
+    from .layouts import orthonormal_basis
+
+    last = np.array([f[np.isfinite(f).all(axis=1)][-1] for f in nodes])
+    e1, e2, a = orthonormal_basis(np.asarray(direction, dtype=float))
+    d = last - last.mean(axis=0)
+    return {
+        "mean": last.mean(axis=0).tolist(),
+        "min": last.min(axis=0).tolist(),
+        "max": last.max(axis=0).tolist(),
+        "spread": [float(np.sqrt(np.mean((d @ e1) ** 2))), float(np.sqrt(np.mean((d @ e2) ** 2)))],
+        "spread_axes": [e1.tolist(), e2.tolist()],
+    }
+
+
+def run(
+    scene: Any = None,
+    out: str | Path | None = None,
+    *,
+    progress: Callable[[str, int, int], None] | None = None,
+) -> RunResult:
+    """Run a scene: every stage it needs, then (if `out` is given) its files.
+
+    Parameters
+    ----------
+    scene : path, mapping, Scene or None
+        None runs the built-in default (the paper's curly tress, 300 fibers, 65 % RH).
+    out : path, optional
+        Output folder for ``summary.json``, ``fibers.npz``, ``fibers.vtp``, ``fibers.png``.
+        Nothing is written when None. Files appear only once all are complete.
+    progress : callable, optional
+        ``progress(stage, done, total)`` on long stages.
+
+    Returns
+    -------
+    RunResult
+        ``converged`` is False when a stage did not converge (a ConvergenceWarning is
+        also issued); invalid input raises SceneError before any work.
+    """
+    from .layouts import system_for_scene
+    from .statics import solve_equilibrium
+
+    p = plan(scene)  # validates everything first
+    sc = p.scene
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+    mat = p.material
+    layout, system = system_for_scene(sc, mat)
+    timings["layout"] = time.perf_counter() - t0
+
+    t = time.perf_counter()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        eq = solve_equilibrium(
+            system,
+            tolerance=sc.solver.tolerance,
+            max_iterations=sc.solver.max_iterations,
+            progress=(lambda d, n: progress("equilibrium", d, n)) if progress else None,
+        )
+    timings["equilibrium"] = time.perf_counter() - t
+    nodes = system.nodes_by_fiber(eq.nodes)
+    if not np.all(np.isfinite(eq.nodes)):
+        eq.success = False
+        eq.message = "non-finite node positions"
+
+    converged = bool(eq.success)
+    status = "converged" if converged else "not converged"
+    summary: dict[str, Any] = {
+        "hairfield_version": __version__,
+        "converged": converged,
+        "status": status,
+        "message": eq.message,
+        "stages": {s.name: {"runs": s.runs, "reason": s.reason} for s in p.stages},
+        "counts": {
+            "fibers": system.n_fibers,
+            "segments_per_fiber": int(system.segments_per_fiber.max()),
+            "nodes": system.n_nodes,
+            "unknowns": system.n_joints * 3,
+        },
+        "material": {
+            "humidity": sc.environment.humidity,
+            "youngs_modulus": mat.youngs_modulus,
+            "shear_modulus": mat.shear_modulus,
+            "diameter": mat.diameter,
+            "density": mat.density,
+            "linear_mass": mat.linear_mass,
+            "stiffness": mat.stiffness.tolist(),
+        },
+        "solver": {
+            "method": "L-BFGS-B (scipy), scaled exponential-map coordinates",
+            "tolerance": sc.solver.tolerance,
+            "residual": eq.residual,
+            "iterations": eq.nit,
+            "evaluations": eq.nfev,
+            "criterion": "relative torque residual",
+        },
+        "energies": {"total": eq.energy},
+        "tips": tip_statistics(nodes, np.asarray(sc.hair.direction)),
+        "timings": timings,
+        "machine": {"python": platform.python_version(), "platform": platform.platform()},
+        "scene": scene_to_dict(sc),
+    }
+    out_path: Path | None = None
+    if out is not None:
+        from .output import staged_directory, write_fibers_npz, write_summary, write_vtp
+
+        t = time.perf_counter()
+        out_path = Path(out)
+        with staged_directory(out_path) as tmp:
+            write_fibers_npz(tmp / "fibers.npz", nodes, fiber_residual=eq.fiber_residual)
+            if sc.output.vtp:
+                counts = system.segments_per_fiber + 1
+                fibers = [nodes[f, : counts[f]] for f in range(system.n_fibers)]
+                arc = [np.arange(c) * h for c, h in zip(counts, system.segment_length, strict=True)]
+                fid = [np.full(c, float(f)) for f, c in enumerate(counts)]
+                write_vtp(tmp / "fibers.vtp", fibers, {"fiber": fid, "arc_length": arc})
+            if sc.output.png:
+                from .render import render_fibers
+
+                render_fibers(tmp / "fibers.png", nodes, title=f"{Path(sc.source).name}: {status}, "
+                              f"{sc.environment.humidity * 100:.0f} % RH")
+            timings["write"] = time.perf_counter() - t
+            timings["total"] = time.perf_counter() - t0
+            write_summary(tmp / "summary.json", summary)
+    else:
+        timings["total"] = time.perf_counter() - t0
+    if not converged:
+        warnings.warn(f"equilibrium {status}: {eq.message}", ConvergenceWarning, stacklevel=2)
+    return RunResult(converged, status, eq.message, summary, nodes, out_path, timings)
+
+
+__all__ = ["Plan", "RunResult", "SceneError", "Stage", "plan", "resolve_scene", "run"]

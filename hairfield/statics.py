@@ -1,0 +1,387 @@
+"""Static equilibrium of clamped rods: energy minimisation and follower-load continuation.
+
+Dead loads (gravity, Coulomb forces in the global frame, paper Sec. 3.4.1) have a
+potential, so the equilibrium is a minimum of the rod energy (`hairfield.rod`); we
+minimise it with scipy's L-BFGS-B in *relative* coordinates (the joint rotations,
+paper Sec. 3.3), scaled so that the elastic Hessian is the identity:
+
+    z_k = sqrt(C / (l_k U_ref)) * (theta_k - rest_theta_k)
+
+With this scaling L-BFGS needs about the same few dozen iterations whatever the
+segment count. Convergence is judged on the torque residual of every fiber:
+
+    max_k |dU/dtheta_k| <= tolerance * T_ref,   T_ref = max(C_max / L, L * sum_m |F_m|)
+
+Follower loads (configuration dependent, paper Fig. 3 left) have no potential;
+`solve_follower` applies Newton's method to the equilibrium residual with continuation
+in the load.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .errors import ConvergenceWarning
+from .rod import RodSystem
+
+log = logging.getLogger(__name__)
+FloatArray = NDArray[np.float64]
+
+#: fibers per independent L-BFGS problem when the fibers do not interact
+DEFAULT_CHUNK = 2048
+
+
+@dataclass
+class EquilibriumResult:
+    """Result of an equilibrium solve (SciPy-style).
+
+    Attributes
+    ----------
+    success : bool
+        Whether the torque residual met the tolerance.
+    message : str
+        Why the solver stopped.
+    nit : int
+        Iterations (the largest over independent chunks).
+    nfev : int
+        Energy/gradient evaluations (summed over chunks).
+    residual : float
+        Largest relative torque residual max_k |dU/dtheta_k| / T_ref over the fibers.
+    energy : float
+        Total energy, J.
+    theta : (J, 3) float64
+        Joint rotations at the solution.
+    nodes : (N, 3) float64
+        Node positions, m.
+    frames : (J, 3, 3) float64
+        Segment frames.
+    fiber_residual : (F,) float64
+        Relative torque residual per fiber.
+    seconds : float
+        Wall time.
+    """
+
+    success: bool
+    message: str
+    nit: int
+    nfev: int
+    residual: float
+    energy: float
+    theta: FloatArray
+    nodes: FloatArray
+    frames: FloatArray
+    fiber_residual: FloatArray
+    seconds: float = 0.0
+    history: list[float] = field(default_factory=list)
+
+
+def reference_torque(system: RodSystem, forces: FloatArray) -> FloatArray:
+    """(F,) torque scale T_ref = max(C_max / L, L * sum_m |F_m|) per fiber, N m."""
+    lengths = system.lengths
+    load = np.bincount(system.node_fiber, weights=np.linalg.norm(forces, axis=1), minlength=system.n_fibers)
+    return np.maximum(system.stiffness.max(axis=1) / lengths, lengths * load)
+
+
+def fiber_residual(system: RodSystem, grad: FloatArray, t_ref: FloatArray) -> FloatArray:
+    """(F,) largest |dU/dtheta| over each fiber's joints, divided by T_ref."""
+    gmax = np.abs(grad).max(axis=1)
+    out = np.zeros(system.n_fibers)
+    np.maximum.at(out, system.joint_fiber, gmax)
+    return out / t_ref
+
+
+def _subsystem(system: RodSystem, f0: int, f1: int) -> tuple[RodSystem, slice, slice]:
+    jo = system.joint_offsets
+    no = system.node_offsets
+    js = slice(int(jo[f0]), int(jo[f1]))
+    ns = slice(int(no[f0]), int(no[f1]))
+    sub = RodSystem(
+        joint_offsets=jo[f0 : f1 + 1] - jo[f0],
+        segment_length=system.segment_length[f0:f1],
+        root_position=system.root_position[f0:f1],
+        root_frame=system.root_frame[f0:f1],
+        stiffness=system.stiffness[f0:f1],
+        rest_theta=system.rest_theta[js],
+        node_mass=system.node_mass[ns],
+        gravity=system.gravity,
+    )
+    return sub, js, ns
+
+
+def solve_equilibrium(
+    system: RodSystem,
+    *,
+    external_forces: FloatArray | None = None,
+    theta0: FloatArray | None = None,
+    tolerance: float = 1e-7,
+    max_iterations: int = 2000,
+    chunk: int | None = DEFAULT_CHUNK,
+    progress: Callable[[int, int], None] | None = None,
+) -> EquilibriumResult:
+    """Minimise the rod energy under gravity and dead external point loads.
+
+    Parameters
+    ----------
+    system : RodSystem
+    external_forces : (N, 3) float64, optional
+        Dead loads at the nodes in the global frame, N (gravity is added here).
+    theta0 : (J, 3) float64, optional
+        Initial joint rotations; default the rest shape.
+    tolerance : float
+        Relative torque residual at convergence (> 0).
+    max_iterations : int
+        Iteration limit per chunk.
+    chunk : int or None
+        Fibers per independent minimisation (they do not interact here); None = all at once.
+    progress : callable, optional
+        Called as ``progress(fibers_done, fibers_total)``.
+
+    Returns
+    -------
+    EquilibriumResult
+        ``success`` is False (and a ConvergenceWarning issued) when any fiber misses
+        the tolerance.
+    """
+    if not (tolerance > 0 and np.isfinite(tolerance)):
+        raise ValueError(f"tolerance = {tolerance!r}: must be a finite number > 0")
+    if max_iterations < 1:
+        raise ValueError(f"max_iterations = {max_iterations!r}: must be >= 1")
+    nn = system.n_nodes
+    if external_forces is not None:
+        external_forces = np.asarray(external_forces, dtype=np.float64)
+        if external_forces.shape != (nn, 3):
+            raise ValueError(f"external_forces has shape {external_forces.shape}; expected ({nn}, 3)")
+        if not np.all(np.isfinite(external_forces)):
+            raise ValueError("external_forces contains NaN or inf")
+    if theta0 is not None:
+        theta0 = np.asarray(theta0, dtype=np.float64)
+        if theta0.shape != (system.n_joints, 3):
+            raise ValueError(f"theta0 has shape {theta0.shape}; expected ({system.n_joints}, 3)")
+    t_start = time.perf_counter()
+    nf = system.n_fibers
+    step = nf if chunk is None else max(1, int(chunk))
+    theta = np.empty((system.n_joints, 3))
+    nodes = np.empty((nn, 3))
+    frames = np.empty((system.n_joints, 3, 3))
+    fres = np.empty(nf)
+    energy = 0.0
+    nit = nfev = 0
+    messages = []
+    for f0 in range(0, nf, step):
+        f1 = min(nf, f0 + step)
+        sub, js, ns = _subsystem(system, f0, f1) if (f0, f1) != (0, nf) else (system, slice(None), slice(None))
+        ext = None if external_forces is None else external_forces[ns]
+        th0 = None if theta0 is None else theta0[js]
+        r = _minimise(sub, ext, th0, tolerance, max_iterations)
+        theta[js], nodes[ns], frames[js], fres[f0:f1] = r.theta, r.nodes, r.frames, r.fiber_residual
+        energy += r.energy
+        nit = max(nit, r.nit)
+        nfev += r.nfev
+        if not r.success:
+            messages.append(f"fibers {f0}-{f1 - 1}: {r.message}")
+        if progress is not None:
+            progress(f1, nf)
+    residual = float(fres.max()) if nf else 0.0
+    success = residual <= tolerance and not messages
+    if success:
+        message = f"converged: torque residual {residual:.2e} <= tolerance {tolerance:.1e}"
+    else:
+        message = "not converged: " + ("; ".join(messages) or f"torque residual {residual:.2e} > {tolerance:.1e}")
+        warnings.warn(message, ConvergenceWarning, stacklevel=2)
+    log.info("rod equilibrium: %s (%d iterations, %d evaluations)", message, nit, nfev)
+    return EquilibriumResult(
+        success=success, message=message, nit=nit, nfev=nfev, residual=residual, energy=energy,
+        theta=theta, nodes=nodes, frames=frames, fiber_residual=fres, seconds=time.perf_counter() - t_start,
+    )
+
+
+def _minimise(
+    system: RodSystem, ext: FloatArray | None, theta0: FloatArray | None, tolerance: float, max_iterations: int
+) -> EquilibriumResult:
+    from scipy.optimize import minimize
+
+    forces = system.gravity_forces()
+    if ext is not None:
+        forces = forces + ext
+    k_over_l = system.stiffness_over_length
+    u_ref = float(np.mean(system.stiffness.max(axis=1) / system.lengths))
+    scale = np.sqrt(k_over_l / u_ref)  # (J, 3)
+    rest = system.rest_theta
+    t_ref = reference_torque(system, forces)
+    state: dict[str, object] = {"nfev": 0}
+
+    def fun(z: FloatArray) -> tuple[float, FloatArray]:
+        th = rest + z.reshape(-1, 3) / scale
+        e, g, nodes, frames = system.energy_gradient(th, forces, stiff_over_l=k_over_l)
+        state["nfev"] = int(state["nfev"]) + 1  # type: ignore[call-overload]
+        state["last"] = (z.copy(), g, e, nodes, frames)
+        return float(e.sum()) / u_ref, (g / (scale * u_ref)).ravel()
+
+    def converged_at(z: FloatArray) -> bool:
+        last = state.get("last")
+        if last is None or not np.array_equal(last[0], z):  # type: ignore[index]
+            fun(z)
+        g = state["last"][1]  # type: ignore[index]
+        return bool(fiber_residual(system, g, t_ref).max() <= tolerance)
+
+    def callback(intermediate_result: object) -> None:
+        if converged_at(intermediate_result.x):  # type: ignore[attr-defined]
+            raise StopIteration
+
+    z0 = np.zeros(rest.size) if theta0 is None else ((theta0 - rest) * scale).ravel()
+    if converged_at(z0):
+        res_x, nit, msg = z0, 0, "initial guess is an equilibrium"
+    else:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            res = minimize(
+                fun, z0, jac=True, method="L-BFGS-B", callback=callback,
+                options={"maxiter": max_iterations, "maxfun": 4 * max_iterations + 20, "maxcor": 20,
+                         "ftol": 1e-15, "gtol": 1e-300},
+            )
+        res_x, nit, msg = res.x, int(res.nit), str(res.message)
+    z = np.asarray(res_x)
+    converged_at(z)
+    _, g, e, nodes, frames = state["last"]  # type: ignore[misc]
+    fres = fiber_residual(system, g, t_ref)
+    ok = bool(fres.max() <= tolerance) if fres.size else True
+    return EquilibriumResult(
+        success=ok, message="converged" if ok else f"stopped after {nit} iterations ({msg})",
+        nit=nit, nfev=int(state["nfev"]), residual=float(fres.max()) if fres.size else 0.0,  # type: ignore[call-overload]
+        energy=float(e.sum()), theta=rest + z.reshape(-1, 3) / scale, nodes=nodes, frames=frames, fiber_residual=fres,
+    )
+
+
+# ----------------------------------------------------------------------------- follower loads
+@dataclass
+class FollowerResult:
+    """Result of a follower-load continuation (one entry per load step).
+
+    Attributes
+    ----------
+    success : bool
+        Whether every load step converged.
+    message : str
+    loads : (S,) float64
+        Load magnitudes of the steps, N.
+    theta : list of (J, 3) float64
+        Joint rotations per step.
+    nodes : list of (N, 3) float64
+        Node positions per step, m.
+    nit : int
+        Newton iterations in total.
+    residual : float
+        Largest relative residual at the end of any step.
+    """
+
+    success: bool
+    message: str
+    loads: FloatArray
+    theta: list[FloatArray]
+    nodes: list[FloatArray]
+    nit: int
+    residual: float
+
+
+def solve_follower(
+    system: RodSystem,
+    tip_load_material: FloatArray,
+    loads: FloatArray,
+    *,
+    tolerance: float = 1e-10,
+    max_newton: int = 30,
+) -> FollowerResult:
+    """Equilibria of one fiber under a follower tip load, by Newton with load continuation.
+
+    The tip load is fixed in the material frame of the last segment,
+    ``F_tip = P R_{n-1} tip_load_material`` (paper Fig. 3 left: perpendicular to the
+    centre line when ``tip_load_material = (1, 0, 0)``). Such a load has no potential,
+    and beyond a moderate load the equilibria are saddles of the frozen dead-load
+    energy, so we solve the residual r(theta) = dU/dtheta (with the load evaluated at
+    the current configuration) = 0 by Newton's method, with a finite-difference
+    Jacobian, starting each load step from the previous solution.
+
+    Parameters
+    ----------
+    system : RodSystem
+        One fiber (gravity is included if set).
+    tip_load_material : (3,) float64
+        Load direction in the tip's material frame (normalised here).
+    loads : (S,) float64
+        Increasing load magnitudes P, N.
+    tolerance : float
+        Relative residual max|r| / T_ref at which a step has converged.
+    max_newton : int
+        Newton iterations per step.
+    """
+    if system.n_fibers != 1:
+        raise ValueError(f"solve_follower takes one fiber; got {system.n_fibers}")
+    d = np.asarray(tip_load_material, dtype=np.float64)
+    if d.shape != (3,) or not np.isfinite(d).all() or np.linalg.norm(d) == 0:
+        raise ValueError(f"tip_load_material = {tip_load_material!r}: expected a non-zero 3-vector")
+    d = d / np.linalg.norm(d)
+    loads = np.asarray(loads, dtype=np.float64)
+    nj = system.n_joints
+    k_over_l = system.stiffness_over_length
+    grav = system.gravity_forces()
+    theta = system.rest_theta.copy()
+
+    def residual(th: FloatArray, p: float) -> FloatArray:
+        nodes, frames = system.positions(th)
+        forces = grav.copy()
+        forces[-1] += p * frames[-1] @ d
+        _, g, _, _ = system.energy_gradient(th, forces, stiff_over_l=k_over_l)
+        return g.ravel()
+
+    out_theta, out_nodes = [], []
+    total = 0
+    worst = 0.0
+    ok_all = True
+    message = "converged"
+    for p in loads:
+        t_ref = float(max(system.stiffness.max() / system.lengths[0], system.lengths[0] * (abs(p) + np.abs(grav).sum())))
+        x = theta.ravel().copy()
+        r = residual(x.reshape(nj, 3), p)
+        ok = False
+        for _ in range(max_newton):
+            rel = float(np.abs(r).max()) / t_ref
+            if rel <= tolerance:
+                ok = True
+                break
+            jac = np.empty((x.size, x.size))
+            eps = 1e-7 * max(1.0, float(np.abs(x).max()))
+            for i in range(x.size):
+                xp = x.copy()
+                xp[i] += eps
+                xm = x.copy()
+                xm[i] -= eps
+                jac[:, i] = (residual(xp.reshape(nj, 3), p) - residual(xm.reshape(nj, 3), p)) / (2 * eps)
+            dx = np.linalg.solve(jac, -r)
+            # damped step: halve until the residual decreases
+            lam = 1.0
+            for _ in range(20):
+                xn = x + lam * dx
+                rn = residual(xn.reshape(nj, 3), p)
+                if np.abs(rn).max() < np.abs(r).max() or lam < 1e-3:
+                    break
+                lam *= 0.5
+            x, r = xn, rn
+            total += 1
+        rel = float(np.abs(r).max()) / t_ref
+        worst = max(worst, rel)
+        if not ok and rel > tolerance:
+            ok_all = False
+            message = f"Newton did not converge at load {p:g} N (residual {rel:.2e})"
+        theta = x.reshape(nj, 3)
+        out_theta.append(theta.copy())
+        out_nodes.append(system.positions(theta)[0])
+    if not ok_all:
+        warnings.warn(message, ConvergenceWarning, stacklevel=2)
+    return FollowerResult(ok_all, message, loads, out_theta, out_nodes, total, worst)

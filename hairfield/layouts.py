@@ -40,8 +40,9 @@ class Layout:
     root_position : (F, 3) float64
     root_frame : (F, 3, 3) float64
         Columns (d1, d2, d3); d3 is the root tangent.
-    rest_u : (F, 3) float64
-        Constant rest curvature/twist per fiber, 1/m (material frame).
+    rest_u : (J, 3) float64
+        Rest curvature/twist per joint, 1/m (material frame), fibers back to back
+        (J = segments.sum()); joint 0 of each fiber is its root half-cell hinge.
     lengths : (F,) float64
     segments : (F,) int64
     """
@@ -140,14 +141,14 @@ def generate(hair: Hair) -> Layout:
     phase = rng.uniform(0.0, 2 * np.pi, size=count) if count > 1 else np.zeros(1)
     if hair.curl is not None:
         frames, _, u = helix_frames(basis, phase, hair.curl.radius, hair.curl.pitch, hair.curl.handedness)
-        rest_u = np.tile(u, (count, 1))
+        rest_u = np.tile(u, (count * hair.n_segments, 1))
     else:
         # straight fibers; the roll of the cross-section about the root tangent is random
         cp, sp = np.cos(phase)[:, None], np.sin(phase)[:, None]
         d1 = cp * e1 + sp * e2
         d2 = np.cross(a, d1)
         frames = np.stack([d1, d2, np.tile(a, (count, 1))], axis=2)
-        rest_u = np.zeros((count, 3))
+        rest_u = np.zeros((count * hair.n_segments, 3))
     n = hair.n_segments
     return Layout(
         root_position=roots,
@@ -170,7 +171,7 @@ def build_system(layout: Layout, material: FiberMaterial, gravity: FloatArray) -
         stiffness=np.tile(material.stiffness, (nf, 1)),
         linear_mass=np.full(nf, material.linear_mass),
         gravity=np.asarray(gravity, dtype=np.float64),
-        rest_u=np.repeat(layout.rest_u, seg, axis=0),
+        rest_u=layout.rest_u,
     )
 
 

@@ -22,8 +22,9 @@ from __future__ import annotations
 import logging
 import time
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -82,6 +83,21 @@ class EquilibriumResult:
     history: list[float] = field(default_factory=list)
 
 
+class NodePotential(Protocol):
+    """A configuration-dependent conservative load: an energy of the node positions.
+
+    Examples: the scalp repulsion and head barrier (separable: each node on its own),
+    the Coulomb energy of the tracers (couples all fibers). ``separable`` tells the
+    solver whether fibers may be minimised in independent chunks.
+    """
+
+    separable: bool
+
+    def __call__(self, nodes: FloatArray) -> tuple[float, FloatArray]:
+        """Energy (J) and its gradient with respect to the node positions (N, 3), J/m."""
+        ...
+
+
 def reference_torque(system: RodSystem, forces: FloatArray) -> FloatArray:
     """(F,) torque scale T_ref = max(C_max / L, L * sum_m |F_m|) per fiber, N m."""
     lengths = system.lengths
@@ -124,6 +140,7 @@ def solve_equilibrium(
     max_iterations: int = 2000,
     chunk: int | None = DEFAULT_CHUNK,
     progress: Callable[[int, int], None] | None = None,
+    potentials: Sequence[NodePotential] = (),
 ) -> EquilibriumResult:
     """Minimise the rod energy under gravity and dead external point loads.
 
@@ -142,6 +159,10 @@ def solve_equilibrium(
         Fibers per independent minimisation (they do not interact here); None = all at once.
     progress : callable, optional
         Called as ``progress(fibers_done, fibers_total)``.
+    potentials : sequence of NodePotential
+        Extra conservative loads (energy of the node positions). Their forces
+        -dE/dx enter the gradient through the same torque sums as dead loads. A
+        non-separable one (e.g. Coulomb) makes the whole set one problem.
 
     Returns
     -------
@@ -166,6 +187,8 @@ def solve_equilibrium(
             raise ValueError(f"theta0 has shape {theta0.shape}; expected ({system.n_joints}, 3)")
     t_start = time.perf_counter()
     nf = system.n_fibers
+    if any(not getattr(p, "separable", False) for p in potentials):
+        chunk = None  # coupled fibers: one problem
     step = nf if chunk is None else max(1, int(chunk))
     theta = np.empty((system.n_joints, 3))
     nodes = np.empty((nn, 3))
@@ -179,7 +202,12 @@ def solve_equilibrium(
         sub, js, ns = _subsystem(system, f0, f1) if (f0, f1) != (0, nf) else (system, slice(None), slice(None))
         ext = None if external_forces is None else external_forces[ns]
         th0 = None if theta0 is None else theta0[js]
-        r = _minimise(sub, ext, th0, tolerance, max_iterations)
+        if potentials and (f0, f1) != (0, nf):
+            ns_ = ns
+            pots = [_restricted(p, ns_, nn) for p in potentials]
+        else:
+            pots = list(potentials)
+        r = _minimise(sub, ext, th0, tolerance, max_iterations, pots)
         theta[js], nodes[ns], frames[js], fres[f0:f1] = r.theta, r.nodes, r.frames, r.fiber_residual
         energy += r.energy
         nit = max(nit, r.nit)
@@ -202,8 +230,26 @@ def solve_equilibrium(
     )
 
 
+def _restricted(pot: NodePotential, ns: slice, n_total: int) -> NodePotential:
+    """A separable potential evaluated on a slice of the nodes (for chunked solves)."""
+
+    class _Sub:
+        separable = True
+
+        def __call__(self, nodes: FloatArray) -> tuple[float, FloatArray]:
+            # separable potentials act node by node: the chunk's nodes are enough
+            return pot(nodes)
+
+    return _Sub()
+
+
 def _minimise(
-    system: RodSystem, ext: FloatArray | None, theta0: FloatArray | None, tolerance: float, max_iterations: int
+    system: RodSystem,
+    ext: FloatArray | None,
+    theta0: FloatArray | None,
+    tolerance: float,
+    max_iterations: int,
+    potentials: Sequence[NodePotential] = (),
 ) -> EquilibriumResult:
     from scipy.optimize import minimize
 
@@ -214,15 +260,35 @@ def _minimise(
     u_ref = float(np.mean(system.stiffness.max(axis=1) / system.lengths))
     scale = np.sqrt(k_over_l / u_ref)  # (J, 3)
     rest = system.rest_theta
-    t_ref = reference_torque(system, forces)
+    x_root = system.root_position[system.node_fiber]
     state: dict[str, object] = {"nfev": 0}
+
+    def total_forces(th: FloatArray) -> tuple[FloatArray, float, FloatArray]:
+        """Dead loads plus -grad of the potentials at th; energy correction terms."""
+        if not potentials:
+            return forces, 0.0, np.zeros(0)
+        nodes, _ = system.positions(th)
+        ep = 0.0
+        gp = np.zeros_like(nodes)
+        for pot in potentials:
+            e_i, g_i = pot(nodes)
+            ep += float(e_i)
+            gp += g_i
+        # energy_gradient counts -sum F.(x - x_root) with F = dead - gp; undo the gp part
+        corr = ep - float(np.sum(gp * (nodes - x_root)))
+        return forces - gp, corr, gp
+
+    f_init = total_forces(rest if theta0 is None else theta0)[0]
+    t_ref = reference_torque(system, f_init)
 
     def fun(z: FloatArray) -> tuple[float, FloatArray]:
         th = rest + z.reshape(-1, 3) / scale
-        e, g, nodes, frames = system.energy_gradient(th, forces, stiff_over_l=k_over_l)
+        ftot, corr, _ = total_forces(th)
+        e, g, nodes, frames = system.energy_gradient(th, ftot, stiff_over_l=k_over_l)
         state["nfev"] = int(state["nfev"]) + 1  # type: ignore[call-overload]
-        state["last"] = (z.copy(), g, e, nodes, frames)
-        return float(e.sum()) / u_ref, (g / (scale * u_ref)).ravel()
+        etot = float(e.sum()) + corr
+        state["last"] = (z.copy(), g, e, nodes, frames, etot)
+        return etot / u_ref, (g / (scale * u_ref)).ravel()
 
     def converged_at(z: FloatArray) -> bool:
         last = state.get("last")
@@ -249,13 +315,13 @@ def _minimise(
         res_x, nit, msg = res.x, int(res.nit), str(res.message)
     z = np.asarray(res_x)
     converged_at(z)
-    _, g, e, nodes, frames = state["last"]  # type: ignore[misc]
+    _, g, e, nodes, frames, etot = state["last"]  # type: ignore[misc]
     fres = fiber_residual(system, g, t_ref)
     ok = bool(fres.max() <= tolerance) if fres.size else True
     return EquilibriumResult(
         success=ok, message="converged" if ok else f"stopped after {nit} iterations ({msg})",
         nit=nit, nfev=int(state["nfev"]), residual=float(fres.max()) if fres.size else 0.0,  # type: ignore[call-overload]
-        energy=float(e.sum()), theta=rest + z.reshape(-1, 3) / scale, nodes=nodes, frames=frames, fiber_residual=fres,
+        energy=float(etot), theta=rest + z.reshape(-1, 3) / scale, nodes=nodes, frames=frames, fiber_residual=fres,
     )
 
 

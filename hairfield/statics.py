@@ -310,7 +310,7 @@ def _minimise(
             res = minimize(
                 fun, z0, jac=True, method="L-BFGS-B", callback=callback,
                 options={"maxiter": max_iterations, "maxfun": 4 * max_iterations + 20, "maxcor": 20,
-                         "ftol": 1e-15, "gtol": 1e-300},
+                         "ftol": 0.0, "gtol": 0.0},
             )
         res_x, nit, msg = res.x, int(res.nit), str(res.message)
     z = np.asarray(res_x)

@@ -1,0 +1,152 @@
+import warnings
+
+import numpy as np
+import pytest
+
+from hairfield.elastica import cantilever_bvp, follower_half_turn_load, follower_quarter_turn_load
+from hairfield.errors import ConvergenceWarning
+from hairfield.material import at_humidity
+from hairfield.rod import make_system
+from hairfield.statics import solve_equilibrium, solve_follower
+
+from .conftest import horizontal_frame, vertical_frame
+
+MAT = at_humidity(0.65)
+EI = MAT.stiffness[0]
+
+
+def cantilever(n, length=0.1, linear_mass=None, frame=None):
+    lm = MAT.linear_mass if linear_mass is None else linear_mass
+    return make_system(segments=[n], segment_length=[length / n], root_position=np.zeros((1, 3)),
+                       root_frame=(horizontal_frame() if frame is None else frame)[None],
+                       stiffness=MAT.stiffness[None], linear_mass=[lm], gravity=[0, 0, -9.81])
+
+
+def test_small_deflection_cantilever_matches_beam_theory():
+    # w L^4 / 8 EI with a load small enough that the linear theory holds to 1e-5
+    L = 0.1
+    lm = MAT.linear_mass * 1e-4
+    r = solve_equilibrium(cantilever(200, L, lm), tolerance=1e-9)
+    assert r.success
+    w = lm * 9.81
+    assert r.nodes[-1, 2] == pytest.approx(-w * L**4 / (8 * EI), rel=2e-4)
+
+
+def test_large_deflection_under_self_weight_matches_bvp():
+    L = 0.1  # w L^3 / EI = 10.9: the tip drops by most of the length
+    ref = cantilever_bvp(L, EI, weight_per_length=MAT.linear_mass * 9.81)
+    r = solve_equilibrium(cantilever(100, L), tolerance=1e-9)
+    assert r.success
+    x, z = ref.tip
+    assert z < -0.5 * L  # genuinely large
+    assert np.hypot(r.nodes[-1, 0] - x, r.nodes[-1, 2] - z) < 5e-4 * L
+
+
+def test_large_deflection_under_dead_tip_load_matches_bvp():
+    L = 0.1
+    p = 5 * EI / L**2
+    ref = cantilever_bvp(L, EI, tip_load=p)
+    s = cantilever(100, L, linear_mass=0.0)
+    ext = np.zeros((s.n_nodes, 3))
+    ext[-1, 2] = -p
+    r = solve_equilibrium(s, external_forces=ext, tolerance=1e-8)
+    assert r.success
+    x, z = ref.tip
+    assert np.hypot(r.nodes[-1, 0] - x, r.nodes[-1, 2] - z) < 2e-4 * L
+
+
+def test_tip_converges_at_second_order_in_the_segment_count():
+    L = 0.1
+    ref = cantilever_bvp(L, EI, weight_per_length=MAT.linear_mass * 9.81)
+    ns = np.array([10, 20, 40, 80])
+    err = []
+    for n in ns:
+        r = solve_equilibrium(cantilever(int(n), L), tolerance=1e-9)
+        err.append(np.hypot(r.nodes[-1, 0] - ref.tip[0], r.nodes[-1, 2] - ref.tip[1]))
+    rate = -np.polyfit(np.log(ns), np.log(err), 1)[0]
+    assert rate > 1.8, (rate, err)
+    # 3 nodes per cm on a 30 cm fiber is h = 3.3 mm; here h = 1 cm at n = 10 already gives:
+    assert err[-1] < 1e-4 * L
+
+
+def test_unloaded_rest_shape_is_an_equilibrium():
+    rng = np.random.default_rng(3)
+    s = make_system(segments=[40], segment_length=[0.005], root_position=np.zeros((1, 3)),
+                    root_frame=vertical_frame()[None], stiffness=MAT.stiffness[None], linear_mass=[MAT.linear_mass],
+                    gravity=[0, 0, 0], rest_u=rng.normal(size=(40, 3)) * 20)
+    r = solve_equilibrium(s)
+    assert r.success and r.nit == 0
+    assert np.allclose(r.theta, s.rest_theta)
+
+
+def test_batched_fibers_equal_single_solves():
+    s1 = cantilever(30)
+    r1 = solve_equilibrium(s1, tolerance=1e-9)
+    both = make_system(segments=[30, 30], segment_length=[0.1 / 30] * 2, root_position=np.zeros((2, 3)),
+                       root_frame=np.stack([horizontal_frame()] * 2), stiffness=np.stack([MAT.stiffness] * 2),
+                       linear_mass=[MAT.linear_mass] * 2, gravity=[0, 0, -9.81])
+    for chunk in (None, 1):
+        r2 = solve_equilibrium(both, tolerance=1e-9, chunk=chunk)
+        assert np.allclose(r2.nodes[:31], r1.nodes, atol=1e-8) and np.allclose(r2.nodes[31:], r1.nodes, atol=1e-8)
+
+
+def test_non_convergence_is_reported_not_silent():
+    with pytest.warns(ConvergenceWarning, match="not converged"):
+        r = solve_equilibrium(cantilever(50), max_iterations=2, tolerance=1e-12)
+    assert not r.success
+    assert "not converged" in r.message
+    assert r.residual > 1e-12
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "fragment"),
+    [({"tolerance": 0.0}, "tolerance"), ({"max_iterations": 0}, "max_iterations"),
+     ({"external_forces": np.zeros((3, 3))}, "external_forces"),
+     ({"external_forces": np.full((51, 3), np.nan)}, "NaN"), ({"theta0": np.zeros((2, 3))}, "theta0")],
+)
+def test_bad_arguments_are_named(kwargs, fragment):
+    with pytest.raises(ValueError, match=fragment):
+        solve_equilibrium(cantilever(50), **kwargs)
+
+
+def test_energy_of_node_potential_is_consistent_with_its_forces():
+    # a linear potential -f.x is a dead load f: both must give the same equilibrium
+    s = cantilever(40, linear_mass=0.0)
+    f = np.array([0.0, 2e-6, -3e-6])
+
+    class Linear:
+        separable = True
+
+        def __call__(self, nodes):
+            return float(-(nodes[1:] @ f).sum()), np.vstack([np.zeros(3), np.tile(-f, (len(nodes) - 1, 1))])
+
+    ext = np.tile(f, (s.n_nodes, 1))
+    ext[0] = 0
+    a = solve_equilibrium(s, external_forces=ext, tolerance=1e-9)
+    b = solve_equilibrium(s, potentials=[Linear()], tolerance=1e-9)
+    assert a.success and b.success
+    assert np.allclose(a.nodes, b.nodes, atol=1e-9)
+    assert a.energy == pytest.approx(b.energy, rel=1e-9)
+
+
+def _tip_turn(nodes):
+    t0 = np.array([0.0, 0.0, 1.0])
+    t1 = nodes[-1] - nodes[-2]
+    return np.degrees(np.arccos(np.clip(t1 @ t0 / np.linalg.norm(t1), -1, 1)))
+
+
+def test_follower_load_turns_the_tip_90_and_180_degrees_as_the_elastica():
+    L, n = 0.1, 60
+    s = make_system(segments=[n], segment_length=[L / n], root_position=np.zeros((1, 3)),
+                    root_frame=vertical_frame()[None], stiffness=MAT.stiffness[None], linear_mass=[0.0],
+                    gravity=[0, 0, 0])
+    p90, p180 = follower_quarter_turn_load(L, EI), follower_half_turn_load(L, EI)
+    loads = np.concatenate([np.linspace(0, p90, 6)[1:], np.linspace(p90, p180, 8)[1:]])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", ConvergenceWarning)
+        r = solve_follower(s, [1.0, 0.0, 0.0], loads)
+    assert r.success
+    assert _tip_turn(r.nodes[4]) == pytest.approx(90.0, abs=0.1)
+    assert _tip_turn(r.nodes[-1]) == pytest.approx(180.0, abs=0.2)
+    # the U: at a half turn the tip points back down, beside the root
+    assert r.nodes[-1][-1, 2] < r.nodes[-1][:, 2].max()

@@ -1,0 +1,54 @@
+import math
+
+import pytest
+
+from hairfield.errors import SceneError
+from hairfield.units import STATCOULOMB, parse_quantity
+
+
+@pytest.mark.parametrize(
+    ("text", "dim", "si"),
+    [
+        ("30 cm", "length", 0.30),
+        ("70 um", "length", 70e-6),
+        ("65 %", "dimensionless", 0.65),
+        ("3.89 GPa", "pressure", 3.89e9),
+        ("1.32 g/cm^3", "density", 1320.0),
+        ("25 degC", "temperature", 298.15),
+        ("330 /m", "inverse_length", 330.0),
+        (0.3, "length", 0.3),
+        (2, "length", 2.0),
+    ],
+)
+def test_parse_to_si(text, dim, si):
+    assert parse_quantity(text, dim, key="k") == pytest.approx(si, rel=1e-12)
+
+
+def test_statcoulomb_per_cm_is_the_papers_line_density():
+    # -7.7e-4 statC/cm = -7.7e-4 * 3.33564e-10 C / 0.01 m = -2.568e-11 C/m (reference/hair_properties.md)
+    v = parse_quantity("-7.7e-4 statC/cm", "line_charge", key="charge.line_density")
+    assert v == pytest.approx(-7.7e-4 * STATCOULOMB / 0.01, rel=1e-12)
+    assert v == pytest.approx(-2.568e-11, rel=1e-3)
+    assert STATCOULOMB == pytest.approx(3.33564e-10, rel=1e-5)
+
+
+@pytest.mark.parametrize(
+    ("value", "dim", "fragment"),
+    [
+        ("30 kg", "length", "dimension"),
+        ("thirty", "length", "cannot parse"),
+        (float("nan"), "length", "finite"),
+        ("inf cm", "length", "finite"),
+        (True, "length", "expected"),
+        ([1, 2], "length", "expected"),
+    ],
+)
+def test_bad_quantities_name_key_value_and_allowed(value, dim, fragment):
+    with pytest.raises(SceneError) as e:
+        parse_quantity(value, dim, key="hair.length")
+    msg = str(e.value)
+    assert "hair.length" in msg
+    assert fragment in msg
+    assert e.value.key == "hair.length"
+    if not (isinstance(value, float) and math.isnan(value)):
+        assert repr(value) in msg

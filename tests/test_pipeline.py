@@ -1,0 +1,43 @@
+import numpy as np
+import pytest
+
+import hairfield
+from hairfield.pipeline import plan
+
+
+def test_default_scene_plan_and_run_without_files():
+    p = plan(None)
+    assert p.sizes["fibers"] == 300 and p.sizes["segments per fiber"] == 100
+    assert p.stage("equilibrium").runs and not p.stage("coulomb").runs and not p.stage("fem").runs
+    r = hairfield.run(None)
+    assert r.converged and r.out is None
+    assert r.nodes.shape == (300, 101, 3)
+    assert r.summary["solver"]["residual"] <= 1e-7
+    # the tress hangs: every tip below its root, curls stretched by gravity beyond the rest height
+    assert np.all(r.nodes[:, -1, 2] < r.nodes[:, 0, 2] - 0.1)
+
+
+def test_humidity_changes_the_shape():
+    base = {"hair": {"layout": "tress", "count": 5, "length": "20 cm", "segments": 40, "direction": [1, 0, 0]}}
+    dry = hairfield.run({**base, "environment": {"humidity": "0 %"}})
+    wet = hairfield.run({**base, "environment": {"humidity": "100 %"}})
+    # softer and heavier when wet: a horizontal fiber droops more
+    assert wet.nodes[:, -1, 2].mean() < dry.nodes[:, -1, 2].mean() - 1e-3
+
+
+def test_gravity_off_keeps_the_rest_shape():
+    r = hairfield.run({"hair": {"layout": "single", "length": "10 cm", "segments": 30, "direction": [1, 0, 0]},
+                       "environment": {"gravity": 0}})
+    assert r.converged
+    np.testing.assert_allclose(r.nodes[0, :, 0], np.linspace(0, 0.1, 31), atol=1e-12)
+
+
+def test_temperature_other_than_25_is_noted_in_the_plan():
+    p = plan({"environment": {"temperature": "35 degC"}})
+    assert any("25 degC" in n for n in p.notes)
+    assert "note:" in p.format()
+
+
+def test_invalid_scene_raises_scene_error_before_work():
+    with pytest.raises(hairfield.SceneError, match="hair.count"):
+        hairfield.run({"hair": {"count": -1}})

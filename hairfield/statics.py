@@ -24,6 +24,7 @@ import time
 import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from functools import lru_cache
 from typing import Protocol
 
 import numpy as np
@@ -96,6 +97,13 @@ class NodePotential(Protocol):
     def __call__(self, nodes: FloatArray) -> tuple[float, FloatArray]:
         """Energy (J) and its gradient with respect to the node positions (N, 3), J/m."""
         ...
+
+
+@lru_cache(maxsize=1)
+def _blas_controller():  # type: ignore[no-untyped-def]
+    from threadpoolctl import ThreadpoolController
+
+    return ThreadpoolController()
 
 
 def reference_torque(system: RodSystem, forces: FloatArray) -> FloatArray:
@@ -243,7 +251,7 @@ def _restricted(pot: NodePotential, ns: slice, n_total: int) -> NodePotential:
     return _Sub()
 
 
-def _minimise(
+def _minimise(  # noqa: C901 - one closure-based objective
     system: RodSystem,
     ext: FloatArray | None,
     theta0: FloatArray | None,
@@ -302,6 +310,15 @@ def _minimise(
             raise StopIteration
 
     z0 = np.zeros(rest.size) if theta0 is None else ((theta0 - rest) * scale).ravel()
+    # L-BFGS-B's BLAS calls are level-1 on one vector: threads only add hand-off cost,
+    # which on a loaded 2-core machine was measured at 150 ms per solve (against 1.6 ms).
+    with _blas_controller().limit(limits=1, user_api="blas"):
+        return _run_lbfgs(fun, converged_at, callback, z0, rest, scale, system, t_ref, state, max_iterations, tolerance)
+
+
+def _run_lbfgs(fun, converged_at, callback, z0, rest, scale, system, t_ref, state, max_iterations, tolerance):  # type: ignore[no-untyped-def]
+    from scipy.optimize import minimize
+
     if converged_at(z0):
         res_x, nit, msg = z0, 0, "initial guess is an equilibrium"
     else:

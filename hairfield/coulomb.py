@@ -309,6 +309,34 @@ def choose_method(n_sources: int, n_targets: int, tolerance: float) -> str:
     return "fmm"
 
 
+#: measured direct-sum throughput on 2 cores, source-target pairs per second (loaded machine)
+DIRECT_PAIRS_PER_SECOND = 5e8
+#: measured fmm3dpy wheel cost per point (sources + targets), s, at eps 1e-3 and 1e-6
+FMM_SECONDS_PER_POINT = {3: 3.3e-5, 6: 1.2e-4}
+
+
+def estimate_seconds(n_sources: int, n_targets: int, method: str = "auto", tolerance: float = 1e-6) -> float:
+    """Rough wall time of `evaluate` (for `hairfield.pipeline.plan`), s.
+
+    Parameters
+    ----------
+    n_sources, n_targets : int
+        Problem size.
+    method : str
+        ``"auto"``, ``"direct"`` or ``"fmm"``.
+    tolerance : float
+        Requested relative field error.
+    """
+    if method == "auto":
+        method = choose_method(n_sources, n_targets, tolerance)
+    if method == "direct":
+        return float(n_sources) * float(n_targets) / DIRECT_PAIRS_PER_SECOND
+    digits = -math.log10(max(min(tolerance, 1.0), 1e-15))
+    c3, c6 = FMM_SECONDS_PER_POINT[3], FMM_SECONDS_PER_POINT[6]
+    per_point = c3 * (c6 / c3) ** ((digits - 3.0) / 3.0)
+    return (n_sources + n_targets) * per_point
+
+
 def evaluate(
     positions: FloatArray,
     charges: FloatArray,
@@ -394,6 +422,7 @@ __all__ = [
     "K_COULOMB",
     "METHODS",
     "choose_method",
+    "estimate_seconds",
     "evaluate",
     "regularised_kernel",
 ]

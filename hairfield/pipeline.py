@@ -137,19 +137,53 @@ def plan(scene: Any = None) -> Plan:
         assert sc.charge is not None
         ntr = int(fibers * max(1, round(sc.charge.tracer_density * hair.length)))
         sizes["tracers"] = ntr
-        stages.append(Stage("coulomb", True, f"{ntr:,} tracer charges"))
+        from .coulomb import choose_method, estimate_seconds
+
+        cl = sc.coulomb
+        how = choose_method(ntr, ntr, cl.tolerance) if cl.method == "auto" else cl.method
+        stages.append(Stage("coulomb", True, f"{ntr:,} tracer charges, field at the tracers by {how!r} "
+                            f"(method = {cl.method!r}, tolerance {cl.tolerance:g}) on the final nodes",
+                            estimate_seconds(ntr, ntr, cl.method, cl.tolerance)))
     else:
         why = "no [charge] section" if sc.charge is None else "charge.line_density = 0"
         stages.append(Stage("coulomb", False, f"{why}: no tracers, no Coulomb forces"))
     g = np.linalg.norm(sc.environment.gravity)
     eq_cost = ROD_SECONDS_PER_JOINT_EVAL * fibers * segs * ROD_TYPICAL_EVALS + 0.05
     stages.append(Stage("equilibrium", True, f"rods under gravity {g:.3g} m/s^2" if g else "rods, gravity off", eq_cost))
-    stages.append(Stage("probes", bool(sc.probes), f"{len(sc.probes)} probe(s)" if sc.probes else "no [[probe]] points"))
-    stages.append(Stage("field map", sc.output.grid is not None, "[output] grid" if sc.output.grid else "no [output] grid"))
+    stages.extend(_field_stages(sc, sizes))
     stages.append(Stage("fem", sc.fem is not None, "[fem] section" if sc.fem else "no [fem] section: no gmsh, no DOLFINx"))
     stages.append(Stage("write", True, "summary.json, fibers.npz" + (", fibers.vtp" if sc.output.vtp else "")
                         + (", fibers.png" if sc.output.png else ""), 0.01 * fibers * segs / 3e4))
     return Plan(sc, mat, tuple(stages), sizes, tuple(notes))
+
+
+def _field_stages(sc: Scene, sizes: dict[str, int]) -> list[Stage]:
+    """The probes and field map stages of the plan (they need charge to run)."""
+    from .coulomb import choose_method, estimate_seconds
+
+    cl = sc.coulomb
+    ntr = sizes.get("tracers", 0)
+    out = []
+    if not sc.probes:
+        out.append(Stage("probes", False, "no [[probe]] points"))
+    elif not sc.charged:
+        out.append(Stage("probes", False, f"{len(sc.probes)} probe(s) but no charge: the field is zero"))
+    else:
+        how = choose_method(ntr, len(sc.probes), cl.tolerance) if cl.method == "auto" else cl.method
+        out.append(Stage("probes", True, f"{len(sc.probes)} probe(s) by {how!r}",
+                         estimate_seconds(ntr, len(sc.probes), cl.method, cl.tolerance)))
+    grid = sc.output.grid
+    if grid is None:
+        out.append(Stage("field map", False, "no [output] grid"))
+    elif not sc.charged:
+        out.append(Stage("field map", False, "[output] grid but no charge: the field is zero"))
+    else:
+        npts = grid.resolution**3
+        sizes["grid points"] = npts
+        how = choose_method(ntr, npts, cl.tolerance) if cl.method == "auto" else cl.method
+        out.append(Stage("field map", True, f"{grid.resolution}^3 = {npts:,} grid points by {how!r}: "
+                         "field.vti, field_slice.png", estimate_seconds(ntr, npts, cl.method, cl.tolerance)))
+    return out
 
 
 @dataclass
@@ -253,6 +287,14 @@ def run(
         eq.success = False
         eq.message = "non-finite node positions"
 
+    coulomb_stage = None
+    if sc.charged and np.all(np.isfinite(eq.nodes)):
+        from .fieldmap import coulomb_stage as _coulomb_stage
+
+        t = time.perf_counter()
+        coulomb_stage = _coulomb_stage(sc, system, eq.nodes)
+        timings["coulomb"] = time.perf_counter() - t
+
     converged = bool(eq.success)
     status = "converged" if converged else "not converged"
     summary: dict[str, Any] = {
@@ -290,6 +332,8 @@ def run(
         "machine": {"python": platform.python_version(), "platform": platform.platform()},
         "scene": scene_to_dict(sc),
     }
+    if coulomb_stage is not None:
+        summary.update(coulomb_stage.summary())
     out_path: Path | None = None
     if out is not None:
         from .output import staged_directory, write_fibers_npz, write_summary, write_vtp
@@ -309,6 +353,10 @@ def run(
 
                 render_fibers(tmp / "fibers.png", nodes, title=f"{Path(sc.source).name}: {status}, "
                               f"{sc.environment.humidity * 100:.0f} % RH")
+            if coulomb_stage is not None:
+                from .fieldmap import write_coulomb_files
+
+                write_coulomb_files(tmp, coulomb_stage, png=sc.output.png)
             timings["write"] = time.perf_counter() - t
             timings["total"] = time.perf_counter() - t0
             write_summary(tmp / "summary.json", summary)

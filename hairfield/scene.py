@@ -27,7 +27,7 @@ Parser = Callable[[object, str, "_Context"], Any]
 # Sections whose feature is not built yet: a scene that uses them is rejected with
 # "not implemented yet" instead of being silently ignored. Feature work removes
 # names from here as it lands.
-NOT_IMPLEMENTED_SECTIONS: set[str] = {"charge", "coulomb", "probe", "head", "fem", "output.grid"}
+NOT_IMPLEMENTED_SECTIONS: set[str] = {"head", "fem"}
 
 
 @dataclass
@@ -310,6 +310,10 @@ class Coulomb:
 
     method: str = field(default="auto", metadata=spec(choice("auto", "direct", "fmm"), "Coulomb engine"))
     tolerance: float = field(default=1e-6, metadata=spec(quantity("dimensionless", gt=0, lt=1), "relative field error"))
+    regularisation: float = field(
+        default=5e-5,
+        metadata=spec(quantity("length", ge=0, le=1e-2), "radius of the charged ball each tracer stands for (0 = bare 1/r)"),
+    )
 
 
 @dataclass(frozen=True)

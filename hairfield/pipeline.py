@@ -151,7 +151,9 @@ def plan(scene: Any = None) -> Plan:
     eq_cost = ROD_SECONDS_PER_JOINT_EVAL * fibers * segs * ROD_TYPICAL_EVALS + 0.05
     stages.append(Stage("equilibrium", True, f"rods under gravity {g:.3g} m/s^2" if g else "rods, gravity off", eq_cost))
     stages.extend(_field_stages(sc, sizes))
-    stages.append(Stage("fem", sc.fem is not None, "[fem] section" if sc.fem else "no [fem] section: no gmsh, no DOLFINx"))
+    from .fem.stage import plan_stage as _fem_plan  # numpy only: no gmsh, no DOLFINx
+
+    stages.append(Stage("fem", *_fem_plan(sc)))
     stages.append(Stage("write", True, "summary.json, fibers.npz" + (", fibers.vtp" if sc.output.vtp else "")
                         + (", fibers.png" if sc.output.png else ""), 0.01 * fibers * segs / 3e4))
     return Plan(sc, mat, tuple(stages), sizes, tuple(notes))
@@ -295,7 +297,18 @@ def run(
         coulomb_stage = _coulomb_stage(sc, system, eq.nodes)
         timings["coulomb"] = time.perf_counter() - t
 
+    fem_stage = None
+    if p.stage("fem").runs and np.all(np.isfinite(eq.nodes)):
+        from .fem.stage import pipeline_stage
+
+        t = time.perf_counter()
+        fem_stage = pipeline_stage(sc, coulomb_stage)
+        timings["fem"] = time.perf_counter() - t
+
     converged = bool(eq.success)
+    if fem_stage is not None and not fem_stage.summary["converged"]:
+        converged = False
+        eq.message = f"{eq.message}; FEM linear solve did not converge"
     status = "converged" if converged else "not converged"
     summary: dict[str, Any] = {
         "hairfield_version": __version__,
@@ -334,6 +347,10 @@ def run(
     }
     if coulomb_stage is not None:
         summary.update(coulomb_stage.summary())
+    if fem_stage is not None:
+        from .fem.stage import merge_summary
+
+        merge_summary(summary, fem_stage)
     out_path: Path | None = None
     if out is not None:
         from .output import staged_directory, write_fibers_npz, write_summary, write_vtp
@@ -357,6 +374,11 @@ def run(
                 from .fieldmap import write_coulomb_files
 
                 write_coulomb_files(tmp, coulomb_stage, png=sc.output.png)
+            if fem_stage is not None:
+                from .fem.io import write_fem_files
+
+                fem_stage.files = write_fem_files(tmp / "fem", fem_stage.solution.phi,
+                                                  field_space=sc.fem.field_space if sc.fem else "P1")
             timings["write"] = time.perf_counter() - t
             timings["total"] = time.perf_counter() - t0
             write_summary(tmp / "summary.json", summary)

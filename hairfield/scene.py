@@ -27,7 +27,7 @@ Parser = Callable[[object, str, "_Context"], Any]
 # Sections whose feature is not built yet: a scene that uses them is rejected with
 # "not implemented yet" instead of being silently ignored. Feature work removes
 # names from here as it lands.
-NOT_IMPLEMENTED_SECTIONS: set[str] = {"head", "fem"}
+NOT_IMPLEMENTED_SECTIONS: set[str] = {"head"}
 
 
 @dataclass
@@ -337,6 +337,18 @@ class Probe:
 
 
 @dataclass(frozen=True)
+class FemPlane:
+    """``[fem] plane``: a square field-map patch of the FEM solve."""
+
+    center: tuple[float, float, float] = field(default=(0.0, 0.0, 0.0), metadata=spec(vector("length"), "patch centre"))
+    normal: tuple[float, float, float] = field(
+        default=(0.0, 1.0, 0.0), metadata=spec(vector("dimensionless", nonzero=True), "patch normal")
+    )
+    width: float = field(default=0.04, metadata=spec(quantity("length", gt=0), "side of the square patch"))
+    resolution: int = field(default=9, metadata=spec(integer(ge=2, le=512), "grid points per side"))
+
+
+@dataclass(frozen=True)
 class Fem:
     """``[fem]``: the finite-element field solve (an empty section = on with defaults)."""
 
@@ -347,8 +359,19 @@ class Fem:
     )
     head_potential: float = field(default=0.0, metadata=spec(quantity("potential"), "head potential (head = potential)"))
     head_charge: float = field(default=0.0, metadata=spec(quantity("charge"), "head total charge (head = floating)"))
-    mesh_size: float | None = field(default=None, metadata=spec(quantity("length", gt=0), "mesh size near the charges"))
-    probe_mesh_size: float | None = field(default=None, metadata=spec(quantity("length", gt=0), "mesh size at the probes"))
+    mesh_size: float | None = field(default=None, metadata=spec(quantity("length", gt=0), "mesh size near the charges (default 1 cm)"))
+    probe_mesh_size: float | None = field(
+        default=None, metadata=spec(quantity("length", gt=0), "mesh size at the probes and over the plane (default 2.5 mm)")
+    )
+    grading: float | None = field(
+        default=None, metadata=spec(quantity("dimensionless", gt=0, le=2), "growth of the mesh size per metre from the fine regions (0.25)")
+    )
+    boundary: str = field(
+        default="robin", metadata=spec(choice("robin", "dirichlet"), "outer boundary: robin (exact for a monopole) or phi = 0")
+    )
+    solver: str = field(default="cg", metadata=spec(choice("cg", "direct"), "linear solver: CG + GAMG, or LU"))
+    field_space: str = field(default="P1", metadata=spec(choice("P1", "DG0"), "space of E in field.xdmf"))
+    plane: FemPlane | None = field(default=None, metadata=spec(table(FemPlane), "a square field-map patch, meshed fine as a whole"))
 
 
 @dataclass(frozen=True)
@@ -544,4 +567,5 @@ def schema_rows() -> list[tuple[str, str, str]]:
     walk(Probe, "probe")
     walk(Curl, "hair.curl")
     walk(Grid, "output.grid")
+    walk(FemPlane, "fem.plane")
     return rows

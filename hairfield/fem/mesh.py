@@ -1,0 +1,433 @@
+"""The air volume of the FEM solve: a gmsh mesh around the charges (issue 6, Sec. 1).
+
+The domain is a ball of radius ``R`` centred on the charge centroid (measured: the
+centre matters more than the radius, because the Robin condition of `hairfield.fem.solve`
+is exact for a monopole at the centre), minus the head when the head is a conductor.
+Physical groups: volume 1 ``"air"``, surface 2 ``"outer"``, surface 3 ``"head"``.
+
+Mesh size is set by one background field, the minimum of
+
+* ``mesh_size + grading * d_charges``: fine at the charges (distance to a sample of the
+  charge positions, gmsh's ``Distance`` field),
+* ``probe_mesh_size + grading * d_patch`` for every probe point and field-map patch
+  (a grid of sample points over the whole patch, so the whole patch is fine, not only
+  its centre),
+* ``outer_size`` as a cap.
+
+HXT (``Mesh.Algorithm3D = 10``) builds the tetrahedra. Meshes are cached as ``.msh``
+files keyed by a hash of the geometry and size parameters (`MeshSpec.key`); meshing time
+is reported separately from the solve (`MeshResult.seconds`).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .._optional import require
+
+log = logging.getLogger(__name__)
+FloatArray = NDArray[np.float64]
+
+#: physical group tags
+AIR, OUTER, HEAD = 1, 2, 3
+#: default slope of the mesh size away from the fine regions (size grows by this x distance)
+DEFAULT_GRADING = 0.3
+#: most sample points of the charge cloud handed to gmsh's Distance field
+MAX_CHARGE_SAMPLES = 6000
+
+
+@dataclass(frozen=True)
+class Patch:
+    """A rectangular field-map patch: ``origin + s * u + t * v`` for s, t in [0, 1].
+
+    Attributes
+    ----------
+    origin : (3,) float64
+        One corner, m.
+    u, v : (3,) float64
+        Edge vectors, m.
+    """
+
+    origin: tuple[float, float, float]
+    u: tuple[float, float, float]
+    v: tuple[float, float, float]
+
+    def grid(self, n: int) -> FloatArray:
+        """(n*n, 3) points on an n x n grid over the patch, corners included."""
+        s = np.linspace(0.0, 1.0, n)
+        ss, tt = np.meshgrid(s, s, indexing="ij")
+        o, u, v = (np.asarray(a, dtype=np.float64) for a in (self.origin, self.u, self.v))
+        return o + ss.reshape(-1, 1) * u + tt.reshape(-1, 1) * v
+
+    @staticmethod
+    def centred(centre: FloatArray, normal: FloatArray, width: float) -> Patch:
+        """A square patch of side `width` centred at `centre`, facing `normal`."""
+        c = np.asarray(centre, dtype=np.float64)
+        n = np.asarray(normal, dtype=np.float64)
+        n = n / np.linalg.norm(n)
+        a = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+        e1 = np.cross(n, a)
+        e1 /= np.linalg.norm(e1)
+        e2 = np.cross(n, e1)
+        o = c - 0.5 * width * (e1 + e2)
+        return Patch(tuple(o.tolist()), tuple((width * e1).tolist()), tuple((width * e2).tolist()))  # type: ignore[arg-type]
+
+
+Vec3 = tuple[float, float, float]
+
+#: the parametric head of ``meshes/make_head.py`` (same constants; a test keeps them equal):
+#: (centre, semi-axes) of the cranium, face and nose ellipsoids, m
+PARAMETRIC_ELLIPSOIDS: tuple[tuple[Vec3, Vec3], ...] = (
+    ((0.0, 0.0, 0.0), (0.076, 0.098, 0.095)),
+    ((0.0, 0.035, -0.055), (0.060, 0.066, 0.085)),
+    ((0.0, 0.097, -0.045), (0.011, 0.020, 0.026)),
+)
+#: the neck: axis point (x, y), radius, bottom and top z, m
+PARAMETRIC_NECK = ((0.0, -0.015), 0.058, -0.25, -0.04)
+
+
+@dataclass(frozen=True)
+class HeadShape:
+    """A conductor head as OCC solids fused together: ellipsoids and z-cylinders, m.
+
+    Attributes
+    ----------
+    ellipsoids : tuple of (centre, semi-axes)
+    cylinders : tuple of (base point, axis vector, radius)
+    name : str
+    """
+
+    ellipsoids: tuple[tuple[Vec3, Vec3], ...]
+    cylinders: tuple[tuple[Vec3, Vec3, float], ...] = ()
+    name: str = "head"
+
+    @staticmethod
+    def ellipsoid(center: Vec3, semi_axes: Vec3) -> HeadShape:
+        """An ellipsoid head with `semi_axes` about `center`, m."""
+        return HeadShape(((tuple(map(float, center)), tuple(map(float, semi_axes))),), (), "ellipsoid")  # type: ignore[arg-type]
+
+    @staticmethod
+    def parametric(center: Vec3 = (0.0, 0.0, 0.0)) -> HeadShape:
+        """The parametric adult head of ``meshes/make_head.py``, translated by `center`."""
+        c = np.asarray(center, dtype=np.float64)
+        ells = tuple((tuple((np.asarray(e) + c).tolist()), ax) for e, ax in PARAMETRIC_ELLIPSOIDS)
+        (nx, ny), r, z0, z1 = PARAMETRIC_NECK
+        cyl = ((float(nx + c[0]), float(ny + c[1]), float(z0 + c[2])), (0.0, 0.0, float(z1 - z0)), float(r))
+        return HeadShape(ells, (cyl,), "parametric")  # type: ignore[arg-type]
+
+    def bounds(self) -> tuple[FloatArray, FloatArray]:
+        """Axis-aligned bounding box (lo, hi), m."""
+        lo, hi = [], []
+        for c, ax in self.ellipsoids:
+            lo.append(np.subtract(c, ax))
+            hi.append(np.add(c, ax))
+        for b, a, r in self.cylinders:
+            e = np.array([r, r, 0.0])
+            ends = np.array([b, np.add(b, a)])
+            lo.append(ends.min(axis=0) - e)
+            hi.append(ends.max(axis=0) + e)
+        return np.min(lo, axis=0), np.max(hi, axis=0)
+
+    def contains(self, points: FloatArray) -> NDArray[np.bool_]:
+        """Whether points (n, 3) lie inside the solid (exact for these primitives)."""
+        p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        inside = np.zeros(len(p), dtype=bool)
+        for c, ax in self.ellipsoids:
+            inside |= (((p - np.asarray(c)) / np.asarray(ax)) ** 2).sum(axis=1) < 1.0
+        for b, a, r in self.cylinders:
+            a_ = np.asarray(a)
+            t = (p - np.asarray(b)) @ a_ / (a_ @ a_)
+            radial = np.linalg.norm(p - np.asarray(b) - t[:, None] * a_, axis=1)
+            inside |= (t > 0) & (t < 1) & (radial < r)
+        return inside
+
+
+@dataclass(frozen=True)
+class MeshSpec:
+    """Everything that determines the mesh (and its cache key).
+
+    Attributes
+    ----------
+    center : (3,) float64
+        Centre of the outer sphere, m (the charge centroid).
+    outer_radius : float
+        Radius of the outer sphere, m.
+    charge_points : (n, 3) float64
+        Sample of the charge positions where the mesh is fine, m.
+    mesh_size : float
+        Mesh size at the charges, m.
+    probe_points : (m, 3) float64
+        Probe points and patch sample points where the mesh is ``probe_mesh_size``, m.
+    probe_mesh_size : float
+        Mesh size at the probes and over the patches, m.
+    head : HeadShape or None
+        A conductor cut out of the air volume; None for a transparent head or no head.
+    head_mesh_size : float
+        Mesh size on the head surface, m.
+    grading : float
+        Growth of the mesh size per metre of distance from the fine regions.
+    outer_size : float or None
+        Largest mesh size, m (default ``outer_radius / 4``).
+    """
+
+    center: tuple[float, float, float]
+    outer_radius: float
+    charge_points: FloatArray
+    mesh_size: float
+    probe_points: FloatArray = field(default_factory=lambda: np.zeros((0, 3)))
+    probe_mesh_size: float = 0.005
+    head: HeadShape | None = None
+    head_mesh_size: float = 0.01
+    grading: float = DEFAULT_GRADING
+    outer_size: float | None = None
+
+    def key(self) -> str:
+        """Hash of the geometry and size parameters (positions rounded to 1e-5 m)."""
+        h = hashlib.sha256()
+        meta = {
+            "v": 2,
+            "center": [round(x, 6) for x in self.center],
+            "R": round(self.outer_radius, 6),
+            "h": round(self.mesh_size, 7),
+            "hp": round(self.probe_mesh_size, 7),
+            "hh": round(self.head_mesh_size, 7),
+            "g": round(self.grading, 6),
+            "hmax": None if self.outer_size is None else round(self.outer_size, 6),
+            "head": None if self.head is None else [self.head.ellipsoids, self.head.cylinders],
+        }
+        h.update(json.dumps(meta, sort_keys=True).encode())
+        for a in (self.charge_points, self.probe_points):
+            h.update(np.round(np.asarray(a, dtype=np.float64) * 1e5).astype(np.int64).tobytes())
+        return h.hexdigest()[:20]
+
+
+@dataclass(frozen=True)
+class MeshResult:
+    """A meshed air volume.
+
+    Attributes
+    ----------
+    path : Path
+        The ``.msh`` file.
+    cells : int
+        Number of tetrahedra.
+    seconds : float
+        Meshing time, s (0 when the mesh came from the cache).
+    cached : bool
+        Whether the mesh was read from the cache.
+    spec : MeshSpec
+    """
+
+    path: Path
+    cells: int
+    seconds: float
+    cached: bool
+    spec: MeshSpec
+
+
+def default_cache_dir() -> Path:
+    """Folder of cached meshes: ``$HAIRFIELD_CACHE/fem`` or ``~/.cache/hairfield/fem``."""
+    root = os.environ.get("HAIRFIELD_CACHE")
+    base = Path(root) if root else Path.home() / ".cache" / "hairfield"
+    return base / "fem"
+
+
+def sample_points(points: FloatArray, max_points: int = MAX_CHARGE_SAMPLES) -> FloatArray:
+    """A deterministic subsample of at most `max_points` rows of `points` (n, 3)."""
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    p = p[np.isfinite(p).all(axis=1)]
+    if len(p) <= max_points:
+        return p
+    idx = np.linspace(0, len(p) - 1, max_points).round().astype(np.int64)
+    return p[idx]
+
+
+def estimate_cells(spec: MeshSpec) -> int:
+    """Rough number of tetrahedra of a mesh (about 6 per cube of the local size)."""
+    # integrate 6 / h(r)^3 over shells about each fine region, h = h0 + g r
+    g = spec.grading
+
+    def shells(h0: float, extent: float) -> float:
+        # a fine core of linear size `extent`, then graded outward to R
+        core = 6.0 * max(extent, h0) ** 3 / h0**3 if extent > 0 else 0.0
+        r = np.linspace(0.0, spec.outer_radius, 400)
+        hr = np.minimum(h0 + g * r, spec.outer_size or spec.outer_radius / 4)
+        tail = float(np.trapezoid(6.0 * 4 * np.pi * (r + extent / 2) ** 2 / hr**3, r))
+        return core + tail
+
+    cp = spec.charge_points
+    ext = float(np.cbrt(np.prod(np.ptp(cp, axis=0) + spec.mesh_size))) if len(cp) else 0.0
+    n = shells(spec.mesh_size, ext)
+    if len(spec.probe_points):
+        pp = spec.probe_points
+        ext_p = float(np.cbrt(np.prod(np.ptp(pp, axis=0) + spec.probe_mesh_size)))
+        n += shells(spec.probe_mesh_size, ext_p) * 0.5
+    return int(n)
+
+
+def build_mesh(spec: MeshSpec, *, cache_dir: Path | None = None, use_cache: bool = True, threads: int = 0) -> MeshResult:
+    """Mesh the air volume of `spec` with gmsh (HXT), or reuse the cached mesh.
+
+    Parameters
+    ----------
+    spec : MeshSpec
+    cache_dir : Path, optional
+        Folder of cached ``.msh`` files (default `default_cache_dir`).
+    use_cache : bool
+        Reuse a cached mesh with the same `MeshSpec.key`.
+    threads : int
+        gmsh threads (0: all cores).
+
+    Returns
+    -------
+    MeshResult
+    """
+    _check_spec(spec)
+    cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+    cache.mkdir(parents=True, exist_ok=True)
+    path = cache / f"air-{spec.key()}.msh"
+    meta = path.with_suffix(".json")
+    if use_cache and path.is_file() and meta.is_file():
+        info = json.loads(meta.read_text())
+        log.info("mesh from cache: %s (%d cells)", path, info["cells"])
+        return MeshResult(path, int(info["cells"]), 0.0, True, spec)
+    gmsh = require("gmsh")
+    t0 = time.perf_counter()
+    was_init = gmsh.isInitialized()
+    if not was_init:
+        gmsh.initialize(interruptible=False)
+    try:
+        gmsh.option.setNumber("General.Terminal", 0)
+        gmsh.model.add(f"air-{spec.key()}")
+        cells = _mesh_model(gmsh, spec, threads)
+        tmp = path.with_suffix(f".{os.getpid()}.tmp.msh")
+        gmsh.option.setNumber("Mesh.MshFileVersion", 4.1)
+        gmsh.option.setNumber("Mesh.SaveAll", 0)
+        gmsh.write(str(tmp))
+        os.replace(tmp, path)
+        gmsh.model.remove()
+    finally:
+        if not was_init:
+            gmsh.finalize()
+    seconds = time.perf_counter() - t0
+    meta.write_text(json.dumps({"cells": cells, "seconds": seconds, "key": spec.key()}))
+    log.info("meshed %d cells in %.2f s -> %s", cells, seconds, path)
+    return MeshResult(path, cells, seconds, False, spec)
+
+
+def _check_spec(spec: MeshSpec) -> None:
+    c = np.asarray(spec.center, dtype=np.float64)
+    if c.shape != (3,) or not np.isfinite(c).all():
+        raise ValueError(f"center = {spec.center!r}: expected 3 finite coordinates (m)")
+    for name in ("outer_radius", "mesh_size", "probe_mesh_size", "head_mesh_size", "grading"):
+        v = getattr(spec, name)
+        if not (np.isfinite(v) and v > 0):
+            raise ValueError(f"{name} = {v!r}: must be a finite number > 0")
+    for name in ("charge_points", "probe_points"):
+        a = np.asarray(getattr(spec, name))
+        if a.ndim != 2 or a.shape[1] != 3:
+            raise ValueError(f"{name} has shape {a.shape}; expected (n, 3)")
+        if len(a):
+            r = np.linalg.norm(a - c, axis=1).max()
+            if r >= spec.outer_radius:
+                raise ValueError(
+                    f"outer_radius = {spec.outer_radius:g} m: {name} reach {r:g} m from the centre; "
+                    "the outer sphere must enclose every charge and probe"
+                )
+    if spec.mesh_size >= spec.outer_radius:
+        raise ValueError(f"mesh_size = {spec.mesh_size:g} m: must be smaller than outer_radius = {spec.outer_radius:g} m")
+
+
+def _mesh_model(gmsh: object, spec: MeshSpec, threads: int) -> int:
+    g = gmsh  # the gmsh module
+    occ = g.model.occ  # type: ignore[attr-defined]
+    c = spec.center
+    ball = occ.addSphere(c[0], c[1], c[2], spec.outer_radius)
+    vols = [(3, ball)]
+    if spec.head is not None:
+        parts = []
+        for hc, ax in spec.head.ellipsoids:
+            t = occ.addSphere(hc[0], hc[1], hc[2], 1.0)
+            occ.dilate([(3, t)], hc[0], hc[1], hc[2], ax[0], ax[1], ax[2])
+            parts.append((3, t))
+        for b, a, r in spec.head.cylinders:
+            parts.append((3, occ.addCylinder(b[0], b[1], b[2], a[0], a[1], a[2], r)))
+        if len(parts) > 1:
+            parts, _ = occ.fuse(parts[:1], parts[1:])
+        lo, hi = spec.head.bounds()
+        far = max(np.linalg.norm(lo - np.asarray(c)), np.linalg.norm(hi - np.asarray(c)))
+        if far >= spec.outer_radius:
+            raise ValueError(
+                f"outer_radius = {spec.outer_radius:g} m: the head reaches {far:.3g} m from the centre; "
+                "the outer sphere must enclose the head"
+            )
+        vols, _ = occ.cut([(3, ball)], parts)
+        if len(vols) != 1:
+            raise ValueError("the head must lie inside the outer sphere")
+    occ.synchronize()
+    model = g.model  # type: ignore[attr-defined]
+    vol = vols[0][1]
+    model.addPhysicalGroup(3, [vol], AIR, name="air")
+    bnd = model.getBoundary([(3, vol)], oriented=False)
+    outer, head = [], []
+    for dim, tag in bnd:
+        com = np.array(occ.getCenterOfMass(dim, tag))
+        bb = np.array(model.getBoundingBox(dim, tag))
+        span = np.max(bb[3:] - bb[:3])
+        (outer if span > 1.5 * spec.outer_radius else head).append(tag)
+        del com
+    model.addPhysicalGroup(2, outer, OUTER, name="outer")
+    if head:
+        model.addPhysicalGroup(2, head, HEAD, name="head")
+
+    fields = model.mesh.field
+    sizes = []
+
+    def graded(points: FloatArray, h0: float) -> None:
+        if not len(points):
+            return
+        tags = [occ.addPoint(float(x), float(y), float(z)) for x, y, z in points]
+        occ.synchronize()
+        d = fields.add("Distance")
+        fields.setNumbers(d, "PointsList", tags)
+        m = fields.add("MathEval")
+        fields.setString(m, "F", f"{h0!r}+{spec.grading!r}*F{d}")
+        sizes.append(m)
+
+    graded(sample_points(spec.charge_points), spec.mesh_size)
+    graded(np.asarray(spec.probe_points, dtype=np.float64), spec.probe_mesh_size)
+    hmax = spec.outer_size if spec.outer_size is not None else spec.outer_radius / 4
+    if spec.head is not None:
+        # fine on the head surface: distance to the head's boundary surfaces
+        d = fields.add("Distance")
+        fields.setNumbers(d, "SurfacesList", head)
+        fields.setNumber(d, "Sampling", 60)
+        m = fields.add("MathEval")
+        fields.setString(m, "F", f"{spec.head_mesh_size!r}+{spec.grading!r}*F{d}")
+        sizes.append(m)
+    cap = fields.add("MathEval")
+    fields.setString(cap, "F", repr(hmax))
+    sizes.append(cap)
+    mn = fields.add("Min")
+    fields.setNumbers(mn, "FieldsList", sizes)
+    fields.setAsBackgroundMesh(mn)
+    opt = g.option  # type: ignore[attr-defined]
+    opt.setNumber("Mesh.MeshSizeExtendFromBoundary", 0)
+    opt.setNumber("Mesh.MeshSizeFromPoints", 0)
+    opt.setNumber("Mesh.MeshSizeFromCurvature", 0)
+    opt.setNumber("Mesh.Algorithm", 6)
+    opt.setNumber("Mesh.Algorithm3D", 10)
+    opt.setNumber("Mesh.ElementOrder", 1)
+    opt.setNumber("General.NumThreads", threads if threads > 0 else (os.cpu_count() or 1))
+    model.mesh.generate(3)
+    _, tags, _ = model.mesh.getElements(3)
+    return int(sum(len(t) for t in tags))

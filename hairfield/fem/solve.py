@@ -1,0 +1,634 @@
+r"""The finite-element potential of point charges (issue 6, Sec. 2 and 3).
+
+Solves, on the air volume of `hairfield.fem.mesh`,
+
+.. math:: -\varepsilon_0 \nabla^2 \varphi = \sum_i q_i\, \delta(x - x_i)
+
+with Lagrange elements of degree 1, 2 (default) or 3 (DOLFINx 0.11, petsc4py). The
+weak form is scaled by :math:`1/\varepsilon_0` (stiffness matrix of order one, right-hand
+side :math:`q_i/\varepsilon_0`).
+
+Outer boundary (``boundary=``):
+
+``"robin"`` (default)
+    :math:`\partial\varphi/\partial n + \varphi/R = 0`, exact for a monopole at the
+    centre, so with the sphere centred on the charge centroid only the dipole and
+    higher moments see the truncation. On the faceted (polyhedral) sphere of the mesh it
+    is applied as :math:`\partial\varphi/\partial n + \varphi\,(n\cdot r)/|r|^2 = 0`
+    with r the vector from the centre, which is the same condition on the true sphere
+    and stays exact for the monopole on every facet (measured: removes a 1e-3 error of
+    the potential that the plain 1/R gives on a coarse outer surface).
+``"dirichlet"``
+    :math:`\varphi = 0` on the sphere. This shifts the potential by about
+    :math:`-Q/(4\pi\varepsilon_0 R)` and bends the field; use it only for comparison.
+
+Head (``head=``), when the mesh has a head surface:
+
+``"transparent"``
+    The head is air (no head surface in the mesh): the field is the free-space field,
+    the cross-check against the Coulomb engine.
+``"grounded"``
+    A conductor at :math:`\varphi = 0`.
+``"potential"``
+    A conductor at a fixed potential ``head_potential`` (V), as on a Van de Graaff
+    generator.
+``"floating"``
+    An isolated conductor carrying a total charge ``head_charge`` (C): its potential is
+    whatever makes the charge come out. Solved by superposition of the grounded
+    solution and the unit-potential (capacitance) solution; the head charge of each is
+    the consistent flux :math:`\varepsilon_0 a(\varphi, w) - \sum_i q_i w(x_i)` with w
+    the finite-element function that is 1 on the head and 0 elsewhere.
+
+Point sources are assembled vectorised: every charge is located in a cell by a
+barycentric test on the bounding-box-tree candidates (the most-inside candidate wins,
+so points on faces and edges are placed consistently), the basis is tabulated at the
+reference coordinates and the values are scatter-added, O(N) memory. In parallel the
+owning rank of each point comes from DOLFINx's `determine_point_ownership`.
+
+Probe values: :math:`\varphi` and :math:`E = -\nabla\varphi` evaluated in the
+containing cell. For P2 this is as accurate on E as an L2 projection at a fraction of
+the cost; P1 gives a piecewise-constant field and does not get below about 1 % on E.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+import warnings
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .._optional import import_dolfinx, require
+from ..errors import ConvergenceWarning
+from .mesh import HEAD, OUTER, MeshResult
+
+log = logging.getLogger(__name__)
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+
+#: vacuum permittivity, F/m (CODATA 2018)
+EPS0 = 8.8541878128e-12
+BOUNDARIES = ("robin", "dirichlet")
+HEADS = ("transparent", "grounded", "potential", "floating")
+SOLVERS = ("cg", "direct")
+#: tolerance of the barycentric inside test (reference-coordinate units)
+INSIDE_TOL = 1e-9
+
+
+@dataclass
+class SolverResult:
+    """Outcome of the linear solve(s).
+
+    Attributes
+    ----------
+    converged : bool
+    iterations : int
+        Krylov iterations (sum over solves; 1 per solve for the direct solver).
+    residual : float
+        Final relative residual norm (largest over solves).
+    reason : int
+        PETSc converged reason of the last solve (> 0 converged).
+    message : str
+    """
+
+    converged: bool
+    iterations: int
+    residual: float
+    reason: int
+    message: str
+
+
+@dataclass
+class Located:
+    """Points located in the cells of this rank.
+
+    Attributes
+    ----------
+    index : (m,) int64
+        Indices (into the caller's point array) of the points this rank owns.
+    cells : (m,) int32
+        Local cell of each.
+    ref : (m, 3) float64
+        Reference coordinates in that cell.
+    jinv : (m, 3, 3) float64
+        Inverse Jacobian of the (affine) cell map.
+    n_points : int
+        Number of points asked for (on every rank).
+    missing : (k,) int64
+        Indices of points that no rank found inside the mesh (known on every rank).
+    """
+
+    index: IntArray
+    cells: NDArray[np.int32]
+    ref: FloatArray
+    jinv: FloatArray
+    n_points: int
+    missing: IntArray
+
+
+@dataclass
+class FemSolution:
+    """The solved potential and what it cost.
+
+    Attributes
+    ----------
+    phi : dolfinx.fem.Function
+        Potential, V.
+    solver : SolverResult
+    cells, dofs : int
+        Global number of cells and of degrees of freedom.
+    degree : int
+    mesh_seconds, solve_seconds : float
+        Meshing (0 if cached) and solve (assembly + linear solve) wall time, s.
+    head_potential : float or None
+        Potential of a conductor head, V.
+    head_charge : float or None
+        Charge on a conductor head (induced, or given for ``floating``), C.
+    settings : dict
+    """
+
+    phi: Any
+    solver: SolverResult
+    cells: int
+    dofs: int
+    degree: int
+    mesh_seconds: float
+    solve_seconds: float
+    head_potential: float | None = None
+    head_charge: float | None = None
+    settings: dict[str, Any] = field(default_factory=dict)
+
+    def evaluate(self, points: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Potential (n,) V and field E = -grad phi (n, 3) V/m at `points` (n, 3) m.
+
+        Collective in parallel; every rank gets all values. Points outside the mesh
+        give NaN (with a warning).
+        """
+        return evaluate(self.phi, points)
+
+    def summary(self) -> dict[str, Any]:
+        """The ``fem`` entry of ``summary.json``."""
+        return {
+            "cells": self.cells,
+            "dofs": self.dofs,
+            "degree": self.degree,
+            "mesh_seconds": self.mesh_seconds,
+            "solve_seconds": self.solve_seconds,
+            "iterations": self.solver.iterations,
+            "residual": self.solver.residual,
+            "converged": self.solver.converged,
+            "head_potential": self.head_potential,
+            "head_charge": self.head_charge,
+            **{k: v for k, v in self.settings.items() if k in ("boundary", "head", "outer_radius", "solver")},
+        }
+
+
+# --------------------------------------------------------------------------- mesh
+def load_mesh(mesh: MeshResult, comm: Any = None) -> Any:
+    """Read a meshed air volume into DOLFINx (``dolfinx.io.gmsh.MeshData``), collective."""
+    import_dolfinx()
+    from mpi4py import MPI
+
+    from dolfinx.io import gmsh as dgmsh
+
+    comm = MPI.COMM_WORLD if comm is None else comm
+    gmsh = require("gmsh")
+    if comm.rank != 0:
+        return dgmsh.model_to_mesh(gmsh.model, comm, 0, gdim=3)
+    # as dolfinx.io.gmsh.read_from_msh, but quiet (library code does not print)
+    was_init = gmsh.isInitialized()
+    if not was_init:
+        gmsh.initialize(interruptible=False)
+    try:
+        gmsh.option.setNumber("General.Terminal", 0)
+        gmsh.model.add("hairfield-air")
+        gmsh.merge(str(mesh.path))
+        data = dgmsh.model_to_mesh(gmsh.model, comm, 0, gdim=3)
+        gmsh.model.remove()
+    finally:
+        if not was_init:
+            gmsh.finalize()
+    return data
+
+
+# --------------------------------------------------------------------------- location
+def _geometry(msh: Any) -> tuple[FloatArray, NDArray[np.int32]]:
+    g = msh.geometry
+    dm = g.dofmaps(0) if callable(getattr(g, "dofmaps", None)) else g.dofmap
+    return g.x, np.asarray(dm)
+
+
+def _barycentric(x: FloatArray, cells: NDArray[np.int32], msh: Any) -> tuple[FloatArray, FloatArray]:
+    """Reference coordinates (m, 3) of points x (m, 3) in affine tets `cells`, and J^-1."""
+    gx, dm = _geometry(msh)
+    v = gx[dm[cells]]  # (m, 4, 3)
+    jac = np.transpose(v[:, 1:] - v[:, :1], (0, 2, 1))  # columns x_i - x_0
+    jinv = np.linalg.inv(jac)
+    ref = np.einsum("mij,mj->mi", jinv, x - v[:, 0])
+    return ref, jinv
+
+
+def _best_cells(msh: Any, tree: Any, x: FloatArray) -> tuple[NDArray[np.int32], FloatArray]:
+    """For points x (m, 3): the local cell that contains each most robustly, or -1."""
+    geometry = require("dolfinx.geometry")
+    n = len(x)
+    if n == 0:
+        return np.zeros(0, np.int32), np.zeros(0)
+    coll = geometry.compute_collisions_points(tree, x)
+    offs = np.asarray(coll.offsets)
+    cand = np.asarray(coll.array, dtype=np.int32)
+    counts = np.diff(offs)
+    pid = np.repeat(np.arange(n), counts)
+    best = np.full(n, -1, dtype=np.int32)
+    score = np.full(n, -np.inf)
+    if len(cand):
+        # chunked to keep memory O(N)
+        for s in range(0, len(cand), 500_000):
+            c = cand[s : s + 500_000]
+            p = pid[s : s + 500_000]
+            ref, _ = _barycentric(x[p], c, msh)
+            lam = np.concatenate([1.0 - ref.sum(axis=1, keepdims=True), ref], axis=1).min(axis=1)
+            order = np.lexsort((-lam, p))
+            first = np.ones(len(order), dtype=bool)
+            first[1:] = p[order][1:] != p[order][:-1]
+            sel = order[first]
+            upd = lam[sel] > score[p[sel]]
+            score[p[sel][upd]] = lam[sel][upd]
+            best[p[sel][upd]] = c[sel][upd]
+    best[score < -1e-6] = -1
+    return best, score
+
+
+def locate(msh: Any, points: FloatArray, *, tree: Any = None) -> Located:
+    """Locate `points` (n, 3) m in the mesh; collective, every rank passes the same points.
+
+    Each point is owned by exactly one rank (DOLFINx's point ownership in parallel),
+    which places it by the barycentric test on its bounding-box-tree candidates.
+    """
+    import_dolfinx()
+    geometry = require("dolfinx.geometry")
+    pts = np.ascontiguousarray(np.asarray(points, dtype=np.float64).reshape(-1, 3))
+    n = len(pts)
+    comm = msh.comm
+    tdim = msh.topology.dim
+    if tree is None:
+        ncl = msh.topology.index_map(tdim).size_local + msh.topology.index_map(tdim).num_ghosts
+        tree = geometry.bb_tree(msh, tdim, entities=np.arange(ncl, dtype=np.int32), padding=1e-12)
+    if comm.size == 1:
+        cells, _ = _best_cells(msh, tree, pts)
+        found = cells >= 0
+        idx = np.flatnonzero(found).astype(np.int64)
+        missing = np.flatnonzero(~found).astype(np.int64)
+        ref, jinv = _barycentric(pts[idx], cells[idx], msh)
+        return Located(idx, cells[idx], ref, jinv, n, missing)
+    # parallel: rank 0 sends every point; DOLFINx assigns each an owner rank
+    send = pts if comm.rank == 0 else np.zeros((0, 3))
+    h = _min_cell_size(msh)
+    own = geometry.determine_point_ownership(msh, send, 1e-6 * h)
+    src = np.asarray(own.src_owner) if comm.rank == 0 else None
+    src = comm.bcast(src, root=0)
+    idx = np.flatnonzero(src == comm.rank).astype(np.int64)
+    dest = np.asarray(own.dest_points).reshape(-1, 3)
+    if len(dest) != len(idx) or not np.allclose(dest, pts[idx], rtol=0, atol=1e-12 * (1 + np.abs(pts).max())):
+        # order not as expected: match by coordinates
+        order = np.lexsort(pts[idx].T[::-1])
+        dorder = np.lexsort(dest.T[::-1])
+        if len(dest) != len(idx):
+            raise RuntimeError("point ownership returned an unexpected number of points")
+        idx = idx[order][np.argsort(dorder)]
+    cells, _ = _best_cells(msh, tree, pts[idx])
+    ok = cells >= 0
+    idx, cells = idx[ok], cells[ok]
+    ref, jinv = _barycentric(pts[idx], cells, msh)
+    found = np.zeros(n, dtype=np.int64)
+    found[idx] = 1
+    found = comm.allreduce(found)
+    missing = np.flatnonzero(found == 0).astype(np.int64)
+    return Located(idx, cells, ref, jinv, n, missing)
+
+
+def _min_cell_size(msh: Any) -> float:
+    gx, dm = _geometry(msh)
+    if len(dm) == 0:
+        h = np.inf
+    else:
+        e = gx[dm[:, 1]] - gx[dm[:, 0]]
+        h = float(np.linalg.norm(e, axis=1).min())
+    from mpi4py import MPI
+
+    return float(msh.comm.allreduce(h, op=MPI.MIN))
+
+
+def _tabulate(V: Any, ref: FloatArray, nderiv: int) -> FloatArray:
+    """Basis values (and reference derivatives) at reference points: (1+3*nd, m, ndofs)."""
+    el = V.ufl_element().basix_element
+    if V.element.needs_dof_transformations:
+        raise NotImplementedError("point evaluation assumes a Lagrange space (no dof transformations)")
+    tab = np.asarray(el.tabulate(nderiv, ref))
+    return tab[..., 0] if tab.ndim == 4 else tab
+
+
+# --------------------------------------------------------------------------- evaluation
+def evaluate(phi: Any, points: FloatArray, located: Located | None = None) -> tuple[FloatArray, FloatArray]:
+    """phi (n,) V and E = -grad phi (n, 3) V/m of a DOLFINx function at points (n, 3) m.
+
+    Collective; every rank returns all values. E is the gradient in the containing cell.
+    """
+    V = phi.function_space
+    msh = V.mesh
+    loc = located if located is not None else locate(msh, points)
+    n = loc.n_points
+    pot = np.zeros(n)
+    fld = np.zeros((n, 3))
+    if len(loc.index):
+        tab = _tabulate(V, loc.ref, 1)  # (4, m, ndofs)
+        dofs = np.asarray(V.dofmap.list)[loc.cells]  # (m, ndofs)
+        coef = phi.x.array[dofs]
+        pot[loc.index] = np.einsum("md,md->m", tab[0], coef)
+        gref = np.einsum("kmd,md->mk", tab[1:4], coef)
+        fld[loc.index] = -np.einsum("mji,mj->mi", loc.jinv, gref)  # grad_x = J^-T grad_X
+    comm = msh.comm
+    if comm.size > 1:
+        from mpi4py import MPI
+
+        pot = comm.allreduce(pot, op=MPI.SUM)
+        fld = comm.allreduce(fld, op=MPI.SUM)
+    if len(loc.missing):
+        pot[loc.missing] = np.nan
+        fld[loc.missing] = np.nan
+        warnings.warn(f"{len(loc.missing)} point(s) outside the FEM mesh: NaN", RuntimeWarning, stacklevel=2)
+    return pot, fld
+
+
+def point_source_vector(V: Any, loc: Located, weights: FloatArray) -> FloatArray:
+    """Local (owned + ghost) array of sum_i w_i N_j(x_i) for the located points."""
+    im = V.dofmap.index_map
+    out = np.zeros((im.size_local + im.num_ghosts) * V.dofmap.index_map_bs)
+    if len(loc.index):
+        tab = _tabulate(V, loc.ref, 0)[0]  # (m, ndofs)
+        dofs = np.asarray(V.dofmap.list)[loc.cells]
+        np.add.at(out, dofs.ravel(), (tab * weights[loc.index, None]).ravel())
+    return out
+
+
+# --------------------------------------------------------------------------- solve
+def solve(
+    mesh: MeshResult,
+    positions: FloatArray,
+    charges: FloatArray,
+    *,
+    degree: int = 2,
+    boundary: str = "robin",
+    head: str = "transparent",
+    head_potential: float = 0.0,
+    head_charge: float = 0.0,
+    solver: str = "cg",
+    rtol: float = 1e-10,
+    max_iterations: int = 2000,
+    comm: Any = None,
+    mesh_data: Any = None,
+) -> FemSolution:
+    """Solve for the potential of point charges on a meshed air volume.
+
+    Parameters
+    ----------
+    mesh : MeshResult
+        From `hairfield.fem.mesh.build_mesh`; its spec gives the sphere centre.
+    positions : (N, 3) float64
+        Charge positions, m.
+    charges : (N,) float64
+        Charges, C.
+    degree : {1, 2, 3}
+        Lagrange degree.
+    boundary : {"robin", "dirichlet"}
+        Outer boundary condition (see the module docstring).
+    head : {"transparent", "grounded", "potential", "floating"}
+        Head condition; anything but "transparent" needs a mesh with a head surface.
+    head_potential : float
+        V, for ``head="potential"``.
+    head_charge : float
+        C, for ``head="floating"``.
+    solver : {"cg", "direct"}
+        CG + GAMG (default), or a direct LU factorisation (PETSc's own, serial; MUMPS
+        when the PETSc build has it).
+    rtol : float
+        Relative residual tolerance of CG.
+    max_iterations : int
+    comm : MPI communicator, optional
+    mesh_data : dolfinx.io.gmsh.MeshData, optional
+        Mesh already read with `load_mesh` (saves the read on re-solves).
+
+    Returns
+    -------
+    FemSolution
+        A ConvergenceWarning is issued when the linear solve did not converge.
+    """
+    pos = np.asarray(positions, dtype=np.float64)
+    q = np.asarray(charges, dtype=np.float64).reshape(-1)
+    _check_inputs(pos, q, degree, boundary, head, solver, head_potential, head_charge, mesh)
+    dolfinx = import_dolfinx()
+    import dolfinx.fem.petsc  # noqa: F401
+    import ufl
+    from petsc4py import PETSc
+
+    t0 = time.perf_counter()
+    data = mesh_data if mesh_data is not None else load_mesh(mesh, comm)
+    msh, ft = data.mesh, data.facet_tags
+    V = dolfinx.fem.functionspace(msh, ("Lagrange", degree))
+    fdim = msh.topology.dim - 1
+    head_facets = ft.find(HEAD)
+    n_head = msh.comm.allreduce(len(head_facets))
+    if head != "transparent" and n_head == 0:
+        raise ValueError(f"head = {head!r} needs a mesh with a head surface (the mesh has none)")
+    u, v = ufl.TrialFunction(V), ufl.TestFunction(V)
+    a = ufl.inner(ufl.grad(u), ufl.grad(v)) * ufl.dx
+    bcs = []
+    if boundary == "robin":
+        ds = ufl.Measure("ds", domain=msh, subdomain_data=ft)
+        x = ufl.SpatialCoordinate(msh)
+        c = dolfinx.fem.Constant(msh, np.asarray(mesh.spec.center, dtype=PETSc.ScalarType))
+        # monopole-exact on the faceted sphere: d(phi)/dn = -phi (n.(x-c)) / |x-c|^2
+        rr = x - c
+        nrm = ufl.FacetNormal(msh)
+        a = a + u * v * ufl.inner(nrm, rr) / ufl.inner(rr, rr) * ds(OUTER)
+    else:
+        odofs = dolfinx.fem.locate_dofs_topological(V, fdim, ft.find(OUTER))
+        bcs.append(dolfinx.fem.dirichletbc(PETSc.ScalarType(0.0), odofs, V))
+    head_dofs = dolfinx.fem.locate_dofs_topological(V, fdim, head_facets)
+    head_bc_value = dolfinx.fem.Constant(msh, PETSc.ScalarType(head_potential if head == "potential" else 0.0))
+    if head != "transparent":
+        bcs.append(dolfinx.fem.dirichletbc(head_bc_value, head_dofs, V))
+    a_form = dolfinx.fem.form(a)
+    A = dolfinx.fem.petsc.assemble_matrix(a_form, bcs=bcs)
+    A.assemble()
+
+    loc = locate(msh, pos)
+    if len(loc.missing):
+        bad = pos[loc.missing[0]]
+        raise ValueError(
+            f"{len(loc.missing)} charge(s) lie outside the air volume (e.g. at {bad.tolist()} m): "
+            "inside the head or beyond the outer sphere"
+        )
+    src = point_source_vector(V, loc, q / EPS0)
+
+    ksp = _ksp(msh.comm, A, solver, rtol, max_iterations)
+    phi = dolfinx.fem.Function(V, name="potential")
+
+    def run(rhs_local: FloatArray, bc_value: float) -> tuple[int, float, int]:
+        head_bc_value.value = bc_value
+        b = dolfinx.fem.petsc.create_vector(V)
+        with b.localForm() as bl:
+            bl.array[:] = rhs_local
+        dolfinx.fem.petsc.apply_lifting(b, [a_form], bcs=[bcs])
+        b.ghostUpdate(addv=PETSc.InsertMode.ADD, mode=PETSc.ScatterMode.REVERSE)
+        for bc in bcs:
+            bc.set(b.array_w)
+        xv = phi.x.petsc_vec
+        xv.set(0.0)
+        ksp.solve(b, xv)
+        phi.x.scatter_forward()
+        reason = ksp.getConvergedReason()
+        bn = b.norm()
+        rn = ksp.getResidualNorm() if solver == "cg" else _residual(A, xv, b)
+        b.destroy()
+        return ksp.getIterationNumber(), (rn / bn if bn > 0 else rn), reason
+
+    its, res, reason = run(src, head_potential if head == "potential" else 0.0)
+    iterations, residual, reasons = its, res, [reason]
+    head_v: float | None = None
+    head_q: float | None = None
+    if head != "transparent":
+        w = dolfinx.fem.Function(V)
+        w.x.array[head_dofs] = 1.0
+        w.x.scatter_forward()
+        wsrc = float(msh.comm.allreduce(_weighted(V, loc, q, w)))
+        flux_form = dolfinx.fem.form(ufl.inner(ufl.grad(phi), ufl.grad(w)) * ufl.dx)
+
+        def head_q_of() -> float:
+            return EPS0 * msh.comm.allreduce(dolfinx.fem.assemble_scalar(flux_form))
+
+        if head == "floating":
+            q0 = head_q_of() - wsrc
+            u0 = phi.x.array.copy()
+            its, res, reason = run(np.zeros_like(src), 1.0)
+            iterations += its
+            residual = max(residual, res)
+            reasons.append(reason)
+            cap = head_q_of()  # capacitance-like: charge at 1 V without sources
+            if not cap > 0:
+                raise RuntimeError(f"head capacitance came out {cap!r} F; expected > 0")
+            head_v = (head_charge - q0) / cap
+            phi.x.array[:] = u0 + head_v * phi.x.array
+            head_q = head_charge
+        else:
+            head_v = head_potential if head == "potential" else 0.0
+            head_q = head_q_of() - wsrc
+    solve_seconds = time.perf_counter() - t0
+    ok = all(r > 0 for r in reasons)
+    msg = f"{solver}: {'converged' if ok else 'did not converge'} (reason {reasons[-1]}), {iterations} iterations, residual {residual:.2e}"
+    result = SolverResult(ok, int(iterations), float(residual), int(reasons[-1]), msg)
+    if not ok:
+        warnings.warn(f"FEM linear solve {msg}", ConvergenceWarning, stacklevel=2)
+    ncells = msh.topology.index_map(msh.topology.dim).size_global
+    ndofs = V.dofmap.index_map.size_global
+    log.info("FEM P%d: %d cells, %d dofs, %s, %.2f s", degree, ncells, ndofs, msg, solve_seconds)
+    ksp.destroy()
+    A.destroy()
+    settings = {
+        "boundary": boundary,
+        "head": head,
+        "outer_radius": mesh.spec.outer_radius,
+        "solver": solver,
+        "rtol": rtol,
+    }
+    return FemSolution(phi, result, int(ncells), int(ndofs), degree, mesh.seconds, solve_seconds, head_v, head_q, settings)
+
+
+def _weighted(V: Any, loc: Located, q: FloatArray, w: Any) -> float:
+    """sum_i q_i w(x_i) over the charges owned by this rank."""
+    if not len(loc.index):
+        return 0.0
+    tab = _tabulate(V, loc.ref, 0)[0]
+    dofs = np.asarray(V.dofmap.list)[loc.cells]
+    return float(np.sum(q[loc.index] * np.einsum("md,md->m", tab, w.x.array[dofs])))
+
+
+def _residual(A: Any, x: Any, b: Any) -> float:
+    r = b.duplicate()
+    A.mult(x, r)
+    r.axpy(-1.0, b)
+    n = r.norm()
+    r.destroy()
+    return float(n)
+
+
+def _ksp(comm: Any, A: Any, solver: str, rtol: float, max_iterations: int) -> Any:
+    from petsc4py import PETSc
+
+    ksp = PETSc.KSP().create(comm)
+    ksp.setOperators(A)
+    prefix = f"hairfield_fem_{id(ksp)}_"
+    ksp.setOptionsPrefix(prefix)
+    opts = PETSc.Options()
+    if solver == "cg":
+        opts[f"{prefix}ksp_type"] = "cg"
+        opts[f"{prefix}pc_type"] = "gamg"
+        opts[f"{prefix}ksp_rtol"] = rtol
+        opts[f"{prefix}ksp_atol"] = 1e-50
+        opts[f"{prefix}ksp_max_it"] = max_iterations
+        opts[f"{prefix}ksp_norm_type"] = "unpreconditioned"
+    else:
+        opts[f"{prefix}ksp_type"] = "preonly"
+        opts[f"{prefix}pc_type"] = "lu"
+        if "mumps" in _solver_types():
+            opts[f"{prefix}pc_factor_mat_solver_type"] = "mumps"
+        elif comm.size > 1:
+            raise ValueError("solver = 'direct' in parallel needs PETSc with MUMPS; use solver = 'cg'")
+    ksp.setFromOptions()
+    for k in list(opts.getAll()):
+        if k.startswith(prefix):
+            del opts[k]
+    return ksp
+
+
+def _solver_types() -> set[str]:
+    try:
+        from petsc4py import PETSc
+
+        return {"mumps"} if PETSc.Sys.hasExternalPackage("mumps") else set()
+    except Exception:  # noqa: BLE001 - an old petsc4py without hasExternalPackage
+        return set()
+
+
+def _check_inputs(
+    pos: FloatArray,
+    q: FloatArray,
+    degree: int,
+    boundary: str,
+    head: str,
+    solver: str,
+    head_potential: float,
+    head_charge: float,
+    mesh: MeshResult,
+) -> None:
+    if pos.ndim != 2 or pos.shape[1] != 3:
+        raise ValueError(f"positions has shape {pos.shape}; expected (N, 3) in m")
+    if q.shape != (len(pos),):
+        raise ValueError(f"charges has shape {q.shape}; expected ({len(pos)},) to match positions")
+    if not (np.isfinite(pos).all() and np.isfinite(q).all()):
+        raise ValueError("positions and charges must be finite")
+    if degree not in (1, 2, 3):
+        raise ValueError(f"degree = {degree!r}: must be 1, 2 or 3")
+    if boundary not in BOUNDARIES:
+        raise ValueError(f"boundary = {boundary!r}: must be one of {', '.join(map(repr, BOUNDARIES))}")
+    if head not in HEADS:
+        raise ValueError(f"head = {head!r}: must be one of {', '.join(map(repr, HEADS))}")
+    if solver not in SOLVERS:
+        raise ValueError(f"solver = {solver!r}: must be one of {', '.join(map(repr, SOLVERS))}")
+    if not (np.isfinite(head_potential) and np.isfinite(head_charge)):
+        raise ValueError("head_potential and head_charge must be finite")
+    if not isinstance(mesh, MeshResult):
+        raise TypeError(f"mesh must be a MeshResult from build_mesh, got {type(mesh).__name__}")

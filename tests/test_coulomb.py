@@ -1,0 +1,216 @@
+import math
+
+import numpy as np
+import pytest
+
+from hairfield import coulomb
+from hairfield.coulomb import K_COULOMB, evaluate
+
+K = 8.9875517923e9  # 1 / (4 pi eps0), N m^2 / C^2, by hand
+
+
+def field_error(e, e_ref):
+    """Largest pointwise field error relative to the RMS reference field (the tolerance's measure)."""
+    rms = np.sqrt(np.mean(np.sum(e_ref**2, axis=1)))
+    return float(np.max(np.linalg.norm(e - e_ref, axis=1)) / rms)
+
+
+def hair_cloud(n_fibers, per_fiber, seed=0, spacing=3e-3):
+    """Charges along wavy vertical fibers in a 1 cm bundle: hair-like, with close pairs."""
+    rng = np.random.default_rng(seed)
+    roots = rng.normal(scale=3e-3, size=(n_fibers, 2))
+    s = spacing * (np.arange(per_fiber) + 0.5)
+    phase = rng.uniform(0, 2 * np.pi, n_fibers)
+    x = roots[:, :1] + 4e-3 * np.cos(2 * np.pi * s / 0.02 + phase[:, None])
+    y = roots[:, 1:] + 4e-3 * np.sin(2 * np.pi * s / 0.02 + phase[:, None])
+    z = -np.broadcast_to(s, x.shape)
+    return np.stack([x.ravel(), y.ravel(), z.ravel()], axis=1)
+
+
+def test_constant_is_si():
+    assert K_COULOMB == pytest.approx(K, rel=1e-10)
+    assert K_COULOMB == pytest.approx(1 / (4 * math.pi * 8.8541878128e-12), rel=1e-12)
+
+
+@pytest.mark.parametrize("method", ["direct", "fmm"])
+def test_two_charges_by_hand(method):
+    # +1 nC at the origin, -2 nC 10 cm along x
+    x = np.array([[0.0, 0.0, 0.0], [0.1, 0.0, 0.0]])
+    q = np.array([1e-9, -2e-9])
+    pot, e = evaluate(x, q, method=method, tolerance=1e-10, regularisation=0.0)
+    # at charge 0 only charge 1 acts: phi = k q1 / r = -179.75 V, E points to the negative charge
+    assert pot[0] == pytest.approx(K * -2e-9 / 0.1, rel=1e-9)
+    assert pot[1] == pytest.approx(K * 1e-9 / 0.1, rel=1e-9)
+    np.testing.assert_allclose(e[0], [K * 2e-9 / 0.01, 0, 0], rtol=1e-9, atol=1e-9)  # +1797.5 V/m
+    np.testing.assert_allclose(e[1], [K * 1e-9 / 0.01, 0, 0], rtol=1e-9, atol=1e-9)  # away from +q
+    assert e[0, 0] == pytest.approx(1797.51, rel=1e-5)
+    # targets path: a point at (0, 0.2, 0) sees both charges
+    t = np.array([[0.0, 0.2, 0.0]])
+    pt, et = evaluate(x, q, t, method=method, tolerance=1e-10, regularisation=0.0)
+    r1 = np.array([-0.1, 0.2, 0.0])
+    expect = K * 1e-9 * np.array([0, 0.2, 0]) / 0.2**3 + K * -2e-9 * r1 / np.linalg.norm(r1) ** 3
+    assert pt[0] == pytest.approx(K * (1e-9 / 0.2 - 2e-9 / math.sqrt(0.05)), rel=1e-9)
+    np.testing.assert_allclose(et[0], expect, rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize("method", ["direct", "fmm"])
+def test_charged_ring_on_its_axis(method):
+    # ring of radius R, total charge Q: phi = k Q / sqrt(R^2 + z^2), Ez = k Q z / (R^2 + z^2)^(3/2)
+    r_ring, total, n = 0.05, 3e-9, 4000
+    a = 2 * np.pi * np.arange(n) / n
+    x = np.stack([r_ring * np.cos(a), r_ring * np.sin(a), np.zeros(n)], axis=1)
+    q = np.full(n, total / n)
+    z = np.array([0.0, 0.01, 0.05, 0.2])
+    t = np.stack([np.zeros(4), np.zeros(4), z], axis=1)
+    pot, e = evaluate(x, q, t, method=method, tolerance=1e-9)
+    d = r_ring**2 + z**2
+    np.testing.assert_allclose(pot, K * total / np.sqrt(d), rtol=1e-8)
+    np.testing.assert_allclose(e[:, 2], K * total * z / d**1.5, rtol=1e-7, atol=1e-8 * K * total / r_ring**2)
+    np.testing.assert_allclose(e[:, :2], 0.0, atol=1e-6 * K * total / r_ring**2)
+
+
+@pytest.mark.parametrize("tolerance", [1e-3, 1e-6, 1e-9])
+def test_fmm_meets_its_tolerance_against_direct_sources_only(tolerance):
+    x = hair_cloud(60, 60, seed=1)
+    q = np.random.default_rng(2).uniform(0.5, 1.5, len(x)) * -7.8e-14
+    _, e0 = evaluate(x, q, method="direct")
+    info = {}
+    _, e = evaluate(x, q, method="fmm", tolerance=tolerance, info=info)
+    assert info["method"] == "fmm"
+    err = field_error(e, e0)
+    assert err <= tolerance
+    assert err > 0  # it really is a different engine
+
+
+@pytest.mark.parametrize("tolerance", [1e-3, 1e-6])
+def test_fmm_meets_its_tolerance_at_targets(tolerance):
+    rng = np.random.default_rng(3)
+    x = rng.uniform(-0.05, 0.05, size=(3000, 3))
+    q = rng.normal(size=3000) * 1e-12
+    t = rng.uniform(-0.08, 0.08, size=(2000, 3))
+    p0, e0 = evaluate(x, q, t, method="direct")
+    p, e = evaluate(x, q, t, method="fmm", tolerance=tolerance)
+    assert field_error(e, e0) <= tolerance
+    assert np.max(np.abs(p - p0)) <= tolerance * np.sqrt(np.mean(p0**2))
+
+
+def test_self_term_excluded_equals_leave_one_out():
+    rng = np.random.default_rng(4)
+    x = rng.uniform(-0.01, 0.01, size=(50, 3))
+    q = rng.normal(size=50) * 1e-12
+    pot, e = evaluate(x, q, method="direct", regularisation=0.0)
+    for i in (0, 17, 49):
+        mask = np.arange(50) != i
+        pi, ei = evaluate(x[mask], q[mask], x[i : i + 1], method="direct", regularisation=0.0)
+        assert pot[i] == pytest.approx(pi[0], rel=1e-12)
+        np.testing.assert_allclose(e[i], ei[0], rtol=1e-11)
+
+
+def test_regularisation_is_exactly_coulomb_beyond_its_radius_and_finite_inside():
+    a = 5e-5
+    x = np.array([[0.0, 0.0, 0.0]])
+    q = np.array([1e-12])
+    r = np.array([0.0, 1e-6, 2e-5, 4.9e-5, 5.0e-5, 5.1e-5, 1e-3, 0.1])
+    t = np.stack([r, np.zeros_like(r), np.zeros_like(r)], axis=1)
+    pot, e = evaluate(x, q, t, method="direct", regularisation=a)
+    pb, eb = evaluate(x, q, t[1:], method="direct", regularisation=0.0)
+    out = r >= a
+    # identical (to rounding) to the bare kernel from r = a on
+    np.testing.assert_allclose(pot[out], pb[out[1:]], rtol=1e-13)
+    np.testing.assert_allclose(e[out], eb[out[1:]], rtol=1e-13)
+    # inside: uniformly charged ball, finite, continuous at r = a
+    inside = ~out
+    np.testing.assert_allclose(pot[inside], K * 1e-12 * (3 * a**2 - r[inside] ** 2) / (2 * a**3), rtol=1e-10)
+    np.testing.assert_allclose(e[inside, 0], K * 1e-12 * r[inside] / a**3, rtol=1e-10, atol=1e-12 * K * 1e-12 / a**2)
+    assert np.all(np.isfinite(pot)) and np.all(np.isfinite(e))
+    assert e[0, 0] == 0.0 and pot[0] == pytest.approx(1.5 * K * 1e-12 / a)
+    assert e[3, 0] == pytest.approx(K * 1e-12 / a**2, rel=0.03)  # nearly the surface value
+    # the bare field at 1 um would be 2,500 times the ball's surface field
+    assert eb[0, 0] > 2000 * e[4, 0]
+
+
+def test_regularised_engines_agree_on_close_pairs_and_forces_balance():
+    x = hair_cloud(80, 40, seed=5)
+    rng = np.random.default_rng(6)
+    # plant near-coincident pairs (1 to 30 um) and one exact duplicate
+    idx = rng.choice(len(x), 20, replace=False)
+    x[idx[:10]] = x[idx[10:]] + rng.normal(scale=1e-5, size=(10, 3))
+    x[idx[0]] = x[idx[10]]
+    q = np.full(len(x), -7.8e-14)
+    info = {}
+    p0, e0 = evaluate(x, q, method="direct", info=info)
+    assert info["close_pairs"] >= 20
+    assert np.all(np.isfinite(e0))
+    _, e1 = evaluate(x, q, method="fmm", tolerance=1e-6)
+    assert field_error(e1, e0) <= 1e-6
+    # symmetric kernel: internal forces sum to zero (Newton's third law)
+    f = q[:, None] * e0
+    assert np.linalg.norm(f.sum(axis=0)) <= 1e-10 * np.abs(f).sum()
+    # the bare sum is dominated by the planted pairs
+    _, eb = evaluate(x, q, method="direct", regularisation=0.0)
+    assert np.linalg.norm(eb, axis=1).max() > 10 * np.linalg.norm(e0, axis=1).max()
+
+
+def test_regularisation_leaves_the_field_away_from_the_charges_unchanged():
+    x = hair_cloud(30, 30, seed=7)
+    q = np.full(len(x), -7.8e-14)
+    t = np.array([[0.03, 0.0, -0.05], [0.0, 0.12, -0.04], [0.01, 0.01, 0.01]])
+    p1, e1 = evaluate(x, q, t, method="direct", regularisation=5e-5)
+    p0, e0 = evaluate(x, q, t, method="direct", regularisation=0.0)
+    np.testing.assert_array_equal(e1, e0)
+    np.testing.assert_array_equal(p1, p0)
+
+
+def test_threads_do_not_change_the_direct_sum():
+    x = hair_cloud(20, 50, seed=8)
+    q = np.full(len(x), 1e-13)
+    _, e1 = evaluate(x, q, method="direct", threads=1)
+    _, e2 = evaluate(x, q, method="direct", threads=2)
+    np.testing.assert_allclose(e1, e2, rtol=1e-12, atol=1e-12 * np.abs(e1).max())
+
+
+def test_auto_picks_direct_when_small_and_fmm_when_large():
+    assert coulomb.choose_method(1000, 1000, 1e-6) == "direct"
+    assert coulomb.choose_method(1_000_000, 1_000_000, 1e-3) == "fmm"
+    assert coulomb.choose_method(1_000_000, 1_000_000, 1e-14) == "direct"
+    info = {}
+    evaluate(np.zeros((1, 3)), np.ones(1), np.ones((1, 3)), info=info)
+    assert info["method"] == "direct"
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "fragment"),
+    [
+        ({"positions": np.array([[0.0, np.nan, 0.0]]), "charges": np.ones(1)}, "positions has a non-finite"),
+        ({"positions": np.zeros((0, 3)), "charges": np.zeros(0)}, "positions is empty"),
+        ({"positions": np.zeros((2, 3)), "charges": np.ones(3)}, "charges has shape"),
+        ({"positions": np.zeros((2, 2)), "charges": np.ones(2)}, "positions has shape"),
+        ({"positions": np.zeros((2, 3)), "charges": np.ones(2), "targets": np.zeros((0, 3))}, "targets is empty"),
+        ({"positions": np.zeros((2, 3)), "charges": np.ones(2), "targets": np.full((1, 3), np.inf)}, "targets has a non-finite"),
+        ({"positions": np.zeros((2, 3)), "charges": np.ones(2), "tolerance": 0.0}, "tolerance = 0.0"),
+        ({"positions": np.zeros((2, 3)), "charges": np.ones(2), "tolerance": -1e-3}, "tolerance"),
+        ({"positions": np.zeros((2, 3)), "charges": np.ones(2), "method": "tree"}, "method = 'tree'"),
+        ({"positions": np.zeros((2, 3)), "charges": np.ones(2), "regularisation": -1.0}, "regularisation"),
+    ],
+)
+def test_bad_input_raises_value_error_naming_the_argument(kwargs, fragment):
+    with pytest.raises(ValueError, match=fragment.replace("(", r"\(")):
+        evaluate(**kwargs)
+
+
+@pytest.mark.slow
+def test_fmm_on_the_tress_meets_the_tolerance():
+    from hairfield.layouts import system_for_scene
+    from hairfield.material import from_scene
+    from hairfield.pipeline import resolve_scene
+    from hairfield.tracers import tracer_map_for_system
+
+    sc = resolve_scene(None)
+    _, system = system_for_scene(sc, from_scene(sc.environment.humidity, sc.material))
+    nodes, _ = system.positions(system.rest_theta)
+    tm = tracer_map_for_system(system, line_density=-2.57e-11, tracer_density=330.0)
+    x = tm.positions(nodes)
+    _, e0 = evaluate(x, tm.charges, method="direct")
+    for tol in (1e-3, 1e-6):
+        _, e = evaluate(x, tm.charges, method="fmm", tolerance=tol)
+        assert field_error(e, e0) <= tol

@@ -141,7 +141,7 @@ _direct_kernel: Any = None
 
 
 def _compiled_direct() -> Any:
-    """The numba-compiled direct kernel (compiled on first use, cached on disk)."""
+    """Return the numba-compiled direct kernel (compiled on first use, cached on disk)."""
     global _direct_kernel, numba
     if _direct_kernel is None:
         numba = require("numba")
@@ -155,7 +155,9 @@ def _compiled_direct() -> Any:
 numba: Any = None  # bound by _compiled_direct (numba is imported lazily)
 
 
-def _direct_raw(sources: FloatArray, charges: FloatArray, targets: FloatArray, threads: int | None) -> tuple[FloatArray, FloatArray]:
+def _direct_raw(
+    sources: FloatArray, charges: FloatArray, targets: FloatArray, threads: int | None
+) -> tuple[FloatArray, FloatArray]:
     """Raw direct sums (1/r kernel, no constant): (M,) sum q/r and (M, 3) sum q (x-y)/r^3."""
     kernel = _compiled_direct()
     s = np.ascontiguousarray(sources.T)
@@ -167,7 +169,9 @@ def _direct_raw(sources: FloatArray, charges: FloatArray, targets: FloatArray, t
     if threads is not None:
         numba.set_num_threads(max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS)))
     try:
-        kernel(s[0], s[1], s[2], np.ascontiguousarray(charges), t[0], t[1], t[2], pot, e[0], e[1], e[2])
+        kernel(
+            s[0], s[1], s[2], np.ascontiguousarray(charges), t[0], t[1], t[2], pot, e[0], e[1], e[2]
+        )
     finally:
         if threads is not None:
             numba.set_num_threads(old)
@@ -175,7 +179,9 @@ def _direct_raw(sources: FloatArray, charges: FloatArray, targets: FloatArray, t
 
 
 # ----------------------------------------------------------------------------- FMM3D adapter
-def _fmm_raw(sources: FloatArray, charges: FloatArray, targets: FloatArray | None, eps: float) -> tuple[FloatArray, FloatArray]:
+def _fmm_raw(
+    sources: FloatArray, charges: FloatArray, targets: FloatArray | None, eps: float
+) -> tuple[FloatArray, FloatArray]:
     """FMM3D's Laplace FMM, returned in the convention of `_direct_raw`.
 
     fmm3dpy.lfmm3d takes (3, n) arrays and sums c_j / (4 pi r) (pinned in
@@ -191,18 +197,22 @@ def _fmm_raw(sources: FloatArray, charges: FloatArray, targets: FloatArray | Non
         out = fmm3dpy.lfmm3d(eps=eps, sources=src, charges=q, pg=2)
         pot, grad = out.pot, out.grad
     else:
-        out = fmm3dpy.lfmm3d(eps=eps, sources=src, charges=q, targets=np.ascontiguousarray(targets.T), pgt=2)
+        out = fmm3dpy.lfmm3d(
+            eps=eps, sources=src, charges=q, targets=np.ascontiguousarray(targets.T), pgt=2
+        )
         pot, grad = out.pottarg, out.gradtarg
     ier = int(getattr(out, "ier", 0) or 0)
     if ier != 0:
-        raise RuntimeError(f"fmm3dpy.lfmm3d failed with ier = {ier} (eps = {eps:g}, {len(q)} sources)")
+        raise RuntimeError(
+            f"fmm3dpy.lfmm3d failed with ier = {ier} (eps = {eps:g}, {len(q)} sources)"
+        )
     four_pi = 4.0 * math.pi
     return np.asarray(pot) * four_pi, np.ascontiguousarray(np.asarray(grad).T) * (-four_pi)
 
 
 # ----------------------------------------------------------------------------- close pairs
 def regularised_kernel(r: FloatArray, a: float) -> tuple[FloatArray, FloatArray]:
-    """The pair kernel G(r) and the field factor g(r), E = k q g(r) r_vec.
+    """Evaluate the pair kernel G(r) and the field factor g(r), E = k q g(r) r_vec.
 
     Parameters
     ----------
@@ -290,7 +300,7 @@ def _check_points(name: str, x: Any) -> FloatArray:
 
 
 def choose_method(n_sources: int, n_targets: int, tolerance: float) -> str:
-    """The engine ``method="auto"`` picks for a problem size and tolerance.
+    """Return the engine ``method="auto"`` picks for a problem size and tolerance.
 
     Parameters
     ----------
@@ -304,7 +314,10 @@ def choose_method(n_sources: int, n_targets: int, tolerance: float) -> str:
     str
         ``"direct"`` or ``"fmm"``.
     """
-    if tolerance < AUTO_FMM_MIN_TOLERANCE or float(n_sources) * float(n_targets) <= AUTO_DIRECT_MAX_PAIRS:
+    if (
+        tolerance < AUTO_FMM_MIN_TOLERANCE
+        or float(n_sources) * float(n_targets) <= AUTO_DIRECT_MAX_PAIRS
+    ):
         return "direct"
     return "fmm"
 
@@ -315,7 +328,9 @@ DIRECT_PAIRS_PER_SECOND = 5e8
 FMM_SECONDS_PER_POINT = {3: 3.3e-5, 6: 1.2e-4}
 
 
-def estimate_seconds(n_sources: int, n_targets: int, method: str = "auto", tolerance: float = 1e-6) -> float:
+def estimate_seconds(
+    n_sources: int, n_targets: int, method: str = "auto", tolerance: float = 1e-6
+) -> float:
     """Rough wall time of `evaluate` (for `hairfield.pipeline.plan`), s.
 
     Parameters
@@ -390,14 +405,20 @@ def evaluate(
     x = _check_points("positions", positions)
     q = np.asarray(charges, dtype=np.float64)
     if q.ndim != 1 or q.shape[0] != x.shape[0]:
-        raise ValueError(f"charges has shape {q.shape}; expected ({x.shape[0]},) to match positions")
+        raise ValueError(
+            f"charges has shape {q.shape}; expected ({x.shape[0]},) to match positions"
+        )
     if not np.all(np.isfinite(q)):
         raise ValueError("charges has a non-finite (NaN or inf) entry")
     y = None if targets is None else _check_points("targets", targets)
     if method not in METHODS:
-        raise ValueError(f"method = {method!r}: must be one of {', '.join(repr(m) for m in METHODS)}")
+        raise ValueError(
+            f"method = {method!r}: must be one of {', '.join(repr(m) for m in METHODS)}"
+        )
     if not (isinstance(tolerance, int | float) and math.isfinite(tolerance) and tolerance > 0):
-        raise ValueError(f"tolerance = {tolerance!r}: must be a finite number > 0 (relative field error)")
+        raise ValueError(
+            f"tolerance = {tolerance!r}: must be a finite number > 0 (relative field error)"
+        )
     if not (math.isfinite(regularisation) and regularisation >= 0):
         raise ValueError(f"regularisation = {regularisation!r}: must be a radius >= 0 in metres")
     m = x.shape[0] if y is None else y.shape[0]
@@ -410,7 +431,15 @@ def evaluate(
     t1 = time.perf_counter()
     ncorr = _close_pair_correction(x, q, y, regularisation, pot, e)
     t2 = time.perf_counter()
-    log.debug("coulomb %s: %d sources, %d targets, %.3f s + %d close pairs in %.3f s", chosen, len(q), m, t1 - t0, ncorr, t2 - t1)
+    log.debug(
+        "coulomb %s: %d sources, %d targets, %.3f s + %d close pairs in %.3f s",
+        chosen,
+        len(q),
+        m,
+        t1 - t0,
+        ncorr,
+        t2 - t1,
+    )
     if info is not None:
         info.update(method=chosen, seconds=t2 - t0, engine_seconds=t1 - t0, close_pairs=ncorr)
     return pot * K_COULOMB, e * K_COULOMB

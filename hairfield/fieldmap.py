@@ -136,9 +136,18 @@ def field_map(
     shape = (n, n, n)
     pts = grid_points(lo, spacing, shape)
     info: dict[str, Any] = {}
-    pot, e = evaluate(positions, charges, pts, method=method, tolerance=tolerance, info=info, **coulomb)
+    pot, e = evaluate(
+        positions, charges, pts, method=method, tolerance=tolerance, info=info, **coulomb
+    )
     log.info("field map %d^3 by %s in %.2f s", n, info.get("method"), info.get("seconds", 0.0))
-    return FieldMap(lo, spacing, shape, pot.reshape(shape), e.reshape(*shape, 3), str(info.get("method", method)))
+    return FieldMap(
+        lo,
+        spacing,
+        shape,
+        pot.reshape(shape),
+        e.reshape(*shape, 3),
+        str(info.get("method", method)),
+    )
 
 
 def probe_values(
@@ -165,7 +174,8 @@ def probe_values(
 
     Returns
     -------
-    dict name -> {"position": [x, y, z] (m), "potential": V, "field": [Ex, Ey, Ez] (V/m), "method": str}
+    dict name -> {"position": [x, y, z] (m), "potential": V,
+        "field": [Ex, Ey, Ez] (V/m), "method": str}
     """
     from .coulomb import evaluate
 
@@ -174,9 +184,16 @@ def probe_values(
     names = list(probes)
     pts = np.array([probes[k] for k in names], dtype=np.float64).reshape(-1, 3)
     info: dict[str, Any] = {}
-    pot, e = evaluate(positions, charges, pts, method=method, tolerance=tolerance, info=info, **coulomb)
+    pot, e = evaluate(
+        positions, charges, pts, method=method, tolerance=tolerance, info=info, **coulomb
+    )
     return {
-        k: {"position": pts[i].tolist(), "potential": float(pot[i]), "field": e[i].tolist(), "method": info["method"]}
+        k: {
+            "position": pts[i].tolist(),
+            "potential": float(pot[i]),
+            "field": e[i].tolist(),
+            "method": info["method"],
+        }
         for i, k in enumerate(names)
     }
 
@@ -199,11 +216,17 @@ def write_vti(path: Path, fmap: FieldMap) -> None:
         with x fastest, so the arrays are transposed from our C order (x slowest).
     """
     nx, ny, nz = fmap.shape
-    root = ET.Element("VTKFile", type="ImageData", version="1.0", byte_order="LittleEndian", header_type="UInt64")
+    root = ET.Element(
+        "VTKFile", type="ImageData", version="1.0", byte_order="LittleEndian", header_type="UInt64"
+    )
     extent = f"0 {nx - 1} 0 {ny - 1} 0 {nz - 1}"
-    img = ET.SubElement(root, "ImageData", WholeExtent=extent,
-                        Origin=" ".join(f"{v:.17g}" for v in fmap.origin),
-                        Spacing=" ".join(f"{v:.17g}" for v in fmap.spacing))
+    img = ET.SubElement(
+        root,
+        "ImageData",
+        WholeExtent=extent,
+        Origin=" ".join(f"{v:.17g}" for v in fmap.origin),
+        Spacing=" ".join(f"{v:.17g}" for v in fmap.spacing),
+    )
     piece = ET.SubElement(img, "Piece", Extent=extent)
     pd = ET.SubElement(piece, "PointData", Scalars="potential", Vectors="field")
     arrays = {
@@ -212,7 +235,14 @@ def write_vti(path: Path, fmap: FieldMap) -> None:
         "field_magnitude": (np.linalg.norm(fmap.field, axis=-1).transpose(2, 1, 0), 1),
     }
     for name, (a, ncomp) in arrays.items():
-        da = ET.SubElement(pd, "DataArray", type="Float64", Name=name, NumberOfComponents=str(ncomp), format="binary")
+        da = ET.SubElement(
+            pd,
+            "DataArray",
+            type="Float64",
+            Name=name,
+            NumberOfComponents=str(ncomp),
+            format="binary",
+        )
         da.text = _b64(a)
     ET.ElementTree(root).write(path, xml_declaration=True, encoding="utf-8")
 
@@ -234,13 +264,25 @@ def read_vti(path: Path) -> FieldMap:
         nbytes = int(np.frombuffer(raw[:8], dtype="<u8")[0])
         a = np.frombuffer(raw[8 : 8 + nbytes], dtype="<f8")
         ncomp = int(da.get("NumberOfComponents", "1"))
-        a = a.reshape(shape[2], shape[1], shape[0], ncomp) if ncomp > 1 else a.reshape(shape[2], shape[1], shape[0])
+        a = (
+            a.reshape(shape[2], shape[1], shape[0], ncomp)
+            if ncomp > 1
+            else a.reshape(shape[2], shape[1], shape[0])
+        )
         data[da.get("Name", "")] = a.transpose(2, 1, 0, 3) if ncomp > 1 else a.transpose(2, 1, 0)
-    return FieldMap(origin, spacing, shape, np.ascontiguousarray(data["potential"]), np.ascontiguousarray(data["field"]))
+    return FieldMap(
+        origin,
+        spacing,
+        shape,
+        np.ascontiguousarray(data["potential"]),
+        np.ascontiguousarray(data["field"]),
+    )
 
 
 # ----------------------------------------------------------------------------- PNG
-def render_slice(path: Path, fmap: FieldMap, *, charges_at: FloatArray | None = None, title: str = "") -> None:
+def render_slice(
+    path: Path, fmap: FieldMap, *, charges_at: FloatArray | None = None, title: str = ""
+) -> None:
     """PNG of |E| (log scale) and potential contours on the grid's mid-plane.
 
     Parameters
@@ -269,7 +311,9 @@ def render_slice(path: Path, fmap: FieldMap, *, charges_at: FloatArray | None = 
     ax_u, ax_v = fmap.axes()[u], fmap.axes()[v]
     names = "xyz"
     fig, ax = plt.subplots(figsize=(5, 8) if ext[v] > ext[u] else (8, 5), dpi=110)
-    im = ax.pcolormesh(ax_u * 100, ax_v * 100, np.log10(np.maximum(mag, 1e-30)).T, shading="auto", cmap="magma")
+    im = ax.pcolormesh(
+        ax_u * 100, ax_v * 100, np.log10(np.maximum(mag, 1e-30)).T, shading="auto", cmap="magma"
+    )
     fig.colorbar(im, ax=ax, label="log10 |E| (V/m)")
     if np.ptp(pot) > 0:
         ax.contour(ax_u * 100, ax_v * 100, pot.T, levels=12, colors="w", linewidths=0.5)
@@ -284,7 +328,6 @@ def render_slice(path: Path, fmap: FieldMap, *, charges_at: FloatArray | None = 
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
-
 
 
 # ----------------------------------------------------------------------------- pipeline stage
@@ -322,7 +365,7 @@ class CoulombStage:
     seconds: dict[str, float]
 
     def summary(self) -> dict[str, Any]:
-        """The figures ``summary.json`` gains for a charged scene."""
+        """Return the figures ``summary.json`` gains for a charged scene."""
         mag = np.linalg.norm(self.field, axis=1)
         return {
             "mean_field_at_tracers": float(mag.mean()),
@@ -360,7 +403,9 @@ def coulomb_stage(scene: Any, system: Any, nodes: FloatArray) -> CoulombStage:
     opts = {"method": cl.method, "tolerance": cl.tolerance, "regularisation": cl.regularisation}
     sec: dict[str, float] = {}
     t = time.perf_counter()
-    tm = tracer_map_for_system(system, line_density=ch.line_density, tracer_density=ch.tracer_density)
+    tm = tracer_map_for_system(
+        system, line_density=ch.line_density, tracer_density=ch.tracer_density
+    )
     x = tm.positions(nodes)
     info: dict[str, Any] = {}
     pot, e = evaluate(x, tm.charges, info=info, **opts)
@@ -380,8 +425,13 @@ def coulomb_stage(scene: Any, system: Any, nodes: FloatArray) -> CoulombStage:
 def write_coulomb_files(out: Path, stage: CoulombStage, *, png: bool = True) -> None:
     """Write ``tracers.npz`` and, with a grid, ``field.vti`` and ``field_slice.png`` into `out`."""
     out = Path(out)
-    np.savez_compressed(out / "tracers.npz", positions=stage.positions, charges=stage.charges,
-                        potential=stage.potential, field=stage.field)
+    np.savez_compressed(
+        out / "tracers.npz",
+        positions=stage.positions,
+        charges=stage.charges,
+        potential=stage.potential,
+        field=stage.field,
+    )
     if stage.fmap is not None:
         write_vti(out / "field.vti", stage.fmap)
         if png:

@@ -163,14 +163,19 @@ def tracer_map(
     noff = np.asarray(node_offsets, dtype=np.int64)
     h = np.asarray(segment_length, dtype=np.float64)
     if noff.ndim != 1 or noff.shape[0] != h.shape[0] + 1:
-        raise ValueError(f"node_offsets has shape {noff.shape}; expected ({h.shape[0] + 1},) for {h.shape[0]} fibers")
+        raise ValueError(
+            f"node_offsets has shape {noff.shape}; "
+            f"expected ({h.shape[0] + 1},) for {h.shape[0]} fibers"
+        )
     nseg = np.diff(noff) - 1
     if np.any(nseg < 1):
         raise ValueError("node_offsets: every fiber needs at least two nodes")
     if not np.all(np.isfinite(h)) or np.any(h <= 0):
         raise ValueError("segment_length: every entry must be finite and > 0")
     if not np.isfinite(tracer_density) or tracer_density <= 0:
-        raise ValueError(f"tracer_density = {tracer_density!r}: must be finite and > 0 (tracers per metre)")
+        raise ValueError(
+            f"tracer_density = {tracer_density!r}: must be finite and > 0 (tracers per metre)"
+        )
     if not np.isfinite(line_density):
         raise ValueError(f"line_density = {line_density!r}: must be finite (C/m)")
     lengths = h * nseg
@@ -193,7 +198,9 @@ def tracer_map(
     return TracerMap(matrix=w, charges=charges, fiber=fiber, offsets=toff, arc_length=s)
 
 
-def tracer_map_for_system(system: object, *, line_density: float, tracer_density: float) -> TracerMap:
+def tracer_map_for_system(
+    system: object, *, line_density: float, tracer_density: float
+) -> TracerMap:
     """`tracer_map` of a `hairfield.rod.RodSystem`.
 
     Parameters

@@ -10,7 +10,7 @@ K = 8.9875517923e9  # 1 / (4 pi eps0), N m^2 / C^2, by hand
 
 
 def field_error(e, e_ref):
-    """Largest pointwise field error relative to the RMS reference field (the tolerance's measure)."""
+    """Largest pointwise field error over the RMS reference field (the tolerance's measure)."""
     rms = np.sqrt(np.mean(np.sum(e_ref**2, axis=1)))
     return float(np.max(np.linalg.norm(e - e_ref, axis=1)) / rms)
 
@@ -65,7 +65,9 @@ def test_charged_ring_on_its_axis(method):
     pot, e = evaluate(x, q, t, method=method, tolerance=1e-9)
     d = r_ring**2 + z**2
     np.testing.assert_allclose(pot, K * total / np.sqrt(d), rtol=1e-8)
-    np.testing.assert_allclose(e[:, 2], K * total * z / d**1.5, rtol=1e-7, atol=1e-8 * K * total / r_ring**2)
+    np.testing.assert_allclose(
+        e[:, 2], K * total * z / d**1.5, rtol=1e-7, atol=1e-8 * K * total / r_ring**2
+    )
     np.testing.assert_allclose(e[:, :2], 0.0, atol=1e-6 * K * total / r_ring**2)
 
 
@@ -120,8 +122,12 @@ def test_regularisation_is_exactly_coulomb_beyond_its_radius_and_finite_inside()
     np.testing.assert_allclose(e[out], eb[out[1:]], rtol=1e-13)
     # inside: uniformly charged ball, finite, continuous at r = a
     inside = ~out
-    np.testing.assert_allclose(pot[inside], K * 1e-12 * (3 * a**2 - r[inside] ** 2) / (2 * a**3), rtol=1e-10)
-    np.testing.assert_allclose(e[inside, 0], K * 1e-12 * r[inside] / a**3, rtol=1e-10, atol=1e-12 * K * 1e-12 / a**2)
+    np.testing.assert_allclose(
+        pot[inside], K * 1e-12 * (3 * a**2 - r[inside] ** 2) / (2 * a**3), rtol=1e-10
+    )
+    np.testing.assert_allclose(
+        e[inside, 0], K * 1e-12 * r[inside] / a**3, rtol=1e-10, atol=1e-12 * K * 1e-12 / a**2
+    )
     assert np.all(np.isfinite(pot)) and np.all(np.isfinite(e))
     assert e[0, 0] == 0.0 and pot[0] == pytest.approx(1.5 * K * 1e-12 / a)
     assert e[3, 0] == pytest.approx(K * 1e-12 / a**2, rel=0.03)  # nearly the surface value
@@ -181,16 +187,38 @@ def test_auto_picks_direct_when_small_and_fmm_when_large():
 @pytest.mark.parametrize(
     ("kwargs", "fragment"),
     [
-        ({"positions": np.array([[0.0, np.nan, 0.0]]), "charges": np.ones(1)}, "positions has a non-finite"),
+        (
+            {"positions": np.array([[0.0, np.nan, 0.0]]), "charges": np.ones(1)},
+            "positions has a non-finite",
+        ),
         ({"positions": np.zeros((0, 3)), "charges": np.zeros(0)}, "positions is empty"),
         ({"positions": np.zeros((2, 3)), "charges": np.ones(3)}, "charges has shape"),
         ({"positions": np.zeros((2, 2)), "charges": np.ones(2)}, "positions has shape"),
-        ({"positions": np.zeros((2, 3)), "charges": np.ones(2), "targets": np.zeros((0, 3))}, "targets is empty"),
-        ({"positions": np.zeros((2, 3)), "charges": np.ones(2), "targets": np.full((1, 3), np.inf)}, "targets has a non-finite"),
-        ({"positions": np.zeros((2, 3)), "charges": np.ones(2), "tolerance": 0.0}, "tolerance = 0.0"),
+        (
+            {"positions": np.zeros((2, 3)), "charges": np.ones(2), "targets": np.zeros((0, 3))},
+            "targets is empty",
+        ),
+        (
+            {
+                "positions": np.zeros((2, 3)),
+                "charges": np.ones(2),
+                "targets": np.full((1, 3), np.inf),
+            },
+            "targets has a non-finite",
+        ),
+        (
+            {"positions": np.zeros((2, 3)), "charges": np.ones(2), "tolerance": 0.0},
+            "tolerance = 0.0",
+        ),
         ({"positions": np.zeros((2, 3)), "charges": np.ones(2), "tolerance": -1e-3}, "tolerance"),
-        ({"positions": np.zeros((2, 3)), "charges": np.ones(2), "method": "tree"}, "method = 'tree'"),
-        ({"positions": np.zeros((2, 3)), "charges": np.ones(2), "regularisation": -1.0}, "regularisation"),
+        (
+            {"positions": np.zeros((2, 3)), "charges": np.ones(2), "method": "tree"},
+            "method = 'tree'",
+        ),
+        (
+            {"positions": np.zeros((2, 3)), "charges": np.ones(2), "regularisation": -1.0},
+            "regularisation",
+        ),
     ],
 )
 def test_bad_input_raises_value_error_naming_the_argument(kwargs, fragment):

@@ -11,7 +11,9 @@ def _two_fibers():
     f0[:, 2] = -0.01 * np.arange(11)
     d = rng.normal(size=(4, 3))
     d /= np.linalg.norm(d, axis=1)[:, None]
-    f1 = np.array([0.1, 0.0, 0.0]) + np.concatenate([np.zeros((1, 3)), np.cumsum(0.025 * d, axis=0)])
+    f1 = np.array([0.1, 0.0, 0.0]) + np.concatenate(
+        [np.zeros((1, 3)), np.cumsum(0.025 * d, axis=0)]
+    )
     nodes = np.concatenate([f0, f1])
     return nodes, np.array([0, 11, 16]), np.array([0.01, 0.025])
 

@@ -43,9 +43,15 @@ def require(name: str) -> ModuleType:
 
 
 def import_dolfinx() -> ModuleType:
-    """Import DOLFINx, importing ``dolfinx_solver`` first when that wheel is present."""
-    try:
-        importlib.import_module("dolfinx_solver")
-    except ImportError:
-        pass
+    """Import DOLFINx, importing ``dolfinx_solver`` first when that wheel is present.
+
+    h5py is imported before DOLFINx when installed: the h5py wheel bundles its own HDF5,
+    and loaded after DOLFINx's HDF5 it fails with "Not a datatype" (measured with
+    dolfinx-solver-real 0.11 and h5py 3.x); in this order both work in one process.
+    """
+    for first in ("h5py", "dolfinx_solver"):
+        try:
+            importlib.import_module(first)
+        except ImportError:
+            pass
     return require("dolfinx")

@@ -217,7 +217,7 @@ def load_mesh(mesh: MeshResult, comm: Any = None) -> Any:
 # --------------------------------------------------------------------------- location
 def _geometry(msh: Any) -> tuple[FloatArray, NDArray[np.int32]]:
     g = msh.geometry
-    dm = g.dofmaps(0) if callable(getattr(g, "dofmaps", None)) else g.dofmap
+    dm = g.dofmaps[0] if hasattr(g, "dofmaps") else g.dofmap  # DOLFINx 0.11: dofmaps (list)
     return g.x, np.asarray(dm)
 
 

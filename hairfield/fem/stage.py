@@ -328,3 +328,58 @@ def merge_summary(summary: dict[str, Any], result: FemStageResult) -> None:
         entry["fem"] = val
         if "potential" in entry and "field" in entry:
             entry["fem_vs_coulomb"] = relative_difference(val, entry["potential"], np.asarray(entry["field"]))
+
+
+def run_scene(scene: Any, out: Path | None = None, *, comm: Any = None) -> dict[str, Any]:
+    """The FEM of a scene on its own, collective under MPI (``hairfield fem SCENE``).
+
+    Every rank computes the same rod equilibrium and tracer charges (serial, cheap next
+    to the FEM); the mesh is read on rank 0 and distributed; the probe values come back
+    on every rank. Rank 0 writes ``OUT/fem/summary.json``; the XDMF files are written
+    collectively.
+
+    Returns
+    -------
+    dict
+        ``{"fem": ..., "probes": {name: {"position", "fem", "coulomb", "fem_vs_coulomb"}}}``.
+    """
+    from mpi4py import MPI
+
+    from ..layouts import system_for_scene
+    from ..pipeline import plan, run
+    from ..tracers import tracer_map_for_system
+
+    comm = MPI.COMM_WORLD if comm is None else comm
+    p = plan(scene)
+    sc = p.scene
+    if sc.fem is None:
+        from ..errors import SceneError
+
+        raise SceneError("fem", None, "the scene has no [fem] section")
+    base = run(sc.replace(fem=None))
+    _, system = system_for_scene(sc, p.material)
+    counts = system.segments_per_fiber + 1
+    flat = np.concatenate([base.nodes[f, : counts[f]] for f in range(system.n_fibers)], axis=0)
+    if sc.charged:
+        assert sc.charge is not None
+        tm = tracer_map_for_system(system, line_density=sc.charge.line_density, tracer_density=sc.charge.tracer_density)
+        pos, q = tm.positions(flat), tm.charges
+    else:
+        pos, q = np.zeros((0, 3)), np.zeros(0)
+    probes = {pr.name: np.asarray(pr.position, dtype=np.float64) for pr in sc.probes}
+    res = run_stage(sc, pos, q, probes, out=None if out is None else Path(out) / "fem", comm=comm)
+    summary: dict[str, Any] = {"fem": {**res.summary, "ranks": comm.size}, "probes": {}}
+    coul = base.summary.get("probes", {})
+    for name, val in res.probes.items():
+        entry: dict[str, Any] = {"position": probes[name].tolist(), "fem": val}
+        if name in coul:
+            entry["coulomb"] = {"potential": coul[name]["potential"], "field": coul[name]["field"]}
+            entry["fem_vs_coulomb"] = relative_difference(val, coul[name]["potential"], np.asarray(coul[name]["field"]))
+        summary["probes"][name] = entry
+    if out is not None and comm.rank == 0:
+        from ..output import write_summary
+
+        d = Path(out) / "fem"
+        d.mkdir(parents=True, exist_ok=True)
+        write_summary(d / "summary.json", summary)
+    return summary

@@ -1,0 +1,344 @@
+"""The FEM field solve: analytic solutions, the Coulomb sum, convergence, files, bad input."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("gmsh")
+
+from hairfield.errors import SceneError  # noqa: E402
+from hairfield.fem import EPS0, HeadShape, MeshSpec, build_mesh, solve  # noqa: E402
+
+pytestmark = pytest.mark.fem
+K = 1.0 / (4.0 * np.pi * EPS0)
+REPO = Path(__file__).resolve().parents[1]
+
+
+def direct_sum(pos: np.ndarray, q: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Independent numpy Coulomb sum: potential (n,) V and field (n, 3) V/m."""
+    d = pts[:, None, :] - pos[None, :, :]
+    r = np.linalg.norm(d, axis=2)
+    return K * (q / r).sum(axis=1), K * (q[None, :, None] * d / r[..., None] ** 3).sum(axis=1)
+
+
+def rel_max(a: np.ndarray, b: np.ndarray) -> float:
+    """Largest error of vectors (or scalars) a relative to the largest |b|."""
+    a, b = np.atleast_2d(a.T).T, np.atleast_2d(b.T).T
+    return float(np.linalg.norm(a - b, axis=1).max() / np.linalg.norm(b, axis=1).max())
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return tmp_path_factory.mktemp("femcache")
+
+
+ORIGIN = np.zeros((1, 3))
+Q1 = np.array([1e-12])
+PROBES = np.array([[0.06, 0.0, 0.0], [0.0, 0.05, 0.03], [-0.04, -0.04, 0.02]])
+
+
+def point_charge_mesh(cache: Path, h: float = 0.008, R: float = 0.25, **kw: object):  # type: ignore[no-untyped-def]
+    spec = MeshSpec(center=(0.0, 0.0, 0.0), outer_radius=R, charge_points=ORIGIN, mesh_size=h,
+                    probe_points=PROBES, probe_mesh_size=h, grading=0.3, outer_size=R / 6, **kw)  # type: ignore[arg-type]
+    return build_mesh(spec, cache_dir=cache)
+
+
+def test_point_charge_matches_coulomb(cache: Path) -> None:
+    m = point_charge_mesh(cache)
+    s = solve(m, ORIGIN, Q1, degree=2)
+    assert s.solver.converged and s.solver.iterations > 0 and s.solver.residual < 1e-9
+    phi, e = s.evaluate(PROBES)
+    pe, ee = direct_sum(ORIGIN, Q1, PROBES)
+    assert rel_max(phi, pe) < 5e-3
+    assert rel_max(e, ee) < 5e-2
+    assert s.cells == m.cells and s.dofs > s.cells
+
+
+def test_charge_cloud_matches_coulomb_engine(cache: Path) -> None:
+    rng = np.random.default_rng(0)
+    pos = rng.uniform(-0.01, 0.01, (200, 3))
+    q = rng.uniform(-1e-13, 2e-13, 200)
+    pts = np.array([[0.08, 0.0, 0.0], [0.0, -0.07, 0.02], [0.03, 0.05, -0.06]])
+    spec = MeshSpec(center=tuple(pos.mean(axis=0)), outer_radius=0.4, charge_points=pos, mesh_size=0.006,
+                    probe_points=pts, probe_mesh_size=0.004, grading=0.3)
+    s = solve(build_mesh(spec, cache_dir=cache), pos, q, degree=2)
+    phi, e = s.evaluate(pts)
+    pe, ee = direct_sum(pos, q, pts)
+    assert rel_max(phi, pe) < 2e-3
+    assert rel_max(e, ee) < 1e-2
+    from hairfield.coulomb import evaluate
+
+    pc, ec = evaluate(pos, q, pts, method="direct", regularisation=0.0)
+    np.testing.assert_allclose(pc, pe, rtol=1e-10)  # the two references agree
+    assert rel_max(e, ec) < 1e-2
+
+
+def test_grounded_sphere_matches_image_charge(cache: Path) -> None:
+    a, d = 0.05, 0.08
+    xq = np.array([[d, 0.0, 0.0]])
+    qi, xi = -Q1 * a / d, np.array([[a * a / d, 0.0, 0.0]])
+    pts = np.array([[0.12, 0.0, 0.0], [0.0, 0.09, 0.0], [0.06, 0.0, 0.06], [-0.09, 0.0, 0.0]])
+    spec = MeshSpec(center=tuple(xq[0]), outer_radius=0.6, charge_points=xq, mesh_size=0.007, probe_points=pts,
+                    probe_mesh_size=0.007, head=HeadShape.ellipsoid((0, 0, 0), (a, a, a)), head_mesh_size=0.005,
+                    grading=0.3, outer_size=0.075)
+    m = build_mesh(spec, cache_dir=cache)
+    s = solve(m, xq, Q1, degree=2, head="grounded")
+    phi, e = s.evaluate(pts)
+    pe, ee = direct_sum(np.vstack([xq, xi]), np.concatenate([Q1, qi]), pts)
+    assert rel_max(phi, pe) < 1e-2
+    assert rel_max(e, ee) < 0.1  # 7 mm cells 4 cm from the charge: (h/r)^2 ~ 3 %
+    assert s.head_charge == pytest.approx(qi[0], rel=1e-2)  # induced charge = image charge
+    assert s.head_potential == 0.0
+    # the same conductor isolated and uncharged floats at K (-qi) / a (a neutral pair at the centre)
+    f = solve(m, xq, Q1, degree=2, head="floating", head_charge=0.0)
+    assert f.head_potential == pytest.approx(K * (-qi[0]) / a, rel=1e-2)
+    # at a given potential the head charge is the grounded one plus C V with C = 4 pi eps0 a
+    v = 50.0
+    p = solve(m, xq, Q1, degree=2, head="potential", head_potential=v)
+    assert p.head_charge == pytest.approx(qi[0] + v * a / K, rel=1e-2)
+    phi_p, _ = p.evaluate(np.array([[a * 1.0001, 0.0, 0.0], [0.0, 0.0, -a * 1.0001]]))
+    np.testing.assert_allclose(phi_p, v, rtol=2e-3)
+
+
+@pytest.mark.parametrize("degree,min_rate", [(1, 1.5), (2, 1.8)])
+def test_potential_converges_in_mesh_size(cache: Path, degree: int, min_rate: float) -> None:
+    rng = np.random.default_rng(0)
+    u = rng.normal(size=(40, 3))
+    pts = 0.06 * u / np.linalg.norm(u, axis=1)[:, None]
+    pe, _ = direct_sum(ORIGIN, Q1, pts)
+    hs, errs = [], []
+    for h in (0.016, 0.011, 0.008, 0.0056):
+        # every size scales with h: size(d) = h (1 + d / 5 cm)
+        spec = MeshSpec(center=(0.0, 0.0, 0.0), outer_radius=0.15, charge_points=ORIGIN, mesh_size=h,
+                        probe_mesh_size=h, grading=h / 0.05, outer_size=0.15)
+        phi, _ = solve(build_mesh(spec, cache_dir=cache), ORIGIN, Q1, degree=degree).evaluate(pts)
+        hs.append(h)
+        errs.append(rel_max(phi, pe))
+    rate = np.polyfit(np.log(hs), np.log(errs), 1)[0]
+    assert rate > min_rate, (rate, errs)
+    assert errs[-1] < errs[0] / 4
+
+
+def test_robin_beats_dirichlet_which_shifts_the_potential(cache: Path) -> None:
+    m = point_charge_mesh(cache)
+    pe, _ = direct_sum(ORIGIN, Q1, PROBES)
+    rob, _ = solve(m, ORIGIN, Q1, degree=2, boundary="robin").evaluate(PROBES)
+    dir_, _ = solve(m, ORIGIN, Q1, degree=2, boundary="dirichlet").evaluate(PROBES)
+    assert rel_max(rob, pe) < 0.1 * rel_max(dir_, pe)
+    # phi = 0 on the sphere shifts phi by -Q / (4 pi eps0 R)
+    np.testing.assert_allclose((dir_ - pe) / (-K * Q1[0] / 0.25), 1.0, atol=0.03)
+
+
+@pytest.mark.parametrize("degree", [1, 2, 3])
+def test_point_evaluation_is_exact_for_polynomials(cache: Path, degree: int) -> None:
+    """Values and gradients from the tabulated basis reproduce a polynomial of the degree."""
+    import dolfinx
+
+    from hairfield.fem.solve import evaluate, load_mesh
+
+    m = point_charge_mesh(cache, h=0.03, R=0.2)
+    msh = load_mesh(m).mesh
+    V = dolfinx.fem.functionspace(msh, ("Lagrange", degree))
+    u = dolfinx.fem.Function(V)
+    c = np.array([0.3, -1.2, 2.0])
+
+    def f(x: np.ndarray) -> np.ndarray:
+        return 1.0 + c @ x + (x[0] * x[1] if degree > 1 else 0) + (x[2] ** 3 if degree > 2 else 0)
+
+    u.interpolate(f)
+    rng = np.random.default_rng(1)
+    pts = rng.uniform(-0.1, 0.1, (50, 3))
+    gx, dm = msh.geometry.x, np.asarray(msh.geometry.dofmaps[0])
+    pts = np.vstack([pts, gx[dm[:5, 0]], gx[dm[:5, :2]].mean(axis=1)])  # on vertices and edges too
+    phi, e = evaluate(u, pts)
+    x, y, z = pts.T
+    zero = np.zeros_like(x)
+    grad = np.column_stack([c[0] + (y if degree > 1 else zero), c[1] + (x if degree > 1 else zero),
+                            c[2] + (3 * z**2 if degree > 2 else zero)])
+    np.testing.assert_allclose(phi, f(pts.T), rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(-e, grad, rtol=1e-8, atol=1e-10)
+
+
+def _by_coordinates(pts: np.ndarray, fn) -> np.ndarray:  # type: ignore[no-untyped-def]
+    """Values of a P1/DG0 DOLFINx function at the file's points, matched by coordinates."""
+    from scipy.spatial import cKDTree
+
+    xyz = fn.function_space.tabulate_dof_coordinates()
+    d, i = cKDTree(xyz).query(pts)
+    assert d.max() < 1e-12
+    bs = fn.function_space.dofmap.index_map_bs
+    return fn.x.array.reshape(-1, bs)[i]
+
+
+def test_xdmf_round_trip(cache: Path, tmp_path: Path) -> None:
+    from hairfield.fem.io import field_function, potential_p1, read_xdmf, write_fem_files
+
+    m = point_charge_mesh(cache, h=0.02)
+    s = solve(m, ORIGIN, Q1, degree=2)
+    files = write_fem_files(tmp_path, s.phi, field_space="P1")
+    assert files["potential"].is_file() and files["field"].is_file()
+    assert files["potential"].with_suffix(".h5").is_file()
+    pts, pdata, _ = read_xdmf(files["potential"])
+    (name, vals), = pdata.items()
+    assert name == "potential" and len(pts) == len(vals)
+    np.testing.assert_allclose(vals.ravel(), _by_coordinates(pts, potential_p1(s.phi)).ravel(), rtol=1e-12)
+    # the P1 potential is the P2 one at the vertices
+    far = np.linalg.norm(pts, axis=1) > 0.05
+    phi, _ = s.evaluate(pts[far])
+    np.testing.assert_allclose(vals.ravel()[far], phi, rtol=1e-9)
+    pts_e, edata, _ = read_xdmf(files["field"])
+    fvals = edata["field"]
+    assert fvals.shape == (len(pts_e), 3)
+    np.testing.assert_allclose(fvals, _by_coordinates(pts_e, field_function(s.phi, "P1")), rtol=1e-12)
+    far_e = np.linalg.norm(pts_e, axis=1) > 0.1
+    _, ee = direct_sum(ORIGIN, Q1, pts_e[far_e])
+    assert np.median(np.linalg.norm(fvals[far_e] - ee, axis=1) / np.linalg.norm(ee, axis=1)) < 0.05
+    dg = write_fem_files(tmp_path / "dg", s.phi, field_space="DG0", vtx=False)
+    _, _, cdata = read_xdmf(dg["field"])
+    assert cdata["field"].shape == (s.cells, 3)
+    assert "potential_vtx" in files and files["potential_vtx"].exists()
+
+
+def test_bad_input_is_rejected(cache: Path) -> None:
+    m = point_charge_mesh(cache, h=0.02)
+    with pytest.raises(ValueError, match="positions has shape"):
+        solve(m, np.zeros(3), Q1)
+    with pytest.raises(ValueError, match="charges has shape"):
+        solve(m, ORIGIN, np.array([1.0, 2.0]))
+    with pytest.raises(ValueError, match="degree = 4"):
+        solve(m, ORIGIN, Q1, degree=4)
+    with pytest.raises(ValueError, match="boundary = 'neumann'"):
+        solve(m, ORIGIN, Q1, boundary="neumann")
+    with pytest.raises(ValueError, match="head surface"):
+        solve(m, ORIGIN, Q1, head="grounded")
+    with pytest.raises(ValueError, match="outside the air volume"):
+        solve(m, np.array([[1.0, 0.0, 0.0]]), Q1)
+    with pytest.raises(ValueError, match="outer_radius"):
+        build_mesh(MeshSpec(center=(0, 0, 0), outer_radius=0.1, charge_points=np.array([[0.2, 0, 0]]), mesh_size=0.01),
+                   cache_dir=cache)
+    with pytest.warns(RuntimeWarning, match="outside the FEM mesh"):
+        phi, _ = solve(m, ORIGIN, Q1).evaluate(np.array([[2.0, 0.0, 0.0], [0.05, 0.0, 0.0]]))
+    assert np.isnan(phi[0]) and np.isfinite(phi[1])
+
+
+def test_scene_validation_of_fem_keys() -> None:
+    from hairfield.pipeline import plan
+
+    base = {"hair": {"layout": "single", "length": "10 cm", "segments": 10}, "charge": {"line_density": "-1e-10 C/m"}}
+    with pytest.raises(SceneError, match="fem.boundary"):
+        plan({**base, "fem": {"boundary": "open"}})
+    with pytest.raises(SceneError, match="fem.degree"):
+        plan({**base, "fem": {"degree": 4}})
+    with pytest.raises(SceneError, match="fem.head"):
+        plan({**base, "fem": {"head": "grounded"}})  # a conductor needs [head]
+    p = plan({**base, "fem": {}})
+    st = p.stage("fem")
+    assert st.runs and "cells" in st.reason and st.seconds > 0
+    p0 = plan(base)
+    assert not p0.stage("fem").runs and "no gmsh" in p0.stage("fem").reason
+
+
+def test_mesh_cache_is_reused_and_keyed(cache: Path) -> None:
+    a = point_charge_mesh(cache, h=0.021)
+    b = point_charge_mesh(cache, h=0.021)
+    c = point_charge_mesh(cache, h=0.022)
+    assert b.cached and b.path == a.path and b.cells == a.cells and b.seconds == 0.0
+    assert not c.cached and c.path != a.path
+
+
+def test_parametric_head_constants_match_make_head() -> None:
+    import importlib.util
+
+    from hairfield.fem import mesh as fm
+
+    spec = importlib.util.spec_from_file_location("make_head", REPO / "meshes" / "make_head.py")
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    assert fm.PARAMETRIC_ELLIPSOIDS == (mod.CRANIUM, mod.FACE, mod.NOSE)
+    assert fm.PARAMETRIC_NECK == mod.NECK
+    hs = HeadShape.parametric((0.0, 0.0, 0.1))
+    assert hs.contains(np.array([[0.0, 0.0, 0.1], [0.0, 0.0, -0.1]])).tolist() == [True, True]
+    assert not hs.contains(np.array([[0.0, 0.0, 0.3]]))[0]
+
+
+def _fem_scene(tmp_path: Path) -> Path:
+    p = tmp_path / "fem.toml"
+    p.write_text(
+        """
+[hair]
+layout = "tress"
+count = 20
+length = "10 cm"
+segments = 20
+[charge]
+line_density = "-7.7e-4 statC/cm"
+[[probe]]
+name = "side"
+position = ["0 cm", "8 cm", "-5 cm"]
+[fem]
+probe_mesh_size = "4 mm"
+[output]
+png = false
+vtp = false
+""",
+        encoding="utf-8",
+    )
+    return p
+
+
+def test_pipeline_fem_stage_summary_and_files(tmp_path: Path) -> None:
+    from hairfield.pipeline import run
+
+    r = run(_fem_scene(tmp_path), tmp_path / "out")
+    fem = r.summary["fem"]
+    for k in ("cells", "dofs", "mesh_seconds", "solve_seconds", "iterations", "converged"):
+        assert k in fem
+    assert fem["converged"] and fem["cells"] > 1000
+    pr = r.summary["probes"]["side"]
+    assert set(pr["fem"]) == {"potential", "field"}
+    assert pr["fem_vs_coulomb"]["field"] < 1e-2 and pr["fem_vs_coulomb"]["potential"] < 1e-2
+    assert (tmp_path / "out" / "fem" / "potential.xdmf").is_file()
+    assert (tmp_path / "out" / "fem" / "field.xdmf").is_file()
+    saved = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert saved["probes"]["side"]["fem"]["potential"] == pytest.approx(pr["fem"]["potential"])
+
+
+def test_no_fem_section_imports_no_gmsh_or_dolfinx(tmp_path: Path) -> None:
+    code = (
+        "import sys, hairfield.pipeline as p; "
+        "p.run({'hair': {'layout': 'single', 'length': '5 cm', 'segments': 5}, "
+        "'charge': {'line_density': '-1e-10 C/m'}}); "
+        "print(sorted(m for m in ('gmsh', 'dolfinx', 'petsc4py') if m in sys.modules))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=tmp_path)
+    assert out.stdout.strip() == "[]"
+
+
+def test_mpirun_two_ranks_gives_serial_probe_values(tmp_path: Path) -> None:
+    mpirun = Path(sys.executable).parent / "mpirun"
+    if not mpirun.exists():
+        mpirun = Path(shutil.which("mpirun") or "mpirun")
+    scene = _fem_scene(tmp_path)
+    env = {**os.environ, "HAIRFIELD_CACHE": str(tmp_path / "cache"), "OMP_NUM_THREADS": "1", "NUMBA_NUM_THREADS": "1"}
+    res = {}
+    for n in (1, 2):
+        out = tmp_path / f"n{n}"
+        cmd = [str(mpirun), "-n", str(n), sys.executable, "-m", "hairfield.fem", str(scene), "-o", str(out)]
+        p = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
+        assert p.returncode == 0, p.stderr[-3000:]
+        res[n] = json.loads((out / "fem" / "summary.json").read_text())
+    assert res[2]["fem"]["ranks"] == 2 and res[1]["fem"]["ranks"] == 1
+    a, b = res[1]["probes"]["side"]["fem"], res[2]["probes"]["side"]["fem"]
+    assert b["potential"] == pytest.approx(a["potential"], rel=1e-7)
+    # to solver tolerance (CG rtol 1e-10; serial and parallel GAMG iterate differently)
+    np.testing.assert_allclose(b["field"], a["field"], rtol=1e-6, atol=1e-6 * np.linalg.norm(a["field"]))
+    assert (tmp_path / "n2" / "fem" / "potential.xdmf").is_file()

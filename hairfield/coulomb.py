@@ -11,21 +11,31 @@ themselves with the self term excluded. Engines (``method=``):
   blocked over sources so that memory stays O(N + M) and the source block stays in
   cache. Float64 throughout: it is the reference every other engine is tested against
   (the pairing of FMM3D's ``lfmm3d`` with ``l3ddir``).
+- ``"mixed"``: the same O(N M) sum with float32 pair arithmetic (hardware reciprocal
+  square root), differences formed in float64 per target block, float64 accumulation,
+  and the pairs closer than 1 mm in float64 (`_mixed_raw` says why and how). About
+  2-3 times faster than ``direct``; measured field error on the tress 3e-8 (L2).
 - ``"fmm"``: the fast multipole method of FMM3D (`fmm3dpy.lfmm3d`), wrapped in one
   adapter, `_fmm_raw`, that handles its (3, n) layout, its 1/(4 pi r) kernel, the sign
   of its gradient and its error code.
-- ``"auto"`` (default): ``direct`` while the pair count N M is below a crossover
-  measured on this machine (`AUTO_DIRECT_MAX_PAIRS`, see validation/bench_coulomb.py),
-  or when the tolerance is below what the FMM reaches reliably; ``fmm`` otherwise.
+- ``"auto"`` (default): the fastest engine by a cost model measured on this machine
+  (`estimate_seconds`, validation/bench_coulomb.py) among those whose measured error
+  meets the tolerance (`choose_method`).
+
+The tolerance is a relative error of the field; tests and the validation scripts
+measure it as the largest pointwise error over the RMS field of the reference
+(``max_i |E_i - E_i^ref| / rms_j |E_j^ref|``) and report the relative L2 error too.
 
 Close pairs (`regularisation`). A tracer stands for a piece of fiber (3 mm at the
 paper's 330 tracers per metre) whose charge sits on a cylinder about 70 um across, but
 tracers of neighbouring fibers can come within a few micrometres of each other, where
-the point-charge field is unphysical (in the 300-fiber tress the largest unsoftened
-field is about 1,000 times the mean). We treat every *source* tracer as a uniformly
-charged ball of radius a (default `DEFAULT_REGULARISATION` = 50 um, about the fiber
-diameter: two fibers cannot come closer than one diameter axis to axis, so charge
-closer than that is a modelling artefact). Its potential and field at distance r are
+the point-charge field is unphysical (in the 300-fiber tress hanging under gravity the
+closest pair is 0.6 um apart and the largest unsoftened field is 10,000 times the
+mean; 1.3 % of the tracers have a neighbour within 50 um). We treat every *source*
+tracer as a uniformly charged ball of radius a (default `DEFAULT_REGULARISATION` =
+50 um, about the fiber diameter: two fibers cannot come closer than one diameter
+axis to axis, so charge closer than that is a modelling artefact). Its potential and
+field at distance r are
 
     G(r) = 1/r,                      E ~ r_vec / r^3        for r >= a,
     G(r) = (3 a^2 - r^2) / (2 a^3),  E ~ r_vec / a^3        for r <  a,
@@ -55,6 +65,7 @@ import math
 import time
 from typing import Any
 
+import numba
 import numpy as np
 from numpy.typing import NDArray
 
@@ -69,32 +80,56 @@ EPSILON_0 = 8.8541878128e-12
 K_COULOMB = 1.0 / (4.0 * math.pi * EPSILON_0)
 #: default radius a of the charged ball each source tracer stands for, m (about the fiber diameter)
 DEFAULT_REGULARISATION = 5.0e-5
-#: "auto" uses the direct sum up to this many source-target pairs. Measured on the
-#: 2-core development machine (validation/bench_coulomb.py): direct float64 runs at
-#: about 1.1e9 pairs/s, the fmm3dpy wheel at eps = 1e-6 at about 1.2e5 points/s, so
-#: the two meet near N = 1.5e4 for a sources-only evaluation (2.3e8 pairs).
-AUTO_DIRECT_MAX_PAIRS = 2.5e8
-#: "auto" uses the direct sum at tolerances below this (the FMM's eps floor we trust)
-AUTO_FMM_MIN_TOLERANCE = 1e-12
 #: tolerance -> FMM3D eps: FMM3D's eps bounds the error relative to the sum of |terms|,
 #: which for hair (charges of one sign) is close to the relative field error; measured
 #: field errors at eps = tolerance stay below the tolerance (tests/test_coulomb.py).
 FMM_EPS_FACTOR = 1.0
 
-METHODS = ("auto", "direct", "fmm")
+METHODS = ("auto", "direct", "mixed", "fmm")
 
 
 # ----------------------------------------------------------------------------- direct sum
-_TARGET_BLOCK = 32
+_TARGET_BLOCK = 64
 _SOURCE_BLOCK = 4096
+# no 'nnan'/'ninf': the r = 0 branch must stay exact; 'reassoc' lets the source loop
+# vectorise (AVX-512 on the development machine), 'contract' allows FMA
+_FLAGS = {"reassoc", "contract", "arcp", "afn", "nsz"}
 
 
-def _direct_kernel_py(sx, sy, sz, q, tx, ty, tz, pot, ex, ey, ez):  # type: ignore[no-untyped-def]
-    """Raw sums sum_j q_j / r and sum_j q_j (x - x_j) / r^3, pairs at r = 0 skipped.
+@numba.njit(cache=True, fastmath=_FLAGS, inline="always")
+def _source_chunk(sx, sy, sz, q, xi, yi, zi):  # type: ignore[no-untyped-def]
+    """Sum q/r and q (x - x_j)/r^3 over one chunk of sources, skipping r = 0.
 
-    Target blocks are spread over the threads; each block walks the sources in chunks
-    of `_SOURCE_BLOCK` (4 arrays x 4096 x 8 B = 128 kB, stays in L2) so that a million
-    sources are not streamed from memory once per target.
+    The chunk arrives as slices indexed from 0: with ``range(s0, s1)`` numba cannot
+    prove the index non-negative, inserts its negative-index wrap-around and the loop
+    no longer vectorises (measured 4x slower).
+    """
+    p = 0.0
+    fx = 0.0
+    fy = 0.0
+    fz = 0.0
+    for j in range(sx.shape[0]):
+        dx = xi - sx[j]
+        dy = yi - sy[j]
+        dz = zi - sz[j]
+        r2 = dx * dx + dy * dy + dz * dz
+        inv = 1.0 / np.sqrt(r2) if r2 > 0.0 else 0.0
+        qi = q[j] * inv
+        p += qi
+        qi3 = qi * inv * inv
+        fx += qi3 * dx
+        fy += qi3 * dy
+        fz += qi3 * dz
+    return p, fx, fy, fz
+
+
+@numba.njit(cache=True, parallel=True, fastmath=_FLAGS)
+def _direct_kernel(sx, sy, sz, q, tx, ty, tz, out):  # type: ignore[no-untyped-def]
+    """Raw sums into out (4, M): sum_j q_j / r and sum_j q_j (x - x_j) / r^3.
+
+    Target blocks of `_TARGET_BLOCK` are spread over the threads; each block walks the
+    sources in chunks of `_SOURCE_BLOCK` (4 arrays x 4096 x 8 B = 128 kB, stays in L2)
+    so that a million sources are not streamed from memory once per target.
     """
     nt = tx.shape[0]
     ns = sx.shape[0]
@@ -102,80 +137,214 @@ def _direct_kernel_py(sx, sy, sz, q, tx, ty, tz, pot, ex, ey, ez):  # type: igno
     for b in numba.prange(nb):
         t0 = b * _TARGET_BLOCK
         t1 = min(nt, t0 + _TARGET_BLOCK)
-        acc = np.zeros((_TARGET_BLOCK, 4))
+        acc = np.zeros((4, _TARGET_BLOCK))
         for s0 in range(0, ns, _SOURCE_BLOCK):
             s1 = min(ns, s0 + _SOURCE_BLOCK)
+            bx = sx[s0:s1]
+            by = sy[s0:s1]
+            bz = sz[s0:s1]
+            bq = q[s0:s1]
             for i in range(t0, t1):
-                xi = tx[i]
-                yi = ty[i]
-                zi = tz[i]
-                p = 0.0
-                fx = 0.0
-                fy = 0.0
-                fz = 0.0
-                for j in range(s0, s1):
-                    dx = xi - sx[j]
-                    dy = yi - sy[j]
-                    dz = zi - sz[j]
-                    r2 = dx * dx + dy * dy + dz * dz
-                    inv = 1.0 / np.sqrt(r2) if r2 > 0.0 else 0.0
-                    qi = q[j] * inv
-                    p += qi
-                    qi3 = qi * inv * inv
-                    fx += qi3 * dx
-                    fy += qi3 * dy
-                    fz += qi3 * dz
-                a = acc[i - t0]
-                a[0] += p
-                a[1] += fx
-                a[2] += fy
-                a[3] += fz
+                p, fx, fy, fz = _source_chunk(bx, by, bz, bq, tx[i], ty[i], tz[i])
+                k = i - t0
+                acc[0, k] += p
+                acc[1, k] += fx
+                acc[2, k] += fy
+                acc[3, k] += fz
         for i in range(t0, t1):
-            pot[i] = acc[i - t0, 0]
-            ex[i] = acc[i - t0, 1]
-            ey[i] = acc[i - t0, 2]
-            ez[i] = acc[i - t0, 3]
-
-
-_direct_kernel: Any = None
-
-
-def _compiled_direct() -> Any:
-    """Return the numba-compiled direct kernel (compiled on first use, cached on disk)."""
-    global _direct_kernel, numba
-    if _direct_kernel is None:
-        numba = require("numba")
-        # no 'nnan'/'ninf': the r = 0 branch must stay exact; 'reassoc' lets the source
-        # loop vectorise, 'contract' allows FMA, 'afn'/'arcp' fast sqrt and division
-        flags = {"reassoc", "contract", "arcp", "afn", "nsz"}
-        _direct_kernel = numba.njit(parallel=True, fastmath=flags, cache=True)(_direct_kernel_py)
-    return _direct_kernel
-
-
-numba: Any = None  # bound by _compiled_direct (numba is imported lazily)
+            for c in range(4):
+                out[c, i] = acc[c, i - t0]
 
 
 def _direct_raw(
     sources: FloatArray, charges: FloatArray, targets: FloatArray, threads: int | None
 ) -> tuple[FloatArray, FloatArray]:
     """Raw direct sums (1/r kernel, no constant): (M,) sum q/r and (M, 3) sum q (x-y)/r^3."""
-    kernel = _compiled_direct()
     s = np.ascontiguousarray(sources.T)
     t = np.ascontiguousarray(targets.T)
-    m = targets.shape[0]
-    pot = np.empty(m)
-    e = np.empty((3, m))
+    out = np.empty((4, targets.shape[0]))
     old = numba.get_num_threads()
     if threads is not None:
         numba.set_num_threads(max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS)))
     try:
-        kernel(
-            s[0], s[1], s[2], np.ascontiguousarray(charges), t[0], t[1], t[2], pot, e[0], e[1], e[2]
+        _direct_kernel(s[0], s[1], s[2], np.ascontiguousarray(charges), t[0], t[1], t[2], out)
+    finally:
+        if threads is not None:
+            numba.set_num_threads(old)
+    return out[0].copy(), np.ascontiguousarray(out[1:].T)
+
+
+# ----------------------------------------------------------------------------- mixed precision
+#: pairs closer than this are summed in float64 by the mixed engine (see `_mixed_raw`), m
+MIXED_NEAR_RADIUS = 1.0e-3
+#: the float32 part fades in linearly in r^2 from this fraction of MIXED_NEAR_RADIUS
+MIXED_FADE_START = 0.5
+_F32 = np.float32
+
+
+@numba.njit(cache=True, fastmath=True, inline="always")
+def _source_chunk32(sx, sy, sz, q, xi, yi, zi, lo2, inv_w):  # type: ignore[no-untyped-def]
+    """Float32 sums of w(r) q/r and w(r) q d/r^3 over one chunk, w the near-field fade.
+
+    w = clamp((r^2 - lo2) * inv_w, 0, 1) is continuous, so whether a pair near the
+    fade radius lands on one side or the other in float32 or float64 changes the sum
+    only by rounding (a hard cut would drop or double a whole pair now and then).
+    """
+    p = _F32(0.0)
+    fx = _F32(0.0)
+    fy = _F32(0.0)
+    fz = _F32(0.0)
+    for j in range(sx.shape[0]):
+        dx = xi - sx[j]
+        dy = yi - sy[j]
+        dz = zi - sz[j]
+        r2 = dx * dx + dy * dy + dz * dz
+        w = min(max((r2 - lo2) * inv_w, _F32(0.0)), _F32(1.0))
+        inv = _F32(1.0) / np.sqrt(r2) if w > _F32(0.0) else _F32(0.0)
+        qi = w * q[j] * inv
+        p += qi
+        qi3 = qi * inv * inv
+        fx += qi3 * dx
+        fy += qi3 * dy
+        fz += qi3 * dz
+    return p, fx, fy, fz
+
+
+_MIXED_SOURCE_BLOCK = 1024
+
+
+@numba.njit(cache=True, parallel=True, fastmath=True)
+def _mixed_kernel(sx, sy, sz, q, tx, ty, tz, order, inv_scale, lo2, inv_w, out):  # type: ignore[no-untyped-def]
+    """Far part of the mixed engine into out (4, M), in scaled units.
+
+    Targets are visited in `order` (spatially sorted) in blocks of `_TARGET_BLOCK`; for
+    each block, coordinates are shifted to the block's first target and scaled by
+    `inv_scale` *in float64* before rounding to float32, so the rounding error of a
+    difference is relative to the distance from the block, not to the size of the
+    cloud. Each source chunk is converted once per block into an L1-sized buffer and
+    its float32 partial sums are accumulated in float64.
+    """
+    nt = tx.shape[0]
+    ns = sx.shape[0]
+    nb = (nt + _TARGET_BLOCK - 1) // _TARGET_BLOCK
+    for b in numba.prange(nb):
+        t0 = b * _TARGET_BLOCK
+        t1 = min(nt, t0 + _TARGET_BLOCK)
+        c0 = order[t0]
+        cx = tx[c0]
+        cy = ty[c0]
+        cz = tz[c0]
+        acc = np.zeros((4, _TARGET_BLOCK))
+        px = np.empty(_TARGET_BLOCK, dtype=np.float32)
+        py = np.empty(_TARGET_BLOCK, dtype=np.float32)
+        pz = np.empty(_TARGET_BLOCK, dtype=np.float32)
+        for k in range(t1 - t0):
+            i = order[t0 + k]
+            px[k] = (tx[i] - cx) * inv_scale
+            py[k] = (ty[i] - cy) * inv_scale
+            pz[k] = (tz[i] - cz) * inv_scale
+        bx = np.empty(_MIXED_SOURCE_BLOCK, dtype=np.float32)
+        by = np.empty(_MIXED_SOURCE_BLOCK, dtype=np.float32)
+        bz = np.empty(_MIXED_SOURCE_BLOCK, dtype=np.float32)
+        bq = np.empty(_MIXED_SOURCE_BLOCK, dtype=np.float32)
+        for s0 in range(0, ns, _MIXED_SOURCE_BLOCK):
+            m = min(ns, s0 + _MIXED_SOURCE_BLOCK) - s0
+            for j in range(m):
+                bx[j] = (sx[s0 + j] - cx) * inv_scale
+                by[j] = (sy[s0 + j] - cy) * inv_scale
+                bz[j] = (sz[s0 + j] - cz) * inv_scale
+                bq[j] = q[s0 + j]
+            for k in range(t1 - t0):
+                p, fx, fy, fz = _source_chunk32(
+                    bx[:m], by[:m], bz[:m], bq[:m], px[k], py[k], pz[k], lo2, inv_w
+                )
+                acc[0, k] += p
+                acc[1, k] += fx
+                acc[2, k] += fy
+                acc[3, k] += fz
+        for k in range(t1 - t0):
+            i = order[t0 + k]
+            for c in range(4):
+                out[c, i] = acc[c, k]
+
+
+def _mixed_raw(
+    sources: FloatArray, charges: FloatArray, targets: FloatArray | None, threads: int | None
+) -> tuple[FloatArray, FloatArray]:
+    """Mixed-precision direct sum, in the convention of `_direct_raw`.
+
+    Why our own engine: on the tress (29,700 charges) the float64 direct sum is
+    bounded by AVX-512 square roots and divisions, and the fmm3dpy wheel is
+    single-threaded without SIMD (several times slower than the float64 sum there).
+    Float32 pair arithmetic with the hardware reciprocal square root runs about 3x
+    faster per core. Its error is controlled by three things: differences are formed
+    in float64 relative to each target block before rounding (so they carry float32's
+    relative precision, not the cloud size's), partial sums over 1,024 sources are
+    accumulated in float64, and pairs closer than `MIXED_NEAR_RADIUS` - the few that
+    dominate a tracer's field - are summed exactly in float64 from a KD-tree list,
+    with a continuous fade between the two parts. Measured on the tress against the
+    float64 sum: relative L2 field error about 1e-9 (validation/fig3_fmm_accuracy.py).
+    """
+    from scipy.spatial import cKDTree
+
+    y = sources if targets is None else targets
+    lo = np.minimum(sources.min(axis=0), y.min(axis=0))
+    hi = np.maximum(sources.max(axis=0), y.max(axis=0))
+    scale = float(max(np.max(hi - lo), MIXED_NEAR_RADIUS))
+    qscale = float(np.max(np.abs(charges))) or 1.0
+    tree_y = cKDTree(y, leafsize=_TARGET_BLOCK)
+    order = np.ascontiguousarray(tree_y.indices, dtype=np.int64)
+    rc = MIXED_NEAR_RADIUS
+    r_lo = MIXED_FADE_START * rc
+    lo2 = (r_lo / scale) ** 2
+    inv_w = 1.0 / ((rc / scale) ** 2 - lo2)
+    s = np.ascontiguousarray(sources.T)
+    t = np.ascontiguousarray(y.T)
+    out = np.empty((4, y.shape[0]))
+    q32 = np.ascontiguousarray(charges / qscale, dtype=np.float32)
+    old = numba.get_num_threads()
+    if threads is not None:
+        numba.set_num_threads(max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS)))
+    try:
+        _mixed_kernel(
+            s[0],
+            s[1],
+            s[2],
+            q32,
+            t[0],
+            t[1],
+            t[2],
+            order,
+            1.0 / scale,
+            np.float32(lo2),
+            np.float32(inv_w),
+            out,
         )
     finally:
         if threads is not None:
             numba.set_num_threads(old)
-    return pot, np.ascontiguousarray(e.T)
+    pot = out[0] * (qscale / scale)
+    field = np.ascontiguousarray(out[1:].T) * (qscale / scale**2)
+    # near part in float64: the complement (1 - w) of the fade, bare 1/r, r = 0 skipped
+    if targets is None:
+        pairs = tree_y.query_pairs(rc, output_type="ndarray")
+        i = np.concatenate([pairs[:, 0], pairs[:, 1]]).astype(np.int64)
+        j = np.concatenate([pairs[:, 1], pairs[:, 0]]).astype(np.int64)
+    else:
+        sdm = tree_y.sparse_distance_matrix(cKDTree(sources), rc, output_type="ndarray")
+        i = sdm["i"].astype(np.int64)
+        j = sdm["j"].astype(np.int64)
+    if len(i):
+        d = y[i] - sources[j]
+        r2 = np.einsum("ij,ij->i", d, d)
+        w = np.clip((r2 / scale**2 - lo2) * inv_w, 0.0, 1.0)
+        keep = (r2 > 0) & (w < 1.0)
+        i, j, d, r2, w = i[keep], j[keep], d[keep], r2[keep], w[keep]
+        inv = 1.0 / np.sqrt(r2)
+        qw = charges[j] * (1.0 - w) * inv
+        np.add.at(pot, i, qw)
+        np.add.at(field, i, (qw * inv * inv)[:, None] * d)
+    return pot, field
 
 
 # ----------------------------------------------------------------------------- FMM3D adapter
@@ -299,8 +468,56 @@ def _check_points(name: str, x: Any) -> FloatArray:
     return np.ascontiguousarray(arr)
 
 
+#: measured throughput on 2 threads, source-target pairs per second
+#: (validation/bench_coulomb.py; development machine, other jobs running)
+PAIRS_PER_SECOND = {"direct": 1.1e9, "mixed": 2.2e9}
+#: fixed and per-point overheads (KD-tree of the near pairs, FMM tree set-up), s
+OVERHEAD_SECONDS = {"direct": 1e-4, "mixed": 2e-3, "fmm": 5e-3}
+OVERHEAD_SECONDS_PER_POINT = {"direct": 0.0, "mixed": 2e-6, "fmm": 0.0}
+#: measured fmm3dpy wheel (single-threaded) cost per point (sources + targets), s,
+#: at eps 1e-3 and 1e-6, same benchmark; interpolated log-linearly in the digits
+FMM_SECONDS_PER_POINT = {3: 3.3e-5, 6: 1.2e-4}
+#: the mixed engine is offered by "auto" from this tolerance up (its measured error on
+#: the tress: relative L2 3e-8, largest pointwise 6e-7 of the RMS field)
+MIXED_MIN_TOLERANCE = 1e-6
+#: the FMM is offered by "auto" from this tolerance up: below it the near-coincident
+#: tracer pairs of a tress cost FMM3D digits (measured floor about 3e-7 pointwise)
+AUTO_FMM_MIN_TOLERANCE = 1e-6
+
+
+def estimate_seconds(
+    n_sources: int, n_targets: int, method: str = "auto", tolerance: float = 1e-6
+) -> float:
+    """Estimate the wall time of `evaluate` from the measured cost model, s (rough).
+
+    Parameters
+    ----------
+    n_sources, n_targets : int
+        Problem size.
+    method : str
+        ``"auto"``, ``"direct"``, ``"mixed"`` or ``"fmm"``.
+    tolerance : float
+        Requested relative field error.
+    """
+    if method == "auto":
+        method = choose_method(n_sources, n_targets, tolerance)
+    fixed = OVERHEAD_SECONDS[method] + OVERHEAD_SECONDS_PER_POINT[method] * (n_sources + n_targets)
+    if method in PAIRS_PER_SECOND:
+        return fixed + float(n_sources) * float(n_targets) / PAIRS_PER_SECOND[method]
+    digits = -math.log10(max(min(tolerance, 1.0), 1e-15))
+    c3, c6 = FMM_SECONDS_PER_POINT[3], FMM_SECONDS_PER_POINT[6]
+    per_point = c3 * (c6 / c3) ** ((digits - 3.0) / 3.0)
+    return fixed + (n_sources + n_targets) * per_point
+
+
 def choose_method(n_sources: int, n_targets: int, tolerance: float) -> str:
     """Return the engine ``method="auto"`` picks for a problem size and tolerance.
+
+    The fastest engine by the measured cost model (`estimate_seconds`) among those
+    whose measured error meets the tolerance: ``mixed`` from `MIXED_MIN_TOLERANCE`,
+    ``fmm`` from `AUTO_FMM_MIN_TOLERANCE`, ``direct`` always. On the development
+    machine the crossovers for a sources-only evaluation (M = N) are N = 1.5e5
+    (mixed against fmm at 1e-3) and N = 5e5 at 1e-6.
 
     Parameters
     ----------
@@ -312,44 +529,14 @@ def choose_method(n_sources: int, n_targets: int, tolerance: float) -> str:
     Returns
     -------
     str
-        ``"direct"`` or ``"fmm"``.
+        ``"direct"``, ``"mixed"`` or ``"fmm"``.
     """
-    if (
-        tolerance < AUTO_FMM_MIN_TOLERANCE
-        or float(n_sources) * float(n_targets) <= AUTO_DIRECT_MAX_PAIRS
-    ):
-        return "direct"
-    return "fmm"
-
-
-#: measured direct-sum throughput on 2 cores, source-target pairs per second (loaded machine)
-DIRECT_PAIRS_PER_SECOND = 5e8
-#: measured fmm3dpy wheel cost per point (sources + targets), s, at eps 1e-3 and 1e-6
-FMM_SECONDS_PER_POINT = {3: 3.3e-5, 6: 1.2e-4}
-
-
-def estimate_seconds(
-    n_sources: int, n_targets: int, method: str = "auto", tolerance: float = 1e-6
-) -> float:
-    """Rough wall time of `evaluate` (for `hairfield.pipeline.plan`), s.
-
-    Parameters
-    ----------
-    n_sources, n_targets : int
-        Problem size.
-    method : str
-        ``"auto"``, ``"direct"`` or ``"fmm"``.
-    tolerance : float
-        Requested relative field error.
-    """
-    if method == "auto":
-        method = choose_method(n_sources, n_targets, tolerance)
-    if method == "direct":
-        return float(n_sources) * float(n_targets) / DIRECT_PAIRS_PER_SECOND
-    digits = -math.log10(max(min(tolerance, 1.0), 1e-15))
-    c3, c6 = FMM_SECONDS_PER_POINT[3], FMM_SECONDS_PER_POINT[6]
-    per_point = c3 * (c6 / c3) ** ((digits - 3.0) / 3.0)
-    return (n_sources + n_targets) * per_point
+    options = ["direct"]
+    if tolerance >= MIXED_MIN_TOLERANCE:
+        options.append("mixed")
+    if tolerance >= AUTO_FMM_MIN_TOLERANCE:
+        options.append("fmm")
+    return min(options, key=lambda m: estimate_seconds(n_sources, n_targets, m, tolerance))
 
 
 def evaluate(
@@ -426,6 +613,8 @@ def evaluate(
     t0 = time.perf_counter()
     if chosen == "direct":
         pot, e = _direct_raw(x, q, x if y is None else y, threads)
+    elif chosen == "mixed":
+        pot, e = _mixed_raw(x, q, y, threads)
     else:
         pot, e = _fmm_raw(x, q, y, FMM_EPS_FACTOR * tolerance)
     t1 = time.perf_counter()

@@ -175,8 +175,10 @@ def test_threads_do_not_change_the_direct_sum():
     np.testing.assert_allclose(e1, e2, rtol=1e-12, atol=1e-12 * np.abs(e1).max())
 
 
-def test_auto_picks_direct_when_small_and_fmm_when_large():
-    assert coulomb.choose_method(1000, 1000, 1e-6) == "direct"
+def test_auto_picks_by_size_and_tolerance():
+    assert coulomb.choose_method(10, 10, 1e-6) == "direct"
+    assert coulomb.choose_method(29_700, 29_700, 1e-6) == "mixed"
+    assert coulomb.choose_method(29_700, 29_700, 1e-8) == "direct"
     assert coulomb.choose_method(1_000_000, 1_000_000, 1e-3) == "fmm"
     assert coulomb.choose_method(1_000_000, 1_000_000, 1e-14) == "direct"
     info = {}

@@ -20,7 +20,7 @@ themselves with the self term excluded. Engines (``method=``):
   of its gradient and its error code.
 - ``"auto"`` (default): the fastest engine by a cost model measured on this machine
   (`estimate_seconds`, validation/bench_coulomb.py) among those whose measured error
-  meets the tolerance (`choose_method`).
+  meets the tolerance (`choose_method`; ``mixed`` only for sources-only evaluations).
 
 The tolerance is a relative error of the field; tests and the validation scripts
 measure it as the largest pointwise error over the RMS field of the reference
@@ -486,7 +486,12 @@ AUTO_FMM_MIN_TOLERANCE = 1e-6
 
 
 def estimate_seconds(
-    n_sources: int, n_targets: int, method: str = "auto", tolerance: float = 1e-6
+    n_sources: int,
+    n_targets: int,
+    method: str = "auto",
+    tolerance: float = 1e-6,
+    *,
+    targets: bool = False,
 ) -> float:
     """Estimate the wall time of `evaluate` from the measured cost model, s (rough).
 
@@ -498,9 +503,11 @@ def estimate_seconds(
         ``"auto"``, ``"direct"``, ``"mixed"`` or ``"fmm"``.
     tolerance : float
         Requested relative field error.
+    targets : bool
+        Whether the evaluation points are separate targets (see `choose_method`).
     """
     if method == "auto":
-        method = choose_method(n_sources, n_targets, tolerance)
+        method = choose_method(n_sources, n_targets, tolerance, targets=targets)
     fixed = OVERHEAD_SECONDS[method] + OVERHEAD_SECONDS_PER_POINT[method] * (n_sources + n_targets)
     if method in PAIRS_PER_SECOND:
         return fixed + float(n_sources) * float(n_targets) / PAIRS_PER_SECOND[method]
@@ -510,7 +517,9 @@ def estimate_seconds(
     return fixed + (n_sources + n_targets) * per_point
 
 
-def choose_method(n_sources: int, n_targets: int, tolerance: float) -> str:
+def choose_method(
+    n_sources: int, n_targets: int, tolerance: float, *, targets: bool = False
+) -> str:
     """Return the engine ``method="auto"`` picks for a problem size and tolerance.
 
     The fastest engine by the measured cost model (`estimate_seconds`) among those
@@ -525,6 +534,11 @@ def choose_method(n_sources: int, n_targets: int, tolerance: float) -> str:
         Numbers of charges and evaluation points.
     tolerance : float
         Requested relative field error.
+    targets : bool
+        Whether the evaluation points are separate targets. The mixed engine is
+        offered for sources-only evaluations alone: its accuracy rests on compact
+        target blocks, which scattered targets (probes, coarse grids) do not give
+        (measured up to 1e-5 there).
 
     Returns
     -------
@@ -532,7 +546,7 @@ def choose_method(n_sources: int, n_targets: int, tolerance: float) -> str:
         ``"direct"``, ``"mixed"`` or ``"fmm"``.
     """
     options = ["direct"]
-    if tolerance >= MIXED_MIN_TOLERANCE:
+    if tolerance >= MIXED_MIN_TOLERANCE and not targets:
         options.append("mixed")
     if tolerance >= AUTO_FMM_MIN_TOLERANCE:
         options.append("fmm")
@@ -609,7 +623,11 @@ def evaluate(
     if not (math.isfinite(regularisation) and regularisation >= 0):
         raise ValueError(f"regularisation = {regularisation!r}: must be a radius >= 0 in metres")
     m = x.shape[0] if y is None else y.shape[0]
-    chosen = choose_method(x.shape[0], m, tolerance) if method == "auto" else method
+    chosen = (
+        choose_method(x.shape[0], m, tolerance, targets=y is not None)
+        if method == "auto"
+        else method
+    )
     t0 = time.perf_counter()
     if chosen == "direct":
         pot, e = _direct_raw(x, q, x if y is None else y, threads)

@@ -171,9 +171,9 @@ def _field_stages(sc: Scene, sizes: dict[str, int]) -> list[Stage]:
     elif not sc.charged:
         out.append(Stage("probes", False, f"{len(sc.probes)} probe(s) but no charge: the field is zero"))
     else:
-        how = choose_method(ntr, len(sc.probes), cl.tolerance) if cl.method == "auto" else cl.method
+        how = choose_method(ntr, len(sc.probes), cl.tolerance, targets=True) if cl.method == "auto" else cl.method
         out.append(Stage("probes", True, f"{len(sc.probes)} probe(s) by {how!r}",
-                         estimate_seconds(ntr, len(sc.probes), cl.method, cl.tolerance)))
+                         estimate_seconds(ntr, len(sc.probes), cl.method, cl.tolerance, targets=True)))
     grid = sc.output.grid
     if grid is None:
         out.append(Stage("field map", False, "no [output] grid"))
@@ -182,9 +182,9 @@ def _field_stages(sc: Scene, sizes: dict[str, int]) -> list[Stage]:
     else:
         npts = grid.resolution**3
         sizes["grid points"] = npts
-        how = choose_method(ntr, npts, cl.tolerance) if cl.method == "auto" else cl.method
+        how = choose_method(ntr, npts, cl.tolerance, targets=True) if cl.method == "auto" else cl.method
         out.append(Stage("field map", True, f"{grid.resolution}^3 = {npts:,} grid points by {how!r}: "
-                         "field.vti, field_slice.png", estimate_seconds(ntr, npts, cl.method, cl.tolerance)))
+                         "field.vti, field_slice.png", estimate_seconds(ntr, npts, cl.method, cl.tolerance, targets=True)))
     return out
 
 

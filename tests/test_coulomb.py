@@ -32,25 +32,26 @@ def test_constant_is_si():
     assert K_COULOMB == pytest.approx(1 / (4 * math.pi * 8.8541878128e-12), rel=1e-12)
 
 
-@pytest.mark.parametrize("method", ["direct", "fmm"])
+@pytest.mark.parametrize("method", ["direct", "mixed", "fmm"])
 def test_two_charges_by_hand(method):
     # +1 nC at the origin, -2 nC 10 cm along x
     x = np.array([[0.0, 0.0, 0.0], [0.1, 0.0, 0.0]])
     q = np.array([1e-9, -2e-9])
-    pot, e = evaluate(x, q, method=method, tolerance=1e-10, regularisation=0.0)
+    tol = 1e-6 if method == "mixed" else 1e-10
+    pot, e = evaluate(x, q, method=method, tolerance=tol, regularisation=0.0)
     # at charge 0 only charge 1 acts: phi = k q1 / r = -179.75 V, E points to the negative charge
-    assert pot[0] == pytest.approx(K * -2e-9 / 0.1, rel=1e-9)
-    assert pot[1] == pytest.approx(K * 1e-9 / 0.1, rel=1e-9)
-    np.testing.assert_allclose(e[0], [K * 2e-9 / 0.01, 0, 0], rtol=1e-9, atol=1e-9)  # +1797.5 V/m
-    np.testing.assert_allclose(e[1], [K * 1e-9 / 0.01, 0, 0], rtol=1e-9, atol=1e-9)  # away from +q
+    assert pot[0] == pytest.approx(K * -2e-9 / 0.1, rel=tol)
+    assert pot[1] == pytest.approx(K * 1e-9 / 0.1, rel=tol)
+    np.testing.assert_allclose(e[0], [K * 2e-9 / 0.01, 0, 0], rtol=tol, atol=1e-9)  # +1797.5 V/m
+    np.testing.assert_allclose(e[1], [K * 1e-9 / 0.01, 0, 0], rtol=tol, atol=1e-9)  # away from +q
     assert e[0, 0] == pytest.approx(1797.51, rel=1e-5)
     # targets path: a point at (0, 0.2, 0) sees both charges
     t = np.array([[0.0, 0.2, 0.0]])
-    pt, et = evaluate(x, q, t, method=method, tolerance=1e-10, regularisation=0.0)
+    pt, et = evaluate(x, q, t, method=method, tolerance=tol, regularisation=0.0)
     r1 = np.array([-0.1, 0.2, 0.0])
     expect = K * 1e-9 * np.array([0, 0.2, 0]) / 0.2**3 + K * -2e-9 * r1 / np.linalg.norm(r1) ** 3
-    assert pt[0] == pytest.approx(K * (1e-9 / 0.2 - 2e-9 / math.sqrt(0.05)), rel=1e-9)
-    np.testing.assert_allclose(et[0], expect, rtol=1e-9, atol=1e-12)
+    assert pt[0] == pytest.approx(K * (1e-9 / 0.2 - 2e-9 / math.sqrt(0.05)), rel=tol)
+    np.testing.assert_allclose(et[0], expect, rtol=tol, atol=1e-12)
 
 
 @pytest.mark.parametrize("method", ["direct", "fmm"])
@@ -82,6 +83,37 @@ def test_fmm_meets_its_tolerance_against_direct_sources_only(tolerance):
     err = field_error(e, e0)
     assert err <= tolerance
     assert err > 0  # it really is a different engine
+
+
+@pytest.mark.parametrize("method", ["mixed", "fmm"])
+def test_fast_engines_meet_1e6_on_hair_with_close_pairs(method):
+    x = hair_cloud(100, 60, seed=9)
+    rng = np.random.default_rng(10)
+    idx = rng.choice(len(x), 40, replace=False)
+    # pairs 0.1 to 1.5 mm apart straddle the mixed engine's float32/float64 fade
+    x[idx[:20]] = x[idx[20:]] + rng.normal(scale=6e-4, size=(20, 3))
+    q = np.full(len(x), -7.8e-14)
+    p0, e0 = evaluate(x, q, method="direct")
+    p, e = evaluate(x, q, method=method, tolerance=1e-6)
+    assert field_error(e, e0) <= 1e-6
+    assert np.max(np.abs(p - p0)) <= 1e-6 * np.sqrt(np.mean(p0**2))
+    t = rng.uniform(-0.02, 0.02, size=(500, 3)) + x.mean(axis=0)
+    t[:10] = x[:10] + 3e-4  # targets near charges
+    _, et0 = evaluate(x, q, t, method="direct")
+    _, et = evaluate(x, q, t, method=method, tolerance=1e-6)
+    # scattered targets make wide target blocks: the mixed engine keeps only ~1e-5 there,
+    # which is why "auto" offers it for sources-only evaluations alone
+    assert field_error(et, et0) <= (1e-5 if method == "mixed" else 1e-6)
+    assert coulomb.choose_method(len(x), len(t), 1e-6, targets=True) != "mixed"
+
+
+def test_mixed_is_continuous_across_its_near_radius():
+    # a pair swept through the float32/float64 hand-over: the field follows 1/r^2 smoothly
+    r = coulomb.MIXED_NEAR_RADIUS * np.linspace(0.3, 1.7, 141)
+    x = np.array([[0.0, 0.0, 0.0]])
+    t = np.stack([r, np.zeros_like(r), np.zeros_like(r)], axis=1)
+    _, e = evaluate(x, np.array([1e-12]), t, method="mixed", tolerance=1e-6)
+    np.testing.assert_allclose(e[:, 0], K * 1e-12 / r**2, rtol=1e-6)
 
 
 @pytest.mark.parametrize("tolerance", [1e-3, 1e-6])
@@ -167,11 +199,12 @@ def test_regularisation_leaves_the_field_away_from_the_charges_unchanged():
     np.testing.assert_array_equal(p1, p0)
 
 
-def test_threads_do_not_change_the_direct_sum():
+@pytest.mark.parametrize("method", ["direct", "mixed"])
+def test_threads_do_not_change_the_sum(method):
     x = hair_cloud(20, 50, seed=8)
     q = np.full(len(x), 1e-13)
-    _, e1 = evaluate(x, q, method="direct", threads=1)
-    _, e2 = evaluate(x, q, method="direct", threads=2)
+    _, e1 = evaluate(x, q, method=method, threads=1)
+    _, e2 = evaluate(x, q, method=method, threads=2)
     np.testing.assert_allclose(e1, e2, rtol=1e-12, atol=1e-12 * np.abs(e1).max())
 
 

@@ -403,8 +403,11 @@ def resample(strand: FloatArray, segments: int) -> FloatArray:
     return np.column_stack([np.interp(t, s, p[:, i]) for i in range(3)])
 
 
-def resample_strands(strands: Strands, spacing: float, *, min_segments: int = 2) -> tuple[Strands, IntArray, FloatArray]:
+def resample_strands(strands: Strands, spacing: float, *, min_segments: int = 2,
+                     segments: int | None = None) -> tuple[Strands, IntArray, FloatArray]:
     """Resample every strand to equal arc-length segments close to `spacing`.
+
+    With `segments` given, every strand gets that many segments instead.
 
     Returns
     -------
@@ -418,7 +421,10 @@ def resample_strands(strands: Strands, spacing: float, *, min_segments: int = 2)
     if not spacing > 0:
         raise ValueError(f"spacing = {spacing!r}: must be > 0")
     lengths = strands.lengths()
-    segs = np.maximum(min_segments, np.round(lengths / spacing)).astype(np.int64)
+    if segments is not None:
+        segs = np.full(strands.n_strands, max(int(segments), 1), dtype=np.int64)
+    else:
+        segs = np.maximum(min_segments, np.round(lengths / spacing)).astype(np.int64)
     out = [resample(strands.strand(s), int(segs[s])) for s in range(strands.n_strands)]
     return Strands.from_list(out), segs, lengths
 
@@ -484,7 +490,7 @@ def _rotate(w: FloatArray) -> FloatArray:
     return np.eye(3) + np.sin(th) * kx + (1.0 - np.cos(th)) * (kx @ kx)
 
 
-def to_layout(strands: Strands, spacing: float) -> Layout:
+def to_layout(strands: Strands, spacing: float, *, segments: int | None = None) -> Layout:
     """A `hairfield.layouts.Layout` whose rest shape is the strands' shape.
 
     Parameters
@@ -493,6 +499,8 @@ def to_layout(strands: Strands, spacing: float) -> Layout:
         m; point 0 of each strand is its clamped root.
     spacing : float
         Target node spacing, m.
+    segments : int, optional
+        Segments per strand instead of the spacing.
 
     Returns
     -------
@@ -504,7 +512,7 @@ def to_layout(strands: Strands, spacing: float) -> Layout:
     s = strands.cleaned()
     if s.n_strands == 0:
         raise HairFileError("no usable strands (each needs at least 2 distinct points)")
-    res, segs, _ = resample_strands(s, spacing)
+    res, segs, _ = resample_strands(s, spacing, segments=segments)
     roots = np.empty((s.n_strands, 3))
     frames = np.empty((s.n_strands, 3, 3))
     lengths = np.empty(s.n_strands)

@@ -407,6 +407,92 @@ def _trilinear(points, origin, spacing, values, out_d, out_g):  # type: ignore[n
         out_g[p, 2] = gz
 
 
+@numba.njit(cache=True, inline="always")
+def _catmull_rom(t: float, w: FloatArray, dw: FloatArray) -> None:
+    """Catmull-Rom weights w (4,) and their derivatives dw (4,) at t in [0, 1]."""
+    t2 = t * t
+    t3 = t2 * t
+    w[0] = 0.5 * (-t3 + 2.0 * t2 - t)
+    w[1] = 0.5 * (3.0 * t3 - 5.0 * t2 + 2.0)
+    w[2] = 0.5 * (-3.0 * t3 + 4.0 * t2 + t)
+    w[3] = 0.5 * (t3 - t2)
+    dw[0] = 0.5 * (-3.0 * t2 + 4.0 * t - 1.0)
+    dw[1] = 0.5 * (9.0 * t2 - 10.0 * t)
+    dw[2] = 0.5 * (-9.0 * t2 + 8.0 * t + 1.0)
+    dw[3] = 0.5 * (3.0 * t2 - 2.0 * t)
+
+
+@numba.njit(cache=True, parallel=True)
+def _tricubic(points, origin, spacing, values, out_d, out_g):  # type: ignore[no-untyped-def]
+    """Tricubic Catmull-Rom interpolant (C^1) of `values` and its exact gradient at `points`.
+
+    Indices beyond the grid are clamped (the end slopes become one-sided), so the
+    interpolant stays C^1 inside the box; outside it d = d(c) + |p - c| as for `_trilinear`.
+    """
+    nx, ny, nz = values.shape
+    n = points.shape[0]
+    for p in numba.prange(n):
+        c = np.empty(3)
+        idx = np.empty(3, dtype=np.int64)
+        inside = np.ones(3, dtype=np.bool_)
+        w = np.empty((3, 4))
+        dw = np.empty((3, 4))
+        dims = (nx, ny, nz)
+        ext2 = 0.0
+        for a in range(3):
+            lo = origin[a]
+            hi = origin[a] + spacing[a] * (dims[a] - 1)
+            x = points[p, a]
+            if x < lo:
+                c[a] = lo
+                inside[a] = False
+            elif x > hi:
+                c[a] = hi
+                inside[a] = False
+            else:
+                c[a] = x
+            ext2 += (x - c[a]) ** 2
+            s = (c[a] - lo) / spacing[a]
+            i = int(np.floor(s))
+            if i > dims[a] - 2:
+                i = dims[a] - 2
+            if i < 0:
+                i = 0
+            idx[a] = i
+            _catmull_rom(s - i, w[a], dw[a])
+        d = 0.0
+        gx = 0.0
+        gy = 0.0
+        gz = 0.0
+        for ii in range(4):
+            xi = min(max(idx[0] - 1 + ii, 0), nx - 1)
+            for jj in range(4):
+                yj = min(max(idx[1] - 1 + jj, 0), ny - 1)
+                wxy = w[0, ii] * w[1, jj]
+                dxy = dw[0, ii] * w[1, jj]
+                xdy = w[0, ii] * dw[1, jj]
+                for kk in range(4):
+                    zk = min(max(idx[2] - 1 + kk, 0), nz - 1)
+                    v = values[xi, yj, zk]
+                    d += wxy * w[2, kk] * v
+                    gx += dxy * w[2, kk] * v
+                    gy += xdy * w[2, kk] * v
+                    gz += wxy * dw[2, kk] * v
+        gx /= spacing[0]
+        gy /= spacing[1]
+        gz /= spacing[2]
+        if ext2 > 0.0:
+            e = np.sqrt(ext2)
+            d += e
+            gx = (gx if inside[0] else 0.0) + (points[p, 0] - c[0]) / e
+            gy = (gy if inside[1] else 0.0) + (points[p, 1] - c[1]) / e
+            gz = (gz if inside[2] else 0.0) + (points[p, 2] - c[2]) / e
+        out_d[p] = d
+        out_g[p, 0] = gx
+        out_g[p, 1] = gy
+        out_g[p, 2] = gz
+
+
 @dataclass(frozen=True)
 class DistanceField:
     """A signed distance tabulated on a rectilinear grid, trilinear in between.
@@ -423,6 +509,10 @@ class DistanceField:
         Time it took to compute (0 when read from the cache).
     cache_file : Path or None
         Where it is cached.
+    order : {1, 3}
+        Interpolation between grid points: 1 = trilinear (C^0, gradient jumps across
+        cell faces), 3 = tricubic Catmull-Rom (C^1, the default: a contact barrier
+        on a C^0 gradient stalls L-BFGS at the cell faces).
     """
 
     origin: FloatArray
@@ -430,6 +520,13 @@ class DistanceField:
     values: FloatArray
     seconds: float = 0.0
     cache_file: Path | None = None
+    order: int = 3
+
+    def with_order(self, order: int) -> DistanceField:
+        """The same grid with another interpolation order (1 or 3)."""
+        if order not in (1, 3):
+            raise ValueError(f"order = {order!r}: must be 1 (trilinear) or 3 (tricubic)")
+        return DistanceField(self.origin, self.spacing, self.values, self.seconds, self.cache_file, order)
 
     @property
     def shape(self) -> tuple[int, int, int]:
@@ -443,7 +540,8 @@ class DistanceField:
         d = np.empty(len(p))
         g = np.empty((len(p), 3))
         if len(p):
-            _trilinear(p, self.origin, self.spacing, self.values, d, g)
+            kernel = _trilinear if self.order == 1 else _tricubic
+            kernel(p, self.origin, self.spacing, self.values, d, g)
         return d, g
 
     def grid_points(self) -> FloatArray:
@@ -496,8 +594,15 @@ def compute_sdf(vertices: FloatArray, faces: IntArray, points: FloatArray, *, wo
     from concurrent.futures import ProcessPoolExecutor
 
     parts = np.array_split(p, 4 * workers)
-    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("fork")) as ex:
-        out = list(ex.map(_sdf_chunk, [(q, v, f) for q in parts]))
+    # fork: the children only call libigl and numpy (no numba threads, no locks we hold)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", DeprecationWarning)
+            with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("fork")) as ex:
+                out = list(ex.map(_sdf_chunk, [(q, v, f) for q in parts]))
+    except (OSError, RuntimeError) as err:  # pragma: no cover - e.g. no fork on this platform
+        log.warning("parallel distance computation failed (%s); computing serially", err)
+        return _sdf_chunk((p, v, f))
     return np.concatenate(out)
 
 
@@ -525,6 +630,7 @@ def build_field(
     padding: float = DEFAULT_PADDING,
     cache_dir: str | Path | None = None,
     use_cache: bool = True,
+    order: int = 3,
 ) -> DistanceField:
     """The signed distance field of a mesh on a `resolution`^3 grid, cached on disk.
 
@@ -540,11 +646,15 @@ def build_field(
         Cache folder (default `default_cache_dir()`, subfolder ``sdf``).
     use_cache : bool
         Read and write the cache.
+    order : {1, 3}
+        Trilinear or tricubic (Catmull-Rom) interpolation.
 
     Returns
     -------
     DistanceField
     """
+    if order not in (1, 3):
+        raise ValueError(f"order = {order!r}: must be 1 (trilinear) or 3 (tricubic)")
     if resolution < 4:
         raise ValueError(f"resolution = {resolution!r}: need at least 4 grid points per axis")
     v = np.ascontiguousarray(vertices, dtype=np.float64)
@@ -559,7 +669,7 @@ def build_field(
                 values = np.ascontiguousarray(z["values"])
             if values.shape == shape:
                 log.info("distance field %s^3 read from the cache %s", resolution, path)
-                return DistanceField(origin, spacing, values, 0.0, path)
+                return DistanceField(origin, spacing, values, 0.0, path, order)
         except (OSError, ValueError, KeyError) as err:
             log.warning("ignoring unreadable cache file %s (%s)", path, err)
     t0 = time.perf_counter()
@@ -575,7 +685,7 @@ def build_field(
         except OSError as err:
             log.warning("could not write the distance field cache %s (%s)", path, err)
             path = None  # type: ignore[assignment]
-    return DistanceField(origin, spacing, values, seconds, path if use_cache else None)
+    return DistanceField(origin, spacing, values, seconds, path if use_cache else None, order)
 
 
 # ----------------------------------------------------------------------------- head
@@ -678,6 +788,7 @@ def load(
     padding: float = DEFAULT_PADDING,
     cache_dir: str | Path | None = None,
     use_cache: bool = True,
+    order: int = 3,
 ) -> HeadModel:
     """Load a head and build (or read from the cache) its signed distance field.
 
@@ -701,6 +812,8 @@ def load(
         Distance field cache folder (default ``$HAIRFIELD_CACHE`` or ~/.cache/hairfield).
     use_cache : bool
         Whether to read and write the cache.
+    order : {1, 3}
+        Interpolation of the distance grid: 1 trilinear, 3 tricubic Catmull-Rom (C^1).
 
     Returns
     -------
@@ -725,7 +838,8 @@ def load(
     else:
         raise ValueError(f"shape = {shape!r}: must be 'parametric' or 'ellipsoid', or give mesh=path")
     v, f, report = check_mesh(v, f, name=name)
-    fld = build_field(v, f, resolution=resolution, padding=padding, cache_dir=cache_dir, use_cache=use_cache)
+    fld = build_field(v, f, resolution=resolution, padding=padding, cache_dir=cache_dir, use_cache=use_cache,
+                      order=order)
     return HeadModel(v, f, report, fld, name, {"shape": shape if mesh is None else "mesh", "resolution": resolution})
 
 

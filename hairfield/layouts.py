@@ -4,6 +4,10 @@
 - ``tress``: `count` roots uniformly distributed over an elliptic cross-section
   (semi-axes `cross_section`) perpendicular to `direction` (paper Sec. 4, test case 1),
   placed on a Vogel (sunflower) spiral so the density is uniform without clumps.
+- ``scalp``: `count` roots as blue noise on a `region` of the head, along the normal or
+  tilted towards `comb_direction` (`hairfield.scalp`; paper Sec. 4, test case 2).
+- ``file``: the strands of a groom file, resampled; their shape is the rest shape
+  (`hairfield.hairio`).
 
 A curl ``{radius, pitch}`` makes every fiber's rest shape a helix whose axis is
 `direction`, with a random phase per fiber. In the Frenet frame (d1 = normal,
@@ -18,6 +22,7 @@ has constant material curvature/twist
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
@@ -25,6 +30,9 @@ from numpy.typing import NDArray
 from .material import FiberMaterial
 from .rod import RodSystem, make_system
 from .scene import Hair, Scene
+
+if TYPE_CHECKING:
+    from .head import HeadModel
 
 FloatArray = NDArray[np.float64]
 
@@ -115,29 +123,43 @@ def helix_frames(
     return frames, offsets, rest_u
 
 
-def generate(hair: Hair) -> Layout:
-    """Roots, frames and rest shapes for `[hair]` (layouts single and tress).
+def generate(hair: Hair, *, head: HeadModel | None = None) -> Layout:
+    """Roots, frames and rest shapes for `[hair]` (layouts single, tress, scalp and file).
 
     Parameters
     ----------
     hair : hairfield.scene.Hair
+    head : hairfield.head.HeadModel, optional
+        The head the ``scalp`` layout grows on (required for it).
 
     Returns
     -------
     Layout
     """
+    if hair.layout == "file":
+        return _file_layout(hair)
     rng = np.random.default_rng(hair.seed)
     basis = orthonormal_basis(np.asarray(hair.direction))
-    e1, e2, a = basis
     count = 1 if hair.layout == "single" else hair.count
     center = np.asarray(hair.root, dtype=np.float64)
     if hair.layout == "single":
         roots = center[None, :].copy()
     elif hair.layout == "tress":
+        e1, e2, _ = basis
         uv = vogel_ellipse(count, hair.cross_section)
         roots = center + uv[:, :1] * e1 + uv[:, 1:] * e2
-    else:  # pragma: no cover - rejected by the scene parser until implemented
+    elif hair.layout == "scalp":
+        if head is None:
+            raise ValueError("layout = 'scalp' needs the head (generate(hair, head=...))")
+        from .scalp import scalp_roots
+
+        sr = scalp_roots(head, count, region=hair.region, comb_direction=hair.comb_direction,
+                         comb_angle=hair.comb_angle, seed=hair.seed)
+        roots = sr.position
+        basis = _bases(sr.direction)  # one basis per fiber: the helix axis is the root direction
+    else:  # pragma: no cover - rejected by the scene parser
         raise NotImplementedError(hair.layout)
+    e1, e2, a = basis
     phase = rng.uniform(0.0, 2 * np.pi, size=count) if count > 1 else np.zeros(1)
     if hair.curl is not None:
         frames, _, u = helix_frames(basis, phase, hair.curl.radius, hair.curl.pitch, hair.curl.handedness)
@@ -147,7 +169,7 @@ def generate(hair: Hair) -> Layout:
         cp, sp = np.cos(phase)[:, None], np.sin(phase)[:, None]
         d1 = cp * e1 + sp * e2
         d2 = np.cross(a, d1)
-        frames = np.stack([d1, d2, np.tile(a, (count, 1))], axis=2)
+        frames = np.stack([d1, d2, np.broadcast_to(a, (count, 3))], axis=2)
         rest_u = np.zeros((count * hair.n_segments, 3))
     n = hair.n_segments
     return Layout(
@@ -157,6 +179,27 @@ def generate(hair: Hair) -> Layout:
         lengths=np.full(count, hair.length),
         segments=np.full(count, n, dtype=np.int64),
     )
+
+
+def _bases(direction: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Per-fiber (e1, e2, a), each (F, 3), as `orthonormal_basis` row by row."""
+    a = np.asarray(direction, dtype=np.float64)
+    a = a / np.linalg.norm(a, axis=1, keepdims=True)
+    ref = np.where(np.abs(a[:, :1]) < 0.9, np.array([[1.0, 0.0, 0.0]]), np.array([[0.0, 1.0, 0.0]]))
+    e1 = ref - np.sum(ref * a, axis=1, keepdims=True) * a
+    e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
+    return e1, np.cross(a, e1), a
+
+
+def _file_layout(hair: Hair) -> Layout:
+    """Strands of a groom file, resampled; their shape is the rest shape (`hairfield.hairio`)."""
+    from .hairio import read, to_layout
+
+    if hair.path is None:
+        raise ValueError("layout = 'file' needs hair.path")
+    strands = read(hair.path, units=hair.units)
+    spacing = hair.node_spacing if hair.node_spacing is not None else 1.0 / 300.0
+    return to_layout(strands, spacing, segments=hair.segments)
 
 
 def build_system(layout: Layout, material: FiberMaterial, gravity: FloatArray) -> RodSystem:
@@ -175,7 +218,11 @@ def build_system(layout: Layout, material: FiberMaterial, gravity: FloatArray) -
     )
 
 
-def system_for_scene(scene: Scene, material: FiberMaterial) -> tuple[Layout, RodSystem]:
-    """Layout and RodSystem of a validated scene."""
-    layout = generate(scene.hair)
+def system_for_scene(scene: Scene, material: FiberMaterial, *, head: HeadModel | None = None) -> tuple[Layout, RodSystem]:
+    """Layout and RodSystem of a validated scene (`head`: the scene's head, loaded if needed)."""
+    if head is None and scene.hair.layout == "scalp":
+        from .head import from_scene
+
+        head = from_scene(scene.head)
+    layout = generate(scene.hair, head=head)
     return layout, build_system(layout, material, np.asarray(scene.environment.gravity))

@@ -119,6 +119,13 @@ def plan(scene: Any = None) -> Plan:
     hair = sc.hair
     fibers = 1 if hair.layout == "single" else hair.count
     segs = hair.n_segments
+    if hair.layout == "file" and hair.path is not None:
+        from .hairio import read
+
+        _strands = read(hair.path, units=hair.units)
+        fibers = _strands.n_strands
+        spacing = hair.node_spacing if hair.node_spacing is not None else 1.0 / 300.0
+        segs = hair.segments or max(2, int(round(float(_strands.lengths().max()) / spacing)))
     sizes = {"fibers": fibers, "segments per fiber": segs, "nodes": fibers * (segs + 1), "unknowns": fibers * segs * 3}
     notes = []
     if abs(sc.environment.temperature - 298.15) > 0.5:
@@ -132,7 +139,11 @@ def plan(scene: Any = None) -> Plan:
         Stage("layout", True, f"layout = {hair.layout!r}: {fibers} fiber(s), {segs} segments, "
               f"{'helical' if hair.curl else 'straight'} rest shape"),
     ]
-    stages.append(Stage("head", False, "no [head] section: no distance field, no scalp repulsion"))
+    from .scalp import plan_stage as _head_plan  # numpy only: no igl until the run
+
+    stages.append(Stage("head", *_head_plan(sc)))
+    if stages[-1].runs and sc.head is not None:
+        sizes["distance grid points"] = sc.head.sdf_resolution**3
     if sc.charged:
         assert sc.charge is not None
         ntr = int(fibers * max(1, round(sc.charge.tracer_density * hair.length)))
@@ -149,7 +160,13 @@ def plan(scene: Any = None) -> Plan:
         stages.append(Stage("coulomb", False, f"{why}: no tracers, no Coulomb forces"))
     g = np.linalg.norm(sc.environment.gravity)
     eq_cost = ROD_SECONDS_PER_JOINT_EVAL * fibers * segs * ROD_TYPICAL_EVALS + 0.05
-    stages.append(Stage("equilibrium", True, f"rods under gravity {g:.3g} m/s^2" if g else "rods, gravity off", eq_cost))
+    eq_why = f"rods under gravity {g:.3g} m/s^2" if g else "rods, gravity off"
+    if any(s.name == "head" and s.runs for s in stages):
+        from .scalp import CONTACT_EVALS
+
+        eq_cost = ROD_SECONDS_PER_JOINT_EVAL * fibers * segs * CONTACT_EVALS + 0.05
+        eq_why += ", head contact barrier"
+    stages.append(Stage("equilibrium", True, eq_why, eq_cost))
     stages.extend(_field_stages(sc, sizes))
     from .fem.stage import plan_stage as _fem_plan  # numpy only: no gmsh, no DOLFINx
 
@@ -271,8 +288,20 @@ def run(
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
     mat = p.material
-    layout, system = system_for_scene(sc, mat)
-    timings["layout"] = time.perf_counter() - t0
+    head_model = None
+    if p.stage("head").runs:
+        from .head import from_scene as _head_from_scene
+
+        head_model = _head_from_scene(sc.head)
+        timings["head"] = time.perf_counter() - t0
+    t = time.perf_counter()
+    layout, system = system_for_scene(sc, mat, head=head_model)
+    timings["layout"] = time.perf_counter() - t
+    potentials = []
+    if head_model is not None:
+        from .scalp import head_potentials
+
+        potentials = head_potentials(sc, system, head_model)
 
     t = time.perf_counter()
     with warnings.catch_warnings():
@@ -282,6 +311,7 @@ def run(
             tolerance=sc.solver.tolerance,
             max_iterations=sc.solver.max_iterations,
             progress=(lambda d, n: progress("equilibrium", d, n)) if progress else None,
+            potentials=potentials,
         )
     timings["equilibrium"] = time.perf_counter() - t
     nodes = system.nodes_by_fiber(eq.nodes)
@@ -345,6 +375,10 @@ def run(
         "machine": {"python": platform.python_version(), "platform": platform.platform()},
         "scene": scene_to_dict(sc),
     }
+    if head_model is not None and sc.head is not None:
+        from .scalp import head_summary
+
+        summary.update(head_summary(head_model, eq.nodes, system, sc.head.contact_layer))
     if coulomb_stage is not None:
         summary.update(coulomb_stage.summary())
     if fem_stage is not None:
@@ -370,6 +404,8 @@ def run(
 
                 render_fibers(tmp / "fibers.png", nodes, title=f"{Path(sc.source).name}: {status}, "
                               f"{sc.environment.humidity * 100:.0f} % RH")
+            if head_model is not None and sc.output.vtp:
+                head_model.write(tmp / "head.vtp")
             if coulomb_stage is not None:
                 from .fieldmap import write_coulomb_files
 

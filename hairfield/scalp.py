@@ -46,12 +46,18 @@ import logging
 import math
 import time
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numba
 import numpy as np
 from numpy.typing import NDArray
 
 from .head import HeadModel
+
+if TYPE_CHECKING:
+    from .rod import RodSystem
+    from .scene import Scene
+    from .statics import NodePotential
 
 log = logging.getLogger(__name__)
 FloatArray = NDArray[np.float64]
@@ -64,6 +70,9 @@ K_COULOMB = 1.0 / (4.0 * math.pi * EPSILON_0)
 #: candidates per root before sample elimination
 OVERSAMPLING = 5
 REGIONS = ("full", "half")
+#: typical energy evaluations of an equilibrium with the head barrier (measured, see
+#: validation/bench_head.py; gravity alone needs about 60)
+CONTACT_EVALS = 400
 
 
 # ----------------------------------------------------------------------------- regions
@@ -354,9 +363,17 @@ class ScalpRepulsion:
 
     def __call__(self, nodes: FloatArray) -> tuple[float, FloatArray]:
         """Energy (J) and gradient (N, 3) (J/m) at node positions (N, 3), m."""
+        _check_size(self.strength, nodes, "charges")
         d, g = self.head.signed_distance(nodes)
         e, de = repulsion_law(d, self.strength, self.min_distance)
         return float(e.sum()), de[:, None] * g
+
+    def restrict(self, nodes: slice) -> ScalpRepulsion:
+        """The same potential on a slice of the nodes (per-node charges sliced)."""
+        out = ScalpRepulsion.__new__(ScalpRepulsion)
+        out.head, out.min_distance = self.head, self.min_distance
+        out.strength = self.strength if self.strength.ndim == 0 else self.strength[nodes]
+        return out
 
     def force(self, nodes: FloatArray) -> FloatArray:
         """(N, 3) repulsive forces, N (= minus the energy gradient)."""
@@ -400,6 +417,9 @@ class HeadBarrier:
 
     def __call__(self, nodes: FloatArray) -> tuple[float, FloatArray]:
         """Energy (J) and gradient (N, 3) (J/m) at node positions (N, 3), m."""
+        _check_size(self.stiffness, nodes, "stiffness")
+        if self.exclude is not None:
+            _check_size(self.exclude, nodes, "exclude")
         d, g = self.head.signed_distance(nodes)
         pen = np.maximum(self.thickness - d, 0.0)
         k = np.broadcast_to(self.stiffness, d.shape)
@@ -407,6 +427,22 @@ class HeadBarrier:
             pen = np.where(self.exclude, 0.0, pen)
         e = 0.5 * k * pen**2
         return float(e.sum()), (-(k * pen))[:, None] * g
+
+    def restrict(self, nodes: slice) -> HeadBarrier:
+        """The same barrier on a slice of the nodes (per-node arrays sliced)."""
+        k = self.stiffness if self.stiffness.ndim == 0 else self.stiffness[nodes]
+        ex = None if self.exclude is None else self.exclude[nodes]
+        return HeadBarrier(self.head, k, thickness=self.thickness, exclude=ex)
+
+
+def _check_size(arr: NDArray[np.generic], nodes: FloatArray, what: str) -> None:
+    """Per-node parameters must match the nodes (a chunked solve passes only a chunk's)."""
+    if arr.ndim and arr.shape[0] != len(nodes):
+        raise ValueError(
+            f"{what} has {arr.shape[0]} entries for {len(nodes)} nodes: per-node parameters need the whole "
+            "set of nodes; hairfield.statics solves fibers in chunks and passes a chunk's nodes only, so use "
+            "a scalar (or solve_equilibrium(chunk=None))"
+        )
 
 
 def barrier_stiffness(linear_mass: float, length: float, gravity: float, segment_length: float, *,
@@ -423,7 +459,91 @@ def barrier_stiffness(linear_mass: float, length: float, gravity: float, segment
     return 2.0 * weight * segment_length / radius / thickness
 
 
+# ----------------------------------------------------------------------------- pipeline
+def node_charges(system: RodSystem, line_density: float) -> FloatArray:
+    """(N,) fiber charge lumped to the nodes (trapezoidal, root nodes 0), C."""
+    h = np.repeat(system.segment_length, system.segments_per_fiber + 1)
+    q = line_density * h
+    off = system.node_offsets
+    q[off[:-1]] = 0.0  # clamped roots: their force does no work
+    q[off[1:] - 1] *= 0.5
+    return q
+
+
+def head_potentials(scene: Scene, system: RodSystem, head: HeadModel) -> list[NodePotential]:
+    """The head's node potentials for a scene: the barrier, and eq. (8) when both are charged.
+
+    The barrier stiffness is ``[head] contact_stiffness`` or `barrier_stiffness` from the
+    material's weight (per fiber); the repulsion runs when ``[head] surface_charge`` and
+    ``[charge] line_density`` are both non-zero.
+    """
+    hs = scene.head
+    assert hs is not None
+    # Scalars only: the chunked solver hands a separable potential a chunk's nodes without
+    # their indices, so per-node arrays cannot be used (see `_check_size`). The clamped
+    # roots need no exclusion: their forces do no work and their energy is a constant.
+    if hs.contact_stiffness is not None:
+        k = float(hs.contact_stiffness)
+    else:
+        lo, hi = head.bounds
+        radius = 0.25 * float((hi - lo)[:2].sum())  # mean half-width of the head, m
+        g = float(np.linalg.norm(scene.environment.gravity))
+        lin = float(system.node_mass.sum()) / max(float(system.lengths.sum()), 1e-300)
+        k = barrier_stiffness(lin, float(system.lengths.mean()), g, float(system.segment_length.mean()),
+                              thickness=hs.contact_layer, radius=radius)
+    pots: list[NodePotential] = [HeadBarrier(head, k, thickness=hs.contact_layer)]
+    if scene.charged and hs.surface_charge != 0.0:
+        assert scene.charge is not None
+        # charge per node lambda h (the tip node's half share is not resolved by a scalar)
+        q = scene.charge.line_density * float(system.segment_length.mean())
+        pots.append(ScalpRepulsion(head, q, hs.surface_charge, min_distance=hs.min_distance))
+    return pots
+
+
+def head_summary(head: HeadModel, nodes: FloatArray, system: RodSystem, thickness: float) -> dict[str, object]:
+    """Figures of the head stage for ``summary.json`` (grid, mesh checks, contact)."""
+    free = np.ones(system.n_nodes, dtype=bool)
+    free[system.node_offsets[:-1]] = False
+    d, _ = head.signed_distance(nodes[free]) if free.any() else (np.zeros(0), None)
+    r = head.report
+    return {
+        "head": {
+            "name": head.name,
+            "vertices": r.n_vertices,
+            "triangles": r.n_faces,
+            "closed": r.closed,
+            "holes": r.holes,
+            "area": r.area,
+            "volume": r.volume,
+            "sdf_grid": list(head.field.shape),
+            "sdf_seconds": head.field.seconds,
+            "sdf_cached": head.field.seconds == 0.0,
+            "min_node_distance": float(d.min()) if d.size else None,
+            "nodes_inside": int((d < 0).sum()),
+            "nodes_in_contact_layer": int((d < thickness).sum()),
+        }
+    }
+
+
+def plan_stage(scene: Scene) -> tuple[bool, str, float]:
+    """(runs, reason, estimated seconds) of the head stage, for `hairfield.pipeline.plan`."""
+    hs = scene.head
+    if hs is None:
+        return False, "no [head] section: no distance field, no scalp repulsion", 0.0
+    if hs.mesh is None and hs.shape == "none":
+        return False, "[head] shape = \"none\": no distance field, no scalp repulsion", 0.0
+    from .head import SDF_SECONDS_PER_POINT
+
+    n = hs.sdf_resolution
+    what = hs.mesh.name if hs.mesh is not None else hs.shape
+    rep = "eq. (8) repulsion" if (scene.charged and hs.surface_charge != 0.0) else "no repulsion (no surface charge)"
+    reason = (f"{what} head, distance grid {n}^3 = {n**3:,} points (cached on disk after the first run), "
+              f"contact barrier {hs.contact_layer * 1e3:.3g} mm, {rep}")
+    return True, reason, SDF_SECONDS_PER_POINT * n**3
+
+
 __all__ = [
     "EPSILON_0", "HeadBarrier", "K_COULOMB", "ScalpRepulsion", "ScalpRoots", "barrier_stiffness", "blue_noise",
-    "comb", "region_mask", "repulsion_law", "sample_surface", "scalp_roots",
+    "comb", "head_potentials", "head_summary", "node_charges", "plan_stage", "region_mask", "repulsion_law",
+    "sample_surface", "scalp_roots",
 ]

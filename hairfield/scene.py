@@ -27,7 +27,7 @@ Parser = Callable[[object, str, "_Context"], Any]
 # Sections whose feature is not built yet: a scene that uses them is rejected with
 # "not implemented yet" instead of being silently ignored. Feature work removes
 # names from here as it lands.
-NOT_IMPLEMENTED_SECTIONS: set[str] = {"head"}
+NOT_IMPLEMENTED_SECTIONS: set[str] = set()
 
 
 @dataclass
@@ -229,7 +229,7 @@ class Hair:
 
     layout: str = field(
         default="tress",
-        metadata=spec(choice("single", "tress", "scalp", "file", not_implemented=("scalp", "file")), "how roots are placed"),
+        metadata=spec(choice("single", "tress", "scalp", "file"), "how roots are placed"),
     )
     count: int = field(default=300, metadata=spec(integer(ge=1, le=10_000_000), "number of fibers"))
     length: float = field(default=0.30, metadata=spec(quantity("length", gt=0, le=10.0), "fiber length"))
@@ -246,6 +246,17 @@ class Hair:
     )
     curl: Curl | None = field(default=None, metadata=spec(table(Curl), "helical rest shape; absent = straight"))
     seed: int = field(default=0, metadata=spec(integer(ge=0), "seed of the root layout and curl phases"))
+    region: str = field(
+        default="half", metadata=spec(choice("half", "full"), "scalp region (layout = \"scalp\"): the paper's half scalp or a full hairline")
+    )
+    comb_direction: tuple[float, float, float] | None = field(
+        default=None, metadata=spec(vector("dimensionless", nonzero=True), "scalp roots tilt towards this direction; absent = along the normal")
+    )
+    comb_angle: float = field(
+        default=math.radians(60.0), metadata=spec(quantity("dimensionless", ge=0, le=math.pi / 2), "tilt of scalp roots from the normal, e.g. \"60 deg\"")
+    )
+    path: Path | None = field(default=None, metadata=spec(existing_path(), "strand file (layout = \"file\"): .hair, .data or .ply"))
+    units: str = field(default="m", metadata=spec(choice("m", "cm", "mm", "um"), "units of the strand file"))
 
     @property
     def n_segments(self) -> int:
@@ -302,6 +313,13 @@ class Head:
     units: str = field(default="m", metadata=spec(choice("m", "cm", "mm", "um"), "units of the mesh file"))
     surface_charge: float = field(default=0.0, metadata=spec(quantity("charge"), "scalp charge Q_S of eq. (8)"))
     sdf_resolution: int = field(default=128, metadata=spec(integer(ge=8, le=1024), "distance grid points per axis"))
+    min_distance: float = field(default=1e-3, metadata=spec(quantity("length", gt=0), "eq. (8) is capped below this distance"))
+    contact_layer: float = field(
+        default=5e-3, metadata=spec(quantity("length", gt=0, le=0.05), "thickness of the contact barrier above the surface")
+    )
+    contact_stiffness: float | None = field(
+        default=None, metadata=spec(quantity("stiffness", gt=0), "barrier stiffness per node, N/m; absent = from the hair's weight")
+    )
 
 
 @dataclass(frozen=True)
@@ -524,6 +542,10 @@ def _cross_checks(scene: Scene, raw: Mapping[str, Any]) -> None:
         c = hair.curl
         if c.radius > hair.length:
             raise SceneError("hair.curl.radius", c.radius, f"must not exceed the fiber length ({hair.length:g} m)")
+    if hair.layout == "scalp" and (scene.head is None or (scene.head.shape == "none" and scene.head.mesh is None)):
+        raise SceneError("hair.layout", "scalp", "grows hair on the head: add a [head] section (an empty one gives the parametric head)")
+    if hair.layout == "file" and hair.path is None:
+        raise SceneError("hair.path", None, "required with layout = \"file\": a .hair, .data or .ply strand file")
     if scene.charge is not None and scene.charge.tracer_density * hair.length < 1:
         raise SceneError(
             "charge.tracer_density", scene.charge.tracer_density, f"gives less than one tracer per fiber of {hair.length:g} m"

@@ -37,6 +37,7 @@ DIMENSIONS = {
     "time": "[time]",
     "mass": "[mass]",
     "linear_mass": "[mass]/[length]",
+    "stiffness": "[mass]/[time]**2",
 }
 
 #: an example unit for each dimension, used in error messages
@@ -55,6 +56,7 @@ EXAMPLES = {
     "time": "a time, e.g. \"1 s\"",
     "mass": "a mass, e.g. \"1 mg\"",
     "linear_mass": "a mass per length, e.g. \"50 ug/cm\" or 5e-6 (kg/m)",
+    "stiffness": "a stiffness, e.g. \"0.2 mN/m\" or 2e-4 (N/m)",
 }
 
 

@@ -1,0 +1,280 @@
+"""The head: mesh checks, signed distance field (analytic sphere and ellipsoid, open mesh,
+interpolation convergence, cache), and the scalp potentials (continuity, gradients)."""
+
+from __future__ import annotations
+
+import warnings
+
+import meshio
+import numpy as np
+import pytest
+from scipy.optimize import brentq
+
+from hairfield import head as hd
+from hairfield import scalp
+
+R = 0.09
+
+
+def sphere(tmp_path, resolution=48, order=3, subdivisions=5):
+    v, f = hd.ellipsoid_mesh((R, R, R), subdivisions=subdivisions)
+    v, f, _ = hd.check_mesh(v, f)
+    fld = hd.build_field(v, f, resolution=resolution, cache_dir=tmp_path, order=order)
+    return v, f, fld
+
+
+def shell_points(rng, n, r_in, r_out, center=(0.0, 0.0, 0.0)):
+    u = rng.normal(size=(n, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    r = rng.uniform(r_in, r_out, n)
+    return np.asarray(center) + u * r[:, None]
+
+
+def ellipsoid_distance(p, axes):
+    """Exact signed distance to an ellipsoid (closest point by the Lagrange multiplier t)."""
+    a = np.asarray(axes)
+    out = np.empty(len(p))
+    for i, x in enumerate(p):
+        def g(t, x=x):
+            return np.sum((a * x / (a**2 + t)) ** 2) - 1.0
+
+        lo = -np.min(a) ** 2 * (1 - 1e-12)
+        t = brentq(g, lo + 1e-15, 10.0)
+        q = a**2 * x / (a**2 + t)
+        s = np.sign(np.sum((x / a) ** 2) - 1.0)
+        out[i] = s * np.linalg.norm(x - q)
+    return out
+
+
+# ----------------------------------------------------------------------------- distances
+def test_sphere_distance_matches_analytic(tmp_path):
+    v, f, fld = sphere(tmp_path, resolution=64)
+    rng = np.random.default_rng(0)
+    p = shell_points(rng, 4000, 0.5 * R, 1.45 * R)  # inside the grid box (+-1.5 R)
+    d, g = fld(p)
+    exact = np.linalg.norm(p, axis=1) - R
+    # faceting (sagitta ~2e-5 m) plus interpolation on a 4 mm grid
+    assert np.abs(d - exact).max() < 2e-4
+    # gradient is the radial direction
+    radial = p / np.linalg.norm(p, axis=1, keepdims=True)
+    assert np.abs(g - radial).max() < 0.05
+    # negative inside, positive outside
+    assert np.all(np.sign(d[np.abs(exact) > 1e-3]) == np.sign(exact[np.abs(exact) > 1e-3]))
+
+
+def test_exact_sdf_of_ellipsoid_matches_analytic(tmp_path):
+    axes = (0.075, 0.095, 0.115)
+    v, f = hd.ellipsoid_mesh(axes, subdivisions=5)
+    rng = np.random.default_rng(1)
+    p = rng.uniform(-0.16, 0.16, size=(300, 3))
+    exact = ellipsoid_distance(p, axes)
+    d = hd.compute_sdf(v, f, p, workers=1)
+    # the mesh is inscribed: its faces lie up to the sagitta inside the ellipsoid
+    assert np.abs(d - exact).max() < 2e-4
+    # through the cached grid and the head object
+    h = hd.load("ellipsoid", semi_axes=axes, resolution=64, cache_dir=tmp_path)
+    near = np.abs(exact) < 0.03
+    di, _ = h.signed_distance(p[near])
+    assert np.abs(di - exact[near]).max() < 5e-4
+
+
+def test_interpolation_error_converges(tmp_path):
+    """Error against the exact mesh distance, O(h^2) trilinear, better tricubic."""
+    v, f = hd.ellipsoid_mesh((R, R, R), subdivisions=5)
+    rng = np.random.default_rng(2)
+    p = shell_points(rng, 3000, 1.05 * R, 1.4 * R)  # outside, away from the medial axis
+    exact = hd.compute_sdf(v, f, p, workers=1)
+    hs, e1, e3 = [], [], []
+    for n in (16, 24, 32, 48):
+        fld = hd.build_field(v, f, resolution=n, cache_dir=tmp_path, order=1)
+        hs.append(float(fld.spacing.max()))
+        e1.append(np.abs(fld(p)[0] - exact).max())
+        e3.append(np.abs(fld.with_order(3)(p)[0] - exact).max())
+    rate1 = np.polyfit(np.log(hs), np.log(e1), 1)[0]
+    rate3 = np.polyfit(np.log(hs), np.log(e3), 1)[0]
+    assert 1.6 < rate1 < 2.8, (rate1, e1)
+    assert rate3 > 2.2, (rate3, e3)
+    assert e3[-1] < 0.5 * e1[-1], (e1, e3)
+
+
+@pytest.mark.parametrize("order", [1, 3])
+def test_gradient_is_the_derivative_of_the_interpolant(tmp_path, order):
+    _, _, fld = sphere(tmp_path, resolution=24, order=order, subdivisions=3)
+    rng = np.random.default_rng(3)
+    # inside and outside the grid box (the box is +-1.5 R)
+    p = np.vstack([shell_points(rng, 300, 0.3 * R, 1.4 * R), shell_points(rng, 100, 2.0 * R, 3.0 * R)])
+    _, g = fld(p)
+    eps = 1e-7
+    fd = np.column_stack([(fld(p + eps * e)[0] - fld(p - eps * e)[0]) / (2 * eps) for e in np.eye(3)])
+    assert np.abs(fd - g).max() < 1e-5
+
+
+def test_distance_continues_outside_the_grid(tmp_path):
+    _, _, fld = sphere(tmp_path, resolution=24, subdivisions=3)
+    hi = fld.origin + fld.spacing * (np.array(fld.shape) - 1)
+    x = np.array([[hi[0] - 1e-9, 0.01, 0.02], [hi[0] + 1e-9, 0.01, 0.02]])
+    d, _ = fld(x)
+    assert abs(d[1] - d[0]) < 1e-7
+    far = np.array([[1.0, 0.0, 0.0]])
+    assert fld(far)[0][0] == pytest.approx(1.0 - R, abs=2e-3)
+
+
+def test_tricubic_gradient_is_continuous_across_cells(tmp_path):
+    _, _, fld = sphere(tmp_path, resolution=24, subdivisions=3)
+    x0 = fld.origin[0] + 12 * fld.spacing[0]  # a grid plane
+    p = np.array([[x0 - 1e-9, 0.07, 0.05], [x0 + 1e-9, 0.07, 0.05]])
+    g3 = fld(p)[1]
+    g1 = fld.with_order(1)(p)[1]
+    assert np.abs(g3[1] - g3[0]).max() < 1e-6
+    assert np.abs(g1[1] - g1[0]).max() > 1e-4  # trilinear's gradient jumps there
+
+
+# ----------------------------------------------------------------------------- meshes
+def test_parametric_head_is_a_closed_adult_head(tmp_path):
+    h = hd.load(resolution=32, cache_dir=tmp_path)
+    r = h.report
+    assert r.closed and r.holes == 0 and not r.reoriented
+    assert 1000 < r.n_faces < 20000
+    lo, hi = h.bounds
+    assert 0.14 < hi[0] - lo[0] < 0.17  # head breadth
+    assert 0.18 < hi[1] - lo[1] < 0.23  # length incl. nose
+    assert 0.3 < hi[2] - lo[2] < 0.4  # vertex to the end of the neck
+    d, _ = h.signed_distance(np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.2], [0.0, 0.0, -0.2]]))
+    assert d[0] < -0.06 and d[1] > 0.09 and d[2] < 0  # cranium centre, above, inside the neck
+
+
+def test_open_mesh_with_a_hole_at_the_neck(tmp_path):
+    v, f = hd.read_mesh(hd.PARAMETRIC_MESH)
+    zmin = v[:, 2].min()
+    cap = np.all(np.abs(v[f][:, :, 2] - zmin) < 1e-6, axis=1)
+    assert cap.sum() > 10
+    path = tmp_path / "open_head.stl"
+    meshio.write(path, meshio.Mesh(v * 1000.0, [("triangle", f[~cap])]))  # STL in mm
+    with pytest.warns(hd.HeadMeshWarning, match="open"):
+        h = hd.load(mesh=path, units="mm", resolution=40, cache_dir=tmp_path)
+    assert h.report.holes == 1 and h.report.boundary_edges > 0 and not h.report.closed
+    pts = np.array([[0.0, 0.0, 0.0], [0.0, -0.015, -0.15], [0.0, 0.0, 0.2], [0.0, 0.3, 0.0]])
+    d, _ = h.signed_distance(pts)
+    assert d[0] < 0 and d[1] < 0  # inside cranium and inside the open neck
+    assert d[2] > 0 and d[3] > 0
+
+
+def test_flipped_and_degenerate_faces_are_repaired():
+    v, f = hd.ellipsoid_mesh((R, R, R), subdivisions=2)
+    f2 = f.copy()
+    f2[::7] = f2[::7, [0, 2, 1]]  # inconsistent
+    f2 = np.vstack([f2, [[0, 0, 1]], [[0, 1, 1]]])  # degenerate
+    with pytest.warns(hd.HeadMeshWarning, match="orientation"):
+        v3, f3, rep = hd.check_mesh(v, f2)
+    assert rep.reoriented and rep.degenerate_faces == 2 and rep.closed
+    assert rep.volume == pytest.approx(hd._signed_volume(v3, f3)) and rep.volume > 0
+    # all inward: flipped silently (logged), volume positive
+    _, f4, rep4 = hd.check_mesh(v, f[:, [0, 2, 1]])
+    assert rep4.reoriented and rep4.volume > 0
+    assert hd._signed_volume(v, f4) > 0
+
+
+def test_bad_meshes_give_clear_errors(tmp_path):
+    with pytest.raises(hd.HeadMeshError, match="empty"):
+        hd.check_mesh(np.zeros((0, 3)), np.zeros((0, 3), dtype=int))
+    with pytest.raises(hd.HeadMeshError, match="no triangles"):
+        hd.check_mesh(np.eye(3), np.zeros((0, 3), dtype=int))
+    quads = tmp_path / "quads.obj"
+    pts = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], dtype=float)
+    meshio.write(quads, meshio.Mesh(pts, [("quad", np.array([[0, 1, 2, 3]]))]))
+    with pytest.raises(hd.HeadMeshError, match="no triangles|non-triangle"):
+        hd.read_mesh(quads)
+    cloud = tmp_path / "cloud.ply"
+    meshio.write(cloud, meshio.Mesh(pts, []))
+    with pytest.raises(hd.HeadMeshError):
+        hd.read_mesh(cloud)
+    with pytest.raises(ValueError, match="units"):
+        hd.read_mesh(cloud, units="inch")
+
+
+def test_distance_field_is_cached(tmp_path):
+    v, f = hd.ellipsoid_mesh((R, R, R), subdivisions=2)
+    a = hd.build_field(v, f, resolution=20, cache_dir=tmp_path)
+    assert a.seconds > 0 and a.cache_file is not None and a.cache_file.is_file()
+    b = hd.build_field(v, f, resolution=20, cache_dir=tmp_path)
+    assert b.seconds == 0.0 and b.cache_file == a.cache_file
+    assert np.array_equal(a.values, b.values)
+    c = hd.build_field(v, f, resolution=21, cache_dir=tmp_path)  # another grid, another key
+    assert c.seconds > 0 and c.cache_file != a.cache_file
+    d = hd.build_field(v * 1.01, f, resolution=20, cache_dir=tmp_path)  # another mesh
+    assert d.cache_file != a.cache_file
+
+
+def test_head_surface_written_for_paraview(tmp_path):
+    h = hd.load("ellipsoid", resolution=16, cache_dir=tmp_path)
+    p = h.write(tmp_path / "head.vtp")
+    text = p.read_text()
+    assert f'NumberOfPolys="{len(h.faces)}"' in text and f'NumberOfPoints="{len(h.vertices)}"' in text
+    q = meshio.read(h.write(tmp_path / "head.stl"))
+    assert len(q.cells_dict["triangle"]) == len(h.faces)
+
+
+# ----------------------------------------------------------------------------- potentials
+def test_repulsion_is_eq8_continuous_and_capped(tmp_path):
+    r_min = 1e-3
+    a = 2.0
+    r = np.array([-0.01, -1e-12, 0.0, 1e-12, r_min - 1e-12, r_min, r_min + 1e-12, 0.01, 0.1])
+    e, de = scalp.repulsion_law(r, a, r_min)
+    # 1/r energy and 1/r^2 force beyond the cap
+    assert e[-1] == pytest.approx(a / 0.1) and de[-1] == pytest.approx(-a / 0.01)
+    # continuous at the surface and C^1 at r_min
+    assert e[1] == pytest.approx(e[3], abs=1e-5) and de[1] == de[3]
+    assert e[4] == pytest.approx(e[6], abs=1e-5) and de[4] == pytest.approx(de[6], rel=1e-6)
+    # finite and pushing outward inside the head, never above the cap
+    assert np.all(np.isfinite(e)) and np.all(de < 0) and np.all(-de <= a / r_min**2 * (1 + 1e-12))
+    assert e[0] > e[2]  # deeper inside costs more: the charge is pushed out
+
+
+def test_repulsion_and_barrier_gradients_match_finite_differences(tmp_path):
+    h = hd.load("ellipsoid", semi_axes=(R, R, R), resolution=32, cache_dir=tmp_path)
+    rng = np.random.default_rng(4)
+    p = shell_points(rng, 200, 0.8 * R, 1.3 * R)
+    q_node = 2.6e-11 * 3e-3
+    pots = [scalp.ScalpRepulsion(h, q_node, 1e-9, min_distance=2e-3), scalp.HeadBarrier(h, 2e-4, thickness=5e-3)]
+    for pot in pots:
+        e, g = pot(p)
+        assert np.abs(g).max() > 0
+        eps = 1e-7
+        for i in (0, 17, 111):
+            for ax in range(3):
+                dp = np.zeros_like(p)
+                dp[i, ax] = eps
+                fd = (pot(p + dp)[0] - pot(p - dp)[0]) / (2 * eps)
+                assert fd == pytest.approx(g[i, ax], rel=1e-4, abs=1e-9 * np.abs(g).max())
+    # repulsion points away from the head: outward force
+    f = pots[0].force(p)
+    assert np.all(np.sum(f * p, axis=1) > 0)
+    # the barrier is zero beyond the layer
+    far = shell_points(rng, 50, R + 6e-3, 1.4 * R)
+    assert pots[1](far)[0] == 0.0
+
+
+def test_repulsion_force_magnitude_is_coulomb(tmp_path):
+    h = hd.load("ellipsoid", semi_axes=(R, R, R), resolution=48, cache_dir=tmp_path)
+    q, qs, r = 1e-12, 1e-9, 0.03
+    pot = scalp.ScalpRepulsion(h, q, -qs)  # only |q Q_S| enters
+    x = np.array([[0.0, 0.0, R + r]])
+    f = pot.force(x)[0]
+    k_e = 1 / (4 * np.pi * 8.8541878128e-12)
+    d, g = h.signed_distance(x)
+    # |q Q_S| / r^2 along the distance gradient (eq. 8), r from the field
+    assert np.linalg.norm(f) == pytest.approx(k_e * q * qs / d[0] ** 2 * np.linalg.norm(g), rel=1e-9)
+    # and against the sphere (the inscribed mesh is ~5e-5 m smaller)
+    assert f[2] == pytest.approx(k_e * q * qs / r**2, rel=1e-2) and abs(f[0]) < 1e-3 * f[2]
+
+
+def test_per_node_parameters_must_match_the_nodes(tmp_path):
+    h = hd.load("ellipsoid", resolution=16, cache_dir=tmp_path)
+    bar = scalp.HeadBarrier(h, np.full(10, 1e-4))
+    with pytest.raises(ValueError, match="per-node"):
+        bar(np.zeros((4, 3)))
+    sub = bar.restrict(slice(0, 4))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        e, g = sub(np.zeros((4, 3)))
+    assert e > 0 and g.shape == (4, 3)

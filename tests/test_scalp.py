@@ -1,0 +1,185 @@
+"""Hair grown from a scalp: blue-noise roots by area, regions, combing, the scalp layout in
+the scene and the pipeline, and the head barrier keeping fibers out of the head."""
+
+from __future__ import annotations
+
+import math
+import time
+import warnings
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from hairfield import head as hd
+from hairfield import scalp
+from hairfield.errors import SceneError
+from hairfield.layouts import build_system, generate
+from hairfield.material import from_scene
+from hairfield.scene import Material, load_scene
+from hairfield.statics import solve_equilibrium
+
+
+@pytest.fixture(scope="module")
+def head(tmp_path_factory):
+    return hd.load(resolution=48, cache_dir=tmp_path_factory.mktemp("sdf"))
+
+
+def nn_distances(p):
+    d, _ = cKDTree(p).query(p, k=2)
+    return d[:, 1]
+
+
+def test_roots_are_blue_noise_on_the_half_scalp(head):
+    r = scalp.scalp_roots(head, 5000, region="half", seed=1)
+    assert r.position.shape == (5000, 3) and r.direction.shape == (5000, 3)
+    # on the surface
+    d, _ = head.signed_distance(r.position)
+    assert np.abs(d).max() < 1e-3
+    # in the region: one side, above the hairline
+    assert np.all(scalp.region_mask(r.position, head, "half"))
+    lo, hi = head.bounds
+    assert r.position[:, 0].min() >= 0.5 * (lo[0] + hi[0]) - 1e-12
+    # blue noise: nearest-neighbour distances much more regular than random points
+    nn = nn_distances(r.position)
+    rnd, _, _ = scalp.sample_surface(head, 5000, np.random.default_rng(0), np.flatnonzero(
+        scalp.region_mask(head.vertices, head, "half")[head.faces].all(axis=1)))
+    nn_r = nn_distances(rnd)
+    assert nn.std() / nn.mean() < 0.2 < nn_r.std() / nn_r.mean()
+    assert nn.min() > 0.4 * nn.mean()
+    # mean spacing of a Poisson-disk set: about sqrt(A / N)
+    assert 0.7 < nn.mean() / math.sqrt(r.area / 5000) < 1.3
+
+
+def test_full_scalp_is_uniform_by_area_and_symmetric(head):
+    r = scalp.scalp_roots(head, 4000, region="full", seed=2)
+    lo, hi = head.bounds
+    cx = 0.5 * (lo[0] + hi[0])
+    left = np.mean(r.position[:, 0] < cx)
+    assert left == pytest.approx(0.5, abs=0.03)
+    half = scalp.scalp_roots(head, 2000, region="half", seed=2)
+    assert half.area == pytest.approx(0.5 * r.area, rel=0.05)
+    # plausible adult scalp: a few hundred cm^2
+    assert 400e-4 < r.area < 800e-4
+    # no roots on the face or the neck
+    assert r.position[:, 2].min() > -0.07 and r.position[r.position[:, 1] > 0.08, 2].min() > 0.02
+
+
+def test_combing_tilts_roots_from_the_normal(head):
+    n = scalp.scalp_roots(head, 500, region="full", seed=3)
+    assert np.allclose(n.direction, n.normal)
+    c = scalp.scalp_roots(head, 500, region="full", comb_direction=(0, -1, -1), comb_angle=math.radians(40), seed=3)
+    cosang = np.sum(c.direction * c.normal, axis=1)
+    moved = cosang < 0.9999
+    assert moved.mean() > 0.95
+    assert np.allclose(cosang[moved], math.cos(math.radians(40)), atol=1e-9)
+    assert np.allclose(np.linalg.norm(c.direction, axis=1), 1.0)
+    # the tilt leans towards the comb direction
+    assert np.all((c.direction - cosang[:, None] * c.normal)[moved] @ np.array([0, -1, -1.0]) > 0)
+
+
+def test_unknown_region_is_rejected(head):
+    with pytest.raises(ValueError, match="region"):
+        scalp.scalp_roots(head, 10, region="beard")
+
+
+def test_scalp_layout_from_a_scene(head):
+    sc = load_scene({"hair": {"layout": "scalp", "count": 300, "segments": 10, "region": "full",
+                              "curl": {"radius": "5 mm", "pitch": "2 cm"}}, "head": {}})
+    lay = generate(sc.hair, head=head)
+    assert lay.n_fibers == 300 and lay.rest_u.shape == (3000, 3)
+    fr = lay.root_frame
+    assert np.allclose(np.einsum("fij,fik->fjk", fr, fr), np.eye(3), atol=1e-12)
+    assert np.allclose(np.linalg.det(fr), 1.0)
+    # curly: the helix axis is the root direction, so the tangent is tilted from the normal
+    d, g = head.signed_distance(lay.root_position)
+    n = g / np.linalg.norm(g, axis=1, keepdims=True)
+    assert 0.3 < np.mean(np.sum(fr[:, :, 2] * n, axis=1)) < 0.99
+
+
+def test_scalp_layout_needs_a_head():
+    with pytest.raises(SceneError, match="head"):
+        load_scene({"hair": {"layout": "scalp"}})
+    with pytest.raises(SceneError, match="head"):
+        load_scene({"hair": {"layout": "scalp"}, "head": {"shape": "none"}})
+    with pytest.raises(ValueError, match="head"):
+        generate(load_scene({"hair": {"layout": "scalp"}, "head": {}}).hair)
+
+
+def test_barrier_keeps_a_hanging_fiber_out_of_the_head(tmp_path):
+    """A fiber rooted on top of a sphere and combed sideways: gravity alone pulls it
+    through the sphere; with the barrier it drapes over it."""
+    radius = 0.09
+    h = hd.load("ellipsoid", semi_axes=(radius, radius, radius), resolution=40, cache_dir=tmp_path)
+    from hairfield.layouts import Layout
+
+    tilt = math.radians(80)  # combed sideways from the top of the sphere
+    d3 = np.array([math.sin(tilt), 0.0, math.cos(tilt)])
+    frame = np.column_stack([np.array([0.0, 1.0, 0.0]), np.cross(d3, [0.0, 1.0, 0.0]), d3])
+    lay = Layout(np.array([[0.0, 0.0, radius]]), frame[None], np.zeros((40, 3)), np.array([0.2]),
+                 np.array([40], dtype=np.int64))
+    mat = from_scene(0.65, Material())
+    system = build_system(lay, mat, np.array([0.0, 0.0, -9.81]))
+    free = np.ones(system.n_nodes, dtype=bool)
+    free[system.node_offsets[:-1]] = False
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        bare = solve_equilibrium(system)
+    d_bare = h.signed_distance(bare.nodes[free])[0]
+    k = scalp.barrier_stiffness(mat.linear_mass, 0.2, 9.81, 0.005, thickness=5e-3, radius=radius)
+    t0 = time.perf_counter()
+    res = solve_equilibrium(system, potentials=[scalp.HeadBarrier(h, k, thickness=5e-3)], max_iterations=3000)
+    d = h.signed_distance(res.nodes[free])[0]
+    assert d_bare.min() < -0.02  # straight through without the barrier
+    assert res.success and d.min() > -1e-4
+    assert np.mean(d < 5e-3) > 0.1  # and it does touch: some nodes rest in the layer
+    assert res.nit < 1500 and time.perf_counter() - t0 < 30
+
+
+def test_scalp_scene_runs_end_to_end(tmp_path, monkeypatch):
+    from hairfield.pipeline import plan, run
+
+    monkeypatch.setenv("HAIRFIELD_CACHE", str(tmp_path / "cache"))
+    scene = {"hair": {"layout": "scalp", "count": 12, "segments": 20, "length": "15 cm",
+                      "comb_direction": [0, -1, -1]},
+             "head": {"sdf_resolution": 40}, "output": {"png": False}}
+    p = plan(scene)
+    assert p.stage("head").runs and "40^3" in p.stage("head").reason
+    assert p.sizes["distance grid points"] == 40**3
+    r = run(scene, out=tmp_path / "out")
+    assert r.converged
+    assert (tmp_path / "out" / "head.vtp").is_file() and (tmp_path / "out" / "fibers.vtp").is_file()
+    hsum = r.summary["head"]
+    assert hsum["nodes_inside"] == 0 and hsum["closed"] and hsum["sdf_grid"] == [40, 40, 40]
+    # a second run reads the distance field from the cache
+    r2 = run(scene)
+    assert r2.summary["head"]["sdf_cached"] and np.allclose(r2.nodes, r.nodes)
+
+
+def test_no_head_section_skips_the_stage():
+    from hairfield.pipeline import plan
+
+    p = plan({"hair": {"layout": "tress", "count": 3, "segments": 5}})
+    assert not p.stage("head").runs
+    p2 = plan({"hair": {"layout": "tress", "count": 3, "segments": 5}, "head": {"shape": "none"}})
+    assert not p2.stage("head").runs
+
+
+def test_builtin_half_scalp_scene_is_the_papers_case():
+    from hairfield.pipeline import plan
+    from hairfield.scene import builtin_scene_path
+
+    p = plan(builtin_scene_path("half_scalp"))
+    h = p.scene.hair
+    assert h.layout == "scalp" and h.region == "half" and 60_000 <= h.count <= 70_000 and h.n_segments == 100
+    assert p.stage("head").runs and p.stage("equilibrium").runs
+
+
+@pytest.mark.slow
+def test_hundred_thousand_roots_fast(head):
+    t0 = time.perf_counter()
+    r = scalp.scalp_roots(head, 100_000, region="half")
+    seconds = time.perf_counter() - t0
+    assert len(r.position) == 100_000 and seconds < 60
+    nn = nn_distances(r.position)
+    assert nn.std() / nn.mean() < 0.2

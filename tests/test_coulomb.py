@@ -261,6 +261,35 @@ def test_bad_input_raises_value_error_naming_the_argument(kwargs, fragment):
         evaluate(**kwargs)
 
 
+def test_tracer_energy_gradient_is_minus_the_nodal_coulomb_force():
+    from hairfield.tracers import tracer_map
+
+    # fiber 1 runs 20 um beside fiber 0 (close pairs inside the ball), fiber 2 crosses them
+    rng = np.random.default_rng(11)
+    s_ = np.arange(11) * 0.004
+    f0 = np.stack([s_, np.zeros(11), np.zeros(11)], axis=1)
+    f1 = f0 + [0.0, 2e-5, 0.0]
+    f2 = np.stack([np.full(11, 0.02), s_ - 0.02, np.full(11, 0.001)], axis=1)
+    nodes = np.concatenate([f0, f1, f2]) + rng.normal(scale=2e-6, size=(33, 3))
+    tm = tracer_map(
+        np.array([0, 11, 22, 33]), np.full(3, 0.004), line_density=-2.6e-11, tracer_density=500.0
+    )
+    pot = coulomb.TracerCoulombPotential(tm, method="direct", regularisation=5e-5)
+    u0, g = pot(nodes)
+    assert pot.last_info["close_pairs"] > 0 and not pot.separable
+    dx = rng.normal(size=nodes.shape)
+    for h in (1e-6, 1e-7):
+        up, _ = pot(nodes + h * dx)
+        um, _ = pot(nodes - h * dx)
+        fd = (up - um) / (2 * h)
+        assert fd == pytest.approx(np.sum(g * dx), rel=1e-5)
+    # like charges: the energy is positive and drops when the fibers move apart
+    assert u0 > 0
+    spread = nodes.copy()
+    spread[11:22] += [0.0, 0.01, 0.0]
+    assert pot(spread)[0] < u0
+
+
 @pytest.mark.slow
 def test_fmm_on_the_tress_meets_the_tolerance():
     from hairfield.layouts import system_for_scene

@@ -343,7 +343,16 @@ class Solver:
     )
     max_iterations: int = field(default=2000, metadata=spec(integer(ge=1, le=10_000_000), "iteration limit"))
     method: str = field(default="lbfgs", metadata=spec(choice("lbfgs"), "minimiser"))
-    coupling: str = field(default="monolithic", metadata=spec(choice("monolithic", "staggered"), "Coulomb-rod coupling"))
+    coupling: str = field(
+        default="auto", metadata=spec(choice("auto", "monolithic", "staggered", "split"), "Coulomb-rod coupling")
+    )
+    near_radius: float = field(
+        default=1e-3, metadata=spec(quantity("length", gt=0, le=0.1), "split coupling: close pairs kept exact within this")
+    )
+    max_outer: int = field(default=50, metadata=spec(integer(ge=1, le=10_000), "outer iterations (staggered, split)"))
+    relaxation: float = field(
+        default=1.0, metadata=spec(quantity("dimensionless", gt=0, le=1), "staggered: under-relaxation of the force update")
+    )
 
 
 @dataclass(frozen=True)
@@ -385,7 +394,7 @@ class Fem:
         default=None, metadata=spec(quantity("dimensionless", gt=0, le=2), "growth of the mesh size per metre from the fine regions (0.25)")
     )
     boundary: str = field(
-        default="robin", metadata=spec(choice("robin", "dirichlet"), "outer boundary: robin (exact for a monopole) or phi = 0")
+        default="robin", metadata=spec(choice("robin", "coulomb", "dirichlet"), "outer boundary: robin (exact for a monopole), coulomb (Robin with the charges' free-space data) or phi = 0")
     )
     solver: str = field(default="cg", metadata=spec(choice("cg", "direct"), "linear solver: CG + GAMG, or LU"))
     field_space: str = field(default="P1", metadata=spec(choice("P1", "DG0"), "space of E in field.xdmf"))

@@ -108,6 +108,28 @@ def test_grounded_sphere_matches_image_charge(cache: Path) -> None:
     np.testing.assert_allclose(phi_p, v, rtol=2e-3)
 
 
+def test_head_correction_is_the_image_field_even_at_the_charge(cache: Path) -> None:
+    """psi = phi - phi_0 of a grounded sphere is the image charge's potential, smooth at the charge."""
+    a, d = 0.05, 0.08
+    xq = np.array([[d, 0.0, 0.0]])
+    qi, xi = -Q1 * a / d, np.array([[a * a / d, 0.0, 0.0]])
+    pts = np.vstack([xq, [[0.12, 0.0, 0.0], [0.0, 0.09, 0.0], [0.06, 0.0, 0.06]]])  # the charge itself first
+    spec = MeshSpec(center=tuple(xq[0]), outer_radius=0.6, charge_points=xq, mesh_size=0.01, probe_points=pts,
+                    probe_mesh_size=0.007, head=HeadShape.ellipsoid((0, 0, 0), (a, a, a)), head_mesh_size=0.005,
+                    grading=0.3, outer_size=0.075)
+    m = build_mesh(spec, cache_dir=cache)
+    s = solve(m, xq, Q1, degree=2, head="grounded", correction=True)
+    psi, e = s.evaluate(pts)
+    pe, ee = direct_sum(xi, qi, pts)
+    assert rel_max(psi, pe) < 5e-3
+    assert rel_max(e, ee) < 2e-2
+    assert s.head_charge == pytest.approx(qi[0], rel=1e-2)
+    f = solve(m, xq, Q1, degree=2, head="floating", head_charge=0.0, correction=True)
+    assert f.head_potential == pytest.approx(K * (-qi[0]) / a, rel=1e-2)
+    with pytest.raises(ValueError, match="conductor head"):
+        solve(m, xq, Q1, head="transparent", correction=True)
+
+
 @pytest.mark.parametrize("degree,min_rate", [(1, 1.5), (2, 1.8)])
 def test_potential_converges_in_mesh_size(cache: Path, degree: int, min_rate: float) -> None:
     rng = np.random.default_rng(0)

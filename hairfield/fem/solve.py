@@ -18,6 +18,14 @@ Outer boundary (``boundary=``):
     with r the vector from the centre, which is the same condition on the true sphere
     and stays exact for the monopole on every facet (measured: removes a 1e-3 error of
     the potential that the plain 1/R gives on a coarse outer surface).
+``"coulomb"``
+    The same Robin operator with the data of the charges' own free-space potential
+    :math:`\varphi_0` (Coulomb sum at the outer boundary dofs):
+    :math:`\partial_n\varphi + \varphi\,(n\cdot r)/|r|^2 = \partial_n\varphi_0 +
+    \varphi_0\,(n\cdot r)/|r|^2`. Exact for any charge distribution in free space, so
+    only the discretisation error remains (the path to 1e-4 on E); with a conductor head
+    the induced charges still see the plain Robin condition. Not independent of the
+    Coulomb engine at the boundary: the cross-check uses ``"robin"``.
 ``"dirichlet"``
     :math:`\varphi = 0` on the sphere. This shifts the potential by about
     :math:`-Q/(4\pi\varepsilon_0 R)` and bends the field; use it only for comparison.
@@ -71,7 +79,7 @@ IntArray = NDArray[np.int64]
 
 #: vacuum permittivity, F/m (CODATA 2018)
 EPS0 = 8.8541878128e-12
-BOUNDARIES = ("robin", "dirichlet")
+BOUNDARIES = ("robin", "coulomb", "dirichlet")
 HEADS = ("transparent", "grounded", "potential", "floating")
 SOLVERS = ("cg", "direct")
 #: tolerance of the barycentric inside test (reference-coordinate units)
@@ -390,6 +398,7 @@ def solve(
     max_iterations: int = 2000,
     comm: Any = None,
     mesh_data: Any = None,
+    correction: bool = False,
 ) -> FemSolution:
     """Solve for the potential of point charges on a meshed air volume.
 
@@ -420,6 +429,14 @@ def solve(
     comm : MPI communicator, optional
     mesh_data : dolfinx.io.gmsh.MeshData, optional
         Mesh already read with `load_mesh` (saves the read on re-solves).
+    correction : bool
+        Solve for the head's correction instead: the potential psi = phi - phi_0 of the
+        charges induced on a conductor head, phi_0 the charges' free-space (Coulomb)
+        potential. psi is harmonic in the air (no point sources, so it is smooth at
+        the tracers and can be evaluated there): Laplace with psi = V_head - phi_0 on
+        the head and the Robin condition outside. ``FemSolution.phi`` is then psi, and
+        -grad psi is the field the head adds to the free-space field (paper Sec. 2.5
+        neglects it).
 
     Returns
     -------
@@ -443,10 +460,15 @@ def solve(
     n_head = msh.comm.allreduce(len(head_facets))
     if head != "transparent" and n_head == 0:
         raise ValueError(f"head = {head!r} needs a mesh with a head surface (the mesh has none)")
+    if correction and head == "transparent":
+        raise ValueError("correction=True needs a conductor head (grounded, potential or floating)")
+    if correction and boundary == "coulomb":
+        raise ValueError("correction=True: use boundary='robin' (psi has no free-space part)")
     u, v = ufl.TrialFunction(V), ufl.TestFunction(V)
     a = ufl.inner(ufl.grad(u), ufl.grad(v)) * ufl.dx
     bcs = []
-    if boundary == "robin":
+    g_form = None
+    if boundary in ("robin", "coulomb"):
         ds = ufl.Measure("ds", domain=msh, subdomain_data=ft)
         x = ufl.SpatialCoordinate(msh)
         c = dolfinx.fem.Constant(msh, np.asarray(mesh.spec.center, dtype=PETSc.ScalarType))
@@ -454,13 +476,23 @@ def solve(
         rr = x - c
         nrm = ufl.FacetNormal(msh)
         a = a + u * v * ufl.inner(nrm, rr) / ufl.inner(rr, rr) * ds(OUTER)
+        if boundary == "coulomb" and len(q):
+            ps, gs = _free_space_on_outer(V, ft, pos, q)
+            g = ufl.inner(gs, nrm) + ps * ufl.inner(nrm, rr) / ufl.inner(rr, rr)
+            g_form = dolfinx.fem.form(g * v * ds(OUTER))
     else:
         odofs = dolfinx.fem.locate_dofs_topological(V, fdim, ft.find(OUTER))
         bcs.append(dolfinx.fem.dirichletbc(PETSc.ScalarType(0.0), odofs, V))
     head_dofs = dolfinx.fem.locate_dofs_topological(V, fdim, head_facets)
-    head_bc_value = dolfinx.fem.Constant(msh, PETSc.ScalarType(head_potential if head == "potential" else 0.0))
+    head_bc_value = dolfinx.fem.Function(V)  # the head's Dirichlet values (at the head dofs)
+    phi0_head = np.zeros(len(head_dofs))
+    if correction and len(head_dofs) and len(q):
+        from ..coulomb import evaluate as coulomb_evaluate
+
+        xyz = V.tabulate_dof_coordinates()[head_dofs]
+        phi0_head = coulomb_evaluate(pos, q, xyz, method="auto", tolerance=1e-9, regularisation=0.0)[0]
     if head != "transparent":
-        bcs.append(dolfinx.fem.dirichletbc(head_bc_value, head_dofs, V))
+        bcs.append(dolfinx.fem.dirichletbc(head_bc_value, head_dofs))
     a_form = dolfinx.fem.form(a)
     A = dolfinx.fem.petsc.assemble_matrix(a_form, bcs=bcs)
     A.assemble()
@@ -472,13 +504,22 @@ def solve(
             f"{len(loc.missing)} charge(s) lie outside the air volume (e.g. at {bad.tolist()} m): "
             "inside the head or beyond the outer sphere"
         )
-    src = point_source_vector(V, loc, q / EPS0)
+    src = point_source_vector(V, loc, q / EPS0) if not correction else np.zeros(
+        (V.dofmap.index_map.size_local + V.dofmap.index_map.num_ghosts) * V.dofmap.index_map_bs
+    )
+    if g_form is not None:
+        gb = dolfinx.fem.petsc.assemble_vector(g_form)  # ghost contributions left for the reverse scatter
+        with gb.localForm() as gl:
+            src += gl.array
+        gb.destroy()
 
     ksp = _ksp(msh.comm, A, solver, rtol, max_iterations)
     phi = dolfinx.fem.Function(V, name="potential")
 
-    def run(rhs_local: FloatArray, bc_value: float) -> tuple[int, float, int]:
-        head_bc_value.value = bc_value
+    def run(rhs_local: FloatArray, bc_value: float, free: bool = True) -> tuple[int, float, int]:
+        # free: subtract the free-space potential on the head (correction solves)
+        head_bc_value.x.array[head_dofs] = bc_value - (phi0_head if (correction and free) else 0.0)
+        head_bc_value.x.scatter_forward()
         b = dolfinx.fem.petsc.create_vector(V)
         with b.localForm() as bl:
             bl.array[:] = rhs_local
@@ -504,7 +545,7 @@ def solve(
         w = dolfinx.fem.Function(V)
         w.x.array[head_dofs] = 1.0
         w.x.scatter_forward()
-        wsrc = float(msh.comm.allreduce(_weighted(V, loc, q, w)))
+        wsrc = 0.0 if correction else float(msh.comm.allreduce(_weighted(V, loc, q, w)))
         flux_form = dolfinx.fem.form(ufl.inner(ufl.grad(phi), ufl.grad(w)) * ufl.dx)
 
         def head_q_of() -> float:
@@ -513,7 +554,7 @@ def solve(
         if head == "floating":
             q0 = head_q_of() - wsrc
             u0 = phi.x.array.copy()
-            its, res, reason = run(np.zeros_like(src), 1.0)
+            its, res, reason = run(np.zeros_like(src), 1.0, free=False)
             iterations += its
             residual = max(residual, res)
             reasons.append(reason)
@@ -543,8 +584,36 @@ def solve(
         "outer_radius": mesh.spec.outer_radius,
         "solver": solver,
         "rtol": rtol,
+        "correction": correction,
     }
     return FemSolution(phi, result, int(ncells), int(ndofs), degree, mesh.seconds, solve_seconds, head_v, head_q, settings)
+
+
+def _free_space_on_outer(V: Any, ft: Any, pos: FloatArray, q: FloatArray) -> tuple[Any, Any]:
+    """Free-space potential (scaled by 1/eps0) and its gradient at the outer boundary dofs.
+
+    For ``boundary="coulomb"``: Robin data g = d(phi_0)/dn + phi_0 (n.r)/|r|^2 of the
+    charges' own Coulomb potential phi_0, so the condition is exact for the charges in
+    free space (a conductor head's induced charges still see the plain Robin condition).
+    """
+    dolfinx = import_dolfinx()
+    from ..coulomb import evaluate as coulomb_evaluate
+
+    msh = V.mesh
+    fdim = msh.topology.dim - 1
+    dofs = dolfinx.fem.locate_dofs_topological(V, fdim, ft.find(OUTER))
+    xyz = V.tabulate_dof_coordinates()[dofs]
+    ps = dolfinx.fem.Function(V)
+    W = dolfinx.fem.functionspace(msh, ("Lagrange", V.ufl_element().basix_element.degree, (3,)))
+    gs = dolfinx.fem.Function(W)
+    if len(dofs):
+        pot, e = coulomb_evaluate(pos, q, xyz, method="auto", tolerance=1e-9, regularisation=0.0)
+        ps.x.array[dofs] = pot  # V; the boundary data are not scaled (only the sources are, by 1/eps0)
+        g = gs.x.array.reshape(-1, 3)
+        g[dofs] = -e  # grad phi_0 = -E_0
+    ps.x.scatter_forward()
+    gs.x.scatter_forward()
+    return ps, gs
 
 
 def _weighted(V: Any, loc: Located, q: FloatArray, w: Any) -> float:

@@ -345,9 +345,7 @@ def run_scene(scene: Any, out: Path | None = None, *, comm: Any = None) -> dict[
     """
     from mpi4py import MPI
 
-    from ..layouts import system_for_scene
     from ..pipeline import plan, run
-    from ..tracers import tracer_map_for_system
 
     comm = MPI.COMM_WORLD if comm is None else comm
     p = plan(scene)
@@ -357,15 +355,7 @@ def run_scene(scene: Any, out: Path | None = None, *, comm: Any = None) -> dict[
 
         raise SceneError("fem", None, "the scene has no [fem] section")
     base = run(sc.replace(fem=None))
-    _, system = system_for_scene(sc, p.material)
-    counts = system.segments_per_fiber + 1
-    flat = np.concatenate([base.nodes[f, : counts[f]] for f in range(system.n_fibers)], axis=0)
-    if sc.charged:
-        assert sc.charge is not None
-        tm = tracer_map_for_system(system, line_density=sc.charge.line_density, tracer_density=sc.charge.tracer_density)
-        pos, q = tm.positions(flat), tm.charges
-    else:
-        pos, q = np.zeros((0, 3)), np.zeros(0)
+    pos, q = tracers_of(sc, base.nodes)
     probes = {pr.name: np.asarray(pr.position, dtype=np.float64) for pr in sc.probes}
     res = run_stage(sc, pos, q, probes, out=None if out is None else Path(out) / "fem", comm=comm)
     summary: dict[str, Any] = {"fem": {**res.summary, "ranks": comm.size}, "probes": {}}
@@ -383,3 +373,24 @@ def run_scene(scene: Any, out: Path | None = None, *, comm: Any = None) -> dict[
         d.mkdir(parents=True, exist_ok=True)
         write_summary(d / "summary.json", summary)
     return summary
+
+
+def tracers_of(scene: Any, nodes: FloatArray, *, line_density: float | None = None) -> tuple[FloatArray, FloatArray]:
+    """Tracer positions (M, 3) m and charges (M,) C of `scene` on fiber nodes (F, n+1, 3).
+
+    `line_density` (C/m) overrides the scene's ``[charge] line_density``; without either
+    there are no tracers.
+    """
+    from ..layouts import system_for_scene
+    from ..material import from_scene
+    from ..tracers import tracer_map_for_system
+
+    lam = line_density if line_density is not None else (scene.charge.line_density if scene.charged else 0.0)
+    if lam == 0.0:
+        return np.zeros((0, 3)), np.zeros(0)
+    rho = scene.charge.tracer_density if scene.charge is not None else 330.0
+    _, system = system_for_scene(scene, from_scene(scene.environment.humidity, scene.material))
+    counts = system.segments_per_fiber + 1
+    flat = np.concatenate([np.asarray(nodes)[f, : counts[f]] for f in range(system.n_fibers)], axis=0)
+    tm = tracer_map_for_system(system, line_density=lam, tracer_density=rho)
+    return tm.positions(flat), tm.charges

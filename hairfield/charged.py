@@ -1,0 +1,438 @@
+"""The charged equilibrium: Coulomb, scalp and gravity forces coupled to the rods.
+
+The equilibrium minimises the total energy (paper eq. 11 with the Coulomb energy):
+
+    U = U_rod(theta) - sum_m m_m g . x_m + 1/2 sum_i q_i phi_i + U_scalp
+
+where phi_i is the potential at tracer i of all other tracers (`hairfield.coulomb`),
+and the tracers follow the nodes linearly (`hairfield.tracers`). Its gradient needs
+one Coulomb evaluation (potential and field at the tracers): the tracer forces q_i E_i
+go to the nodes through the tracer map's transpose and from there to the joint
+rotations through the rod's torque sums (`hairfield.rod`).
+
+Couplings (`[solver] coupling`):
+
+- ``monolithic`` (default): L-BFGS on the total energy, all fibers together (the
+  Coulomb energy couples them); one Coulomb evaluation per energy evaluation.
+- ``staggered`` (the paper's scheme, Sec. 4): freeze the Coulomb forces as dead loads,
+  solve the rods (cheap, exact, chunked), recompute the forces, repeat with
+  under-relaxation. Each outer iteration costs one Coulomb evaluation, so when the
+  electric forces are a small perturbation of gravity (the paper's charge: 0.7 % of
+  the weight) a handful of evaluations reach the equilibrium.
+
+- ``split``: the close tracer pairs (within `near_radius`, 1 mm) exact inside the rod
+  minimisation, the far field frozen between outer iterations (`_split` says why).
+- ``auto`` (default): ``split`` for a few outer iterations, then ``monolithic`` from
+  there if the far field is too stiff (strong charge) for the split to converge.
+
+All stop on the same criterion: the relative torque residual of the *total* energy,
+evaluated with fresh Coulomb forces (`hairfield.statics`), and say which criterion
+stopped them.
+
+Charging in steps (paper Sec. 4): the charge the configuration absorbs decays
+logarithmically over n steps. We apply the cumulative fraction
+
+    f_k = ln(1 + (e - 1) k / n),   k = 1..n   (f_n = 1),
+
+so the increments f_k - f_{k-1} decrease, each step starting from the previous
+equilibrium.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+import warnings
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .errors import ConvergenceWarning
+from .rod import RodSystem
+from .statics import EquilibriumResult, NodePotential, fiber_residual, reference_torque, solve_equilibrium
+
+log = logging.getLogger(__name__)
+FloatArray = NDArray[np.float64]
+
+
+#: couplings of `solve_charged`
+COUPLINGS = ("auto", "monolithic", "staggered", "split")
+#: outer iterations of the split scheme before `auto` finishes monolithically
+AUTO_SPLIT_OUTER = 8
+
+
+def charging_schedule(steps: int) -> FloatArray:
+    """(steps,) cumulative charge fractions f_k = ln(1 + (e - 1) k / n), ending at 1."""
+    if steps < 1:
+        raise ValueError(f"steps = {steps!r}: must be >= 1")
+    k = np.arange(1, steps + 1)
+    f = np.log1p((math.e - 1.0) * k / steps)
+    f[-1] = 1.0
+    return f
+
+
+class CoulombPotential:
+    """The Coulomb energy of the tracers as a function of the node positions.
+
+    Energy 1/2 sum_i q_i phi_i; gradient W^T (-q E) with W the tracer map. Not
+    separable: it couples all fibers.
+    """
+
+    separable = False
+
+    def __init__(self, tracers: Any, *, scale: float = 1.0, method: str = "auto", tolerance: float = 1e-6,
+                 regularisation: float | None = None) -> None:
+        self.tracers = tracers
+        self.scale = float(scale)
+        self.method = method
+        self.tolerance = tolerance
+        self.regularisation = regularisation
+        self.evaluations = 0
+        self.seconds = 0.0
+        self.last: dict[str, FloatArray] = {}
+
+    @property
+    def charges(self) -> FloatArray:
+        """(M,) tracer charges at the current charging fraction, C."""
+        return np.asarray(self.tracers.charges) * self.scale
+
+    def fields(self, nodes: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """Tracer positions (M, 3), potential (M,) and field (M, 3) for node positions (N, 3)."""
+        from .coulomb import evaluate
+
+        t = time.perf_counter()
+        pos = self.tracers.positions(nodes)
+        kw: dict[str, Any] = {"method": self.method, "tolerance": self.tolerance}
+        if self.regularisation is not None:
+            kw["regularisation"] = self.regularisation
+        phi, e = evaluate(pos, self.charges, **kw)
+        self.evaluations += 1
+        self.seconds += time.perf_counter() - t
+        self.last = {"positions": pos, "potential": phi, "field": e}
+        return pos, phi, e
+
+    def node_forces(self, nodes: FloatArray) -> FloatArray:
+        """(N, 3) Coulomb forces handed to the nodes, N."""
+        _, _, e = self.fields(nodes)
+        return np.asarray(self.tracers.to_nodes(self.charges[:, None] * e))
+
+    def __call__(self, nodes: FloatArray) -> tuple[float, FloatArray]:
+        _, phi, e = self.fields(nodes)
+        q = self.charges
+        energy = 0.5 * float(q @ phi)
+        grad = -np.asarray(self.tracers.to_nodes(q[:, None] * e))
+        return energy, grad
+
+
+@dataclass
+class ChargedResult:
+    """Result of a charged equilibrium (SciPy-style, with the coupling's statistics).
+
+    Attributes
+    ----------
+    success : bool
+    message : str
+    criterion : str
+        What stopped it: ``"torque residual"``, ``"force change"``, ``"max_iterations"``,
+        ``"diverged"``.
+    nit : int
+        Outer iterations (staggered) or L-BFGS iterations (monolithic), summed over steps.
+    coulomb_evaluations : int
+    residual : float
+        Relative torque residual of the total energy with fresh Coulomb forces.
+    force_change : float
+        Last relative change of the Coulomb node forces (staggered), else NaN.
+    equilibrium : EquilibriumResult
+        The last rod solve (nodes, frames, theta).
+    steps : list of dict
+        Per charging step: fraction, iterations, residual, seconds.
+    energy_history : list of float
+        Total energy after every outer iteration (staggered) or step.
+    """
+
+    success: bool
+    message: str
+    criterion: str
+    nit: int
+    coulomb_evaluations: int
+    coulomb_seconds: float
+    residual: float
+    force_change: float
+    equilibrium: EquilibriumResult
+    steps: list[dict[str, Any]] = field(default_factory=list)
+    energy_history: list[float] = field(default_factory=list)
+
+
+def _total_residual(system: RodSystem, theta: FloatArray, forces: FloatArray, t_ref: FloatArray) -> tuple[float, FloatArray]:
+    _, g, _, _ = system.energy_gradient(theta, forces)
+    fr = fiber_residual(system, g, t_ref)
+    return float(fr.max()), fr
+
+
+def solve_charged(
+    system: RodSystem,
+    tracers: Any,
+    *,
+    coupling: str = "auto",
+    steps: int = 1,
+    tolerance: float = 1e-7,
+    max_iterations: int = 2000,
+    max_outer: int = 50,
+    relaxation: float = 1.0,
+    force_tolerance: float = 0.0,
+    method: str = "auto",
+    coulomb_tolerance: float = 1e-6,
+    regularisation: float | None = None,
+    potentials: Sequence[NodePotential] = (),
+    near_radius: float = 1e-3,
+    progress: Callable[[int, int], None] | None = None,
+) -> ChargedResult:
+    """Equilibrium of charged fibers under gravity, Coulomb forces and extra potentials.
+
+    Parameters
+    ----------
+    system : RodSystem
+    tracers : hairfield.tracers.TracerMap
+        Tracer charges (full charge) and their map from the nodes.
+    coupling : {"monolithic", "staggered"}
+    steps : int
+        Charging steps (schedule in the module docstring).
+    tolerance : float
+        Relative torque residual of the total energy at convergence.
+    max_iterations : int
+        L-BFGS iterations per minimisation.
+    max_outer : int
+        Outer iterations per charging step (staggered).
+    relaxation : float
+        Under-relaxation factor omega in (0, 1] of the staggered force update; halved
+        automatically when the residual grows.
+    force_tolerance : float
+        Staggered: also stop when the relative change of the Coulomb node forces falls
+        below this (0 = judge on the torque residual only).
+    method, coulomb_tolerance, regularisation
+        Passed to `hairfield.coulomb.evaluate`.
+    potentials : sequence of NodePotential
+        Further conservative loads (scalp repulsion, head barrier).
+    progress : callable, optional
+        ``progress(done, total)`` over the charging steps.
+    """
+    if coupling not in COUPLINGS:
+        raise ValueError(f"coupling = {coupling!r}: must be one of {', '.join(COUPLINGS)}")
+    if not 0 < relaxation <= 1:
+        raise ValueError(f"relaxation = {relaxation!r}: must be in (0, 1]")
+    schedule = charging_schedule(steps)
+    coul = CoulombPotential(tracers, method=method, tolerance=coulomb_tolerance, regularisation=regularisation)
+    grav = system.gravity_forces()
+    theta = system.rest_theta.copy()
+    nit = 0
+    step_log: list[dict[str, Any]] = []
+    energies: list[float] = []
+    criterion = "torque residual"
+    success = True
+    force_change = math.nan
+    eq: EquilibriumResult | None = None
+    residual = math.inf
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        for si, frac in enumerate(schedule):
+            t0 = time.perf_counter()
+            coul.scale = float(frac)
+            if coupling == "monolithic":
+                eq = solve_equilibrium(system, theta0=theta, tolerance=tolerance, max_iterations=max_iterations,
+                                       potentials=[coul, *potentials], chunk=None)
+                theta = eq.theta
+                nit += eq.nit
+                residual = eq.residual
+                energies.append(eq.energy)
+                ok = eq.success
+                crit = "torque residual" if ok else "max_iterations"
+                outer = eq.nit
+            elif coupling in ("split", "auto"):
+                eq, outer, residual, force_change, crit, ok, hist = _split(
+                    system, coul, theta, grav, tolerance, max_iterations,
+                    max_outer if coupling == "split" else AUTO_SPLIT_OUTER, near_radius, potentials)
+                theta = eq.theta
+                nit += outer
+                energies.extend(hist)
+                if coupling == "auto" and not ok and np.all(np.isfinite(theta)):
+                    # strong charge: the far field is collectively stiff, finish monolithically
+                    eq = solve_equilibrium(system, theta0=theta, tolerance=tolerance, max_iterations=max_iterations,
+                                           potentials=[coul, *potentials], chunk=None)
+                    theta = eq.theta
+                    nit += eq.nit
+                    outer += eq.nit
+                    residual = eq.residual
+                    energies.append(eq.energy)
+                    ok = eq.success
+                    crit = "torque residual (split, then monolithic)" if ok else "max_iterations"
+            else:
+                eq, outer, residual, force_change, crit, ok, hist = _staggered(
+                    system, coul, theta, grav, tolerance, max_iterations, max_outer, relaxation, force_tolerance,
+                    potentials,
+                )
+                theta = eq.theta
+                nit += outer
+                energies.extend(hist)
+            step_log.append({"fraction": float(frac), "iterations": outer, "residual": residual, "criterion": crit,
+                             "converged": ok, "seconds": time.perf_counter() - t0})
+            log.info("charging step %d/%d (fraction %.3f): %s after %d iterations, residual %.2e",
+                     si + 1, len(schedule), frac, crit, outer, residual)
+            if progress is not None:
+                progress(si + 1, len(schedule))
+            if not ok:
+                success = False
+                criterion = crit
+                break
+            criterion = crit
+    assert eq is not None
+    if success:
+        message = f"converged ({criterion}): residual {residual:.2e} <= {tolerance:.1e}"
+    else:
+        message = f"not converged ({criterion}): residual {residual:.2e} > {tolerance:.1e}"
+        warnings.warn(message, ConvergenceWarning, stacklevel=2)
+    if not np.all(np.isfinite(eq.nodes)):
+        success = False
+        message = "not converged: non-finite node positions"
+    return ChargedResult(success, message, criterion, nit, coul.evaluations, coul.seconds, residual, force_change,
+                         eq, step_log, energies)
+
+
+def _staggered(system, coul, theta, grav, tolerance, max_iterations, max_outer, relaxation, force_tolerance, potentials):  # type: ignore[no-untyped-def]
+    """Outer loop of the staggered scheme at one charging fraction."""
+    omega = relaxation
+    nodes, _ = system.positions(theta)
+    f_c = coul.node_forces(nodes)
+    t_ref = reference_torque(system, grav + f_c)
+    hist: list[float] = []
+    residual_prev = math.inf
+    change = math.nan
+    eq = None
+    for outer in range(1, max_outer + 1):
+        eq = solve_equilibrium(system, external_forces=f_c, theta0=theta, tolerance=tolerance * 0.5,
+                               max_iterations=max_iterations, potentials=potentials)
+        theta = eq.theta
+        f_new = coul.node_forces(eq.nodes)
+        # residual of the total energy with fresh Coulomb forces (and the potentials)
+        forces = grav + f_new
+        for p in potentials:
+            forces = forces - p(eq.nodes)[1]
+        residual, _ = _total_residual(system, theta, forces, t_ref)
+        scale = float(np.abs(f_new).max()) or 1.0
+        change = float(np.abs(f_new - f_c).max()) / scale
+        hist.append(eq.energy + 0.5 * float(coul.charges @ coul.last["potential"]) + float(np.sum(f_c * (eq.nodes - system.root_position[system.node_fiber]))))
+        if not np.isfinite(residual):
+            return eq, outer, residual, change, "diverged", False, hist
+        if residual <= tolerance:
+            return eq, outer, residual, change, "torque residual", True, hist
+        if force_tolerance > 0 and change <= force_tolerance:
+            return eq, outer, residual, change, "force change", True, hist
+        if residual > residual_prev:
+            omega = max(0.05, omega * 0.5)
+        residual_prev = residual
+        f_c = (1 - omega) * f_c + omega * f_new
+    assert eq is not None
+    return eq, max_outer, residual, change, "max_iterations", False, hist
+
+
+class NearField:
+    """Exact Coulomb energy of a fixed list of close tracer pairs.
+
+    E_near = k sum_(i<j in pairs) q_i q_j G_a(|p_i - p_j|), with the regularised kernel
+    G_a of `hairfield.coulomb.regularised_kernel` (the same every engine applies), so
+    near + far is the full Coulomb energy at the point where the far part was frozen.
+    """
+
+    separable = False
+
+    def __init__(self, tracers: Any, pairs: NDArray[np.int64], charges: FloatArray, regularisation: float) -> None:
+        self.tracers = tracers
+        self.i = np.ascontiguousarray(pairs[:, 0])
+        self.j = np.ascontiguousarray(pairs[:, 1])
+        self.qq = charges[self.i] * charges[self.j]
+        self.a = regularisation
+        self.m = len(charges)
+
+    def tracer_forces(self, pos: FloatArray) -> tuple[float, FloatArray]:
+        """Energy (J) and forces (M, 3) on the tracers from the listed pairs."""
+        from .coulomb import K_COULOMB, regularised_kernel
+
+        d = pos[self.i] - pos[self.j]
+        r = np.sqrt(np.einsum("ij,ij->i", d, d))
+        big_g, small_g = regularised_kernel(r, self.a)
+        energy = K_COULOMB * float(self.qq @ big_g)
+        fij = (K_COULOMB * self.qq * small_g)[:, None] * d  # force on i from j (repulsive for like charges)
+        f = np.zeros((self.m, 3))
+        for c in range(3):
+            f[:, c] = np.bincount(self.i, weights=fij[:, c], minlength=self.m) - np.bincount(
+                self.j, weights=fij[:, c], minlength=self.m)
+        return energy, f
+
+    def __call__(self, nodes: FloatArray) -> tuple[float, FloatArray]:
+        e, f = self.tracer_forces(self.tracers.positions(nodes))
+        return e, -np.asarray(self.tracers.to_nodes(f))
+
+
+def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near_radius, potentials):  # type: ignore[no-untyped-def]
+    """Exact near field inside the minimisation, frozen far field between outer iterations.
+
+    Why: the stiff part of the Coulomb coupling is the few close pairs between
+    neighbouring fibers (a pair 0.1 mm apart is stiffer than the floppy fiber that
+    carries it), which makes the paper's frozen-force iteration oscillate; the far
+    field beyond `near_radius` is smooth and soft. Keeping the close pairs exact in the
+    rod minimisation (cheap: a KD-tree pair list, O(pairs)) and freezing only the far
+    field needs a handful of full Coulomb evaluations.
+    """
+    from scipy.spatial import cKDTree
+
+    from .coulomb import DEFAULT_REGULARISATION
+
+    a = DEFAULT_REGULARISATION if coul.regularisation is None else coul.regularisation
+    q = coul.charges
+    hist: list[float] = []
+    eq = None
+    t_ref = None
+    residual = math.inf
+    change = math.nan
+    f_prev = None
+    for outer in range(1, max_outer + 1):
+        nodes, _ = system.positions(theta)
+        pos, phi, e_full = coul.fields(nodes)
+        f_full = q[:, None] * e_full
+        f_nodes = np.asarray(coul.tracers.to_nodes(f_full))
+        forces = grav + f_nodes
+        for p in potentials:
+            forces = forces - p(nodes)[1]
+        if t_ref is None:
+            t_ref = reference_torque(system, forces)
+        if outer > 1:
+            residual, _ = _total_residual(system, theta, forces, t_ref)
+            scale = float(np.abs(f_nodes).max()) or 1.0
+            change = float(np.abs(f_nodes - f_prev).max()) / scale
+            hist.append(float(eq.energy))  # type: ignore[union-attr]
+            if not np.isfinite(residual):
+                return eq, outer - 1, residual, change, "diverged", False, hist
+            if residual <= tolerance:
+                return eq, outer - 1, residual, change, "torque residual", True, hist
+        f_prev = f_nodes
+        pairs = cKDTree(pos).query_pairs(near_radius, output_type="ndarray")
+        near = NearField(coul.tracers, pairs.astype(np.int64), q, a)
+        _, f_near = near.tracer_forces(pos)
+        f_far_nodes = np.asarray(coul.tracers.to_nodes(f_full - f_near))
+        inner_tol = max(0.5 * tolerance, 0.05 * residual) if np.isfinite(residual) else max(0.5 * tolerance, 1e-4)
+        eq = solve_equilibrium(system, external_forces=f_far_nodes, theta0=theta, tolerance=inner_tol,
+                               max_iterations=max_iterations, potentials=[near, *potentials], chunk=None)
+        theta = eq.theta
+        log.debug("split outer %d: %d near pairs, inner %d iterations, residual %.2e", outer, len(pairs), eq.nit, residual)
+    assert eq is not None
+    return eq, max_outer, residual, change, "max_iterations", False, hist
+
+
+def force_ratio(tracers: Any, field: FloatArray, system: RodSystem) -> float:
+    """Electric over gravitational force: sum_i |q_i E_i| / sum_m m_m |g|."""
+    fe = float(np.abs(np.asarray(tracers.charges)) @ np.linalg.norm(field, axis=1))
+    fg = float(system.node_mass.sum() * np.linalg.norm(system.gravity))
+    return fe / fg if fg > 0 else math.inf

@@ -1,0 +1,135 @@
+import numpy as np
+import pytest
+
+from hairfield.charged import CoulombPotential, NearField, charging_schedule, solve_charged
+from hairfield.errors import ConvergenceWarning
+from hairfield.layouts import system_for_scene
+from hairfield.material import from_scene
+from hairfield.scene import load_scene
+from hairfield.statics import solve_equilibrium
+from hairfield.tracers import tracer_map_for_system
+
+LAMBDA = -2.568e-11  # the paper's -7.7e-4 statC/cm in C/m
+
+
+def _tress(count=8, segments=30, length="12 cm", direction=(0, 0, -1)):
+    sc = load_scene({"hair": {"layout": "tress", "count": count, "length": length, "segments": segments,
+                              "direction": list(direction), "cross_section": ["3 mm", "2 mm"],
+                              "curl": {"radius": "4 mm", "pitch": "2 cm"}}})
+    return system_for_scene(sc, from_scene(0.65, sc.material))[1]
+
+
+def test_schedule_is_logarithmic_with_decaying_increments():
+    f = charging_schedule(5)
+    np.testing.assert_allclose(f, np.log1p((np.e - 1) * np.arange(1, 6) / 5))
+    assert f[-1] == 1.0
+    assert np.all(np.diff(np.concatenate([[0], f])) > 0)
+    assert np.all(np.diff(np.diff(np.concatenate([[0], f]))) < 0)
+    np.testing.assert_array_equal(charging_schedule(1), [1.0])
+    with pytest.raises(ValueError, match="steps"):
+        charging_schedule(0)
+
+
+def test_coulomb_energy_gradient_matches_finite_differences():
+    s = _tress(3, 10)
+    tm = tracer_map_for_system(s, line_density=LAMBDA * 300, tracer_density=330)
+    pot = CoulombPotential(tm, method="direct")
+    rng = np.random.default_rng(0)
+    nodes, _ = s.positions(s.rest_theta + rng.normal(size=s.rest_theta.shape) * 0.05)
+    e, g = pot(nodes)
+    assert e > 0  # like charges
+    eps = 1e-7
+    for idx in rng.choice(np.arange(1, s.n_nodes), 6, replace=False):
+        for c in range(3):
+            xp, xm = nodes.copy(), nodes.copy()
+            xp[idx, c] += eps
+            xm[idx, c] -= eps
+            fd = (pot(xp)[0] - pot(xm)[0]) / (2 * eps)
+            assert fd == pytest.approx(g[idx, c], rel=1e-4, abs=1e-6 * np.abs(g).max())
+
+
+def test_near_field_of_all_pairs_is_the_full_coulomb_energy():
+    s = _tress(3, 10)
+    tm = tracer_map_for_system(s, line_density=LAMBDA * 10, tracer_density=330)
+    nodes, _ = s.positions(s.rest_theta)
+    pos = tm.positions(nodes)
+    m = len(pos)
+    pairs = np.array([(i, j) for i in range(m) for j in range(i + 1, m)])
+    near = NearField(tm, pairs, tm.charges, 5e-5)
+    e_near, f_near = near.tracer_forces(pos)
+    pot = CoulombPotential(tm, method="direct")
+    e_full, _ = pot(nodes)
+    _, _, field = pot.fields(nodes)
+    assert e_near == pytest.approx(e_full, rel=1e-10)
+    np.testing.assert_allclose(f_near, tm.charges[:, None] * field, rtol=1e-8, atol=1e-12 * np.abs(f_near).max())
+
+
+def test_zero_charge_is_the_uncharged_equilibrium():
+    s = _tress()
+    tm = tracer_map_for_system(s, line_density=0.0, tracer_density=330)
+    a = solve_equilibrium(s)
+    b = solve_charged(s, tm, coupling="monolithic", method="direct")
+    assert b.success
+    np.testing.assert_allclose(b.equilibrium.nodes, a.nodes, atol=1e-7)
+
+
+@pytest.mark.parametrize("coupling", ["split", "auto"])
+def test_couplings_agree_with_the_monolithic_minimum(coupling):
+    s = _tress()
+    tm = tracer_map_for_system(s, line_density=LAMBDA * 30, tracer_density=330)
+    ref = solve_charged(s, tm, coupling="monolithic", method="direct", tolerance=1e-8)
+    assert ref.success and ref.criterion == "torque residual"
+    r = solve_charged(s, tm, coupling=coupling, method="direct", tolerance=1e-8, max_outer=200)
+    assert r.success
+    np.testing.assert_allclose(r.equilibrium.nodes, ref.equilibrium.nodes, atol=2e-5)
+
+
+def test_staggered_converges_without_close_pairs_and_agrees():
+    # two straight fibers 4 mm apart: no close pairs, the frozen-force iteration contracts
+    sc = load_scene({"hair": {"layout": "tress", "count": 2, "length": "10 cm", "segments": 30,
+                              "cross_section": ["2 mm", "1 mm"]}})
+    s = system_for_scene(sc, from_scene(0.65, sc.material))[1]
+    tm = tracer_map_for_system(s, line_density=LAMBDA * 100, tracer_density=330)
+    ref = solve_charged(s, tm, coupling="monolithic", method="direct", tolerance=1e-8)
+    r = solve_charged(s, tm, coupling="staggered", method="direct", tolerance=1e-8)
+    assert ref.success and r.success and r.criterion == "torque residual"
+    np.testing.assert_allclose(r.equilibrium.nodes, ref.equilibrium.nodes, atol=2e-6)
+    gap0 = np.linalg.norm(s.root_position[0] - s.root_position[1])
+    gap = np.linalg.norm(r.equilibrium.nodes[30] - r.equilibrium.nodes[61])
+    assert gap > gap0  # like charges repel
+
+
+def test_charge_spreads_the_tress_and_steps_reach_the_same_state():
+    s = _tress(12, 30)
+    tips = s.node_offsets[1:] - 1
+    unch = solve_equilibrium(s).nodes[tips]
+    tm = tracer_map_for_system(s, line_density=LAMBDA * 100, tracer_density=330)
+    one = solve_charged(s, tm, method="direct")
+    five = solve_charged(s, tm, method="direct", steps=5)
+    assert one.success and five.success
+    assert len(five.steps) == 5 and [st["fraction"] for st in five.steps][-1] == 1.0
+
+    def spread(x):
+        return np.sqrt(np.mean(np.sum((x[:, :2] - x[:, :2].mean(axis=0)) ** 2, axis=1)))
+
+    assert spread(one.equilibrium.nodes[tips]) > 1.5 * spread(unch)
+    # a minimum either way; with this weak charge the same minimum
+    np.testing.assert_allclose(five.equilibrium.nodes, one.equilibrium.nodes, atol=1e-4)
+
+
+def test_non_convergence_is_reported():
+    s = _tress()
+    tm = tracer_map_for_system(s, line_density=LAMBDA * 100, tracer_density=330)
+    with pytest.warns(ConvergenceWarning, match="not converged"):
+        r = solve_charged(s, tm, coupling="staggered", method="direct", max_outer=1, tolerance=1e-9)
+    assert not r.success and r.criterion == "max_iterations"
+    assert "not converged" in r.message
+
+
+def test_bad_coupling_and_relaxation_are_named():
+    s = _tress(2, 10)
+    tm = tracer_map_for_system(s, line_density=LAMBDA, tracer_density=330)
+    with pytest.raises(ValueError, match="coupling"):
+        solve_charged(s, tm, coupling="magic")
+    with pytest.raises(ValueError, match="relaxation"):
+        solve_charged(s, tm, coupling="staggered", relaxation=0.0)

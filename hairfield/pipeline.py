@@ -32,6 +32,8 @@ FloatArray = NDArray[np.float64]
 ROD_SECONDS_PER_JOINT_EVAL = 1.5e-7
 #: typical number of evaluations of an L-BFGS equilibrium solve
 ROD_TYPICAL_EVALS = 60
+#: typical number of full Coulomb evaluations of a charged equilibrium (split coupling)
+CHARGED_TYPICAL_EVALS = 8
 
 
 @dataclass(frozen=True)
@@ -166,6 +168,17 @@ def plan(scene: Any = None) -> Plan:
 
         eq_cost = ROD_SECONDS_PER_JOINT_EVAL * fibers * segs * CONTACT_EVALS + 0.05
         eq_why += ", head contact barrier"
+    if sc.charged:
+        assert sc.charge is not None
+        from .coulomb import choose_method, estimate_seconds
+
+        ntr = sizes.get("tracers", fibers)
+        how = choose_method(ntr, ntr, sc.coulomb.tolerance) if sc.coulomb.method == "auto" else sc.coulomb.method
+        # the split coupling needs a handful of full evaluations at the paper's charge (charged.py)
+        n_eval = CHARGED_TYPICAL_EVALS * sc.charge.steps
+        eq_cost += n_eval * estimate_seconds(ntr, ntr, how)
+        eq_why += (f", Coulomb forces ({sc.solver.coupling} coupling, about {n_eval} {how!r} evaluations"
+                   + (f", {sc.charge.steps} charging steps)" if sc.charge.steps > 1 else ")"))
     stages.append(Stage("equilibrium", True, eq_why, eq_cost))
     stages.extend(_field_stages(sc, sizes))
     from .fem.stage import plan_stage as _fem_plan  # numpy only: no gmsh, no DOLFINx
@@ -304,15 +317,34 @@ def run(
         potentials = head_potentials(sc, system, head_model)
 
     t = time.perf_counter()
+    charged_result = None
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ConvergenceWarning)
-        eq = solve_equilibrium(
-            system,
-            tolerance=sc.solver.tolerance,
-            max_iterations=sc.solver.max_iterations,
-            progress=(lambda d, n: progress("equilibrium", d, n)) if progress else None,
-            potentials=potentials,
-        )
+        if sc.charged:
+            from .charged import solve_charged
+            from .tracers import tracer_map_for_system
+
+            assert sc.charge is not None
+            tmap = tracer_map_for_system(system, line_density=sc.charge.line_density,
+                                         tracer_density=sc.charge.tracer_density)
+            charged_result = solve_charged(
+                system, tmap, coupling=sc.solver.coupling, steps=sc.charge.steps, tolerance=sc.solver.tolerance,
+                max_iterations=sc.solver.max_iterations, max_outer=sc.solver.max_outer,
+                relaxation=sc.solver.relaxation, near_radius=sc.solver.near_radius, method=sc.coulomb.method,
+                coulomb_tolerance=sc.coulomb.tolerance, regularisation=sc.coulomb.regularisation,
+                potentials=potentials,
+                progress=(lambda d, n: progress("charging", d, n)) if progress else None,
+            )
+            eq = charged_result.equilibrium
+            eq.success, eq.message, eq.residual = charged_result.success, charged_result.message, charged_result.residual
+        else:
+            eq = solve_equilibrium(
+                system,
+                tolerance=sc.solver.tolerance,
+                max_iterations=sc.solver.max_iterations,
+                progress=(lambda d, n: progress("equilibrium", d, n)) if progress else None,
+                potentials=potentials,
+            )
     timings["equilibrium"] = time.perf_counter() - t
     nodes = system.nodes_by_fiber(eq.nodes)
     if not np.all(np.isfinite(eq.nodes)):
@@ -381,6 +413,17 @@ def run(
         summary.update(head_summary(head_model, eq.nodes, system, sc.head.contact_layer))
     if coulomb_stage is not None:
         summary.update(coulomb_stage.summary())
+    if charged_result is not None:
+        cr = charged_result
+        summary["solver"].update({
+            "coupling": sc.solver.coupling, "criterion": cr.criterion, "iterations": cr.nit,
+            "coulomb_evaluations": cr.coulomb_evaluations, "coulomb_seconds": cr.coulomb_seconds,
+            "force_change": cr.force_change, "charging_steps": cr.steps,
+        })
+        if coulomb_stage is not None:
+            fe = np.abs(coulomb_stage.charges) * np.linalg.norm(coulomb_stage.field, axis=1)
+            weight = float(system.node_mass.sum() * np.linalg.norm(system.gravity))
+            summary["electric_to_gravity"] = float(fe.sum() / weight) if weight > 0 else None
     if fem_stage is not None:
         from .fem.stage import merge_summary
 

@@ -17,8 +17,9 @@ Formats (all binary little-endian unless said):
   property (``strand``, ``strand_id``, ``curve`` or ``hair_id``); ASCII or binary.
 
 Strands are held as `Strands` (points back to back, CSR offsets) in metres after the
-`units` scale. `to_layout` resamples each strand to equal arc-length segments near a
-node spacing and computes the rest shape of the rod (`hairfield.rod`): discrete frames
+`units` scale. `to_layout` resamples each strand to equal chords near a node spacing
+(a chord walk, so corners are kept and a rod of equal segments passes through the
+points) and computes the rest shape of the rod (`hairfield.rod`): discrete frames
 by parallel transport along the polyline, root frame = the first segment's, and
 per-joint rest rotation theta_k = log(R_{k-1}^T R_k) = angle * (R_{k-1}^T axis), so
 ``rest_u_k = theta_k / l_k`` with l_k = h (the root hinge, l_0 = h/2, has rest_u = 0:
@@ -33,6 +34,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+import numba
 import numpy as np
 from numpy.typing import NDArray
 
@@ -403,9 +405,90 @@ def resample(strand: FloatArray, segments: int) -> FloatArray:
     return np.column_stack([np.interp(t, s, p[:, i]) for i in range(3)])
 
 
+@numba.njit(cache=True)
+def _chord_walk(p, h, n_seg, out):  # type: ignore[no-untyped-def]
+    """Place n_seg + 1 points along polyline p, each exactly h from the previous one.
+
+    Returns the arc-length position of the last point minus the polyline's length
+    (negative: the walk ended early; positive: it ran off the end and was continued
+    straight along the last segment).
+    """
+    n = p.shape[0]
+    seg_len = np.empty(n - 1)
+    total = 0.0
+    for i in range(n - 1):
+        d = 0.0
+        for a in range(3):
+            d += (p[i + 1, a] - p[i, a]) ** 2
+        seg_len[i] = np.sqrt(d)
+        total += seg_len[i]
+    for a in range(3):
+        out[0, a] = p[0, a]
+    i = 0  # current polyline segment
+    t = 0.0  # position inside it, 0..1
+    s_done = 0.0  # arc length before segment i
+    for k in range(1, n_seg + 1):
+        found = False
+        while i < n - 1:
+            # the first t' >= t on segment i with |p_i + t' e - x_{k-1}| = h
+            qa = 0.0
+            qb = 0.0
+            qc = -h * h
+            for a in range(3):
+                e = p[i + 1, a] - p[i, a]
+                dx = p[i, a] - out[k - 1, a]
+                qa += e * e
+                qb += 2.0 * dx * e
+                qc += dx * dx
+            disc = qb * qb - 4.0 * qa * qc
+            if qa > 0.0 and disc >= 0.0:
+                root = (-qb + np.sqrt(disc)) / (2.0 * qa)
+                if t <= root <= 1.0:
+                    t = root
+                    found = True
+                    break
+            s_done += seg_len[i]
+            i += 1
+            t = 0.0
+        if not found:
+            j = n - 2
+            for kk in range(k, n_seg + 1):
+                for a in range(3):
+                    out[kk, a] = out[kk - 1, a] + h * (p[j + 1, a] - p[j, a]) / seg_len[j]
+            return (n_seg - k + 1) * h + 1e-300
+        for a in range(3):
+            out[k, a] = p[i, a] + t * (p[i + 1, a] - p[i, a])
+    return s_done + t * seg_len[i] - total if i < n - 1 else 0.0
+
+
+def resample_chords(strand: FloatArray, segments: int, *, iterations: int = 60) -> FloatArray:
+    """(segments + 1, 3) points on a polyline with exactly equal chords, from its first to its last point.
+
+    A chord walk (each point at distance h from the previous one, along the polyline),
+    with h found by bisection so that the walk ends at the polyline's end. Unlike
+    equal arc length this keeps corners: a rod of equal segments through these points
+    reproduces the polyline.
+    """
+    p = np.ascontiguousarray(strand, dtype=np.float64)
+    out = np.empty((segments + 1, 3))
+    length = float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum())
+    lo, hi = 0.0, length / segments  # chords are never longer than the arc step
+    for _ in range(iterations):
+        mid = 0.5 * (lo + hi)
+        if _chord_walk(p, mid, segments, out) > 0.0:
+            hi = mid
+        else:
+            lo = mid
+        if hi - lo <= 1e-13 * hi:
+            break
+    _chord_walk(p, lo, segments, out)
+    out[-1] = p[-1] if np.linalg.norm(out[-1] - p[-1]) < 1e-9 * length else out[-1]
+    return out
+
+
 def resample_strands(strands: Strands, spacing: float, *, min_segments: int = 2,
                      segments: int | None = None) -> tuple[Strands, IntArray, FloatArray]:
-    """Resample every strand to equal arc-length segments close to `spacing`.
+    """Resample every strand to equal chords close to `spacing` (`resample_chords`).
 
     With `segments` given, every strand gets that many segments instead.
 
@@ -425,7 +508,7 @@ def resample_strands(strands: Strands, spacing: float, *, min_segments: int = 2,
         segs = np.full(strands.n_strands, max(int(segments), 1), dtype=np.int64)
     else:
         segs = np.maximum(min_segments, np.round(lengths / spacing)).astype(np.int64)
-    out = [resample(strands.strand(s), int(segs[s])) for s in range(strands.n_strands)]
+    out = [resample_chords(strands.strand(s), int(segs[s])) for s in range(strands.n_strands)]
     return Strands.from_list(out), segs, lengths
 
 
@@ -529,6 +612,6 @@ def to_layout(strands: Strands, spacing: float, *, segments: int | None = None) 
 
 __all__ = [
     "FORMATS", "HairFileError", "Strands", "polyline_rest_shape", "read", "read_data", "read_hair", "read_ply",
-    "read_usd", "resample", "resample_strands", "to_layout", "write", "write_data", "write_hair", "write_ply",
+    "read_usd", "resample", "resample_chords", "resample_strands", "to_layout", "write", "write_data", "write_hair", "write_ply",
     "write_usd",
 ]

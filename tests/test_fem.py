@@ -364,3 +364,58 @@ def test_mpirun_two_ranks_gives_serial_probe_values(tmp_path: Path) -> None:
     # to solver tolerance (CG rtol 1e-10; serial and parallel GAMG iterate differently)
     np.testing.assert_allclose(b["field"], a["field"], rtol=1e-6, atol=1e-6 * np.linalg.norm(a["field"]))
     assert (tmp_path / "n2" / "fem" / "potential.xdmf").is_file()
+
+
+# --------------------------------------------------------------------------- validation scripts
+def _validation(name: str):  # type: ignore[no-untyped-def]
+    import importlib
+
+    sys.path.insert(0, str(REPO / "validation"))
+    return importlib.import_module(name)
+
+
+def test_validation_fem_vs_coulomb_meets_the_goal() -> None:
+    r = _validation("fem_vs_coulomb").run("coarse")
+    d = r["default"]
+    assert d["converged"] and d["degree"] == 2
+    assert d["E_err"] < 1e-3  # issue 6 goal; measured 5.6e-4
+    assert d["phi_err"] < 5e-4  # measured 1.4e-4
+    p3 = r["rows"][1]
+    assert p3["degree"] == 3 and p3["E_err"] < d["E_err"]  # P3 is the path to 1e-4
+    assert 900 < r["E_probe_coulomb"] < 1060  # about 0.98 kV/m 12 cm from the tress
+
+
+@pytest.mark.slow
+def test_validation_head_boundary_effect() -> None:
+    r = _validation("head_boundary_effect").run("coarse")
+    # a grounded head behind the tress lowers |E| at the fieldmeter probe (measured -41 %)
+    assert -0.55 < r["grounded_change_fieldmeter"] < -0.25
+    rows = r["rows"]
+    # the two routes (full point-source solve, Coulomb + correction) agree at the probes
+    np.testing.assert_allclose(rows["grounded"]["probes_full"], rows["grounded"]["probes"], rtol=5e-3)
+    assert rows["floating"]["head_charge"] == 0.0 and rows["floating"]["head_potential"] < 0  # negative tress
+    assert rows["potential"]["head_potential"] == pytest.approx(1000.0)
+
+
+@pytest.mark.slow
+def test_validation_patent_fieldmeter() -> None:
+    r = _validation("patent_fieldmeter").run("coarse")
+    free = r["cases"]["free (+y)"]
+    assert free["E_fem"] == pytest.approx(free["E_coulomb"], rel=2e-3)
+    assert 900 < free["E_fem"] < 1060
+    # 20 kV/m at 12 cm needs about 20x the paper's density without a head
+    assert 15 < free["density_for"]["20 kV/m"] / -7.7e-4 < 25
+
+
+@pytest.mark.slow
+@pytest.mark.paraview
+def test_paraview_reads_and_renders_the_fem_files() -> None:
+    mod = _validation("paraview_check")
+    pv, xvfb = mod.tools()
+    if pv is None or xvfb is None:
+        pytest.skip("pvbatch/xvfb-run not installed (apt-get install paraview xvfb; .ci/run installs them)")
+    r = mod.run("coarse")
+    assert r["field_arrays"] == ["field"] and r["potential_arrays"] == ["potential"]
+    assert r["cells"] == r["cells_written"]
+    assert r["nonwhite_fraction"] > 0.2 and r["colours"] > 20
+    assert r["slice_absE_range"][1] > r["slice_absE_range"][0] > 0

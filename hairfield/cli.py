@@ -3,6 +3,7 @@
     hairfield run [SCENE] [-o OUT]   run a scene (default: the paper's curly tress)
     hairfield check SCENE            validate and print the plan
     hairfield keys                   list every scene key with its default
+    hairfield fem SCENE [-o OUT]     the FEM solve alone (mpirun -n 2 hairfield fem SCENE)
     hairfield --version
 
 Exit status: 0 on success, 1 when a stage did not converge or failed at run time,
@@ -36,6 +37,9 @@ def _parser() -> argparse.ArgumentParser:
     c = sub.add_parser("check", help="validate a scene and print the plan")
     c.add_argument("scene", nargs="?", help="scene file (TOML); default: the built-in tress")
     sub.add_parser("keys", help="list every scene key with its default")
+    f = sub.add_parser("fem", help="the FEM field solve of a scene (MPI-parallel under mpirun)")
+    f.add_argument("scene", help="scene file (TOML) with a [fem] section")
+    f.add_argument("-o", "--out", help="output folder: OUT/fem/{summary.json, potential.xdmf, field.xdmf}")
     return p
 
 
@@ -96,11 +100,17 @@ def _cmd_run(args: argparse.Namespace) -> int:
     return EXIT_OK if result.converged else EXIT_FAILED
 
 
+def _cmd_fem(args: argparse.Namespace) -> int:
+    from .fem.__main__ import main as fem_main
+
+    return fem_main([args.scene] + (["-o", args.out] if args.out else []))
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line; returns the exit status (never calls sys.exit)."""
     args = _parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    handlers = {"run": _cmd_run, "check": _cmd_check, "keys": _cmd_keys}
+    handlers = {"run": _cmd_run, "check": _cmd_check, "keys": _cmd_keys, "fem": _cmd_fem}
     try:
         return handlers[args.command](args)
     except SceneError as e:

@@ -354,7 +354,7 @@ def test_mpirun_two_ranks_gives_serial_probe_values(tmp_path: Path) -> None:
     res = {}
     for n in (1, 2):
         out = tmp_path / f"n{n}"
-        cmd = [str(mpirun), "-n", str(n), sys.executable, "-m", "hairfield.fem", str(scene), "-o", str(out)]
+        cmd = [str(mpirun), "-n", str(n), str(Path(sys.executable).parent / "hairfield"), "fem", str(scene), "-o", str(out)]
         p = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
         assert p.returncode == 0, p.stderr[-3000:]
         res[n] = json.loads((out / "fem" / "summary.json").read_text())

@@ -59,6 +59,9 @@ log = logging.getLogger(__name__)
 FloatArray = NDArray[np.float64]
 
 
+# energy histories of the minimisations of the current solve (reset per call)
+_HISTORIES: list[list[float]] = []
+
 #: couplings of `solve_charged`
 COUPLINGS = ("auto", "monolithic", "staggered", "split")
 #: outer iterations of the split scheme before `auto` finishes monolithically
@@ -152,6 +155,8 @@ class ChargedResult:
         Per charging step: fraction, iterations, residual, seconds.
     energy_history : list of float
         Total energy after every outer iteration (staggered) or step.
+    minimisations : list of list of float
+        The energy after every L-BFGS iteration of every minimisation it ran.
     """
 
     success: bool
@@ -165,6 +170,16 @@ class ChargedResult:
     equilibrium: EquilibriumResult
     steps: list[dict[str, Any]] = field(default_factory=list)
     energy_history: list[float] = field(default_factory=list)
+    minimisations: list[list[float]] = field(default_factory=list)
+
+    @property
+    def energy_monotone(self) -> bool:
+        """Whether the energy never increased within any of the minimisations."""
+        for h in self.minimisations:
+            a = np.asarray(h)
+            if a.size > 1 and np.any(np.diff(a) > 1e-12 * np.abs(a).max()):
+                return False
+        return True
 
 
 def _total_residual(system: RodSystem, theta: FloatArray, forces: FloatArray, t_ref: FloatArray) -> tuple[float, FloatArray]:
@@ -225,6 +240,7 @@ def solve_charged(
     if not 0 < relaxation <= 1:
         raise ValueError(f"relaxation = {relaxation!r}: must be in (0, 1]")
     schedule = charging_schedule(steps)
+    _HISTORIES.clear()
     coul = CoulombPotential(tracers, method=method, tolerance=coulomb_tolerance, regularisation=regularisation)
     grav = system.gravity_forces()
     theta = system.rest_theta.copy()
@@ -244,6 +260,7 @@ def solve_charged(
             if coupling == "monolithic":
                 eq = solve_equilibrium(system, theta0=theta, tolerance=tolerance, max_iterations=max_iterations,
                                        potentials=[coul, *potentials], chunk=None)
+                _HISTORIES.append(eq.history)
                 theta = eq.theta
                 nit += eq.nit
                 residual = eq.residual
@@ -262,6 +279,7 @@ def solve_charged(
                     # strong charge: the far field is collectively stiff, finish monolithically
                     eq = solve_equilibrium(system, theta0=theta, tolerance=tolerance, max_iterations=max_iterations,
                                            potentials=[coul, *potentials], chunk=None)
+                    _HISTORIES.append(eq.history)
                     theta = eq.theta
                     nit += eq.nit
                     outer += eq.nit
@@ -298,7 +316,7 @@ def solve_charged(
         success = False
         message = "not converged: non-finite node positions"
     return ChargedResult(success, message, criterion, nit, coul.evaluations, coul.seconds, residual, force_change,
-                         eq, step_log, energies)
+                         eq, step_log, energies, [list(h) for h in _HISTORIES])
 
 
 def _staggered(system, coul, theta, grav, tolerance, max_iterations, max_outer, relaxation, force_tolerance, potentials):  # type: ignore[no-untyped-def]
@@ -314,6 +332,7 @@ def _staggered(system, coul, theta, grav, tolerance, max_iterations, max_outer, 
     for outer in range(1, max_outer + 1):
         eq = solve_equilibrium(system, external_forces=f_c, theta0=theta, tolerance=tolerance * 0.5,
                                max_iterations=max_iterations, potentials=potentials)
+        _HISTORIES.append(eq.history)
         theta = eq.theta
         f_new = coul.node_forces(eq.nodes)
         # residual of the total energy with fresh Coulomb forces (and the potentials)
@@ -425,6 +444,7 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
         inner_tol = max(0.5 * tolerance, 0.05 * residual) if np.isfinite(residual) else max(0.5 * tolerance, 1e-4)
         eq = solve_equilibrium(system, external_forces=f_far_nodes, theta0=theta, tolerance=inner_tol,
                                max_iterations=max_iterations, potentials=[near, *potentials], chunk=None)
+        _HISTORIES.append(eq.history)
         theta = eq.theta
         log.debug("split outer %d: %d near pairs, inner %d iterations, residual %.2e", outer, len(pairs), eq.nit, residual)
     assert eq is not None

@@ -68,6 +68,8 @@ class EquilibriumResult:
         Relative torque residual per fiber.
     seconds : float
         Wall time.
+    history : list of float
+        Energy (J) after every L-BFGS iteration (when the fibers were one problem).
     """
 
     success: bool
@@ -205,6 +207,7 @@ def solve_equilibrium(
     energy = 0.0
     nit = nfev = 0
     messages = []
+    history: list[float] = []
     for f0 in range(0, nf, step):
         f1 = min(nf, f0 + step)
         sub, js, ns = _subsystem(system, f0, f1) if (f0, f1) != (0, nf) else (system, slice(None), slice(None))
@@ -218,6 +221,8 @@ def solve_equilibrium(
         r = _minimise(sub, ext, th0, tolerance, max_iterations, pots)
         theta[js], nodes[ns], frames[js], fres[f0:f1] = r.theta, r.nodes, r.frames, r.fiber_residual
         energy += r.energy
+        if (f0, f1) == (0, nf):
+            history = r.history
         nit = max(nit, r.nit)
         nfev += r.nfev
         if not r.success:
@@ -235,6 +240,7 @@ def solve_equilibrium(
     return EquilibriumResult(
         success=success, message=message, nit=nit, nfev=nfev, residual=residual, energy=energy,
         theta=theta, nodes=nodes, frames=frames, fiber_residual=fres, seconds=time.perf_counter() - t_start,
+        history=history,
     )
 
 
@@ -305,7 +311,10 @@ def _minimise(  # noqa: C901 - one closure-based objective
         g = state["last"][1]  # type: ignore[index]
         return bool(fiber_residual(system, g, t_ref).max() <= tolerance)
 
+    history: list[float] = []
+
     def callback(intermediate_result: object) -> None:
+        history.append(float(intermediate_result.fun) * u_ref)  # type: ignore[attr-defined]
         if converged_at(intermediate_result.x):  # type: ignore[attr-defined]
             raise StopIteration
 
@@ -313,7 +322,9 @@ def _minimise(  # noqa: C901 - one closure-based objective
     # L-BFGS-B's BLAS calls are level-1 on one vector: threads only add hand-off cost,
     # which on a loaded 2-core machine was measured at 150 ms per solve (against 1.6 ms).
     with _blas_controller().limit(limits=1, user_api="blas"):
-        return _run_lbfgs(fun, converged_at, callback, z0, rest, scale, system, t_ref, state, max_iterations, tolerance)
+        res = _run_lbfgs(fun, converged_at, callback, z0, rest, scale, system, t_ref, state, max_iterations, tolerance)
+    res.history = history
+    return res
 
 
 def _run_lbfgs(fun, converged_at, callback, z0, rest, scale, system, t_ref, state, max_iterations, tolerance):  # type: ignore[no-untyped-def]

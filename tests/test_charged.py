@@ -133,3 +133,12 @@ def test_bad_coupling_and_relaxation_are_named():
         solve_charged(s, tm, coupling="magic")
     with pytest.raises(ValueError, match="relaxation"):
         solve_charged(s, tm, coupling="staggered", relaxation=0.0)
+
+
+def test_every_minimisation_decreases_its_energy():
+    s = _tress()
+    tm = tracer_map_for_system(s, line_density=LAMBDA * 30, tracer_density=330)
+    for coupling in ("monolithic", "split"):
+        r = solve_charged(s, tm, coupling=coupling, method="direct")
+        assert r.success and r.minimisations
+        assert r.energy_monotone

@@ -150,3 +150,10 @@ def test_follower_load_turns_the_tip_90_and_180_degrees_as_the_elastica():
     assert _tip_turn(r.nodes[-1]) == pytest.approx(180.0, abs=0.2)
     # the U: at a half turn the tip points back down, beside the root
     assert r.nodes[-1][-1, 2] < r.nodes[-1][:, 2].max()
+
+
+def test_energy_never_increases_during_the_minimisation():
+    r = solve_equilibrium(cantilever(60), tolerance=1e-9, chunk=None)
+    h = np.array(r.history)
+    assert len(h) == r.nit >= 5
+    assert np.all(np.diff(h) <= 1e-12 * np.abs(h).max())

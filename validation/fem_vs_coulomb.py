@@ -33,7 +33,14 @@ DISTANCE = 0.12
 WIDTH = 0.04
 NGRID = 21
 #: the default configuration of the FEM stage (hairfield.fem.stage)
-DEFAULT = {"degree": 2, "mesh_size": 0.01, "probe_mesh_size": 0.0025, "grading": 0.25, "R": 0.5, "boundary": "robin"}
+DEFAULT = {
+    "degree": 2,
+    "mesh_size": 0.01,
+    "probe_mesh_size": 0.0025,
+    "grading": 0.25,
+    "R": 0.5,
+    "boundary": "robin",
+}
 
 
 def tress_charges() -> tuple[np.ndarray, np.ndarray]:
@@ -50,35 +57,71 @@ def patch_of(pos: np.ndarray) -> tuple[Patch, np.ndarray]:
     return Patch.centred(probe, np.array([0.0, 1.0, 0.0]), WIDTH), probe
 
 
-def one(pos: np.ndarray, q: np.ndarray, patch: Patch, ref: tuple[np.ndarray, np.ndarray], cache: Path,
-        *, degree: int, mesh_size: float, probe_mesh_size: float, grading: float, R: float, boundary: str,
-        outer: float = 8.0) -> dict:
+def one(
+    pos: np.ndarray,
+    q: np.ndarray,
+    patch: Patch,
+    ref: tuple[np.ndarray, np.ndarray],
+    cache: Path,
+    *,
+    degree: int,
+    mesh_size: float,
+    probe_mesh_size: float,
+    grading: float,
+    R: float,
+    boundary: str,
+    outer: float = 8.0,
+) -> dict:
     from hairfield.fem.solve import solve
 
     t0 = time.perf_counter()
     c = pos.mean(axis=0)
     nfine = max(2, int(np.ceil(WIDTH / probe_mesh_size)) + 1)
-    spec = MeshSpec(center=tuple(c), outer_radius=R, charge_points=pos, mesh_size=mesh_size,
-                    probe_points=patch.grid(nfine), probe_mesh_size=probe_mesh_size, grading=grading,
-                    outer_size=R / outer)
+    spec = MeshSpec(
+        center=tuple(c),
+        outer_radius=R,
+        charge_points=pos,
+        mesh_size=mesh_size,
+        probe_points=patch.grid(nfine),
+        probe_mesh_size=probe_mesh_size,
+        grading=grading,
+        outer_size=R / outer,
+    )
     m = build_mesh(spec, cache_dir=cache, use_cache=False)
     s = solve(m, pos, q, degree=degree, boundary=boundary)
     pts = patch.grid(NGRID)
     phi, e = s.evaluate(pts)
     total = time.perf_counter() - t0
     t1 = time.perf_counter()
-    s2 = solve(build_mesh(spec, cache_dir=cache), pos, q, degree=degree, boundary=boundary)  # cached mesh
+    s2 = solve(
+        build_mesh(spec, cache_dir=cache), pos, q, degree=degree, boundary=boundary
+    )  # cached mesh
     s2.evaluate(pts)
     resolve = time.perf_counter() - t1
     pr, er = ref
     e_err = float(np.linalg.norm(e - er, axis=1).max() / np.linalg.norm(er, axis=1).max())
     p_err = float(np.abs(phi - pr).max() / np.abs(pr).max())
     return {
-        "degree": degree, "mesh_size": mesh_size, "probe_mesh_size": probe_mesh_size, "grading": grading, "R": R,
-        "boundary": boundary, "outer": outer, "cells": s.cells, "dofs": s.dofs, "iterations": s.solver.iterations,
-        "converged": s.solver.converged, "mesh_s": m.seconds, "solve_s": s.solve_seconds, "total_s": total,
-        "resolve_s": resolve, "E_err": e_err, "phi_err": p_err,
-        "E_err_map": (np.linalg.norm(e - er, axis=1) / np.linalg.norm(er, axis=1).max()).reshape(NGRID, NGRID),
+        "degree": degree,
+        "mesh_size": mesh_size,
+        "probe_mesh_size": probe_mesh_size,
+        "grading": grading,
+        "R": R,
+        "boundary": boundary,
+        "outer": outer,
+        "cells": s.cells,
+        "dofs": s.dofs,
+        "iterations": s.solver.iterations,
+        "converged": s.solver.converged,
+        "mesh_s": m.seconds,
+        "solve_s": s.solve_seconds,
+        "total_s": total,
+        "resolve_s": resolve,
+        "E_err": e_err,
+        "phi_err": p_err,
+        "E_err_map": (np.linalg.norm(e - er, axis=1) / np.linalg.norm(er, axis=1).max()).reshape(
+            NGRID, NGRID
+        ),
     }
 
 
@@ -119,7 +162,9 @@ def run(resolution: str = "coarse") -> dict:
     # compile the forms once (JIT) on a tiny mesh, so the timings below are steady state
     t = time.perf_counter()
     for deg in sorted({c["degree"] for c in configurations(resolution)}):
-        tiny = MeshSpec(center=(0.0, 0.0, 0.0), outer_radius=0.2, charge_points=np.zeros((1, 3)), mesh_size=0.05)
+        tiny = MeshSpec(
+            center=(0.0, 0.0, 0.0), outer_radius=0.2, charge_points=np.zeros((1, 3)), mesh_size=0.05
+        )
         solve(build_mesh(tiny, cache_dir=cache), np.zeros((1, 3)), np.array([1e-12]), degree=deg)
     t_jit = time.perf_counter() - t
     rows = [one(pos, q, patch, ref, cache, **c) for c in configurations(resolution)]
@@ -140,8 +185,22 @@ def run(resolution: str = "coarse") -> dict:
 def main(resolution: str = "full") -> int:
     r = run(resolution)
     d = output_dir("fem_vs_coulomb")
-    keys = ["degree", "probe_mesh_size", "R", "boundary", "outer", "cells", "dofs", "iterations", "mesh_s", "solve_s",
-            "total_s", "resolve_s", "E_err", "phi_err"]
+    keys = [
+        "degree",
+        "probe_mesh_size",
+        "R",
+        "boundary",
+        "outer",
+        "cells",
+        "dofs",
+        "iterations",
+        "mesh_s",
+        "solve_s",
+        "total_s",
+        "resolve_s",
+        "E_err",
+        "phi_err",
+    ]
     rows = [[x[k] * 1e3 if k == "probe_mesh_size" else x[k] for k in keys] for x in r["rows"]]
     df = r["default"]
     rep = [
@@ -153,8 +212,25 @@ def main(resolution: str = "full") -> int:
         f"(`total_s`: mesh + solve + evaluation, no cache; `resolve_s`: the same with the cached mesh). "
         f"Form compilation (JIT) before timing: {r['seconds_jit_warmup']:.1f} s (once per machine).",
         "",
-        md_table(["P", "h_probe mm", "R m", "outer BC", "R/h_outer", "cells", "dofs", "CG its", "mesh s", "solve s", "total s",
-                  "re-solve s", "E err", "phi err"], rows),
+        md_table(
+            [
+                "P",
+                "h_probe mm",
+                "R m",
+                "outer BC",
+                "R/h_outer",
+                "cells",
+                "dofs",
+                "CG its",
+                "mesh s",
+                "solve s",
+                "total s",
+                "re-solve s",
+                "E err",
+                "phi err",
+            ],
+            rows,
+        ),
         "",
         f"**Default (P2, Robin, h = 1 cm at the charges, 2.5 mm over the patch, R = 0.5 m):** worst E error "
         f"{df['E_err']:.2e}, phi error {df['phi_err']:.2e}, {df['total_s']:.1f} s including meshing "
@@ -163,7 +239,7 @@ def main(resolution: str = "full") -> int:
         "What limits the error: with the Robin condition (exact for the monopole; the dipole vanishes "
         "about the charge centroid) the tress's quadrupole and higher moments see the truncation, so P3 "
         "saturates at about 2e-4 on E and 7e-5 on phi at R = 0.5 m (R = 1 m: phi 3e-6). The path to 1e-4: "
-        "P3 with `boundary = \"coulomb\"` (the same Robin operator with the charges' own free-space data "
+        'P3 with `boundary = "coulomb"` (the same Robin operator with the charges\' own free-space data '
         "on the sphere; exact in free space, not independent of the Coulomb sum at the boundary, so the "
         "cross-check itself uses Robin). P1 does not get below about 1 % on E (piecewise-constant field). "
         "The Dirichlet outer boundary (phi = 0) shifts phi by about -Q/(4 pi eps0 R).",
@@ -176,9 +252,15 @@ def main(resolution: str = "full") -> int:
 
     fig, ax = plt.subplots(1, 2, figsize=(11, 4.2))
     for deg, mk in ((1, "s"), (2, "o"), (3, "^")):
-        xs = [x for x in r["rows"] if x["degree"] == deg and x["boundary"] == "robin" and x["R"] == DEFAULT["R"]]
+        xs = [
+            x
+            for x in r["rows"]
+            if x["degree"] == deg and x["boundary"] == "robin" and x["R"] == DEFAULT["R"]
+        ]
         if xs:
-            ax[0].loglog([x["total_s"] for x in xs], [x["E_err"] for x in xs], mk + "-", label=f"P{deg}")
+            ax[0].loglog(
+                [x["total_s"] for x in xs], [x["E_err"] for x in xs], mk + "-", label=f"P{deg}"
+            )
     ax[0].axhline(1e-3, color="k", lw=0.6, ls="--")
     ax[0].axvline(10, color="k", lw=0.6, ls="--")
     ax[0].set_xlabel("wall time incl. meshing, s")

@@ -57,14 +57,33 @@ def run(resolution: str = "coarse") -> dict:
     }
     pp = np.array(list(probes.values()))
     h, hp, hh = (0.01, 0.004, 0.006) if resolution == "coarse" else (0.006, 0.0025, 0.004)
-    spec = MeshSpec(center=tuple(pos.mean(axis=0)), outer_radius=0.8, charge_points=pos, mesh_size=h,
-                    probe_points=pp, probe_mesh_size=hp, head=head, head_mesh_size=hh, grading=0.3, outer_size=0.1)
+    spec = MeshSpec(
+        center=tuple(pos.mean(axis=0)),
+        outer_radius=0.8,
+        charge_points=pos,
+        mesh_size=h,
+        probe_points=pp,
+        probe_mesh_size=hp,
+        head=head,
+        head_mesh_size=hh,
+        grading=0.3,
+        outer_size=0.1,
+    )
     cache = Path(tempfile.mkdtemp(prefix="hairfield-head-"))
     m = build_mesh(spec, cache_dir=cache)
     e_free_probe = evaluate(pos, q, pp, method="direct", regularisation=0.0)[1]
-    e_free_tr = evaluate(pos, q, method="auto", tolerance=1e-6)[1]  # at the tracers, self term excluded
-    rows = {"transparent": {"probes": np.linalg.norm(e_free_probe, axis=1), "tracers_mean": float(np.linalg.norm(e_free_tr, axis=1).mean()),
-                            "probes_full": None, "head_potential": None, "head_charge": None}}
+    e_free_tr = evaluate(pos, q, method="auto", tolerance=1e-6)[
+        1
+    ]  # at the tracers, self term excluded
+    rows = {
+        "transparent": {
+            "probes": np.linalg.norm(e_free_probe, axis=1),
+            "tracers_mean": float(np.linalg.norm(e_free_tr, axis=1).mean()),
+            "probes_full": None,
+            "head_potential": None,
+            "head_charge": None,
+        }
+    }
     for case in CASES:
         kw = {"head": case, "head_potential": HEAD_POTENTIAL, "head_charge": 0.0, "degree": 2}
         corr = solve(m, pos, q, correction=True, **kw)
@@ -88,9 +107,13 @@ def run(resolution: str = "coarse") -> dict:
         "mesh_seconds": m.seconds,
         "seconds": time.perf_counter() - t0,
         "rows": rows,
-        "grounded_change_fieldmeter": float(rows["grounded"]["probes"][0] / base["probes"][0] - 1.0),
+        "grounded_change_fieldmeter": float(
+            rows["grounded"]["probes"][0] / base["probes"][0] - 1.0
+        ),
         "grounded_change_side": float(rows["grounded"]["probes"][1] / base["probes"][1] - 1.0),
-        "grounded_change_tracers": float(rows["grounded"]["tracers_mean"] / base["tracers_mean"] - 1.0),
+        "grounded_change_tracers": float(
+            rows["grounded"]["tracers_mean"] / base["tracers_mean"] - 1.0
+        ),
         "total_charge": float(q.sum()),
     }
 
@@ -105,8 +128,12 @@ def main(resolution: str = "full") -> int:
         row = [case]
         for i in range(len(names)):
             full = "" if v["probes_full"] is None else f" ({v['probes_full'][i]:.1f})"
-            row.append(f"{v['probes'][i]:.1f}{full} ({100 * (v['probes'][i] / base['probes'][i] - 1):+.1f} %)")
-        row.append(f"{v['tracers_mean']:.0f} ({100 * (v['tracers_mean'] / base['tracers_mean'] - 1):+.1f} %)")
+            row.append(
+                f"{v['probes'][i]:.1f}{full} ({100 * (v['probes'][i] / base['probes'][i] - 1):+.1f} %)"
+            )
+        row.append(
+            f"{v['tracers_mean']:.0f} ({100 * (v['tracers_mean'] / base['tracers_mean'] - 1):+.1f} %)"
+        )
         row.append("-" if v["head_potential"] is None else f"{v['head_potential']:.1f}")
         row.append("-" if v["head_charge"] is None else f"{v['head_charge']:.3e}")
         table.append(row)
@@ -118,7 +145,9 @@ def main(resolution: str = "full") -> int:
         f"{r['seconds']:.0f} s in all. |E| in V/m: Coulomb field + FEM head correction; in brackets the full "
         "point-source FEM solve at the probes (the two routes agree), and the change against the transparent head.",
         "",
-        md_table(["head", *names, "mean |E| at the tracers", "head potential V", "head charge C"], table),
+        md_table(
+            ["head", *names, "mean |E| at the tracers", "head potential V", "head charge C"], table
+        ),
         "",
         f"A grounded head changes |E| at the fieldmeter probe by {100 * r['grounded_change_fieldmeter']:+.1f} %, "
         f"at the side probe by {100 * r['grounded_change_side']:+.1f} %, and the mean field at the tracers by "
@@ -137,7 +166,12 @@ def main(resolution: str = "full") -> int:
     x = np.arange(len(cases))
     for i, n in enumerate(names):
         ax.bar(x + 0.27 * (i - 1), [r["rows"][c]["probes"][i] for c in cases], 0.27, label=n)
-    ax.bar(x + 0.27, [r["rows"][c]["tracers_mean"] / 10 for c in cases], 0.27, label="mean at tracers / 10")
+    ax.bar(
+        x + 0.27,
+        [r["rows"][c]["tracers_mean"] / 10 for c in cases],
+        0.27,
+        label="mean at tracers / 10",
+    )
     ax.set_xticks(x, cases)
     ax.set_ylabel("|E|, V/m")
     ax.set_yscale("log")

@@ -25,7 +25,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import output_dir  # noqa: E402
 
-PVSCRIPT = r'''
+PVSCRIPT = r"""
 import json, sys
 from paraview.simple import *
 args = json.loads(sys.argv[1])
@@ -72,7 +72,7 @@ rng = slc.PointData["absE"].GetRange()
 info["slice_absE_range"] = list(rng)
 with open(args["info"], "w") as fh:
     json.dump(info, fh)
-'''
+"""
 
 
 def tools() -> tuple[str | None, str | None]:
@@ -93,15 +93,27 @@ def write_inputs(folder: Path) -> dict:
     pos, q = tress_charges()
     nodes = run_scene(None).nodes
     c = pos.mean(axis=0)
-    spec = MeshSpec(center=tuple(c), outer_radius=0.5, charge_points=pos, mesh_size=0.006, probe_mesh_size=0.01,
-                    grading=0.25, outer_size=0.0625)
+    spec = MeshSpec(
+        center=tuple(c),
+        outer_radius=0.5,
+        charge_points=pos,
+        mesh_size=0.006,
+        probe_mesh_size=0.01,
+        grading=0.25,
+        outer_size=0.0625,
+    )
     s = solve(build_mesh(spec, cache_dir=folder / "cache"), pos, q, degree=2)
     files = write_fem_files(folder, s.phi, field_space="P1", vtx=False)
     write_vtp(folder / "fibers.vtp", [f[np.isfinite(f).all(axis=1)] for f in nodes])
     e = np.linalg.norm(s.evaluate(c[None] + np.array([[0.0, 0.13, 0.0]]))[1], axis=1)[0]
-    return {"field": str(files["field"].resolve()), "potential": str(files["potential"].resolve()),
-            "fibers": str((folder / "fibers.vtp").resolve()), "center": c.tolist(), "E_13cm": float(e),
-            "cells": s.cells}
+    return {
+        "field": str(files["field"].resolve()),
+        "potential": str(files["potential"].resolve()),
+        "fibers": str((folder / "fibers.vtp").resolve()),
+        "center": c.tolist(),
+        "E_13cm": float(e),
+        "cells": s.cells,
+    }
 
 
 def run(resolution: str = "coarse") -> dict:
@@ -113,12 +125,23 @@ def run(resolution: str = "coarse") -> dict:
     args = write_inputs(work)
     out = output_dir("paraview_check")
     png = out / "paraview_slice.png"
-    args.update({"png": str(png.resolve()), "info": str((work / "info.json").resolve()),
-                 "emin": max(args["E_13cm"] / 10, 1.0), "emax": args["E_13cm"] * 100})
+    args.update(
+        {
+            "png": str(png.resolve()),
+            "info": str((work / "info.json").resolve()),
+            "emin": max(args["E_13cm"] / 10, 1.0),
+            "emax": args["E_13cm"] * 100,
+        }
+    )
     (work / "render.py").write_text(PVSCRIPT)
     t = time.perf_counter()
-    p = subprocess.run([xvfb, "-a", pvbatch, str((work / "render.py").resolve()), json.dumps(args)],
-                       capture_output=True, text=True, timeout=600, cwd="/")
+    p = subprocess.run(
+        [xvfb, "-a", pvbatch, str((work / "render.py").resolve()), json.dumps(args)],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        cwd="/",
+    )
     seconds = time.perf_counter() - t
     if p.returncode != 0 or not png.is_file():
         raise RuntimeError(f"pvbatch failed ({p.returncode}): {p.stderr[-2000:]}")
@@ -129,8 +152,15 @@ def run(resolution: str = "coarse") -> dict:
     rgb = img[..., :3]
     nonwhite = float((rgb.min(axis=2) < 0.95).mean())
     colours = int(len(np.unique((rgb * 31).astype(np.int32).reshape(-1, 3), axis=0)))
-    return {"png": str(png), "pvbatch_seconds": seconds, "nonwhite_fraction": nonwhite, "colours": colours,
-            "shape": list(img.shape), **info, "cells_written": args["cells"]}
+    return {
+        "png": str(png),
+        "pvbatch_seconds": seconds,
+        "nonwhite_fraction": nonwhite,
+        "colours": colours,
+        "shape": list(img.shape),
+        **info,
+        "cells_written": args["cells"],
+    }
 
 
 def main(resolution: str = "coarse") -> int:

@@ -60,15 +60,29 @@ def run(resolution: str = "coarse") -> dict:
         ("grounded head (-y, behind)", (0.0, -1.0, 0.0), HeadShape.parametric(HEAD_CENTER)),
     ):
         probe = point_from_surface(pos, np.array(direction), 0.12)
-        spec = MeshSpec(center=tuple(pos.mean(axis=0)), outer_radius=0.5 if head is None else 0.8, charge_points=pos,
-                        mesh_size=0.01, probe_points=probe[None], probe_mesh_size=hp, head=head, head_mesh_size=0.006,
-                        grading=0.25 if head is None else 0.3, outer_size=0.0625 if head is None else 0.1)
+        spec = MeshSpec(
+            center=tuple(pos.mean(axis=0)),
+            outer_radius=0.5 if head is None else 0.8,
+            charge_points=pos,
+            mesh_size=0.01,
+            probe_points=probe[None],
+            probe_mesh_size=hp,
+            head=head,
+            head_mesh_size=0.006,
+            grading=0.25 if head is None else 0.3,
+            outer_size=0.0625 if head is None else 0.1,
+        )
         m = build_mesh(spec, cache_dir=cache)
         s = solve(m, pos, q, degree=2, head="transparent" if head is None else "grounded")
         e_fem = float(np.linalg.norm(s.evaluate(probe[None])[1][0]))
-        e_coul = float(np.linalg.norm(evaluate(pos, q, probe[None], method="direct", regularisation=0.0)[1][0]))
+        e_coul = float(
+            np.linalg.norm(evaluate(pos, q, probe[None], method="direct", regularisation=0.0)[1][0])
+        )
         cases[name] = {
-            "probe": probe.tolist(), "E_fem": e_fem, "E_coulomb": e_coul, "cells": s.cells,
+            "probe": probe.tolist(),
+            "E_fem": e_fem,
+            "E_coulomb": e_coul,
+            "cells": s.cells,
             # linear in the charge at fixed shape
             "density_for": {f"{int(e / 1e3)} kV/m": PAPER_DENSITY * e / e_fem for e in PATENT},
         }
@@ -89,14 +103,26 @@ def main(resolution: str = "full") -> int:
         ["field 12 cm from the tress, FEM (no head)", f"{free['E_fem'] / 1e3:.3f} kV/m"],
         ["field 12 cm from the tress, Coulomb direct sum", f"{free['E_coulomb'] / 1e3:.3f} kV/m"],
         ["field 12 cm behind the tress on a grounded head, FEM", f"{gh['E_fem'] / 1e3:.3f} kV/m"],
-        ["mean field at the tracers (Coulomb engine)", f"{r['mean_field_tracers'] / 1e3:.1f} kV/m "
-         f"(median {r['median_field_tracers'] / 1e3:.1f})"],
+        [
+            "mean field at the tracers (Coulomb engine)",
+            f"{r['mean_field_tracers'] / 1e3:.1f} kV/m "
+            f"(median {r['median_field_tracers'] / 1e3:.1f})",
+        ],
         ["the paper: mean field at the tracers", f"{PAPER_MEAN / 1e3:.0f} kV/m"],
-        ["the patent: fieldmeter 12 cm from the tress", f"{PATENT[0] / 1e3:.0f}-{PATENT[1] / 1e3:.0f} kV/m"],
+        [
+            "the patent: fieldmeter 12 cm from the tress",
+            f"{PATENT[0] / 1e3:.0f}-{PATENT[1] / 1e3:.0f} kV/m",
+        ],
     ]
-    inv = [[name, f"{c['density_for']['20 kV/m']:.3g}", f"{c['density_for']['120 kV/m']:.3g}",
-            f"{c['density_for']['20 kV/m'] / PAPER_DENSITY:.0f}x - {c['density_for']['120 kV/m'] / PAPER_DENSITY:.0f}x"]
-           for name, c in r["cases"].items()]
+    inv = [
+        [
+            name,
+            f"{c['density_for']['20 kV/m']:.3g}",
+            f"{c['density_for']['120 kV/m']:.3g}",
+            f"{c['density_for']['20 kV/m'] / PAPER_DENSITY:.0f}x - {c['density_for']['120 kV/m'] / PAPER_DENSITY:.0f}x",
+        ]
+        for name, c in r["cases"].items()
+    ]
     rep = [
         "# The patent's fieldmeter and the paper's tress",
         "",
@@ -122,10 +148,18 @@ def main(resolution: str = "full") -> int:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(7, 3.8))
-    labels = ["FEM\n12 cm", "Coulomb\n12 cm", "grounded head\n12 cm", "mean at\ntracers", "paper\nmean"]
+    labels = [
+        "FEM\n12 cm",
+        "Coulomb\n12 cm",
+        "grounded head\n12 cm",
+        "mean at\ntracers",
+        "paper\nmean",
+    ]
     vals = [free["E_fem"], free["E_coulomb"], gh["E_fem"], r["mean_field_tracers"], PAPER_MEAN]
     ax.bar(labels, np.array(vals) / 1e3, color=["C0", "C1", "C2", "C3", "C4"])
-    ax.axhspan(PATENT[0] / 1e3, PATENT[1] / 1e3, color="0.85", zorder=0, label="patent fieldmeter, 12 cm")
+    ax.axhspan(
+        PATENT[0] / 1e3, PATENT[1] / 1e3, color="0.85", zorder=0, label="patent fieldmeter, 12 cm"
+    )
     ax.set_yscale("log")
     ax.set_ylabel("|E|, kV/m")
     ax.legend(loc="upper left", fontsize=8)

@@ -72,7 +72,9 @@ def write_xdmf(path: Path | str, function: Any, *, name: str | None = None) -> P
     return path
 
 
-def write_fem_files(folder: Path | str, phi: Any, *, field_space: str = "P1", vtx: bool = True) -> dict[str, Path]:
+def write_fem_files(
+    folder: Path | str, phi: Any, *, field_space: str = "P1", vtx: bool = True
+) -> dict[str, Path]:
     """Write ``potential.xdmf``, ``field.xdmf`` and (P2/P3) ``potential.bp`` into `folder`.
 
     Parameters
@@ -116,4 +118,8 @@ def read_xdmf(path: Path | str) -> tuple[FloatArray, dict[str, FloatArray], dict
         points, _cells = r.read_points_cells()
         _t, point_data, cell_data = r.read_data(0)
     cd = {k: np.concatenate([np.asarray(b) for b in v]) for k, v in cell_data.items()}
-    return np.asarray(points, dtype=np.float64), {k: np.asarray(v) for k, v in point_data.items()}, cd
+    return (
+        np.asarray(points, dtype=np.float64),
+        {k: np.asarray(v) for k, v in point_data.items()},
+        cd,
+    )

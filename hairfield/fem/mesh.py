@@ -113,7 +113,9 @@ class HeadShape:
     @staticmethod
     def ellipsoid(center: Vec3, semi_axes: Vec3) -> HeadShape:
         """An ellipsoid head with `semi_axes` about `center`, m."""
-        return HeadShape(((tuple(map(float, center)), tuple(map(float, semi_axes))),), (), "ellipsoid")  # type: ignore[arg-type]
+        return HeadShape(
+            ((tuple(map(float, center)), tuple(map(float, semi_axes))),), (), "ellipsoid"
+        )  # type: ignore[arg-type]
 
     @staticmethod
     def parametric(center: Vec3 = (0.0, 0.0, 0.0)) -> HeadShape:
@@ -121,7 +123,11 @@ class HeadShape:
         c = np.asarray(center, dtype=np.float64)
         ells = tuple((tuple((np.asarray(e) + c).tolist()), ax) for e, ax in PARAMETRIC_ELLIPSOIDS)
         (nx, ny), r, z0, z1 = PARAMETRIC_NECK
-        cyl = ((float(nx + c[0]), float(ny + c[1]), float(z0 + c[2])), (0.0, 0.0, float(z1 - z0)), float(r))
+        cyl = (
+            (float(nx + c[0]), float(ny + c[1]), float(z0 + c[2])),
+            (0.0, 0.0, float(z1 - z0)),
+            float(r),
+        )
         return HeadShape(ells, (cyl,), "parametric")  # type: ignore[arg-type]
 
     def bounds(self) -> tuple[FloatArray, FloatArray]:
@@ -274,7 +280,9 @@ def estimate_cells(spec: MeshSpec) -> int:
     return int(n)
 
 
-def build_mesh(spec: MeshSpec, *, cache_dir: Path | None = None, use_cache: bool = True, threads: int = 0) -> MeshResult:
+def build_mesh(
+    spec: MeshSpec, *, cache_dir: Path | None = None, use_cache: bool = True, threads: int = 0
+) -> MeshResult:
     """Mesh the air volume of `spec` with gmsh (HXT), or reuse the cached mesh.
 
     Parameters
@@ -344,7 +352,9 @@ def _check_spec(spec: MeshSpec) -> None:
                     "the outer sphere must enclose every charge and probe"
                 )
     if spec.mesh_size >= spec.outer_radius:
-        raise ValueError(f"mesh_size = {spec.mesh_size:g} m: must be smaller than outer_radius = {spec.outer_radius:g} m")
+        raise ValueError(
+            f"mesh_size = {spec.mesh_size:g} m: must be smaller than outer_radius = {spec.outer_radius:g} m"
+        )
 
 
 def _mesh_model(gmsh: object, spec: MeshSpec, threads: int) -> int:

@@ -23,7 +23,14 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from .mesh import DEFAULT_GRADING, HeadShape, MeshResult, MeshSpec, Patch, build_mesh, estimate_cells
+from .mesh import (
+    HeadShape,
+    MeshResult,
+    MeshSpec,
+    Patch,
+    build_mesh,
+    estimate_cells,
+)
 
 log = logging.getLogger(__name__)
 FloatArray = NDArray[np.float64]
@@ -86,7 +93,9 @@ def head_shape_of(scene: Any) -> HeadShape | None:
     if head.mesh is not None:
         from ..errors import NotImplementedYetError
 
-        raise NotImplementedYetError("head.mesh", str(head.mesh), "the FEM takes the parametric or ellipsoid head")
+        raise NotImplementedYetError(
+            "head.mesh", str(head.mesh), "the FEM takes the parametric or ellipsoid head"
+        )
     if head.shape == "ellipsoid":
         return HeadShape.ellipsoid(head.center, head.semi_axes)
     if head.shape == "parametric":
@@ -106,10 +115,18 @@ def settings(
     if fem is None:
         raise ValueError("the scene has no [fem] section")
     pos = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
-    probes = np.zeros((0, 3)) if probe_points is None else np.asarray(probe_points, dtype=np.float64).reshape(-1, 3)
+    probes = (
+        np.zeros((0, 3))
+        if probe_points is None
+        else np.asarray(probe_points, dtype=np.float64).reshape(-1, 3)
+    )
     hs = head_shape_of(scene)
     if fem.head != "transparent" and hs is None:
-        raise SceneError("fem.head", fem.head, "a conductor head needs a [head] section (shape = 'ellipsoid' or 'parametric')")
+        raise SceneError(
+            "fem.head",
+            fem.head,
+            "a conductor head needs a [head] section (shape = 'ellipsoid' or 'parametric')",
+        )
     if len(pos):
         center = pos.mean(axis=0)
     elif len(probes):
@@ -132,14 +149,26 @@ def settings(
     reach = [np.linalg.norm(a - center, axis=1).max() for a in (pos, fine_pts) if len(a)]
     if hs is not None:
         lo, hi = hs.bounds()
-        corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+        corners = np.array(
+            [[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])]
+        )
         reach.append(float(np.linalg.norm(corners - center, axis=1).max()))
         inside = hs.contains(pos)
         if inside.any():
-            raise SceneError("fem.head", fem.head, f"{int(inside.sum())} charge(s) lie inside the conductor head")
-    R = fem.outer_radius if fem.outer_radius is not None else max(DEFAULT_MIN_OUTER_RADIUS, 3.0 * max(reach, default=0.0))
+            raise SceneError(
+                "fem.head", fem.head, f"{int(inside.sum())} charge(s) lie inside the conductor head"
+            )
+    R = (
+        fem.outer_radius
+        if fem.outer_radius is not None
+        else max(DEFAULT_MIN_OUTER_RADIUS, 3.0 * max(reach, default=0.0))
+    )
     if reach and R <= max(reach):
-        raise SceneError("fem.outer_radius", R, f"must exceed {max(reach):.3g} m (the farthest charge, probe or head point from the centre)")
+        raise SceneError(
+            "fem.outer_radius",
+            R,
+            f"must exceed {max(reach):.3g} m (the farthest charge, probe or head point from the centre)",
+        )
     grading = getattr(fem, "grading", None) or DEFAULT_GRADING_STAGE
     spec = MeshSpec(
         center=tuple(center.tolist()),  # type: ignore[arg-type]
@@ -222,11 +251,21 @@ def run_stage(
     mres = comm.bcast(mres, root=0)
     assert mres is not None
     sol = solve(
-        mres, positions, charges, degree=st.degree, boundary=st.boundary, head=st.head,
-        head_potential=st.head_potential, head_charge=st.head_charge, solver=st.solver, comm=comm,
+        mres,
+        positions,
+        charges,
+        degree=st.degree,
+        boundary=st.boundary,
+        head=st.head,
+        head_potential=st.head_potential,
+        head_charge=st.head_charge,
+        solver=st.solver,
+        comm=comm,
     )
     pot, fld = sol.evaluate(pp) if len(pp) else (np.zeros(0), np.zeros((0, 3)))
-    probe_out = {n: {"potential": float(pot[i]), "field": fld[i].tolist()} for i, n in enumerate(names)}
+    probe_out = {
+        n: {"potential": float(pot[i]), "field": fld[i].tolist()} for i, n in enumerate(names)
+    }
     patch_out = None
     if st.patch is not None:
         g = st.patch.grid(st.patch_resolution)
@@ -246,16 +285,24 @@ def run_stage(
     return FemStageResult(summary, probe_out, patch_out, sol, files)
 
 
-def relative_difference(fem: dict[str, Any], ref_potential: float, ref_field: FloatArray) -> dict[str, float]:
+def relative_difference(
+    fem: dict[str, Any], ref_potential: float, ref_field: FloatArray
+) -> dict[str, float]:
     """``fem_vs_coulomb`` of one probe: relative difference of the potential and of the field vector."""
     rf = np.asarray(ref_field, dtype=np.float64)
-    dphi = abs(fem["potential"] - ref_potential) / abs(ref_potential) if ref_potential != 0 else float("nan")
+    dphi = (
+        abs(fem["potential"] - ref_potential) / abs(ref_potential)
+        if ref_potential != 0
+        else float("nan")
+    )
     nf = float(np.linalg.norm(rf))
     de = float(np.linalg.norm(np.asarray(fem["field"]) - rf) / nf) if nf > 0 else float("nan")
     return {"potential": float(dphi), "field": de}
 
 
-def point_from_surface(points: FloatArray, direction: FloatArray, distance: float, *, at: FloatArray | None = None) -> FloatArray:
+def point_from_surface(
+    points: FloatArray, direction: FloatArray, distance: float, *, at: FloatArray | None = None
+) -> FloatArray:
     """A probe `distance` m beyond the surface of a point cloud along `direction`.
 
     The point lies on the line through `at` (default: the centroid) along `direction`,
@@ -291,8 +338,10 @@ def plan_stage(scene: Any) -> tuple[bool, str, float]:
     fem = scene.fem
     if fem is None:
         return False, "no [fem] section: no gmsh, no DOLFINx", 0.0
-    sources = scene.charged or (fem.head == "potential" and fem.head_potential != 0) or (
-        fem.head == "floating" and fem.head_charge != 0
+    sources = (
+        scene.charged
+        or (fem.head == "potential" and fem.head_potential != 0)
+        or (fem.head == "floating" and fem.head_charge != 0)
     )
     if not sources:
         return False, "[fem] but no charge and no charged head: the field is zero", 0.0
@@ -327,7 +376,9 @@ def merge_summary(summary: dict[str, Any], result: FemStageResult) -> None:
         entry = probes.setdefault(name, {})
         entry["fem"] = val
         if "potential" in entry and "field" in entry:
-            entry["fem_vs_coulomb"] = relative_difference(val, entry["potential"], np.asarray(entry["field"]))
+            entry["fem_vs_coulomb"] = relative_difference(
+                val, entry["potential"], np.asarray(entry["field"])
+            )
 
 
 def run_scene(scene: Any, out: Path | None = None, *, comm: Any = None) -> dict[str, Any]:
@@ -364,7 +415,9 @@ def run_scene(scene: Any, out: Path | None = None, *, comm: Any = None) -> dict[
         entry: dict[str, Any] = {"position": probes[name].tolist(), "fem": val}
         if name in coul:
             entry["coulomb"] = {"potential": coul[name]["potential"], "field": coul[name]["field"]}
-            entry["fem_vs_coulomb"] = relative_difference(val, coul[name]["potential"], np.asarray(coul[name]["field"]))
+            entry["fem_vs_coulomb"] = relative_difference(
+                val, coul[name]["potential"], np.asarray(coul[name]["field"])
+            )
         summary["probes"][name] = entry
     if out is not None and comm.rank == 0:
         from ..output import write_summary
@@ -375,7 +428,9 @@ def run_scene(scene: Any, out: Path | None = None, *, comm: Any = None) -> dict[
     return summary
 
 
-def tracers_of(scene: Any, nodes: FloatArray, *, line_density: float | None = None) -> tuple[FloatArray, FloatArray]:
+def tracers_of(
+    scene: Any, nodes: FloatArray, *, line_density: float | None = None
+) -> tuple[FloatArray, FloatArray]:
     """Tracer positions (M, 3) m and charges (M,) C of `scene` on fiber nodes (F, n+1, 3).
 
     `line_density` (C/m) overrides the scene's ``[charge] line_density``; without either
@@ -385,12 +440,18 @@ def tracers_of(scene: Any, nodes: FloatArray, *, line_density: float | None = No
     from ..material import from_scene
     from ..tracers import tracer_map_for_system
 
-    lam = line_density if line_density is not None else (scene.charge.line_density if scene.charged else 0.0)
+    lam = (
+        line_density
+        if line_density is not None
+        else (scene.charge.line_density if scene.charged else 0.0)
+    )
     if lam == 0.0:
         return np.zeros((0, 3)), np.zeros(0)
     rho = scene.charge.tracer_density if scene.charge is not None else 330.0
     _, system = system_for_scene(scene, from_scene(scene.environment.humidity, scene.material))
     counts = system.segments_per_fiber + 1
-    flat = np.concatenate([np.asarray(nodes)[f, : counts[f]] for f in range(system.n_fibers)], axis=0)
+    flat = np.concatenate(
+        [np.asarray(nodes)[f, : counts[f]] for f in range(system.n_fibers)], axis=0
+    )
     tm = tracer_map_for_system(system, line_density=lam, tracer_density=rho)
     return tm.positions(flat), tm.charges

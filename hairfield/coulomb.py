@@ -15,6 +15,8 @@ themselves with the self term excluded. Engines (``method=``):
   square root), differences formed in float64 per target block, float64 accumulation,
   and the pairs closer than 1 mm in float64 (`_mixed_raw` says why and how). About
   2-3 times faster than ``direct``; measured field error on the tress 3e-8 (L2).
+- ``"tree"``: our Barnes-Hut treecode with quadrupoles (`hairfield.treecode` says why
+  we wrote one), parallel, O(N log N), theta set from the tolerance.
 - ``"fmm"``: the fast multipole method of FMM3D (`fmm3dpy.lfmm3d`), wrapped in one
   adapter, `_fmm_raw`, that handles its (3, n) layout, its 1/(4 pi r) kernel, the sign
   of its gradient and its error code.
@@ -85,7 +87,7 @@ DEFAULT_REGULARISATION = 5.0e-5
 #: field errors at eps = tolerance stay below the tolerance (tests/test_coulomb.py).
 FMM_EPS_FACTOR = 1.0
 
-METHODS = ("auto", "direct", "mixed", "fmm")
+METHODS = ("auto", "direct", "mixed", "tree", "fmm")
 
 
 # ----------------------------------------------------------------------------- direct sum
@@ -347,6 +349,18 @@ def _mixed_raw(
     return pot, field
 
 
+def _with_threads(threads: int | None, fn: Any, *args: Any) -> Any:
+    """Call fn(*args) with numba's thread count set to `threads` (None: unchanged)."""
+    if threads is None:
+        return fn(*args)
+    old = numba.get_num_threads()
+    numba.set_num_threads(max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS)))
+    try:
+        return fn(*args)
+    finally:
+        numba.set_num_threads(old)
+
+
 # ----------------------------------------------------------------------------- FMM3D adapter
 def _fmm_raw(
     sources: FloatArray, charges: FloatArray, targets: FloatArray | None, eps: float
@@ -472,8 +486,11 @@ def _check_points(name: str, x: Any) -> FloatArray:
 #: (validation/bench_coulomb.py; development machine, other jobs running)
 PAIRS_PER_SECOND = {"direct": 1.1e9, "mixed": 2.2e9}
 #: fixed and per-point overheads (KD-tree of the near pairs, FMM tree set-up), s
-OVERHEAD_SECONDS = {"direct": 1e-4, "mixed": 2e-3, "fmm": 5e-3}
-OVERHEAD_SECONDS_PER_POINT = {"direct": 0.0, "mixed": 2e-6, "fmm": 0.0}
+OVERHEAD_SECONDS = {"direct": 1e-4, "mixed": 2e-3, "tree": 2e-3, "fmm": 5e-3}
+OVERHEAD_SECONDS_PER_POINT = {"direct": 0.0, "mixed": 2e-6, "tree": 0.0, "fmm": 0.0}
+#: measured treecode cost per point (sources + targets) at theta = 0.5, 2 threads, s;
+#: it grows about as theta^-3 (validation/bench_coulomb.py)
+TREE_SECONDS_PER_POINT = 4.2e-6
 #: measured fmm3dpy wheel (single-threaded) cost per point (sources + targets), s,
 #: at eps 1e-3 and 1e-6, same benchmark; interpolated log-linearly in the digits
 FMM_SECONDS_PER_POINT = {3: 3.3e-5, 6: 1.2e-4}
@@ -511,6 +528,11 @@ def estimate_seconds(
     fixed = OVERHEAD_SECONDS[method] + OVERHEAD_SECONDS_PER_POINT[method] * (n_sources + n_targets)
     if method in PAIRS_PER_SECOND:
         return fixed + float(n_sources) * float(n_targets) / PAIRS_PER_SECOND[method]
+    if method == "tree":
+        from .treecode import theta_for_tolerance
+
+        per = TREE_SECONDS_PER_POINT * (0.5 / theta_for_tolerance(tolerance)) ** 3
+        return fixed + (n_sources + n_targets) * per
     digits = -math.log10(max(min(tolerance, 1.0), 1e-15))
     c3, c6 = FMM_SECONDS_PER_POINT[3], FMM_SECONDS_PER_POINT[6]
     per_point = c3 * (c6 / c3) ** ((digits - 3.0) / 3.0)
@@ -549,7 +571,7 @@ def choose_method(
     if tolerance >= MIXED_MIN_TOLERANCE and not targets:
         options.append("mixed")
     if tolerance >= AUTO_FMM_MIN_TOLERANCE:
-        options.append("fmm")
+        options.extend(["tree", "fmm"])
     return min(options, key=lambda m: estimate_seconds(n_sources, n_targets, m, tolerance))
 
 
@@ -633,6 +655,10 @@ def evaluate(
         pot, e = _direct_raw(x, q, x if y is None else y, threads)
     elif chosen == "mixed":
         pot, e = _mixed_raw(x, q, y, threads)
+    elif chosen == "tree":
+        from .treecode import tree_raw
+
+        pot, e = _with_threads(threads, tree_raw, x, q, y, tolerance)
     else:
         pot, e = _fmm_raw(x, q, y, FMM_EPS_FACTOR * tolerance)
     t1 = time.perf_counter()

@@ -32,7 +32,7 @@ def test_constant_is_si():
     assert K_COULOMB == pytest.approx(1 / (4 * math.pi * 8.8541878128e-12), rel=1e-12)
 
 
-@pytest.mark.parametrize("method", ["direct", "mixed", "fmm"])
+@pytest.mark.parametrize("method", ["direct", "mixed", "tree", "fmm"])
 def test_two_charges_by_hand(method):
     # +1 nC at the origin, -2 nC 10 cm along x
     x = np.array([[0.0, 0.0, 0.0], [0.1, 0.0, 0.0]])
@@ -114,6 +114,39 @@ def test_mixed_is_continuous_across_its_near_radius():
     t = np.stack([r, np.zeros_like(r), np.zeros_like(r)], axis=1)
     _, e = evaluate(x, np.array([1e-12]), t, method="mixed", tolerance=1e-6)
     np.testing.assert_allclose(e[:, 0], K * 1e-12 / r**2, rtol=1e-6)
+
+
+@pytest.mark.parametrize("tolerance", [1e-2, 1e-3, 1e-4])
+@pytest.mark.parametrize("signs", ["one", "mixed"])
+def test_tree_meets_its_tolerance(tolerance, signs):
+    rng = np.random.default_rng(12)
+    if signs == "one":
+        x = hair_cloud(150, 60, seed=13)
+        q = np.full(len(x), -7.8e-14)
+    else:
+        x = rng.uniform(-0.05, 0.05, size=(9000, 3))
+        q = rng.normal(size=9000) * 1e-13
+    _, e0 = evaluate(x, q, method="direct")
+    info = {}
+    _, e = evaluate(x, q, method="tree", tolerance=tolerance, info=info)
+    err = field_error(e, e0)
+    assert info["method"] == "tree" and 0 < err <= tolerance
+    # targets path: a separate target tree
+    t = rng.uniform(-0.06, 0.06, size=(3000, 3)) + x.mean(axis=0)
+    _, et0 = evaluate(x, q, t, method="direct")
+    _, et = evaluate(x, q, t, method="tree", tolerance=tolerance)
+    assert field_error(et, et0) <= tolerance
+
+
+def test_tree_handles_duplicates_and_degenerate_sets():
+    # all charges on a line, and coincident points deeper than the Morton resolution
+    x = np.zeros((500, 3))
+    x[:, 2] = np.linspace(0, 0.3, 500)
+    x[250:260] = x[250]
+    q = np.full(500, 1e-13)
+    _, e0 = evaluate(x, q, method="direct")
+    _, e = evaluate(x, q, method="tree", tolerance=1e-3)
+    assert np.all(np.isfinite(e)) and field_error(e, e0) <= 1e-3
 
 
 @pytest.mark.parametrize("tolerance", [1e-3, 1e-6])
@@ -212,7 +245,7 @@ def test_auto_picks_by_size_and_tolerance():
     assert coulomb.choose_method(10, 10, 1e-6) == "direct"
     assert coulomb.choose_method(29_700, 29_700, 1e-6) == "mixed"
     assert coulomb.choose_method(29_700, 29_700, 1e-8) == "direct"
-    assert coulomb.choose_method(1_000_000, 1_000_000, 1e-3) == "fmm"
+    assert coulomb.choose_method(1_000_000, 1_000_000, 1e-3) == "tree"
     assert coulomb.choose_method(1_000_000, 1_000_000, 1e-14) == "direct"
     info = {}
     evaluate(np.zeros((1, 3)), np.ones(1), np.ones((1, 3)), info=info)
@@ -247,8 +280,8 @@ def test_auto_picks_by_size_and_tolerance():
         ),
         ({"positions": np.zeros((2, 3)), "charges": np.ones(2), "tolerance": -1e-3}, "tolerance"),
         (
-            {"positions": np.zeros((2, 3)), "charges": np.ones(2), "method": "tree"},
-            "method = 'tree'",
+            {"positions": np.zeros((2, 3)), "charges": np.ones(2), "method": "octree"},
+            "method = 'octree'",
         ),
         (
             {"positions": np.zeros((2, 3)), "charges": np.ones(2), "regularisation": -1.0},

@@ -97,15 +97,19 @@ class Strands:
         """From a list of (n_s, 3) arrays."""
         counts = np.array([len(s) for s in strands], dtype=np.int64)
         off = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
-        pts = np.concatenate([np.asarray(s, dtype=np.float64).reshape(-1, 3) for s in strands]) if strands else np.zeros((0, 3))
+        pts = (
+            np.concatenate([np.asarray(s, dtype=np.float64).reshape(-1, 3) for s in strands])
+            if strands
+            else np.zeros((0, 3))
+        )
         return cls(pts, off)
 
     def to_list(self) -> list[FloatArray]:
-        """A list of (n_s, 3) arrays."""
+        """Return a list of (n_s, 3) arrays."""
         return [self.strand(s) for s in range(self.n_strands)]
 
     def scaled(self, factor: float) -> Strands:
-        """The strands with coordinates multiplied by `factor`."""
+        """Return the strands with coordinates multiplied by `factor`."""
         return Strands(self.points * factor, self.offsets)
 
     def cleaned(self) -> Strands:
@@ -143,7 +147,9 @@ def read(path: str | Path, *, units: str = "m") -> Strands:
     suffix = path.suffix.lower()
     readers = {".hair": read_hair, ".data": read_data, ".ply": read_ply}
     if suffix not in readers:
-        raise HairFileError(f"{path}: unknown strand format {suffix!r}; known: {', '.join(FORMATS)}")
+        raise HairFileError(
+            f"{path}: unknown strand format {suffix!r}; known: {', '.join(FORMATS)}"
+        )
     return readers[suffix](path).scaled(UNITS[units])
 
 
@@ -166,11 +172,17 @@ def read_hair(path: str | Path) -> Strands:
     if not flags & 2:
         raise HairFileError(f"{path}: the file has no point array (flags = {flags:#x})")
     if int((seg + 1).sum()) != n_points:
-        raise HairFileError(f"{path}: segment counts give {int((seg + 1).sum())} points, header says {n_points}")
+        raise HairFileError(
+            f"{path}: segment counts give {int((seg + 1).sum())} points, header says {n_points}"
+        )
     need = 12 * n_points
     if len(buf) < pos + need:
         raise HairFileError(f"{path}: truncated point array ({len(buf) - pos} of {need} bytes)")
-    pts = np.frombuffer(buf, dtype="<f4", count=3 * n_points, offset=pos).reshape(-1, 3).astype(np.float64)
+    pts = (
+        np.frombuffer(buf, dtype="<f4", count=3 * n_points, offset=pos)
+        .reshape(-1, 3)
+        .astype(np.float64)
+    )
     off = np.concatenate([[0], np.cumsum(seg + 1)]).astype(np.int64)
     return Strands(pts, off)
 
@@ -193,7 +205,11 @@ def read_data(path: str | Path) -> Strands:
         pos += 4
         if m < 0 or pos + 12 * m > len(buf):
             raise HairFileError(f"{path}: bad point count {m} at strand {s}")
-        p = np.frombuffer(buf, dtype="<f4", count=3 * m, offset=pos).reshape(-1, 3).astype(np.float64)
+        p = (
+            np.frombuffer(buf, dtype="<f4", count=3 * m, offset=pos)
+            .reshape(-1, 3)
+            .astype(np.float64)
+        )
         pos += 12 * m
         if m >= 2:
             strands.append(p)
@@ -201,9 +217,22 @@ def read_data(path: str | Path) -> Strands:
 
 
 _PLY_TYPES = {
-    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
-    "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
-    "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
+    "char": "i1",
+    "int8": "i1",
+    "uchar": "u1",
+    "uint8": "u1",
+    "short": "i2",
+    "int16": "i2",
+    "ushort": "u2",
+    "uint16": "u2",
+    "int": "i4",
+    "int32": "i4",
+    "uint": "u4",
+    "uint32": "u4",
+    "float": "f4",
+    "float32": "f4",
+    "double": "f8",
+    "float64": "f8",
 }
 _STRAND_PROPS = ("strand", "strand_id", "curve", "hair_id", "strand_index")
 
@@ -240,7 +269,7 @@ def read_ply(path: str | Path) -> Strands:
             if any(p[2] is not None for p in props):
                 rows: dict[str, list[object]] = {p[0]: [] for p in props}
                 for _ in range(count):
-                    for pname, ptype, ltype in props:
+                    for pname, _ptype, ltype in props:
                         if ltype is None:
                             rows[pname].append(float(tokens[t]))
                             t += 1
@@ -248,9 +277,14 @@ def read_ply(path: str | Path) -> Strands:
                             k = int(tokens[t])
                             rows[pname].append([float(x) for x in tokens[t + 1 : t + 1 + k]])
                             t += 1 + k
-                data[name] = {k: (np.asarray(v) if props[[p[0] for p in props].index(k)][2] is None else v) for k, v in rows.items()}
+                data[name] = {
+                    k: (np.asarray(v) if props[[p[0] for p in props].index(k)][2] is None else v)
+                    for k, v in rows.items()
+                }
             else:
-                arr = np.array(tokens[t : t + count * len(props)], dtype=np.float64).reshape(count, len(props))
+                arr = np.array(tokens[t : t + count * len(props)], dtype=np.float64).reshape(
+                    count, len(props)
+                )
                 t += count * len(props)
                 data[name] = {p[0]: arr[:, i] for i, p in enumerate(props)}
     elif fmt in ("binary_little_endian", "binary_big_endian"):
@@ -258,7 +292,9 @@ def read_ply(path: str | Path) -> Strands:
         pos = nl
         for name, count, props in elements:
             if any(p[2] is not None for p in props):
-                raise HairFileError(f"{path}: binary PLY with list properties in element {name!r} is not supported")
+                raise HairFileError(
+                    f"{path}: binary PLY with list properties in element {name!r} is not supported"
+                )
             dt = np.dtype([(p[0], bo + p[1]) for p in props])
             arr = np.frombuffer(buf, dtype=dt, count=count, offset=pos)
             pos += dt.itemsize * count
@@ -281,8 +317,10 @@ def read_ply(path: str | Path) -> Strands:
         a = np.asarray(e["vertex1"]).astype(np.int64)
         b = np.asarray(e["vertex2"]).astype(np.int64)
         return Strands.from_list([pts[c] for c in _chains(len(pts), a, b)])
-    raise HairFileError(f"{path}: PLY has neither an edge element nor a per-vertex strand index "
-                        f"({', '.join(_STRAND_PROPS)})")
+    raise HairFileError(
+        f"{path}: PLY has neither an edge element nor a per-vertex strand index "
+        f"({', '.join(_STRAND_PROPS)})"
+    )
 
 
 def _chains(n: int, a: IntArray, b: IntArray) -> list[IntArray]:
@@ -348,11 +386,18 @@ def write_ply(path: str | Path, strands: Strands) -> None:
     """Write binary PLY polylines: float vertices and int edges along each strand."""
     pts = strands.points.astype("<f4")
     off = strands.offsets
-    a = np.concatenate([np.arange(off[s], off[s + 1] - 1) for s in range(strands.n_strands)]) if strands.n_strands else np.zeros(0, np.int64)
+    a = (
+        np.concatenate([np.arange(off[s], off[s + 1] - 1) for s in range(strands.n_strands)])
+        if strands.n_strands
+        else np.zeros(0, np.int64)
+    )
     edges = np.column_stack([a, a + 1]).astype("<i4")
-    head = (f"ply\nformat binary_little_endian 1.0\ncomment hairfield strands\nelement vertex {len(pts)}\n"
-            "property float x\nproperty float y\nproperty float z\n"
-            f"element edge {len(edges)}\nproperty int vertex1\nproperty int vertex2\nend_header\n")
+    head = (
+        "ply\nformat binary_little_endian 1.0\ncomment hairfield strands\n"
+        f"element vertex {len(pts)}\n"
+        "property float x\nproperty float y\nproperty float z\n"
+        f"element edge {len(edges)}\nproperty int vertex1\nproperty int vertex2\nend_header\n"
+    )
     with open(path, "wb") as fh:
         fh.write(head.encode("ascii"))
         fh.write(pts.tobytes())
@@ -462,7 +507,7 @@ def _chord_walk(p, h, n_seg, out):  # type: ignore[no-untyped-def]
 
 
 def resample_chords(strand: FloatArray, segments: int, *, iterations: int = 60) -> FloatArray:
-    """(segments + 1, 3) points on a polyline with exactly equal chords, from its first to its last point.
+    """Resample a polyline to (segments + 1, 3) points with exactly equal chords, end to end.
 
     A chord walk (each point at distance h from the previous one, along the polyline),
     with h found by bisection so that the walk ends at the polyline's end. Unlike
@@ -486,8 +531,9 @@ def resample_chords(strand: FloatArray, segments: int, *, iterations: int = 60) 
     return out
 
 
-def resample_strands(strands: Strands, spacing: float, *, min_segments: int = 2,
-                     segments: int | None = None) -> tuple[Strands, IntArray, FloatArray]:
+def resample_strands(
+    strands: Strands, spacing: float, *, min_segments: int = 2, segments: int | None = None
+) -> tuple[Strands, IntArray, FloatArray]:
     """Resample every strand to equal chords close to `spacing` (`resample_chords`).
 
     With `segments` given, every strand gets that many segments instead.
@@ -574,7 +620,7 @@ def _rotate(w: FloatArray) -> FloatArray:
 
 
 def to_layout(strands: Strands, spacing: float, *, segments: int | None = None) -> Layout:
-    """A `hairfield.layouts.Layout` whose rest shape is the strands' shape.
+    """Make a `hairfield.layouts.Layout` whose rest shape is the strands' shape.
 
     Parameters
     ----------
@@ -606,12 +652,32 @@ def to_layout(strands: Strands, spacing: float, *, segments: int | None = None) 
         roots[i] = p[0]
         lengths[i] = h * segs[i]
         rest.append(u)
-    return Layout(root_position=roots, root_frame=frames, rest_u=np.concatenate(rest), lengths=lengths,
-                  segments=segs.astype(np.int64))
+    return Layout(
+        root_position=roots,
+        root_frame=frames,
+        rest_u=np.concatenate(rest),
+        lengths=lengths,
+        segments=segs.astype(np.int64),
+    )
 
 
 __all__ = [
-    "FORMATS", "HairFileError", "Strands", "polyline_rest_shape", "read", "read_data", "read_hair", "read_ply",
-    "read_usd", "resample", "resample_chords", "resample_strands", "to_layout", "write", "write_data", "write_hair", "write_ply",
+    "FORMATS",
+    "HairFileError",
+    "Strands",
+    "polyline_rest_shape",
+    "read",
+    "read_data",
+    "read_hair",
+    "read_ply",
+    "read_usd",
+    "resample",
+    "resample_chords",
+    "resample_strands",
+    "to_layout",
+    "write",
+    "write_data",
+    "write_hair",
+    "write_ply",
     "write_usd",
 ]

@@ -113,7 +113,7 @@ class MeshReport:
 
 
 def _edge_counts(faces: IntArray) -> tuple[IntArray, IntArray, IntArray]:
-    """Unique undirected edges (E, 2), their face counts (E,), same-direction duplicates (E,)."""
+    """Count faces per undirected edge: edges (E, 2), counts (E,), misoriented flags (E,)."""
     directed = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
     undirected = np.sort(directed, axis=1)
     edges, inv, counts = np.unique(undirected, axis=0, return_inverse=True, return_counts=True)
@@ -163,7 +163,9 @@ def check_mesh(
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces)
     if v.ndim != 2 or v.shape[1] != 3 or len(v) == 0:
-        raise HeadMeshError(f"{name}: expected (V, 3) vertices, got shape {v.shape}: the mesh is empty")
+        raise HeadMeshError(
+            f"{name}: expected (V, 3) vertices, got shape {v.shape}: the mesh is empty"
+        )
     if f.ndim != 2 or f.shape[1] != 3 or len(f) == 0:
         raise HeadMeshError(f"{name}: expected (T, 3) triangles, got shape {f.shape}: no triangles")
     if not np.all(np.isfinite(v)):
@@ -206,8 +208,12 @@ def check_mesh(
         ff, _ = igl.orient_outward(v_w, ff, comp.reshape(-1, 1) if comp.ndim == 1 else comp)
         f = np.asarray(ff, dtype=np.int64)
         reoriented = True
-        warnings.warn(f"{name}: {int(bad.sum())} edge(s) with inconsistent orientation; faces reoriented "
-                      "outward", HeadMeshWarning, stacklevel=3)
+        warnings.warn(
+            f"{name}: {int(bad.sum())} edge(s) with inconsistent orientation; faces reoriented "
+            "outward",
+            HeadMeshWarning,
+            stacklevel=3,
+        )
         edges, counts, bad = _edge_counts(f)
     vol = _signed_volume(v_w, f)
     if vol < 0:
@@ -224,16 +230,36 @@ def check_mesh(
             holes = len(igl.boundary_loop_all(f))
         except Exception:  # non-manifold input: count loops approximately
             holes = -1
-        warnings.warn(f"{name}: the mesh is open: {n_boundary} boundary edge(s) in {holes if holes >= 0 else 'some'} "
-                      "hole(s); the sign of the distance comes from the winding number, which tolerates holes",
-                      HeadMeshWarning, stacklevel=3)
+        warnings.warn(
+            f"{name}: the mesh is open: {n_boundary} boundary edge(s) in "
+            f"{holes if holes >= 0 else 'some'} hole(s); the sign of the distance comes from the "
+            "winding number, which tolerates holes",
+            HeadMeshWarning,
+            stacklevel=3,
+        )
     if n_nonman:
-        warnings.warn(f"{name}: {n_nonman} non-manifold edge(s) (more than two triangles)", HeadMeshWarning, stacklevel=3)
-    area = float(0.5 * np.linalg.norm(np.cross(v_w[f[:, 1]] - v_w[f[:, 0]], v_w[f[:, 2]] - v_w[f[:, 0]]), axis=1).sum())
+        warnings.warn(
+            f"{name}: {n_nonman} non-manifold edge(s) (more than two triangles)",
+            HeadMeshWarning,
+            stacklevel=3,
+        )
+    area = float(
+        0.5
+        * np.linalg.norm(
+            np.cross(v_w[f[:, 1]] - v_w[f[:, 0]], v_w[f[:, 2]] - v_w[f[:, 0]]), axis=1
+        ).sum()
+    )
     report = MeshReport(
-        n_vertices=len(v_w), n_faces=len(f), welded_vertices=welded, degenerate_faces=n_deg,
-        boundary_edges=n_boundary, holes=holes, nonmanifold_edges=n_nonman, reoriented=reoriented,
-        area=area, volume=vol,
+        n_vertices=len(v_w),
+        n_faces=len(f),
+        welded_vertices=welded,
+        degenerate_faces=n_deg,
+        boundary_edges=n_boundary,
+        holes=holes,
+        nonmanifold_edges=n_nonman,
+        reoriented=reoriented,
+        area=area,
+        volume=vol,
     )
     return np.ascontiguousarray(v_w), np.ascontiguousarray(f), report
 
@@ -276,9 +302,15 @@ def read_mesh(path: str | Path, *, units: str = "m") -> tuple[FloatArray, IntArr
     types = {c.type: len(c.data) for c in m.cells}
     tris = [c.data for c in m.cells if c.type == "triangle"]
     if tris:
-        other2d = {t: n for t, n in types.items() if t in ("quad", "polygon", "triangle6", "quad8", "quad9")}
+        other2d = {
+            t: n
+            for t, n in types.items()
+            if t in ("quad", "polygon", "triangle6", "quad8", "quad9")
+        }
         if other2d:
-            raise HeadMeshError(f"{path}: non-triangle faces {other2d}; triangulate the surface first")
+            raise HeadMeshError(
+                f"{path}: non-triangle faces {other2d}; triangulate the surface first"
+            )
         faces = np.concatenate(tris).astype(np.int64)
     elif "tetra" in types:
         igl = require("igl")
@@ -288,15 +320,23 @@ def read_mesh(path: str | Path, *, units: str = "m") -> tuple[FloatArray, IntArr
             faces = faces[0]
         faces = faces[:, [0, 2, 1]] if _signed_volume(pts, faces) < 0 else faces
     elif not types:
-        raise HeadMeshError(f"{path}: the mesh has no cells (a point cloud?); a head needs triangles")
+        raise HeadMeshError(
+            f"{path}: the mesh has no cells (a point cloud?); a head needs triangles"
+        )
     else:
-        raise HeadMeshError(f"{path}: no triangles (cells: {types}); a head needs a triangle surface")
+        raise HeadMeshError(
+            f"{path}: no triangles (cells: {types}); a head needs a triangle surface"
+        )
     return pts, faces
 
 
-def ellipsoid_mesh(semi_axes: tuple[float, float, float], center: tuple[float, float, float] = (0.0, 0.0, 0.0),
-                   *, subdivisions: int = 4) -> tuple[FloatArray, IntArray]:
-    """A triangulated ellipsoid: a subdivided icosahedron mapped to the semi-axes.
+def ellipsoid_mesh(
+    semi_axes: tuple[float, float, float],
+    center: tuple[float, float, float] = (0.0, 0.0, 0.0),
+    *,
+    subdivisions: int = 4,
+) -> tuple[FloatArray, IntArray]:
+    """Triangulate an ellipsoid: a subdivided icosahedron mapped to the semi-axes.
 
     Parameters
     ----------
@@ -314,11 +354,48 @@ def ellipsoid_mesh(semi_axes: tuple[float, float, float], center: tuple[float, f
         Outward oriented.
     """
     t = (1.0 + np.sqrt(5.0)) / 2.0
-    v = np.array([[-1, t, 0], [1, t, 0], [-1, -t, 0], [1, -t, 0], [0, -1, t], [0, 1, t], [0, -1, -t], [0, 1, -t],
-                  [t, 0, -1], [t, 0, 1], [-t, 0, -1], [-t, 0, 1]], dtype=np.float64)
-    f = np.array([[0, 11, 5], [0, 5, 1], [0, 1, 7], [0, 7, 10], [0, 10, 11], [1, 5, 9], [5, 11, 4], [11, 10, 2],
-                  [10, 7, 6], [7, 1, 8], [3, 9, 4], [3, 4, 2], [3, 2, 6], [3, 6, 8], [3, 8, 9], [4, 9, 5],
-                  [2, 4, 11], [6, 2, 10], [8, 6, 7], [9, 8, 1]], dtype=np.int64)
+    v = np.array(
+        [
+            [-1, t, 0],
+            [1, t, 0],
+            [-1, -t, 0],
+            [1, -t, 0],
+            [0, -1, t],
+            [0, 1, t],
+            [0, -1, -t],
+            [0, 1, -t],
+            [t, 0, -1],
+            [t, 0, 1],
+            [-t, 0, -1],
+            [-t, 0, 1],
+        ],
+        dtype=np.float64,
+    )
+    f = np.array(
+        [
+            [0, 11, 5],
+            [0, 5, 1],
+            [0, 1, 7],
+            [0, 7, 10],
+            [0, 10, 11],
+            [1, 5, 9],
+            [5, 11, 4],
+            [11, 10, 2],
+            [10, 7, 6],
+            [7, 1, 8],
+            [3, 9, 4],
+            [3, 4, 2],
+            [3, 2, 6],
+            [3, 6, 8],
+            [3, 8, 9],
+            [4, 9, 5],
+            [2, 4, 11],
+            [6, 2, 10],
+            [8, 6, 7],
+            [9, 8, 1],
+        ],
+        dtype=np.int64,
+    )
     v /= np.linalg.norm(v, axis=1, keepdims=True)
     for _ in range(subdivisions):
         e = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
@@ -329,8 +406,14 @@ def ellipsoid_mesh(semi_axes: tuple[float, float, float], center: tuple[float, f
         v = np.vstack([v, mid])
         a, b, c = f[:, 0], f[:, 1], f[:, 2]
         m01, m12, m20 = m[:, 0], m[:, 1], m[:, 2]
-        f = np.concatenate([np.column_stack([a, m01, m20]), np.column_stack([b, m12, m01]),
-                            np.column_stack([c, m20, m12]), np.column_stack([m01, m12, m20])])
+        f = np.concatenate(
+            [
+                np.column_stack([a, m01, m20]),
+                np.column_stack([b, m12, m01]),
+                np.column_stack([c, m20, m12]),
+                np.column_stack([m01, m12, m20]),
+            ]
+        )
     v = v * np.asarray(semi_axes, dtype=np.float64) + np.asarray(center, dtype=np.float64)
     if _signed_volume(v, f) < 0:
         f = f[:, [0, 2, 1]]
@@ -523,10 +606,12 @@ class DistanceField:
     order: int = 3
 
     def with_order(self, order: int) -> DistanceField:
-        """The same grid with another interpolation order (1 or 3)."""
+        """Return the same grid with another interpolation order (1 or 3)."""
         if order not in (1, 3):
             raise ValueError(f"order = {order!r}: must be 1 (trilinear) or 3 (tricubic)")
-        return DistanceField(self.origin, self.spacing, self.values, self.seconds, self.cache_file, order)
+        return DistanceField(
+            self.origin, self.spacing, self.values, self.seconds, self.cache_file, order
+        )
 
     @property
     def shape(self) -> tuple[int, int, int]:
@@ -555,7 +640,9 @@ def grid_points(origin: FloatArray, spacing: FloatArray, shape: tuple[int, int, 
     return np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
 
 
-def default_grid(vertices: FloatArray, resolution: int, padding: float = DEFAULT_PADDING) -> tuple[FloatArray, FloatArray, tuple[int, int, int]]:
+def default_grid(
+    vertices: FloatArray, resolution: int, padding: float = DEFAULT_PADDING
+) -> tuple[FloatArray, FloatArray, tuple[int, int, int]]:
     """Origin (3,), spacing (3,) and shape of a `resolution`^3 grid around a mesh's bounding box."""
     lo = vertices.min(axis=0)
     hi = vertices.max(axis=0)
@@ -577,7 +664,9 @@ def _sdf_chunk(args: tuple[FloatArray, FloatArray, IntArray]) -> FloatArray:
     return np.where(w > 0.5, -d, d)
 
 
-def compute_sdf(vertices: FloatArray, faces: IntArray, points: FloatArray, *, workers: int | None = None) -> FloatArray:
+def compute_sdf(
+    vertices: FloatArray, faces: IntArray, points: FloatArray, *, workers: int | None = None
+) -> FloatArray:
     """Exact signed distance (negative inside) at (n, 3) points, m.
 
     Unsigned distance by libigl's AABB tree, sign by its fast winding number
@@ -612,7 +701,13 @@ def default_cache_dir() -> Path:
     return Path(env).expanduser() if env else Path.home() / ".cache" / "hairfield"
 
 
-def _cache_key(vertices: FloatArray, faces: IntArray, origin: FloatArray, spacing: FloatArray, shape: tuple[int, int, int]) -> str:
+def _cache_key(
+    vertices: FloatArray,
+    faces: IntArray,
+    origin: FloatArray,
+    spacing: FloatArray,
+    shape: tuple[int, int, int],
+) -> str:
     h = hashlib.sha256()
     h.update(f"sdf-v{CACHE_VERSION}".encode())
     for a in (vertices, faces, origin, spacing, np.asarray(shape, dtype=np.int64)):
@@ -632,7 +727,7 @@ def build_field(
     use_cache: bool = True,
     order: int = 3,
 ) -> DistanceField:
-    """The signed distance field of a mesh on a `resolution`^3 grid, cached on disk.
+    """Build (or read from the disk cache) the signed distance field on a `resolution`^3 grid.
 
     Parameters
     ----------
@@ -761,15 +856,18 @@ class HeadModel:
 
 
 def _write_surface_vtp(path: Path, vertices: FloatArray, faces: IntArray) -> None:
-    """A triangle surface as VTK XML PolyData (ASCII, no dependencies)."""
+    """Write a triangle surface as VTK XML PolyData (ASCII, no dependencies)."""
     nv, nt = len(vertices), len(faces)
     pts = " ".join(f"{x:.9g}" for x in vertices.ravel())
     conn = " ".join(str(int(i)) for i in faces.ravel())
     offs = " ".join(str(3 * (i + 1)) for i in range(nt))
     text = (
-        '<?xml version="1.0"?>\n<VTKFile type="PolyData" version="0.1" byte_order="LittleEndian">\n<PolyData>\n'
-        f'<Piece NumberOfPoints="{nv}" NumberOfVerts="0" NumberOfLines="0" NumberOfStrips="0" NumberOfPolys="{nt}">\n'
-        f'<Points><DataArray type="Float64" NumberOfComponents="3" format="ascii">{pts}</DataArray></Points>\n'
+        '<?xml version="1.0"?>\n'
+        '<VTKFile type="PolyData" version="0.1" byte_order="LittleEndian">\n<PolyData>\n'
+        f'<Piece NumberOfPoints="{nv}" NumberOfVerts="0" NumberOfLines="0" NumberOfStrips="0" '
+        f'NumberOfPolys="{nt}">\n'
+        '<Points><DataArray type="Float64" NumberOfComponents="3" format="ascii">'
+        f"{pts}</DataArray></Points>\n"
         f'<Polys><DataArray type="Int64" Name="connectivity" format="ascii">{conn}</DataArray>\n'
         f'<DataArray type="Int64" Name="offsets" format="ascii">{offs}</DataArray></Polys>\n'
         "</Piece>\n</PolyData>\n</VTKFile>\n"
@@ -826,7 +924,9 @@ def load(
         name = Path(mesh).name
     elif shape == "parametric":
         if not PARAMETRIC_MESH.is_file():  # pragma: no cover - shipped with the package
-            raise HeadMeshError(f"{PARAMETRIC_MESH}: the parametric head mesh is missing; run meshes/make_head.py")
+            raise HeadMeshError(
+                f"{PARAMETRIC_MESH}: the parametric head mesh is missing; run meshes/make_head.py"
+            )
         v, f = read_mesh(PARAMETRIC_MESH, units="m")
         v = v + c
         name = "parametric"
@@ -836,22 +936,55 @@ def load(
         v, f = ellipsoid_mesh(tuple(semi_axes), tuple(c))  # type: ignore[arg-type]
         name = "ellipsoid"
     else:
-        raise ValueError(f"shape = {shape!r}: must be 'parametric' or 'ellipsoid', or give mesh=path")
+        raise ValueError(
+            f"shape = {shape!r}: must be 'parametric' or 'ellipsoid', or give mesh=path"
+        )
     v, f, report = check_mesh(v, f, name=name)
-    fld = build_field(v, f, resolution=resolution, padding=padding, cache_dir=cache_dir, use_cache=use_cache,
-                      order=order)
-    return HeadModel(v, f, report, fld, name, {"shape": shape if mesh is None else "mesh", "resolution": resolution})
+    fld = build_field(
+        v,
+        f,
+        resolution=resolution,
+        padding=padding,
+        cache_dir=cache_dir,
+        use_cache=use_cache,
+        order=order,
+    )
+    return HeadModel(
+        v,
+        f,
+        report,
+        fld,
+        name,
+        {"shape": shape if mesh is None else "mesh", "resolution": resolution},
+    )
 
 
 def from_scene(head: Any, *, cache_dir: str | Path | None = None) -> HeadModel | None:
-    """The head of a scene's ``[head]`` section (`hairfield.scene.Head`); None for shape "none"."""
+    """Load the head of a scene's ``[head]`` section (`hairfield.scene.Head`); None if "none"."""
     if head is None or (head.mesh is None and head.shape == "none"):
         return None
-    return load(head.shape, semi_axes=head.semi_axes, center=head.center, mesh=head.mesh, units=head.units,
-                resolution=head.sdf_resolution, cache_dir=cache_dir)
+    return load(
+        head.shape,
+        semi_axes=head.semi_axes,
+        center=head.center,
+        mesh=head.mesh,
+        units=head.units,
+        resolution=head.sdf_resolution,
+        cache_dir=cache_dir,
+    )
 
 
 __all__ = [
-    "DistanceField", "HeadMeshError", "HeadMeshWarning", "HeadModel", "MeshReport", "build_field", "check_mesh",
-    "compute_sdf", "ellipsoid_mesh", "from_scene", "load", "read_mesh",
+    "DistanceField",
+    "HeadMeshError",
+    "HeadMeshWarning",
+    "HeadModel",
+    "MeshReport",
+    "build_field",
+    "check_mesh",
+    "compute_sdf",
+    "ellipsoid_mesh",
+    "from_scene",
+    "load",
+    "read_mesh",
 ]

@@ -218,7 +218,9 @@ def build_system(layout: Layout, material: FiberMaterial, gravity: FloatArray) -
     )
 
 
-def system_for_scene(scene: Scene, material: FiberMaterial, *, head: HeadModel | None = None) -> tuple[Layout, RodSystem]:
+def system_for_scene(
+    scene: Scene, material: FiberMaterial, *, head: HeadModel | None = None
+) -> tuple[Layout, RodSystem]:
     """Layout and RodSystem of a validated scene (`head`: the scene's head, loaded if needed)."""
     if head is None and scene.hair.layout == "scalp":
         from .head import from_scene

@@ -98,7 +98,9 @@ def region_mask(points: FloatArray, head: HeadModel, region: str) -> NDArray[np.
 
 
 # ----------------------------------------------------------------------------- sampling
-def sample_surface(head: HeadModel, n: int, rng: np.random.Generator, faces: IntArray | None = None) -> tuple[FloatArray, IntArray, FloatArray]:
+def sample_surface(
+    head: HeadModel, n: int, rng: np.random.Generator, faces: IntArray | None = None
+) -> tuple[FloatArray, IntArray, FloatArray]:
     """`n` points uniform by area on the head (or on a subset of its faces).
 
     Returns
@@ -297,7 +299,12 @@ def scalp_roots(
     # area of the region, estimated from the same kind of samples
     probe, _, _ = sample_surface(head, 20_000, rng, cand_faces)
     fa = f[cand_faces]
-    cand_area = float(0.5 * np.linalg.norm(np.cross(v[fa[:, 1]] - v[fa[:, 0]], v[fa[:, 2]] - v[fa[:, 0]]), axis=1).sum())
+    cand_area = float(
+        0.5
+        * np.linalg.norm(
+            np.cross(v[fa[:, 1]] - v[fa[:, 0]], v[fa[:, 2]] - v[fa[:, 0]]), axis=1
+        ).sum()
+    )
     frac = float(region_mask(probe, head, region).mean())
     area = cand_area * frac
     m = int(OVERSAMPLING * count / max(frac, 1e-3)) + 16
@@ -318,7 +325,9 @@ def scalp_roots(
     return ScalpRoots(pts, nrm, direction, area, seconds)
 
 
-def comb(normal: FloatArray, comb_direction: tuple[float, float, float] | FloatArray | None, angle: float) -> FloatArray:
+def comb(
+    normal: FloatArray, comb_direction: tuple[float, float, float] | FloatArray | None, angle: float
+) -> FloatArray:
     """(F, 3) unit root directions: `normal` tilted by `angle` towards `comb_direction`.
 
     Where the combing direction is (nearly) along the normal the root stays normal.
@@ -354,11 +363,20 @@ class ScalpRepulsion:
 
     separable = True
 
-    def __init__(self, head: HeadModel, charges: FloatArray | float, surface_charge: float, *, min_distance: float = 1e-3) -> None:
+    def __init__(
+        self,
+        head: HeadModel,
+        charges: FloatArray | float,
+        surface_charge: float,
+        *,
+        min_distance: float = 1e-3,
+    ) -> None:
         if not min_distance > 0:
             raise ValueError(f"min_distance = {min_distance!r}: must be > 0")
         self.head = head
-        self.strength = K_COULOMB * np.abs(np.asarray(charges, dtype=np.float64)) * abs(float(surface_charge))
+        self.strength = (
+            K_COULOMB * np.abs(np.asarray(charges, dtype=np.float64)) * abs(float(surface_charge))
+        )
         self.min_distance = float(min_distance)
 
     def __call__(self, nodes: FloatArray) -> tuple[float, FloatArray]:
@@ -369,7 +387,7 @@ class ScalpRepulsion:
         return float(e.sum()), de[:, None] * g
 
     def restrict(self, nodes: slice) -> ScalpRepulsion:
-        """The same potential on a slice of the nodes (per-node charges sliced)."""
+        """Return the same potential on a slice of the nodes (per-node charges sliced)."""
         out = ScalpRepulsion.__new__(ScalpRepulsion)
         out.head, out.min_distance = self.head, self.min_distance
         out.strength = self.strength if self.strength.ndim == 0 else self.strength[nodes]
@@ -380,7 +398,9 @@ class ScalpRepulsion:
         return -self(nodes)[1]
 
 
-def repulsion_law(r: FloatArray, strength: FloatArray | float, r_min: float) -> tuple[FloatArray, FloatArray]:
+def repulsion_law(
+    r: FloatArray, strength: FloatArray | float, r_min: float
+) -> tuple[FloatArray, FloatArray]:
     """Energy U(r) (n,) and dU/dr (n,) of the capped 1/r law (module docstring), J and N."""
     a = np.broadcast_to(np.asarray(strength, dtype=np.float64), np.shape(r))
     far = r >= r_min
@@ -406,8 +426,14 @@ class HeadBarrier:
 
     separable = True
 
-    def __init__(self, head: HeadModel, stiffness: FloatArray | float, *, thickness: float = 2e-3,
-                 exclude: NDArray[np.bool_] | None = None) -> None:
+    def __init__(
+        self,
+        head: HeadModel,
+        stiffness: FloatArray | float,
+        *,
+        thickness: float = 2e-3,
+        exclude: NDArray[np.bool_] | None = None,
+    ) -> None:
         if not thickness > 0:
             raise ValueError(f"thickness = {thickness!r}: must be > 0")
         self.head = head
@@ -429,7 +455,7 @@ class HeadBarrier:
         return float(e.sum()), (-(k * pen))[:, None] * g
 
     def restrict(self, nodes: slice) -> HeadBarrier:
-        """The same barrier on a slice of the nodes (per-node arrays sliced)."""
+        """Return the same barrier on a slice of the nodes (per-node arrays sliced)."""
         k = self.stiffness if self.stiffness.ndim == 0 else self.stiffness[nodes]
         ex = None if self.exclude is None else self.exclude[nodes]
         return HeadBarrier(self.head, k, thickness=self.thickness, exclude=ex)
@@ -439,14 +465,21 @@ def _check_size(arr: NDArray[np.generic], nodes: FloatArray, what: str) -> None:
     """Per-node parameters must match the nodes (a chunked solve passes only a chunk's)."""
     if arr.ndim and arr.shape[0] != len(nodes):
         raise ValueError(
-            f"{what} has {arr.shape[0]} entries for {len(nodes)} nodes: per-node parameters need the whole "
-            "set of nodes; hairfield.statics solves fibers in chunks and passes a chunk's nodes only, so use "
-            "a scalar (or solve_equilibrium(chunk=None))"
+            f"{what} has {arr.shape[0]} entries for {len(nodes)} nodes: per-node parameters "
+            "need the whole set of nodes; hairfield.statics solves fibers in chunks and passes "
+            "a chunk's nodes only, so use a scalar (or solve_equilibrium(chunk=None))"
         )
 
 
-def barrier_stiffness(linear_mass: float, length: float, gravity: float, segment_length: float, *,
-                      thickness: float = 2e-3, radius: float = 0.08) -> float:
+def barrier_stiffness(
+    linear_mass: float,
+    length: float,
+    gravity: float,
+    segment_length: float,
+    *,
+    thickness: float = 2e-3,
+    radius: float = 0.08,
+) -> float:
     """Per-node barrier stiffness k, N/m, from the load the contact layer carries.
 
     A fiber lying over the head under the weight T = lambda g L of its hanging part
@@ -471,7 +504,7 @@ def node_charges(system: RodSystem, line_density: float) -> FloatArray:
 
 
 def head_potentials(scene: Scene, system: RodSystem, head: HeadModel) -> list[NodePotential]:
-    """The head's node potentials for a scene: the barrier, and eq. (8) when both are charged.
+    """Make the head's node potentials: the barrier, and eq. (8) when both are charged.
 
     The barrier stiffness is ``[head] contact_stiffness`` or `barrier_stiffness` from the
     material's weight (per fiber); the repulsion runs when ``[head] surface_charge`` and
@@ -489,8 +522,14 @@ def head_potentials(scene: Scene, system: RodSystem, head: HeadModel) -> list[No
         radius = 0.25 * float((hi - lo)[:2].sum())  # mean half-width of the head, m
         g = float(np.linalg.norm(scene.environment.gravity))
         lin = float(system.node_mass.sum()) / max(float(system.lengths.sum()), 1e-300)
-        k = barrier_stiffness(lin, float(system.lengths.mean()), g, float(system.segment_length.mean()),
-                              thickness=hs.contact_layer, radius=radius)
+        k = barrier_stiffness(
+            lin,
+            float(system.lengths.mean()),
+            g,
+            float(system.segment_length.mean()),
+            thickness=hs.contact_layer,
+            radius=radius,
+        )
     pots: list[NodePotential] = [HeadBarrier(head, k, thickness=hs.contact_layer)]
     if scene.charged and hs.surface_charge != 0.0:
         assert scene.charge is not None
@@ -500,7 +539,9 @@ def head_potentials(scene: Scene, system: RodSystem, head: HeadModel) -> list[No
     return pots
 
 
-def head_summary(head: HeadModel, nodes: FloatArray, system: RodSystem, thickness: float) -> dict[str, object]:
+def head_summary(
+    head: HeadModel, nodes: FloatArray, system: RodSystem, thickness: float
+) -> dict[str, object]:
     """Figures of the head stage for ``summary.json`` (grid, mesh checks, contact)."""
     free = np.ones(system.n_nodes, dtype=bool)
     free[system.node_offsets[:-1]] = False
@@ -526,24 +567,43 @@ def head_summary(head: HeadModel, nodes: FloatArray, system: RodSystem, thicknes
 
 
 def plan_stage(scene: Scene) -> tuple[bool, str, float]:
-    """(runs, reason, estimated seconds) of the head stage, for `hairfield.pipeline.plan`."""
+    """Say whether the head stage runs: (runs, reason, estimated seconds), for the plan."""
     hs = scene.head
     if hs is None:
         return False, "no [head] section: no distance field, no scalp repulsion", 0.0
     if hs.mesh is None and hs.shape == "none":
-        return False, "[head] shape = \"none\": no distance field, no scalp repulsion", 0.0
+        return False, '[head] shape = "none": no distance field, no scalp repulsion', 0.0
     from .head import SDF_SECONDS_PER_POINT
 
     n = hs.sdf_resolution
     what = hs.mesh.name if hs.mesh is not None else hs.shape
-    rep = "eq. (8) repulsion" if (scene.charged and hs.surface_charge != 0.0) else "no repulsion (no surface charge)"
-    reason = (f"{what} head, distance grid {n}^3 = {n**3:,} points (cached on disk after the first run), "
-              f"contact barrier {hs.contact_layer * 1e3:.3g} mm, {rep}")
+    rep = (
+        "eq. (8) repulsion"
+        if (scene.charged and hs.surface_charge != 0.0)
+        else "no repulsion (no surface charge)"
+    )
+    reason = (
+        f"{what} head, distance grid {n}^3 = {n**3:,} points (cached on disk after the first run), "
+        f"contact barrier {hs.contact_layer * 1e3:.3g} mm, {rep}"
+    )
     return True, reason, SDF_SECONDS_PER_POINT * n**3
 
 
 __all__ = [
-    "EPSILON_0", "HeadBarrier", "K_COULOMB", "ScalpRepulsion", "ScalpRoots", "barrier_stiffness", "blue_noise",
-    "comb", "head_potentials", "head_summary", "node_charges", "plan_stage", "region_mask", "repulsion_law",
-    "sample_surface", "scalp_roots",
+    "EPSILON_0",
+    "HeadBarrier",
+    "K_COULOMB",
+    "ScalpRepulsion",
+    "ScalpRoots",
+    "barrier_stiffness",
+    "blue_noise",
+    "comb",
+    "head_potentials",
+    "head_summary",
+    "node_charges",
+    "plan_stage",
+    "region_mask",
+    "repulsion_law",
+    "sample_surface",
+    "scalp_roots",
 ]

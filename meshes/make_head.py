@@ -58,7 +58,9 @@ def build(mesh_size: float = 0.009) -> tuple[np.ndarray, np.ndarray]:
         gmsh.model.mesh.generate(2)
         tags, xyz, _ = gmsh.model.mesh.getNodes()
         etypes, _, enodes = gmsh.model.mesh.getElements(2)
-        tri = np.concatenate([n for t, n in zip(etypes, enodes, strict=True) if t == 2]).astype(np.int64)
+        tri = np.concatenate([n for t, n in zip(etypes, enodes, strict=True) if t == 2]).astype(
+            np.int64
+        )
     finally:
         gmsh.finalize()
     lut = np.full(int(tags.max()) + 1, -1, dtype=np.int64)
@@ -89,8 +91,10 @@ def main(argv: list[str] | None = None) -> int:
     if not args.no_package_copy:
         shutil.copyfile(args.output, PACKAGE_COPY)
     lo, hi = v.min(axis=0), v.max(axis=0)
-    print(f"{args.output}: {len(v)} vertices, {len(f)} triangles, "
-          f"box {np.round(lo, 3).tolist()} .. {np.round(hi, 3).tolist()} m")
+    print(
+        f"{args.output}: {len(v)} vertices, {len(f)} triangles, "
+        f"box {np.round(lo, 3).tolist()} .. {np.round(hi, 3).tolist()} m"
+    )
     return 0
 
 

@@ -18,8 +18,10 @@ from hairfield.scene import Material, load_scene
 DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
 HAIR = DATA / "Bangs_100.hair"
 USC = DATA / "Bangs_100.data"
-needs_data = pytest.mark.skipif(not (HAIR.is_file() and USC.is_file()),
-                                reason=f"real groom samples not found in {DATA.resolve()} (../shared/data)")
+needs_data = pytest.mark.skipif(
+    not (HAIR.is_file() and USC.is_file()),
+    reason=f"real groom samples not found in {DATA.resolve()} (../shared/data)",
+)
 
 
 def rest_nodes(layout):
@@ -35,8 +37,12 @@ def helix(n=200, radius=0.01, pitch=0.03, turns=3.0):
 
 
 def some_strands(rng):
-    return hairio.Strands.from_list([np.cumsum(rng.normal(size=(int(m), 3)), axis=0) * 1e-3
-                                     for m in rng.integers(2, 30, size=17)])
+    return hairio.Strands.from_list(
+        [
+            np.cumsum(rng.normal(size=(int(m), 3)), axis=0) * 1e-3
+            for m in rng.integers(2, 30, size=17)
+        ]
+    )
 
 
 # ----------------------------------------------------------------------------- real files
@@ -68,7 +74,9 @@ def test_real_groom_becomes_a_rest_shape(tmp_path):
     ends = np.array([s[-1] for s in strands.to_list()])
     assert np.abs(res.points[res.offsets[1:] - 1] - ends).max() < 1e-6
     # and as a scene: layout = "file"
-    sc = load_scene({"hair": {"layout": "file", "path": str(HAIR), "units": "mm", "node_spacing": "5 mm"}})
+    sc = load_scene(
+        {"hair": {"layout": "file", "path": str(HAIR), "units": "mm", "node_spacing": "5 mm"}}
+    )
     from hairfield.pipeline import plan
 
     p = plan(sc)
@@ -88,7 +96,9 @@ def test_writers_round_trip(tmp_path, suffix):
 
 
 def test_usd_round_trip(tmp_path):
-    pytest.importorskip("pxr", reason="USD output is optional: pip install 'hairfield[usd]' (usd-core)")
+    pytest.importorskip(
+        "pxr", reason="USD output is optional: pip install 'hairfield[usd]' (usd-core)"
+    )
     s = some_strands(np.random.default_rng(1))
     hairio.write(tmp_path / "groom.usda", s)
     back = hairio.read_usd(tmp_path / "groom.usda")
@@ -97,8 +107,13 @@ def test_usd_round_trip(tmp_path):
 
 def test_ascii_ply_with_a_strand_index(tmp_path):
     pts = [(0, 0, 0, 1), (0, 0, 1, 1), (5, 0, 0, 0), (5, 0, 1, 0), (5, 0, 2, 0)]
-    text = "ply\nformat ascii 1.0\nelement vertex 5\nproperty float x\nproperty float y\nproperty float z\n" \
-           "property int strand\nend_header\n" + "\n".join(" ".join(str(v) for v in p) for p in pts) + "\n"
+    text = (
+        "ply\nformat ascii 1.0\nelement vertex 5\n"
+        "property float x\nproperty float y\nproperty float z\n"
+        "property int strand\nend_header\n"
+        + "\n".join(" ".join(str(v) for v in p) for p in pts)
+        + "\n"
+    )
     (tmp_path / "s.ply").write_text(text)
     s = hairio.read(tmp_path / "s.ply", units="cm")
     assert s.n_strands == 2 and list(s.counts) == [3, 2]
@@ -154,15 +169,19 @@ def test_rest_curvature_of_an_arc_and_a_helix():
 
 def test_file_shape_is_reproduced_by_the_rod():
     rng = np.random.default_rng(5)
-    strands = hairio.Strands.from_list([helix(400, 0.008, 0.025, 2.0) + rng.normal(size=3) * 0.01,
-                                        hairio.resample(np.cumsum(rng.normal(size=(40, 3)), axis=0) * 2e-3, 39)])
+    strands = hairio.Strands.from_list(
+        [
+            helix(400, 0.008, 0.025, 2.0) + rng.normal(size=3) * 0.01,
+            hairio.resample(np.cumsum(rng.normal(size=(40, 3)), axis=0) * 2e-3, 39),
+        ]
+    )
     lay = hairio.to_layout(strands, 2e-3)
     assert lay.segments[0] != lay.segments[1]  # variable lengths in one system
     system, nodes = rest_nodes(lay)
     res, _, _ = hairio.resample_strands(strands, 2e-3)
     off = system.node_offsets
     for f in range(2):
-        err = np.abs(nodes[off[f]:off[f + 1]] - res.strand(f)).max()
+        err = np.abs(nodes[off[f] : off[f + 1]] - res.strand(f)).max()
         assert err < 1e-9
     # the first point is the clamped root, the first segment the root tangent
     assert np.allclose(lay.root_position[0], strands.strand(0)[0])
@@ -171,6 +190,8 @@ def test_file_shape_is_reproduced_by_the_rod():
 
 
 def test_degenerate_strands_are_dropped():
-    s = hairio.Strands.from_list([np.zeros((1, 3)), np.zeros((3, 3)), np.array([[0, 0, 0], [0, 0, 1e-3]])])
+    s = hairio.Strands.from_list(
+        [np.zeros((1, 3)), np.zeros((3, 3)), np.array([[0, 0, 0], [0, 0, 1e-3]])]
+    )
     c = s.cleaned()
     assert c.n_strands == 1

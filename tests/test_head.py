@@ -35,10 +35,11 @@ def ellipsoid_distance(p, axes):
     a = np.asarray(axes)
     out = np.empty(len(p))
     for i, x in enumerate(p):
+
         def g(t, x=x):
             return np.sum((a * x / (a**2 + t)) ** 2) - 1.0
 
-        lo = -np.min(a) ** 2 * (1 - 1e-12)
+        lo = -(np.min(a) ** 2) * (1 - 1e-12)
         t = brentq(g, lo + 1e-15, 10.0)
         q = a**2 * x / (a**2 + t)
         s = np.sign(np.sum((x / a) ** 2) - 1.0)
@@ -102,10 +103,14 @@ def test_gradient_is_the_derivative_of_the_interpolant(tmp_path, order):
     _, _, fld = sphere(tmp_path, resolution=24, order=order, subdivisions=3)
     rng = np.random.default_rng(3)
     # inside and outside the grid box (the box is +-1.5 R)
-    p = np.vstack([shell_points(rng, 300, 0.3 * R, 1.4 * R), shell_points(rng, 100, 2.0 * R, 3.0 * R)])
+    p = np.vstack(
+        [shell_points(rng, 300, 0.3 * R, 1.4 * R), shell_points(rng, 100, 2.0 * R, 3.0 * R)]
+    )
     _, g = fld(p)
     eps = 1e-7
-    fd = np.column_stack([(fld(p + eps * e)[0] - fld(p - eps * e)[0]) / (2 * eps) for e in np.eye(3)])
+    fd = np.column_stack(
+        [(fld(p + eps * e)[0] - fld(p - eps * e)[0]) / (2 * eps) for e in np.eye(3)]
+    )
     assert np.abs(fd - g).max() < 1e-5
 
 
@@ -209,7 +214,9 @@ def test_head_surface_written_for_paraview(tmp_path):
     h = hd.load("ellipsoid", resolution=16, cache_dir=tmp_path)
     p = h.write(tmp_path / "head.vtp")
     text = p.read_text()
-    assert f'NumberOfPolys="{len(h.faces)}"' in text and f'NumberOfPoints="{len(h.vertices)}"' in text
+    assert (
+        f'NumberOfPolys="{len(h.faces)}"' in text and f'NumberOfPoints="{len(h.vertices)}"' in text
+    )
     q = meshio.read(h.write(tmp_path / "head.stl"))
     assert len(q.cells_dict["triangle"]) == len(h.faces)
 
@@ -235,7 +242,10 @@ def test_repulsion_and_barrier_gradients_match_finite_differences(tmp_path):
     rng = np.random.default_rng(4)
     p = shell_points(rng, 200, 0.8 * R, 1.3 * R)
     q_node = 2.6e-11 * 3e-3
-    pots = [scalp.ScalpRepulsion(h, q_node, 1e-9, min_distance=2e-3), scalp.HeadBarrier(h, 2e-4, thickness=5e-3)]
+    pots = [
+        scalp.ScalpRepulsion(h, q_node, 1e-9, min_distance=2e-3),
+        scalp.HeadBarrier(h, 2e-4, thickness=5e-3),
+    ]
     for pot in pots:
         e, g = pot(p)
         assert np.abs(g).max() > 0
@@ -263,7 +273,9 @@ def test_repulsion_force_magnitude_is_coulomb(tmp_path):
     k_e = 1 / (4 * np.pi * 8.8541878128e-12)
     d, g = h.signed_distance(x)
     # |q Q_S| / r^2 along the distance gradient (eq. 8), r from the field
-    assert np.linalg.norm(f) == pytest.approx(k_e * q * qs / d[0] ** 2 * np.linalg.norm(g), rel=1e-9)
+    assert np.linalg.norm(f) == pytest.approx(
+        k_e * q * qs / d[0] ** 2 * np.linalg.norm(g), rel=1e-9
+    )
     # and against the sphere (the inscribed mesh is ~5e-5 m smaller)
     assert f[2] == pytest.approx(k_e * q * qs / r**2, rel=1e-2) and abs(f[0]) < 1e-3 * f[2]
 

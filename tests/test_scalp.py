@@ -42,8 +42,12 @@ def test_roots_are_blue_noise_on_the_half_scalp(head):
     assert r.position[:, 0].min() >= 0.5 * (lo[0] + hi[0]) - 1e-12
     # blue noise: nearest-neighbour distances much more regular than random points
     nn = nn_distances(r.position)
-    rnd, _, _ = scalp.sample_surface(head, 5000, np.random.default_rng(0), np.flatnonzero(
-        scalp.region_mask(head.vertices, head, "half")[head.faces].all(axis=1)))
+    rnd, _, _ = scalp.sample_surface(
+        head,
+        5000,
+        np.random.default_rng(0),
+        np.flatnonzero(scalp.region_mask(head.vertices, head, "half")[head.faces].all(axis=1)),
+    )
     nn_r = nn_distances(rnd)
     assert nn.std() / nn.mean() < 0.2 < nn_r.std() / nn_r.mean()
     assert nn.min() > 0.4 * nn.mean()
@@ -68,7 +72,9 @@ def test_full_scalp_is_uniform_by_area_and_symmetric(head):
 def test_combing_tilts_roots_from_the_normal(head):
     n = scalp.scalp_roots(head, 500, region="full", seed=3)
     assert np.allclose(n.direction, n.normal)
-    c = scalp.scalp_roots(head, 500, region="full", comb_direction=(0, -1, -1), comb_angle=math.radians(40), seed=3)
+    c = scalp.scalp_roots(
+        head, 500, region="full", comb_direction=(0, -1, -1), comb_angle=math.radians(40), seed=3
+    )
     cosang = np.sum(c.direction * c.normal, axis=1)
     moved = cosang < 0.9999
     assert moved.mean() > 0.95
@@ -84,8 +90,18 @@ def test_unknown_region_is_rejected(head):
 
 
 def test_scalp_layout_from_a_scene(head):
-    sc = load_scene({"hair": {"layout": "scalp", "count": 300, "segments": 10, "region": "full",
-                              "curl": {"radius": "5 mm", "pitch": "2 cm"}}, "head": {}})
+    sc = load_scene(
+        {
+            "hair": {
+                "layout": "scalp",
+                "count": 300,
+                "segments": 10,
+                "region": "full",
+                "curl": {"radius": "5 mm", "pitch": "2 cm"},
+            },
+            "head": {},
+        }
+    )
     lay = generate(sc.hair, head=head)
     assert lay.n_fibers == 300 and lay.rest_u.shape == (3000, 3)
     fr = lay.root_frame
@@ -116,8 +132,13 @@ def test_barrier_keeps_a_hanging_fiber_out_of_the_head(tmp_path):
     tilt = math.radians(80)  # combed sideways from the top of the sphere
     d3 = np.array([math.sin(tilt), 0.0, math.cos(tilt)])
     frame = np.column_stack([np.array([0.0, 1.0, 0.0]), np.cross(d3, [0.0, 1.0, 0.0]), d3])
-    lay = Layout(np.array([[0.0, 0.0, radius]]), frame[None], np.zeros((40, 3)), np.array([0.2]),
-                 np.array([40], dtype=np.int64))
+    lay = Layout(
+        np.array([[0.0, 0.0, radius]]),
+        frame[None],
+        np.zeros((40, 3)),
+        np.array([0.2]),
+        np.array([40], dtype=np.int64),
+    )
     mat = from_scene(0.65, Material())
     system = build_system(lay, mat, np.array([0.0, 0.0, -9.81]))
     free = np.ones(system.n_nodes, dtype=bool)
@@ -128,7 +149,9 @@ def test_barrier_keeps_a_hanging_fiber_out_of_the_head(tmp_path):
     d_bare = h.signed_distance(bare.nodes[free])[0]
     k = scalp.barrier_stiffness(mat.linear_mass, 0.2, 9.81, 0.005, thickness=5e-3, radius=radius)
     t0 = time.perf_counter()
-    res = solve_equilibrium(system, potentials=[scalp.HeadBarrier(h, k, thickness=5e-3)], max_iterations=3000)
+    res = solve_equilibrium(
+        system, potentials=[scalp.HeadBarrier(h, k, thickness=5e-3)], max_iterations=3000
+    )
     d = h.signed_distance(res.nodes[free])[0]
     assert d_bare.min() < -0.02  # straight through without the barrier
     assert res.success and d.min() > -1e-4
@@ -140,9 +163,17 @@ def test_scalp_scene_runs_end_to_end(tmp_path, monkeypatch):
     from hairfield.pipeline import plan, run
 
     monkeypatch.setenv("HAIRFIELD_CACHE", str(tmp_path / "cache"))
-    scene = {"hair": {"layout": "scalp", "count": 12, "segments": 20, "length": "15 cm",
-                      "comb_direction": [0, -1, -1]},
-             "head": {"sdf_resolution": 40}, "output": {"png": False}}
+    scene = {
+        "hair": {
+            "layout": "scalp",
+            "count": 12,
+            "segments": 20,
+            "length": "15 cm",
+            "comb_direction": [0, -1, -1],
+        },
+        "head": {"sdf_resolution": 40},
+        "output": {"png": False},
+    }
     p = plan(scene)
     assert p.stage("head").runs and "40^3" in p.stage("head").reason
     assert p.sizes["distance grid points"] == 40**3
@@ -171,7 +202,12 @@ def test_builtin_half_scalp_scene_is_the_papers_case():
 
     p = plan(builtin_scene_path("half_scalp"))
     h = p.scene.hair
-    assert h.layout == "scalp" and h.region == "half" and 60_000 <= h.count <= 70_000 and h.n_segments == 100
+    assert (
+        h.layout == "scalp"
+        and h.region == "half"
+        and 60_000 <= h.count <= 70_000
+        and h.n_segments == 100
+    )
     assert p.stage("head").runs and p.stage("equilibrium").runs
 
 

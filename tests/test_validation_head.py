@@ -1,0 +1,30 @@
+"""The head benchmark at its coarsest setting, with numbers pinned from it."""
+
+import importlib.util
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1] / "validation"
+
+
+def _load(name):
+    spec = importlib.util.spec_from_file_location(name, ROOT / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.mark.slow
+def test_bench_head_coarse():
+    r = _load("bench_head").run("coarse")
+    sdf = {x["grid"]: x for x in r["sdf"]}
+    # 64^3 over the parametric head (8 mm cells): rms error near the surface ~0.2 mm
+    # trilinear, ~0.12 mm tricubic (measured 0.205 and 0.122)
+    assert sdf["64^3"]["rms_err_1_mm"] < 0.3 and sdf["64^3"]["rms_err_3_mm"] < 0.2
+    assert sdf["64^3"]["rms_err_3_mm"] < sdf["64^3"]["rms_err_1_mm"] < sdf["32^3"]["rms_err_1_mm"]
+    roots = r["roots"][0]
+    assert roots["nn_cv"] < 0.2 and 250 < roots["area_cm2"] < 350  # half scalp ~294 cm^2
+    hs = r["half_scalp"]
+    assert hs["converged"] and hs["inside"] == 0 and hs["bare"]["inside"] > 0
+    assert hs["iterations"] < 600

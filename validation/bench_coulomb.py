@@ -98,6 +98,7 @@ def run(resolution: str = "coarse") -> dict:
     for m in ("direct", "mixed"):
         coulomb.evaluate(xw, qw, method=m)
     coulomb.evaluate(xw, qw, method="fmm", tolerance=1e-3)
+    coulomb.evaluate(xw, qw, method="tree", tolerance=1e-3)
     rows = []
     rng = np.random.default_rng(1)
     for n in sizes:
@@ -106,50 +107,131 @@ def run(resolution: str = "coarse") -> dict:
         sub = np.sort(rng.choice(n, size=min(n, 2000), replace=False))
         # reference: float64 direct at the subset (field from all sources)
         if n <= full_direct_max:
-            dt, mem, (_, e0full) = _measure(lambda: coulomb.evaluate(x, q, method="direct"))
+            dt, mem, (_, e0full) = _measure(
+                lambda x=x, q=q: coulomb.evaluate(x, q, method="direct")
+            )
             e0 = e0full[sub]
-            rows.append({"N": n, "engine": "direct", "tol": None, "seconds": dt, "estimated": False,
-                         "memory_mb": mem, "l2": 0.0, "max_over_rms": 0.0})
+            rows.append(
+                {
+                    "N": n,
+                    "engine": "direct",
+                    "tol": None,
+                    "seconds": dt,
+                    "estimated": False,
+                    "memory_mb": mem,
+                    "l2": 0.0,
+                    "max_over_rms": 0.0,
+                }
+            )
         else:
             t = time.perf_counter()
             _, e0 = coulomb.evaluate(x, q, x[sub], method="direct")
             # the targets path adds nothing at r = 0 except the ball's centre potential;
             # the field at a charge from itself is zero either way
             dt = (time.perf_counter() - t) * n / len(sub)
-            rows.append({"N": n, "engine": "direct", "tol": None, "seconds": dt, "estimated": True,
-                         "memory_mb": None, "l2": 0.0, "max_over_rms": 0.0})
+            rows.append(
+                {
+                    "N": n,
+                    "engine": "direct",
+                    "tol": None,
+                    "seconds": dt,
+                    "estimated": True,
+                    "memory_mb": None,
+                    "l2": 0.0,
+                    "max_over_rms": 0.0,
+                }
+            )
         if n <= full_mixed_max:
-            dt, mem, (_, e) = _measure(lambda: coulomb.evaluate(x, q, method="mixed"))
+            dt, mem, (_, e) = _measure(lambda x=x, q=q: coulomb.evaluate(x, q, method="mixed"))
             l2, mx = _err(e[sub], e0)
-            rows.append({"N": n, "engine": "mixed", "tol": None, "seconds": dt, "estimated": False,
-                         "memory_mb": mem, "l2": l2, "max_over_rms": mx})
+            rows.append(
+                {
+                    "N": n,
+                    "engine": "mixed",
+                    "tol": None,
+                    "seconds": dt,
+                    "estimated": False,
+                    "memory_mb": mem,
+                    "l2": l2,
+                    "max_over_rms": mx,
+                }
+            )
         else:
-            rows.append({"N": n, "engine": "mixed", "tol": None, "estimated": True, "memory_mb": None,
-                         "seconds": rows[-1]["seconds"] * coulomb.PAIRS_PER_SECOND["direct"]
-                         / coulomb.PAIRS_PER_SECOND["mixed"], "l2": None, "max_over_rms": None})
-        for tol in (1e-3, 1e-6):
-            dt, mem, (_, e) = _measure(lambda tol=tol: coulomb.evaluate(x, q, method="fmm", tolerance=tol))
+            rows.append(
+                {
+                    "N": n,
+                    "engine": "mixed",
+                    "tol": None,
+                    "estimated": True,
+                    "memory_mb": None,
+                    "seconds": rows[-1]["seconds"]
+                    * coulomb.PAIRS_PER_SECOND["direct"]
+                    / coulomb.PAIRS_PER_SECOND["mixed"],
+                    "l2": None,
+                    "max_over_rms": None,
+                }
+            )
+        for tol in (1e-3,):
+            dt, mem, (_, e) = _measure(
+                lambda tol=tol, x=x, q=q: coulomb.evaluate(x, q, method="tree", tolerance=tol)
+            )
             l2, mx = _err(e[sub], e0)
-            rows.append({"N": n, "engine": "fmm", "tol": tol, "seconds": dt, "estimated": False,
-                         "memory_mb": mem, "l2": l2, "max_over_rms": mx})
+            rows.append(
+                {
+                    "N": n,
+                    "engine": "tree",
+                    "tol": tol,
+                    "seconds": dt,
+                    "estimated": False,
+                    "memory_mb": mem,
+                    "l2": l2,
+                    "max_over_rms": mx,
+                }
+            )
+        for tol in (1e-3, 1e-6):
+            dt, mem, (_, e) = _measure(
+                lambda tol=tol, x=x, q=q: coulomb.evaluate(x, q, method="fmm", tolerance=tol)
+            )
+            l2, mx = _err(e[sub], e0)
+            rows.append(
+                {
+                    "N": n,
+                    "engine": "fmm",
+                    "tol": tol,
+                    "seconds": dt,
+                    "estimated": False,
+                    "memory_mb": mem,
+                    "l2": l2,
+                    "max_over_rms": mx,
+                }
+            )
         print(f"N = {n:,} done", flush=True)
     # crossovers: where the fmm at each tolerance becomes faster than the mixed/direct sum
     cross = {}
     for tol in (1e-3, 1e-6):
-        for eng in ("direct", "mixed"):
+        for eng in ("direct", "mixed", "tree"):
             ns = np.array([r["N"] for r in rows if r["engine"] == eng], float)
             td = np.array([r["seconds"] for r in rows if r["engine"] == eng])
+            if eng == "tree" and tol != 1e-3:
+                continue
             tf = np.array([r["seconds"] for r in rows if r["engine"] == "fmm" and r["tol"] == tol])
             ratio = np.log(td / tf)
             k = np.flatnonzero((ratio[:-1] < 0) & (ratio[1:] >= 0))
             if len(k):
                 i = k[0]
                 f = -ratio[i] / (ratio[i + 1] - ratio[i])
-                cross[f"{eng}_vs_fmm_{tol:.0e}"] = float(np.exp(np.log(ns[i]) + f * np.log(ns[i + 1] / ns[i])))
+                cross[f"{eng}_vs_fmm_{tol:.0e}"] = float(
+                    np.exp(np.log(ns[i]) + f * np.log(ns[i + 1] / ns[i]))
+                )
             else:
                 cross[f"{eng}_vs_fmm_{tol:.0e}"] = None
-    return {"rows": rows, "crossover": cross, "load": (load0, os.getloadavg()[0]), "cpus": os.cpu_count(),
-            "threads": coulomb.numba.get_num_threads()}
+    return {
+        "rows": rows,
+        "crossover": cross,
+        "load": (load0, os.getloadavg()[0]),
+        "cpus": os.cpu_count(),
+        "threads": coulomb.numba.get_num_threads(),
+    }
 
 
 def main(argv=None) -> int:
@@ -163,11 +245,27 @@ def main(argv=None) -> int:
         return "" if v is None else f"{v:.0f}"
 
     table = md_table(
-        ["N", "engine", "eps", "time (s)", "peak extra memory (MB)", "L2 rel error", "max err / rms"],
-        [[f"{x['N']:,}", x["engine"], "" if x["tol"] is None else f"{x['tol']:.0e}",
-          f"{x['seconds']:.3g}" + (" (est)" if x["estimated"] else ""), fmt_mem(x["memory_mb"]),
-          "" if x["l2"] is None else x["l2"], "" if x["max_over_rms"] is None else x["max_over_rms"]]
-         for x in r["rows"]],
+        [
+            "N",
+            "engine",
+            "eps",
+            "time (s)",
+            "peak extra memory (MB)",
+            "L2 rel error",
+            "max err / rms",
+        ],
+        [
+            [
+                f"{x['N']:,}",
+                x["engine"],
+                "" if x["tol"] is None else f"{x['tol']:.0e}",
+                f"{x['seconds']:.3g}" + (" (est)" if x["estimated"] else ""),
+                fmt_mem(x["memory_mb"]),
+                "" if x["l2"] is None else x["l2"],
+                "" if x["max_over_rms"] is None else x["max_over_rms"],
+            ]
+            for x in r["rows"]
+        ],
     )
     cr = r["crossover"]
 
@@ -189,7 +287,11 @@ def main(argv=None) -> int:
         f"- fmm at 1e-3 beats the float64 direct sum from {fmt_n(cr['direct_vs_fmm_1e-03'])}, "
         f"the mixed sum from {fmt_n(cr['mixed_vs_fmm_1e-03'])};",
         f"- fmm at 1e-6 beats the float64 direct sum from {fmt_n(cr['direct_vs_fmm_1e-06'])}, "
-        f"the mixed sum from {fmt_n(cr['mixed_vs_fmm_1e-06'])}.",
+        f"the mixed sum from {fmt_n(cr['mixed_vs_fmm_1e-06'])};",
+        f"- the treecode at 1e-3 against fmm at 1e-3: fmm faster from {fmt_n(cr['tree_vs_fmm_1e-03'])}.",
+        "",
+        "Goals (issue 3, section 7): a million charges at 1e-3 in at most 8 s; see the tree and fmm rows "
+        "at N = 1,000,000 above.",
         "",
         "Not run: the half scalp's 6.4 million charges (the fmm3dpy wheel needs an estimated 26-37 GB; "
         "a direct sum is 4e13 pairs).",
@@ -201,7 +303,13 @@ def main(argv=None) -> int:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 4.5), constrained_layout=True)
-    for eng, tol, mk in (("direct", None, "s-"), ("mixed", None, "^-"), ("fmm", 1e-3, "o-"), ("fmm", 1e-6, "o--")):
+    for eng, tol, mk in (
+        ("direct", None, "s-"),
+        ("mixed", None, "^-"),
+        ("tree", 1e-3, "v-"),
+        ("fmm", 1e-3, "o-"),
+        ("fmm", 1e-6, "o--"),
+    ):
         sel = [x for x in r["rows"] if x["engine"] == eng and x["tol"] == tol]
         lab = eng if tol is None else f"{eng} eps {tol:.0e}"
         ax.loglog([x["N"] for x in sel], [x["seconds"] for x in sel], mk, label=lab)

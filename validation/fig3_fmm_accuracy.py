@@ -92,20 +92,71 @@ def run(resolution: str = "coarse") -> dict:
     for m in ("direct", "mixed"):
         coulomb.evaluate(x[:100], q[:100], method=m)
     t_ref, (p0, e0) = _timed(lambda: coulomb.evaluate(x, q, method="direct"), repeat)
-    rows = [{"engine": "direct float64", "method": "direct", "tolerance": None, "threads": 2,
-             "seconds": t_ref, **errors(e0, e0)}]
+    rows = [
+        {
+            "engine": "direct float64",
+            "method": "direct",
+            "tolerance": None,
+            "threads": 2,
+            "seconds": t_ref,
+            **errors(e0, e0),
+        }
+    ]
     t1, (_, e1) = _timed(lambda: coulomb.evaluate(x, q, method="direct", threads=1), 1)
-    rows.append({"engine": "direct float64", "method": "direct", "tolerance": None, "threads": 1,
-                 "seconds": t1, **errors(e1, e0)})
+    rows.append(
+        {
+            "engine": "direct float64",
+            "method": "direct",
+            "tolerance": None,
+            "threads": 1,
+            "seconds": t1,
+            **errors(e1, e0),
+        }
+    )
     for th in (2, 1):
-        tm, (_, em) = _timed(lambda th=th: coulomb.evaluate(x, q, method="mixed", threads=th), repeat)
-        rows.append({"engine": "mixed float32/64", "method": "mixed", "tolerance": None, "threads": th,
-                     "seconds": tm, **errors(em, e0)})
+        tm, (_, em) = _timed(
+            lambda th=th: coulomb.evaluate(x, q, method="mixed", threads=th), repeat
+        )
+        rows.append(
+            {
+                "engine": "mixed float32/64",
+                "method": "mixed",
+                "tolerance": None,
+                "threads": th,
+                "seconds": tm,
+                **errors(em, e0),
+            }
+        )
     eps_list = [1e-2, 1e-3, 1e-4, 1e-6, 1e-8, 1e-10] if full else [1e-2, 1e-3, 1e-6, 1e-9]
     for eps in eps_list:
-        tf, (_, ef) = _timed(lambda eps=eps: coulomb.evaluate(x, q, method="fmm", tolerance=eps), repeat)
-        rows.append({"engine": "fmm3dpy wheel", "method": "fmm", "tolerance": eps, "threads": 1,
-                     "seconds": tf, **errors(ef, e0)})
+        tf, (_, ef) = _timed(
+            lambda eps=eps: coulomb.evaluate(x, q, method="fmm", tolerance=eps), repeat
+        )
+        rows.append(
+            {
+                "engine": "fmm3dpy wheel",
+                "method": "fmm",
+                "tolerance": eps,
+                "threads": 1,
+                "seconds": tf,
+                **errors(ef, e0),
+            }
+        )
+    coulomb.evaluate(x[:100], q[:100], method="tree", tolerance=1e-3)
+    for eps in [1e-2, 1e-3, 1e-4] if full else [1e-2, 1e-3]:
+        tt, (_, et) = _timed(
+            lambda eps=eps: coulomb.evaluate(x, q, method="tree", tolerance=eps), repeat
+        )
+        rows.append(
+            {
+                "engine": "hairfield treecode",
+                "method": "tree",
+                "tolerance": eps,
+                "threads": 2,
+                "seconds": tt,
+                **errors(et, e0),
+            }
+        )
     info: dict = {}
     coulomb.evaluate(x, q, method="auto", tolerance=1e-6, info=info)
     # regularisation on this geometry
@@ -129,10 +180,19 @@ def run(resolution: str = "coarse") -> dict:
         "kdtree_seconds": t_kd,
         "fraction_changed_1pct": float(np.mean(changed > 0.01)),
         "closest_pair": float(nn.min()),
-        "fraction_with_neighbour_within_radius": float(np.mean(nn < coulomb.DEFAULT_REGULARISATION)),
+        "fraction_with_neighbour_within_radius": float(
+            np.mean(nn < coulomb.DEFAULT_REGULARISATION)
+        ),
     }
-    return {"tracers": n, "rows": rows, "auto_1e6": info["method"], "auto_1e6_seconds": info["seconds"],
-            "regularisation": reg, "cpus": os.cpu_count(), "load": (load0, os.getloadavg()[0])}
+    return {
+        "tracers": n,
+        "rows": rows,
+        "auto_1e6": info["method"],
+        "auto_1e6_seconds": info["seconds"],
+        "regularisation": reg,
+        "cpus": os.cpu_count(),
+        "load": (load0, os.getloadavg()[0]),
+    }
 
 
 def main(argv=None) -> int:
@@ -153,14 +213,34 @@ def main(argv=None) -> int:
         "between engines of the same run are what to compare).",
         "",
         md_table(
-            ["engine", "eps", "threads", "time (s)", "direction (rad)", "max |E| err", "mean |E| err",
-             "L2 rel", "max err / rms"],
-            [[x["engine"], "" if x["tolerance"] is None else f"{x['tolerance']:.0e}", x["threads"],
-              x["seconds"], x["direction_rad"], x["magnitude_max"], x["magnitude_mean"], x["l2"],
-              x["max_over_rms"]] for x in rows],
+            [
+                "engine",
+                "eps",
+                "threads",
+                "time (s)",
+                "direction (rad)",
+                "max |E| err",
+                "mean |E| err",
+                "L2 rel",
+                "max err / rms",
+            ],
+            [
+                [
+                    x["engine"],
+                    "" if x["tolerance"] is None else f"{x['tolerance']:.0e}",
+                    x["threads"],
+                    x["seconds"],
+                    x["direction_rad"],
+                    x["magnitude_max"],
+                    x["magnitude_mean"],
+                    x["l2"],
+                    x["max_over_rms"],
+                ]
+                for x in rows
+            ],
         ),
         "",
-        f"`method=\"auto\"` at tolerance 1e-6 picks `{r['auto_1e6']}` ({r['auto_1e6_seconds']:.3f} s).",
+        f'`method="auto"` at tolerance 1e-6 picks `{r["auto_1e6"]}` ({r["auto_1e6_seconds"]:.3f} s).',
         "",
         "Paper: mean direction deviation 1e-2 rad with two expansion terms down to 1e-9 rad; "
         "largest mean magnitude deviation 0.3 %.",
@@ -185,16 +265,29 @@ def main(argv=None) -> int:
 
     fig, ax = plt.subplots(1, 2, figsize=(10, 4), constrained_layout=True)
     fmm = [x for x in rows if x["method"] == "fmm"]
+    tree = [x for x in rows if x["method"] == "tree"]
     floor = 1e-16
-    for key, axis, label in (("direction_rad", ax[0], "mean direction deviation (rad)"),
-                             ("l2", ax[1], "relative L2 field error")):
-        axis.loglog([max(x[key], floor) for x in fmm], [x["seconds"] for x in fmm], "o-", label="fmm3dpy wheel")
-        for x in fmm:
+    for key, axis, label in (
+        ("direction_rad", ax[0], "mean direction deviation (rad)"),
+        ("l2", ax[1], "relative L2 field error"),
+    ):
+        axis.loglog(
+            [max(x[key], floor) for x in fmm],
+            [x["seconds"] for x in fmm],
+            "o-",
+            label="fmm3dpy wheel",
+        )
+        axis.loglog(
+            [max(x[key], floor) for x in tree], [x["seconds"] for x in tree], "v-", label="treecode"
+        )
+        for x in fmm + tree:
             axis.annotate(f"{x['tolerance']:.0e}", (max(x[key], floor), x["seconds"]), fontsize=7)
         for x in rows:
-            if x["method"] != "fmm" and x["threads"] == 2:
+            if x["method"] in ("direct", "mixed") and x["threads"] == 2:
                 mk = "s" if x["method"] == "direct" else "^"
-                axis.loglog([max(x[key], floor)], [x["seconds"]], mk, label=f"{x['engine']} (2 threads)")
+                axis.loglog(
+                    [max(x[key], floor)], [x["seconds"]], mk, label=f"{x['engine']} (2 threads)"
+                )
         axis.set_xlabel(label)
         axis.set_ylabel("wall time (s)")
         axis.grid(True, which="both", alpha=0.3)

@@ -31,12 +31,8 @@ from paraview.simple import *
 args = json.loads(sys.argv[1])
 field = Xdmf3ReaderS(registrationName="field", FileName=[args["field"]])
 pot = Xdmf3ReaderS(registrationName="potential", FileName=[args["potential"]])
-field.UpdatePipeline()
-pot.UpdatePipeline()
-info = {"field_arrays": [field.PointData.GetArray(i).GetName() for i in range(field.PointData.GetNumberOfArrays())],
-        "potential_arrays": [pot.PointData.GetArray(i).GetName() for i in range(pot.PointData.GetNumberOfArrays())],
-        "points": field.GetDataInformation().GetNumberOfPoints(),
-        "cells": field.GetDataInformation().GetNumberOfCells()}
+field.UpdatePipeline(0.0)
+pot.UpdatePipeline(0.0)
 calc = Calculator(Input=field, ResultArrayName="absE", Function="mag(field)")
 slc = Slice(Input=calc)
 slc.SliceType = "Plane"
@@ -45,6 +41,11 @@ slc.SliceType.Normal = [1.0, 0.0, 0.0]
 fibers = XMLPolyDataReader(FileName=[args["fibers"]])
 view = CreateView("RenderView")
 view.ViewSize = [900, 900]
+for k, v in (("UseColorPaletteForBackground", 0), ("BackgroundColorMode", "Single Color")):
+    try:
+        setattr(view, k, v)
+    except Exception:
+        pass
 view.Background = [1, 1, 1]
 try:
     view.OrientationAxesVisibility = 0
@@ -57,9 +58,11 @@ lut.UseLogScale = 1
 lut.RescaleTransferFunction(args["emin"], args["emax"])
 d.SetScalarBarVisibility(view, True)
 f = Show(fibers, view)
-ColorBy(f, None)
+f.ColorArrayName = ["POINTS", ""]
+f.LineWidth = 1.5
 f.AmbientColor = [0.1, 0.1, 0.1]
 f.DiffuseColor = [0.1, 0.1, 0.1]
+Render(view)
 c = args["center"]
 view.CameraPosition = [c[0] + 0.6, c[1], c[2]]
 view.CameraFocalPoint = c
@@ -69,7 +72,10 @@ view.CameraParallelScale = 0.17
 Render(view)
 SaveScreenshot(args["png"], view, ImageResolution=[900, 900])
 rng = slc.PointData["absE"].GetRange()
-info["slice_absE_range"] = list(rng)
+fi, pi = field.GetDataInformation(), pot.GetDataInformation()
+info = {"field_arrays": list(field.PointData.keys()), "potential_arrays": list(pot.PointData.keys()),
+        "points": fi.GetNumberOfPoints(), "cells": fi.GetNumberOfCells(), "potential_cells": pi.GetNumberOfCells(),
+        "slice_absE_range": list(rng)}
 with open(args["info"], "w") as fh:
     json.dump(info, fh)
 """

@@ -456,7 +456,7 @@ def run(
             if fem_stage is not None:
                 from .fem.io import write_fem_files
 
-                fem_stage.files = write_fem_files(tmp / "fem", fem_stage.solution.phi,
+                fem_stage.files = write_fem_files(tmp / "fem", fem_stage.solution.phi, plane=fem_stage.patch,
                                                   field_space=sc.fem.field_space if sc.fem else "P1")
             timings["write"] = time.perf_counter() - t
             timings["total"] = time.perf_counter() - t0

@@ -73,7 +73,12 @@ def write_xdmf(path: Path | str, function: Any, *, name: str | None = None) -> P
 
 
 def write_fem_files(
-    folder: Path | str, phi: Any, *, field_space: str = "P1", vtx: bool = True
+    folder: Path | str,
+    phi: Any,
+    *,
+    field_space: str = "P1",
+    vtx: bool = True,
+    plane: dict[str, FloatArray] | None = None,
 ) -> dict[str, Path]:
     """Write ``potential.xdmf``, ``field.xdmf`` and (P2/P3) ``potential.bp`` into `folder`.
 
@@ -86,6 +91,9 @@ def write_fem_files(
         Space of the written field E.
     vtx : bool
         Also write the high-order potential as VTX when DOLFINx has ADIOS2.
+    plane : dict, optional
+        The ``[fem] plane`` field map (points (n, 3) m, potential (n,) V, field (n, 3)
+        V/m), written to ``plane.npz`` (rank 0).
 
     Returns
     -------
@@ -106,6 +114,11 @@ def write_fem_files(
         with VTXWriter(phi.function_space.mesh.comm, str(p), [phi], engine="BP4") as w:
             w.write(0.0)
         out["potential_vtx"] = p
+    if plane is not None:
+        p = folder / "plane.npz"
+        if phi.function_space.mesh.comm.rank == 0:
+            np.savez_compressed(p, **{k: np.asarray(v) for k, v in plane.items()})
+        out["plane"] = p
     log.info("FEM files: %s", ", ".join(str(p) for p in out.values()))
     return out
 

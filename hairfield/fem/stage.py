@@ -275,7 +275,7 @@ def run_stage(
     if out is not None:
         from .io import write_fem_files
 
-        files = write_fem_files(Path(out), sol.phi, field_space=st.field_space)
+        files = write_fem_files(Path(out), sol.phi, field_space=st.field_space, plane=patch_out)
     summary = sol.summary()
     summary["mesh_cached"] = mres.cached
     summary["total_seconds"] = time.perf_counter() - t0

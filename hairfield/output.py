@@ -116,6 +116,52 @@ def write_vtp(path: Path, fibers: list[FloatArray], point_data: Mapping[str, lis
     ET.ElementTree(root).write(path, xml_declaration=True, encoding="utf-8")
 
 
+def write_points_vtp(path: Path, points: FloatArray, point_data: Mapping[str, FloatArray] | None = None) -> None:
+    """Write points (tracers) as VTK PolyData vertices with per-point fields.
+
+    Parameters
+    ----------
+    path : Path
+    points : (M, 3) float64
+    point_data : mapping name -> (M,) or (M, 3) array, optional
+    """
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    m = len(pts)
+    root = ET.Element("VTKFile", type="PolyData", version="1.0", byte_order="LittleEndian")
+    piece = ET.SubElement(ET.SubElement(root, "PolyData"), "Piece", NumberOfPoints=str(m), NumberOfVerts=str(m),
+                          NumberOfLines="0", NumberOfStrips="0", NumberOfPolys="0")
+    pd = ET.SubElement(piece, "PointData")
+    for name, arr in (point_data or {}).items():
+        a = np.asarray(arr, dtype=np.float64)
+        ncomp = 1 if a.ndim == 1 else a.shape[1]
+        da = ET.SubElement(pd, "DataArray", type="Float64", Name=name, NumberOfComponents=str(ncomp), format="ascii")
+        da.text = _fmt(a.ravel())
+    da = ET.SubElement(ET.SubElement(piece, "Points"), "DataArray", type="Float64", NumberOfComponents="3", format="ascii")
+    da.text = _fmt(pts.ravel())
+    verts = ET.SubElement(piece, "Verts")
+    c = ET.SubElement(verts, "DataArray", type="Int64", Name="connectivity", format="ascii")
+    c.text = " ".join(map(str, range(m)))
+    o = ET.SubElement(verts, "DataArray", type="Int64", Name="offsets", format="ascii")
+    o.text = " ".join(map(str, range(1, m + 1)))
+    ET.ElementTree(root).write(path, xml_declaration=True, encoding="utf-8")
+
+
+def read_points_vtp(path: Path) -> tuple[FloatArray, dict[str, FloatArray]]:
+    """Read a VTP written by `write_points_vtp`: (points, point_data)."""
+    root = ET.parse(path).getroot()
+    piece = root.find("PolyData/Piece")
+    if piece is None:
+        raise ValueError(f"{path}: not a VTK PolyData file")
+    pts_el = piece.find("Points/DataArray")
+    pts = np.array(((pts_el.text if pts_el is not None else "") or "").split(), dtype=np.float64).reshape(-1, 3)
+    data = {}
+    for da in piece.findall("PointData/DataArray"):
+        a = np.array((da.text or "").split(), dtype=np.float64)
+        ncomp = int(da.get("NumberOfComponents", "1"))
+        data[da.get("Name", "")] = a.reshape(-1, ncomp) if ncomp > 1 else a
+    return pts, data
+
+
 def _fmt(a: FloatArray) -> str:
     return " ".join(f"{v:.17g}" for v in a.tolist())
 

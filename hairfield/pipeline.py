@@ -413,6 +413,7 @@ def run(
         summary.update(head_summary(head_model, eq.nodes, system, sc.head.contact_layer))
     if coulomb_stage is not None:
         summary.update(coulomb_stage.summary())
+        summary["energies"]["coulomb"] = 0.5 * float(coulomb_stage.charges @ coulomb_stage.potential)
     if charged_result is not None:
         cr = charged_result
         summary["solver"].update({
@@ -441,7 +442,25 @@ def run(
                 fibers = [nodes[f, : counts[f]] for f in range(system.n_fibers)]
                 arc = [np.arange(c) * h for c, h in zip(counts, system.segment_length, strict=True)]
                 fid = [np.full(c, float(f)) for f, c in enumerate(counts)]
-                write_vtp(tmp / "fibers.vtp", fibers, {"fiber": fid, "arc_length": arc})
+                fields = {"fiber": fid, "arc_length": arc}
+                if coulomb_stage is not None and charged_result is not None:
+                    # per node: the Coulomb force handed to it, and |E| averaged over its tracers
+                    cs = coulomb_stage
+                    w = tmap.matrix
+                    f_node = np.asarray(tmap.to_nodes(cs.charges[:, None] * cs.field))
+                    wsum = np.asarray(w.sum(axis=0)).ravel()
+                    e_node = np.asarray(w.T @ np.linalg.norm(cs.field, axis=1)) / np.where(wsum > 0, wsum, 1.0)
+                    off = system.node_offsets
+                    fields["coulomb_force"] = [f_node[off[f]:off[f + 1]] for f in range(system.n_fibers)]
+                    fields["E_magnitude"] = [e_node[off[f]:off[f + 1]] for f in range(system.n_fibers)]
+                write_vtp(tmp / "fibers.vtp", fibers, fields)
+                if coulomb_stage is not None:
+                    from .output import write_points_vtp
+
+                    cs = coulomb_stage
+                    write_points_vtp(tmp / "tracers.vtp", cs.positions, {
+                        "charge": cs.charges, "potential": cs.potential, "field": cs.field,
+                        "E_magnitude": np.linalg.norm(cs.field, axis=1)})
             if sc.output.png:
                 from .render import render_fibers
 

@@ -142,3 +142,25 @@ def test_every_minimisation_decreases_its_energy():
         r = solve_charged(s, tm, coupling=coupling, method="direct")
         assert r.success and r.minimisations
         assert r.energy_monotone
+
+
+def test_charged_run_writes_fields_for_paraview(tmp_path):
+    import json
+
+    import hairfield
+    from hairfield.output import read_points_vtp, read_vtp
+
+    raw = {"hair": {"layout": "tress", "count": 6, "length": "10 cm", "segments": 20},
+           "charge": {"line_density": "-2e-2 statC/cm"}, "output": {"png": False}}
+    r = hairfield.run(raw, out=tmp_path / "o")
+    assert r.converged
+    s = json.loads((tmp_path / "o" / "summary.json").read_text())
+    assert s["solver"]["coupling"] == "auto" and s["solver"]["coulomb_evaluations"] >= 1
+    assert s["electric_to_gravity"] > 0 and s["energies"]["coulomb"] > 0
+    _, fd = read_vtp(tmp_path / "o" / "fibers.vtp")
+    assert fd["E_magnitude"].shape == (6 * 21,) and np.all(fd["E_magnitude"] > 0)
+    pts, td = read_points_vtp(tmp_path / "o" / "tracers.vtp")
+    assert len(pts) == s["tracers"] and td["field"].shape == (len(pts), 3)
+    # the forces handed to the nodes are the tracer forces (same total)
+    np.testing.assert_allclose(fd["coulomb_force"].sum(axis=0), (td["charge"][:, None] * td["field"]).sum(axis=0),
+                               rtol=1e-9, atol=1e-20)

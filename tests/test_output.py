@@ -46,3 +46,16 @@ def test_staged_directory_leaves_nothing_half_written(tmp_path):
         (tmp / "sub" / "b.txt").write_text("b")
     assert (out / "a.txt").read_text() == "a" and (out / "sub" / "b.txt").read_text() == "b"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+
+
+def test_points_vtp_round_trip(tmp_path):
+    from hairfield.output import read_points_vtp, write_points_vtp
+
+    rng = np.random.default_rng(2)
+    pts = rng.normal(size=(17, 3))
+    data = {"charge": rng.normal(size=17), "field": rng.normal(size=(17, 3))}
+    write_points_vtp(tmp_path / "t.vtp", pts, data)
+    p, d = read_points_vtp(tmp_path / "t.vtp")
+    np.testing.assert_array_equal(p, pts)
+    np.testing.assert_array_equal(d["charge"], data["charge"])
+    np.testing.assert_array_equal(d["field"], data["field"])

@@ -281,7 +281,7 @@ def estimate_cells(spec: MeshSpec) -> int:
 
 
 def build_mesh(
-    spec: MeshSpec, *, cache_dir: Path | None = None, use_cache: bool = True, threads: int = 0
+    spec: MeshSpec, *, cache_dir: Path | None = None, use_cache: bool = True, threads: int = 1
 ) -> MeshResult:
     """Mesh the air volume of `spec` with gmsh (HXT), or reuse the cached mesh.
 
@@ -293,7 +293,8 @@ def build_mesh(
     use_cache : bool
         Reuse a cached mesh with the same `MeshSpec.key`.
     threads : int
-        gmsh threads (0: all cores).
+        gmsh threads (0: all cores). Default 1: measured on 2 cores, HXT with 2 threads
+        took 2.9-3.1 s for a 25k-cell mesh against 0.75 s with one.
 
     Returns
     -------

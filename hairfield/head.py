@@ -54,8 +54,8 @@ CACHE_VERSION = 1
 DEFAULT_PADDING = 0.25
 #: environment variable naming the cache folder (default ~/.cache/hairfield)
 CACHE_ENV = "HAIRFIELD_CACHE"
-#: measured cost of the exact distance + winding number per grid point (2 cores), s
-SDF_SECONDS_PER_POINT = 3e-6
+#: measured cost of the exact distance + winding number per grid point, 2 processes on 2 busy cores, s
+SDF_SECONDS_PER_POINT = 6e-6
 
 PARAMETRIC_MESH = Path(__file__).parent / "data" / "head.ply"
 

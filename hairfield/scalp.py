@@ -70,9 +70,12 @@ K_COULOMB = 1.0 / (4.0 * math.pi * EPSILON_0)
 #: candidates per root before sample elimination
 OVERSAMPLING = 5
 REGIONS = ("full", "half")
-#: typical energy evaluations of an equilibrium with the head barrier (measured, see
-#: validation/bench_head.py; gravity alone needs about 60)
-CONTACT_EVALS = 400
+#: typical energy evaluations of an equilibrium with the head barrier, in rod-evaluation
+#: equivalents: about 480 L-BFGS evaluations per chunk of 2,048 half-scalp fibers
+#: (validation/bench_head.py; gravity alone needs about 60), each costing about 3 rod
+#: evaluations (the solver recomputes the node positions for the potentials, then the
+#: tricubic distance field)
+CONTACT_EVALS = 480 * 3
 
 
 # ----------------------------------------------------------------------------- regions

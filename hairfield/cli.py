@@ -95,6 +95,14 @@ def _cmd_run(args: argparse.Namespace) -> int:
           f"iterations {s['solver']['iterations']}, residual {s['solver']['residual']:.2e}")
     print(f"  mean tip at ({', '.join(f'{v * 100:.2f}' for v in tips['mean'])}) cm, "
           f"spread {tips['spread'][0] * 100:.2f} x {tips['spread'][1] * 100:.2f} cm")
+    if "mean_field_at_tracers" in s:
+        ratio = s.get("electric_to_gravity")
+        print(f"  {s.get('tracers', 0):,} tracers, mean |E| {s['mean_field_at_tracers'] / 1e3:.2f} kV/m"
+              + (f", electric/gravity force {ratio:.3g}" if ratio is not None else "")
+              + f", {s['solver'].get('coulomb_evaluations', 0)} Coulomb evaluations")
+    for name, pr in s.get("probes", {}).items():
+        e = pr["field"]
+        print(f"  probe {name}: potential {pr['potential']:.4g} V, |E| {sum(v * v for v in e) ** 0.5 / 1e3:.3g} kV/m")
     print(f"  time {s['timings']['total']:.2f} s; files in {out}/ (summary.json, fibers.npz"
           + (", fibers.vtp" if pl.scene.output.vtp else "") + (", fibers.png" if pl.scene.output.png else "") + ")")
     return EXIT_OK if result.converged else EXIT_FAILED

@@ -104,3 +104,12 @@ def test_schema_rows_cover_the_contract_keys():
               "environment.gravity", "material.youngs_modulus", "material.shear_modulus", "material.density",
               "material.diameter", "solver.tolerance", "solver.max_iterations", "output.directory"]:
         assert k in keys, k
+
+
+def test_every_scene_key_is_documented():
+    import re
+
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "scene.md").read_text()
+    words = set(re.findall(r"`([a-z_]+)`", doc)) | set(re.findall(r"\b([a-z_]+) =", doc))
+    missing = [k for k, _, _ in schema_rows() if k.split(".")[-1] not in words]
+    assert not missing, f"keys missing from docs/scene.md: {missing}"

@@ -103,8 +103,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     for name, pr in s.get("probes", {}).items():
         e = pr["field"]
         print(f"  probe {name}: potential {pr['potential']:.4g} V, |E| {sum(v * v for v in e) ** 0.5 / 1e3:.3g} kV/m")
-    print(f"  time {s['timings']['total']:.2f} s; files in {out}/ (summary.json, fibers.npz"
-          + (", fibers.vtp" if pl.scene.output.vtp else "") + (", fibers.png" if pl.scene.output.png else "") + ")")
+    files = sorted(p.name for p in out.iterdir()) if out.is_dir() else []
+    print(f"  time {s['timings']['total']:.2f} s; files in {out}/: {', '.join(files)}")
     return EXIT_OK if result.converged else EXIT_FAILED
 
 

@@ -138,9 +138,7 @@ def test_head_correction_is_the_image_field_even_at_the_charge(cache: Path) -> N
     a, d = 0.05, 0.08
     xq = np.array([[d, 0.0, 0.0]])
     qi, xi = -Q1 * a / d, np.array([[a * a / d, 0.0, 0.0]])
-    pts = np.vstack(
-        [xq, [[0.12, 0.0, 0.0], [0.0, 0.09, 0.0], [0.06, 0.0, 0.06]]]
-    )  # the charge itself first
+    pts = np.vstack([xq, [[0.12, 0.0, 0.0], [0.0, 0.09, 0.0], [0.06, 0.0, 0.06]]])  # the charge itself first
     spec = MeshSpec(
         center=tuple(xq[0]),
         outer_radius=0.6,
@@ -259,9 +257,7 @@ def test_xdmf_round_trip(cache: Path, tmp_path: Path) -> None:
     pts, pdata, _ = read_xdmf(files["potential"])
     ((name, vals),) = pdata.items()
     assert name == "potential" and len(pts) == len(vals)
-    np.testing.assert_allclose(
-        vals.ravel(), _by_coordinates(pts, potential_p1(s.phi)).ravel(), rtol=1e-12
-    )
+    np.testing.assert_allclose(vals.ravel(), _by_coordinates(pts, potential_p1(s.phi)).ravel(), rtol=1e-12)
     # the P1 potential is the P2 one at the vertices
     far = np.linalg.norm(pts, axis=1) > 0.05
     phi, _ = s.evaluate(pts[far])
@@ -269,9 +265,7 @@ def test_xdmf_round_trip(cache: Path, tmp_path: Path) -> None:
     pts_e, edata, _ = read_xdmf(files["field"])
     fvals = edata["field"]
     assert fvals.shape == (len(pts_e), 3)
-    np.testing.assert_allclose(
-        fvals, _by_coordinates(pts_e, field_function(s.phi, "P1")), rtol=1e-12
-    )
+    np.testing.assert_allclose(fvals, _by_coordinates(pts_e, field_function(s.phi, "P1")), rtol=1e-12)
     far_e = np.linalg.norm(pts_e, axis=1) > 0.1
     _, ee = direct_sum(ORIGIN, Q1, pts_e[far_e])
     assert np.median(np.linalg.norm(fvals[far_e] - ee, axis=1) / np.linalg.norm(ee, axis=1)) < 0.05
@@ -403,9 +397,7 @@ def test_no_fem_section_imports_no_gmsh_or_dolfinx(tmp_path: Path) -> None:
         "'charge': {'line_density': '-1e-10 C/m'}}); "
         "print(sorted(m for m in ('gmsh', 'dolfinx', 'petsc4py') if m in sys.modules))"
     )
-    out = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=tmp_path
-    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=tmp_path)
     assert out.stdout.strip() == "[]"
 
 
@@ -440,9 +432,7 @@ def test_mpirun_two_ranks_gives_serial_probe_values(tmp_path: Path) -> None:
     a, b = res[1]["probes"]["side"]["fem"], res[2]["probes"]["side"]["fem"]
     assert b["potential"] == pytest.approx(a["potential"], rel=1e-7)
     # to solver tolerance (CG rtol 1e-10; serial and parallel GAMG iterate differently)
-    np.testing.assert_allclose(
-        b["field"], a["field"], rtol=1e-6, atol=1e-6 * np.linalg.norm(a["field"])
-    )
+    np.testing.assert_allclose(b["field"], a["field"], rtol=1e-6, atol=1e-6 * np.linalg.norm(a["field"]))
     assert (tmp_path / "n2" / "fem" / "potential.xdmf").is_file()
 
 
@@ -472,12 +462,8 @@ def test_validation_head_boundary_effect() -> None:
     assert -0.55 < r["grounded_change_fieldmeter"] < -0.25
     rows = r["rows"]
     # the two routes (full point-source solve, Coulomb + correction) agree at the probes
-    np.testing.assert_allclose(
-        rows["grounded"]["probes_full"], rows["grounded"]["probes"], rtol=5e-3
-    )
-    assert (
-        rows["floating"]["head_charge"] == 0.0 and rows["floating"]["head_potential"] < 0
-    )  # negative tress
+    np.testing.assert_allclose(rows["grounded"]["probes_full"], rows["grounded"]["probes"], rtol=5e-3)
+    assert rows["floating"]["head_charge"] == 0.0 and rows["floating"]["head_potential"] < 0  # negative tress
     assert rows["potential"]["head_potential"] == pytest.approx(1000.0)
 
 
@@ -497,11 +483,42 @@ def test_paraview_reads_and_renders_the_fem_files() -> None:
     mod = _validation("paraview_check")
     pv, xvfb = mod.tools()
     if pv is None or xvfb is None:
-        pytest.skip(
-            "pvbatch/xvfb-run not installed (apt-get install paraview xvfb; .ci/run installs them)"
-        )
+        pytest.skip("pvbatch/xvfb-run not installed (apt-get install paraview xvfb; .ci/run installs them)")
     r = mod.run("coarse")
     assert r["field_arrays"] == ["field"] and r["potential_arrays"] == ["potential"]
     assert r["cells"] == r["cells_written"]
     assert r["nonwhite_fraction"] > 0.2 and r["colours"] > 20
     assert r["slice_absE_range"][1] > r["slice_absE_range"][0] > 0
+
+
+def test_head_correction_potential_gradient_and_sign(cache: Path) -> None:
+    """The frozen image load: consistent gradient, and it pulls the charges towards the head."""
+    from hairfield.fem.coupling import HeadCorrectionPotential
+    from hairfield.tracers import tracer_map
+
+    a = 0.05
+    nodes = np.column_stack([np.full(11, 0.08), np.zeros(11), np.linspace(-0.05, 0.05, 11)])
+    tm = tracer_map(np.array([0, 11]), np.array([0.01]), line_density=-1e-9, tracer_density=300.0)
+    pos = tm.positions(nodes)
+    spec = MeshSpec(
+        center=tuple(pos.mean(axis=0)),
+        outer_radius=0.5,
+        charge_points=pos,
+        mesh_size=0.008,
+        head=HeadShape.ellipsoid((0, 0, 0), (a, a, a)),
+        head_mesh_size=0.006,
+        grading=0.3,
+        outer_size=0.06,
+    )
+    psi = solve(build_mesh(spec, cache_dir=cache), pos, tm.charges, degree=2, head="grounded", correction=True)
+    pot = HeadCorrectionPotential(psi, tm)
+    e0, g = pot(nodes)
+    assert e0 < 0  # charges attract their images
+    assert np.all(g[:, 0] > 0)  # energy grows moving away from the head (+x): the force points at it
+    rng = np.random.default_rng(0)
+    d = rng.normal(size=nodes.shape) * 1e-6
+    ep, _ = pot(nodes + d)
+    em, _ = pot(nodes - d)
+    assert (ep - em) / 2 == pytest.approx(float(np.sum(g * d)), rel=2e-2)
+    half = HeadCorrectionPotential(psi, tm, scale=0.5)
+    assert half(nodes)[0] == pytest.approx(0.25 * e0)

@@ -1,0 +1,74 @@
+"""The FEM head correction as a load on the charged equilibrium (issue 6, Sec. 5).
+
+The paper (Sec. 2.5) neglects the head's influence on the field. With a conductor head
+the charges induce charge on it, whose field at the tracers is E_corr = -grad psi,
+psi = phi - phi_0 the head correction of `hairfield.fem.solve.solve` (``correction=True``).
+`HeadCorrectionPotential` hands it to the equilibrium solver as a
+`hairfield.statics.NodePotential` with psi frozen: energy sum_i q_i psi(x_i), gradient
+W^T (-q E_corr) through the tracer map W. At the configuration where psi was computed
+these are the exact image forces (reciprocity: d/dx_i of 1/2 sum q psi[x] is q_i E_corr);
+a staggered loop (recompute psi on the new equilibrium, solve again) converges to the
+coupled equilibrium, in a few rounds when the correction is a perturbation.
+
+Pass it as ``potentials=[HeadCorrectionPotential(psi, tracers)]`` to
+`hairfield.charged.solve_charged` or `hairfield.statics.solve_equilibrium`.
+"""
+
+from __future__ import annotations
+
+import logging
+import warnings
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+log = logging.getLogger(__name__)
+FloatArray = NDArray[np.float64]
+
+
+class HeadCorrectionPotential:
+    """Frozen FEM head correction as a separable node potential.
+
+    Parameters
+    ----------
+    correction : FemSolution
+        From ``solve(..., correction=True)``: psi in V.
+    tracers : hairfield.tracers.TracerMap
+        Tracer charges and their map from the nodes.
+    scale : float
+        Charging fraction applied to the tracer charges (the correction itself is
+        linear in the charge: pass the psi of the full charge and scale both).
+    """
+
+    separable = True  # each tracer feels a fixed external field: fibers are independent
+
+    def __init__(self, correction: Any, tracers: Any, *, scale: float = 1.0) -> None:
+        self.correction = correction
+        self.tracers = tracers
+        self.scale = float(scale)
+        self.evaluations = 0
+
+    def fields(self, nodes: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """Tracer positions (M, 3) m, psi (M,) V and E_corr (M, 3) V/m at node positions (N, 3)."""
+        pos = np.asarray(self.tracers.positions(nodes))
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            psi, e = self.correction.evaluate(pos)
+        bad = ~np.isfinite(psi)
+        if bad.any():
+            log.warning("%d tracer(s) outside the FEM mesh: no head correction there", int(bad.sum()))
+            psi = np.where(bad, 0.0, psi)
+            e = np.where(bad[:, None], 0.0, e)
+        self.evaluations += 1
+        return pos, psi, e
+
+    def __call__(self, nodes: FloatArray) -> tuple[float, FloatArray]:
+        """Energy sum_i (scale q_i)^2/q_i psi_i (J) and its gradient (N, 3) J/m."""
+        _, psi, e = self.fields(nodes)
+        # psi was computed for the full charge q: at fraction s the induced charge is s psi
+        q = np.asarray(self.tracers.charges) * self.scale
+        s = self.scale
+        energy = float(q @ (s * psi))
+        grad = -np.asarray(self.tracers.to_nodes(q[:, None] * (s * e)))
+        return energy, grad

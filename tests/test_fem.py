@@ -522,3 +522,25 @@ def test_head_correction_potential_gradient_and_sign(cache: Path) -> None:
     assert (ep - em) / 2 == pytest.approx(float(np.sum(g * d)), rel=2e-2)
     half = HeadCorrectionPotential(psi, tm, scale=0.5)
     assert half(nodes)[0] == pytest.approx(0.25 * e0)
+
+
+@pytest.mark.slow
+def test_pipeline_scalp_on_a_grounded_head(tmp_path: Path) -> None:
+    """[head] + [fem] head = grounded: the head takes the opposite charge and shields the probe."""
+    from hairfield.pipeline import plan, run
+
+    scene = {
+        "hair": {"layout": "scalp", "region": "half", "count": 100, "length": "8 cm", "segments": 16},
+        "head": {"shape": "parametric", "sdf_resolution": 48},
+        "charge": {"line_density": "-7.7e-4 statC/cm"},
+        "probe": [{"name": "behind", "position": ["0 cm", "-25 cm", "0 cm"]}],
+        "fem": {"head": "grounded"},
+        "output": {"png": False, "vtp": False},
+    }
+    assert plan(scene).stage("fem").runs
+    r = run(scene, tmp_path / "out")
+    fem = r.summary["fem"]
+    assert fem["converged"] and fem["head"] == "grounded"
+    assert fem["head_charge"] > 0  # negative hair, positive induced charge
+    pr = r.summary["probes"]["behind"]
+    assert np.linalg.norm(pr["fem"]["field"]) < 0.5 * np.linalg.norm(pr["field"])  # the head shields the probe

@@ -93,9 +93,7 @@ def head_shape_of(scene: Any) -> HeadShape | None:
     if head.mesh is not None:
         from ..errors import NotImplementedYetError
 
-        raise NotImplementedYetError(
-            "head.mesh", str(head.mesh), "the FEM takes the parametric or ellipsoid head"
-        )
+        raise NotImplementedYetError("head.mesh", str(head.mesh), "the FEM takes the parametric or ellipsoid head")
     if head.shape == "ellipsoid":
         return HeadShape.ellipsoid(head.center, head.semi_axes)
     if head.shape == "parametric":
@@ -107,6 +105,8 @@ def settings(
     scene: Any,
     positions: FloatArray,
     probe_points: FloatArray | None = None,
+    *,
+    check_inside: bool = True,
 ) -> FemSettings:
     """Resolve ``[fem]`` of `scene` for charges at `positions` (N, 3) m and probes (m, 3) m."""
     from ..errors import SceneError
@@ -115,11 +115,7 @@ def settings(
     if fem is None:
         raise ValueError("the scene has no [fem] section")
     pos = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
-    probes = (
-        np.zeros((0, 3))
-        if probe_points is None
-        else np.asarray(probe_points, dtype=np.float64).reshape(-1, 3)
-    )
+    probes = np.zeros((0, 3)) if probe_points is None else np.asarray(probe_points, dtype=np.float64).reshape(-1, 3)
     hs = head_shape_of(scene)
     if fem.head != "transparent" and hs is None:
         raise SceneError(
@@ -149,15 +145,11 @@ def settings(
     reach = [np.linalg.norm(a - center, axis=1).max() for a in (pos, fine_pts) if len(a)]
     if hs is not None:
         lo, hi = hs.bounds()
-        corners = np.array(
-            [[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])]
-        )
+        corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
         reach.append(float(np.linalg.norm(corners - center, axis=1).max()))
-        inside = hs.contains(pos)
+        inside = hs.contains(pos) if check_inside else np.zeros(len(pos), dtype=bool)
         if inside.any():
-            raise SceneError(
-                "fem.head", fem.head, f"{int(inside.sum())} charge(s) lie inside the conductor head"
-            )
+            raise SceneError("fem.head", fem.head, f"{int(inside.sum())} charge(s) lie inside the conductor head")
     R = (
         fem.outer_radius
         if fem.outer_radius is not None
@@ -263,9 +255,7 @@ def run_stage(
         comm=comm,
     )
     pot, fld = sol.evaluate(pp) if len(pp) else (np.zeros(0), np.zeros((0, 3)))
-    probe_out = {
-        n: {"potential": float(pot[i]), "field": fld[i].tolist()} for i, n in enumerate(names)
-    }
+    probe_out = {n: {"potential": float(pot[i]), "field": fld[i].tolist()} for i, n in enumerate(names)}
     patch_out = None
     if st.patch is not None:
         g = st.patch.grid(st.patch_resolution)
@@ -285,16 +275,10 @@ def run_stage(
     return FemStageResult(summary, probe_out, patch_out, sol, files)
 
 
-def relative_difference(
-    fem: dict[str, Any], ref_potential: float, ref_field: FloatArray
-) -> dict[str, float]:
+def relative_difference(fem: dict[str, Any], ref_potential: float, ref_field: FloatArray) -> dict[str, float]:
     """``fem_vs_coulomb`` of one probe: relative difference of the potential and of the field vector."""
     rf = np.asarray(ref_field, dtype=np.float64)
-    dphi = (
-        abs(fem["potential"] - ref_potential) / abs(ref_potential)
-        if ref_potential != 0
-        else float("nan")
-    )
+    dphi = abs(fem["potential"] - ref_potential) / abs(ref_potential) if ref_potential != 0 else float("nan")
     nf = float(np.linalg.norm(rf))
     de = float(np.linalg.norm(np.asarray(fem["field"]) - rf) / nf) if nf > 0 else float("nan")
     return {"potential": float(dphi), "field": de}
@@ -321,6 +305,15 @@ def point_from_surface(
 def _rough_charge_points(scene: Any) -> FloatArray:
     """Points spanning where the charges will be, for the plan (no equilibrium yet)."""
     hair = scene.hair
+    hs = head_shape_of(scene) if scene.head is not None and scene.fem is not None else None
+    if hair.layout == "scalp" and scene.head is not None:
+        # roots on the head: a box around the head grown by the fiber length
+        from .mesh import HeadShape
+
+        shape = hs or HeadShape.parametric(scene.head.center)
+        lo, hi = shape.bounds()
+        lo, hi = lo - 0.5 * hair.length, hi + 0.5 * hair.length
+        return np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
     d = np.asarray(hair.direction, dtype=np.float64)
     d = d / np.linalg.norm(d)
     s = np.linspace(0.0, hair.length, 50)[:, None]
@@ -347,7 +340,7 @@ def plan_stage(scene: Any) -> tuple[bool, str, float]:
         return False, "[fem] but no charge and no charged head: the field is zero", 0.0
     pts = _rough_charge_points(scene) if scene.charged else np.zeros((0, 3))
     probes = np.array([p.position for p in scene.probes], dtype=np.float64).reshape(-1, 3)
-    st = settings(scene, pts, probes)
+    st = settings(scene, pts, probes, check_inside=False)
     cells, sec = estimate(st)
     sp = st.spec
     why = (
@@ -376,9 +369,7 @@ def merge_summary(summary: dict[str, Any], result: FemStageResult) -> None:
         entry = probes.setdefault(name, {})
         entry["fem"] = val
         if "potential" in entry and "field" in entry:
-            entry["fem_vs_coulomb"] = relative_difference(
-                val, entry["potential"], np.asarray(entry["field"])
-            )
+            entry["fem_vs_coulomb"] = relative_difference(val, entry["potential"], np.asarray(entry["field"]))
 
 
 def run_scene(scene: Any, out: Path | None = None, *, comm: Any = None) -> dict[str, Any]:
@@ -415,9 +406,7 @@ def run_scene(scene: Any, out: Path | None = None, *, comm: Any = None) -> dict[
         entry: dict[str, Any] = {"position": probes[name].tolist(), "fem": val}
         if name in coul:
             entry["coulomb"] = {"potential": coul[name]["potential"], "field": coul[name]["field"]}
-            entry["fem_vs_coulomb"] = relative_difference(
-                val, coul[name]["potential"], np.asarray(coul[name]["field"])
-            )
+            entry["fem_vs_coulomb"] = relative_difference(val, coul[name]["potential"], np.asarray(coul[name]["field"]))
         summary["probes"][name] = entry
     if out is not None and comm.rank == 0:
         from ..output import write_summary
@@ -428,9 +417,7 @@ def run_scene(scene: Any, out: Path | None = None, *, comm: Any = None) -> dict[
     return summary
 
 
-def tracers_of(
-    scene: Any, nodes: FloatArray, *, line_density: float | None = None
-) -> tuple[FloatArray, FloatArray]:
+def tracers_of(scene: Any, nodes: FloatArray, *, line_density: float | None = None) -> tuple[FloatArray, FloatArray]:
     """Tracer positions (M, 3) m and charges (M,) C of `scene` on fiber nodes (F, n+1, 3).
 
     `line_density` (C/m) overrides the scene's ``[charge] line_density``; without either
@@ -440,18 +427,12 @@ def tracers_of(
     from ..material import from_scene
     from ..tracers import tracer_map_for_system
 
-    lam = (
-        line_density
-        if line_density is not None
-        else (scene.charge.line_density if scene.charged else 0.0)
-    )
+    lam = line_density if line_density is not None else (scene.charge.line_density if scene.charged else 0.0)
     if lam == 0.0:
         return np.zeros((0, 3)), np.zeros(0)
     rho = scene.charge.tracer_density if scene.charge is not None else 330.0
     _, system = system_for_scene(scene, from_scene(scene.environment.humidity, scene.material))
     counts = system.segments_per_fiber + 1
-    flat = np.concatenate(
-        [np.asarray(nodes)[f, : counts[f]] for f in range(system.n_fibers)], axis=0
-    )
+    flat = np.concatenate([np.asarray(nodes)[f, : counts[f]] for f in range(system.n_fibers)], axis=0)
     tm = tracer_map_for_system(system, line_density=lam, tracer_density=rho)
     return tm.positions(flat), tm.charges

@@ -544,3 +544,16 @@ def test_pipeline_scalp_on_a_grounded_head(tmp_path: Path) -> None:
     assert fem["head_charge"] > 0  # negative hair, positive induced charge
     pr = r.summary["probes"]["behind"]
     assert np.linalg.norm(pr["fem"]["field"]) < 0.5 * np.linalg.norm(pr["field"])  # the head shields the probe
+
+
+def test_direct_solver_matches_cg_and_non_convergence_is_reported(cache: Path) -> None:
+    from hairfield.errors import ConvergenceWarning
+
+    m = point_charge_mesh(cache, h=0.015)
+    cg = solve(m, ORIGIN, Q1, degree=2)
+    lu = solve(m, ORIGIN, Q1, degree=2, solver="direct")
+    assert lu.solver.converged and lu.solver.residual < 1e-10
+    np.testing.assert_allclose(lu.evaluate(PROBES)[0], cg.evaluate(PROBES)[0], rtol=1e-8)
+    with pytest.warns(ConvergenceWarning, match="did not converge"):
+        bad = solve(m, ORIGIN, Q1, degree=2, max_iterations=2)
+    assert not bad.solver.converged and bad.solver.reason < 0 and bad.summary()["converged"] is False

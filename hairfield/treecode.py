@@ -34,8 +34,9 @@ from numpy.typing import NDArray
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
-#: points per leaf box (near-field blocks long enough to vectorise)
-LEAF_SIZE = 64
+#: most points per leaf box (leaves then hold about 45 on hair: near-field blocks long
+#: enough to vectorise; 64 gave leaves of 16 and 4x the error at the same time)
+LEAF_SIZE = 128
 _LEVELS = 21  # Morton bits per axis
 _FLAGS = {"reassoc", "contract", "arcp", "afn", "nsz"}
 
@@ -319,17 +320,17 @@ def theta_for_tolerance(tolerance: float) -> float:
     """Return the opening angle theta for a requested relative field error.
 
     Calibrated as the largest pointwise error over the RMS field, with the default
-    close-pair regularisation, on a 1 cm bundle of 9,000 hair charges, 30,000
-    hair-like charges and 9,000 random-sign charges in a cube: 1.1-1.4e-4 at theta
-    0.3, 0.5-0.9e-3 at 0.4, 1.1-2.1e-3 at 0.5, 3.8-5.8e-3 at 0.6, 2.5-3.9e-2 at 0.8.
-    The bound used is error <= 0.15 theta^5.
+    close-pair regularisation and leaves of at most 128 points, on a 1 cm bundle of
+    9,000 hair charges, 30,000 hair-like charges and 9,000 random-sign charges in a
+    cube: at most 1.4e-4 at theta 0.3, 5.9e-4 at 0.4, 2.0e-3 at 0.5, 5.8e-3 at 0.6 and
+    1.1e-2 at 0.7. The bound used is error <= 0.1 theta^5 (a margin of 1.5-2).
 
     Parameters
     ----------
     tolerance : float
         Requested relative field error.
     """
-    t = (tolerance / 0.15) ** 0.2
+    t = (tolerance / 0.1) ** 0.2
     return float(min(max(t, 0.05), 0.7))
 
 

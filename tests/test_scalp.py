@@ -72,9 +72,7 @@ def test_full_scalp_is_uniform_by_area_and_symmetric(head):
 def test_combing_tilts_roots_from_the_normal(head):
     n = scalp.scalp_roots(head, 500, region="full", seed=3)
     assert np.allclose(n.direction, n.normal)
-    c = scalp.scalp_roots(
-        head, 500, region="full", comb_direction=(0, -1, -1), comb_angle=math.radians(40), seed=3
-    )
+    c = scalp.scalp_roots(head, 500, region="full", comb_direction=(0, -1, -1), comb_angle=math.radians(40), seed=3)
     cosang = np.sum(c.direction * c.normal, axis=1)
     moved = cosang < 0.9999
     assert moved.mean() > 0.95
@@ -149,9 +147,7 @@ def test_barrier_keeps_a_hanging_fiber_out_of_the_head(tmp_path):
     d_bare = h.signed_distance(bare.nodes[free])[0]
     k = scalp.barrier_stiffness(mat.linear_mass, 0.2, 9.81, 0.005, thickness=5e-3, radius=radius)
     t0 = time.perf_counter()
-    res = solve_equilibrium(
-        system, potentials=[scalp.HeadBarrier(h, k, thickness=5e-3)], max_iterations=3000
-    )
+    res = solve_equilibrium(system, potentials=[scalp.HeadBarrier(h, k, thickness=5e-3)], max_iterations=3000)
     d = h.signed_distance(res.nodes[free])[0]
     assert d_bare.min() < -0.02  # straight through without the barrier
     assert res.success and d.min() > -1e-4
@@ -202,12 +198,7 @@ def test_builtin_half_scalp_scene_is_the_papers_case():
 
     p = plan(builtin_scene_path("half_scalp"))
     h = p.scene.hair
-    assert (
-        h.layout == "scalp"
-        and h.region == "half"
-        and 60_000 <= h.count <= 70_000
-        and h.n_segments == 100
-    )
+    assert h.layout == "scalp" and h.region == "half" and 60_000 <= h.count <= 70_000 and h.n_segments == 100
     assert p.stage("head").runs and p.stage("equilibrium").runs
 
 
@@ -219,3 +210,31 @@ def test_hundred_thousand_roots_fast(head):
     assert len(r.position) == 100_000 and seconds < 60
     nn = nn_distances(r.position)
     assert nn.std() / nn.mean() < 0.2
+
+
+def test_charged_scalp_repels_a_charged_fiber(tmp_path):
+    """Eq. (8) in the minimisation: with Q_S and q of the same sign the fiber stands off."""
+    from hairfield.layouts import Layout
+
+    radius = 0.09
+    h = hd.load("ellipsoid", semi_axes=(radius, radius, radius), resolution=40, cache_dir=tmp_path)
+    tilt = math.radians(80)
+    d3 = np.array([math.sin(tilt), 0.0, math.cos(tilt)])
+    frame = np.column_stack([np.array([0.0, 1.0, 0.0]), np.cross(d3, [0.0, 1.0, 0.0]), d3])
+    lay = Layout(
+        np.array([[0.0, 0.0, radius]]), frame[None], np.zeros((30, 3)), np.array([0.15]), np.array([30], dtype=np.int64)
+    )
+    mat = from_scene(0.65, Material())
+    system = build_system(lay, mat, np.array([0.0, 0.0, -9.81]))
+    k = scalp.barrier_stiffness(mat.linear_mass, 0.15, 9.81, 0.005, thickness=5e-3, radius=radius)
+    bar = scalp.HeadBarrier(h, k, thickness=5e-3)
+    q = 4.3e-10 * 0.005  # C per node: the charge that lifts fibers (hair_properties.md)
+    rep = scalp.ScalpRepulsion(h, q, 1e-8, min_distance=1e-3)
+    plain = solve_equilibrium(system, potentials=[bar], max_iterations=3000)
+    charged = solve_equilibrium(system, potentials=[bar, rep], max_iterations=3000)
+    assert plain.success and charged.success
+    d0 = h.signed_distance(plain.nodes[1:])[0]
+    d1 = h.signed_distance(charged.nodes[1:])[0]
+    assert d1.mean() > d0.mean() + 0.01  # lifted by more than a centimetre on average
+    # the repulsion does work: the tip moved away from the head
+    assert np.linalg.norm(charged.nodes[-1]) > np.linalg.norm(plain.nodes[-1])

@@ -320,17 +320,19 @@ def theta_for_tolerance(tolerance: float) -> float:
     """Return the opening angle theta for a requested relative field error.
 
     Calibrated as the largest pointwise error over the RMS field, with the default
-    close-pair regularisation and leaves of at most 128 points, on a 1 cm bundle of
-    9,000 hair charges, 30,000 hair-like charges and 9,000 random-sign charges in a
-    cube: at most 1.4e-4 at theta 0.3, 5.9e-4 at 0.4, 2.0e-3 at 0.5, 5.8e-3 at 0.6 and
-    1.1e-2 at 0.7. The bound used is error <= 0.1 theta^5 (a margin of 1.5-2).
+    close-pair regularisation and leaves of at most 128 points. Random-sign charges in
+    a cube, a 1 cm bundle and 30,000 hair-like charges: at most 1.4e-4 at theta 0.3,
+    5.9e-4 at 0.4, 2.0e-3 at 0.5, 5.8e-3 at 0.6, 1.1e-2 at 0.7. The tress at its
+    equilibrium (29,700 tracers, tight strand, close pairs) is the worst seen: 2.0e-4,
+    1.2e-3, 3.1e-3, 1.2e-2, 1.5e-2. The bound used, error <= 0.3 theta^5, leaves a
+    margin of about 2 on the tress.
 
     Parameters
     ----------
     tolerance : float
         Requested relative field error.
     """
-    t = (tolerance / 0.1) ** 0.2
+    t = (tolerance / 0.3) ** 0.2
     return float(min(max(t, 0.05), 0.7))
 
 

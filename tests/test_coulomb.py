@@ -339,3 +339,8 @@ def test_fmm_on_the_tress_meets_the_tolerance():
     for tol in (1e-3, 1e-6):
         _, e = evaluate(x, tm.charges, method="fmm", tolerance=tol)
         assert field_error(e, e0) <= tol
+    _, e = evaluate(x, tm.charges, method="mixed")
+    assert field_error(e, e0) <= 1e-6
+    for tol in (1e-2, 1e-3):
+        _, e = evaluate(x, tm.charges, method="tree", tolerance=tol)
+        assert field_error(e, e0) <= tol

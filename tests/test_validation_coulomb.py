@@ -25,6 +25,8 @@ def test_fig3_fmm_accuracy_coarse():
     assert rows[("mixed", None, 2)]["l2"] < 1e-7
     for eps in (1e-2, 1e-3, 1e-6):
         assert rows[("fmm", eps, 1)]["max_over_rms"] < eps
+    for eps in (1e-2, 1e-3):
+        assert rows[("tree", eps, 2)]["max_over_rms"] < eps
     # the paper's measures: direction deviation well below 1e-2 rad at eps 1e-2
     assert rows[("fmm", 1e-2, 1)]["direction_rad"] < 1e-2
     reg = r["regularisation"]
@@ -41,4 +43,6 @@ def test_bench_coulomb_coarse():
     assert all(x["max_over_rms"] <= x["tol"] for x in fmm)
     mixed = [x for x in r["rows"] if x["engine"] == "mixed"]
     assert all(x["max_over_rms"] < 1e-6 for x in mixed)
+    tree = [x for x in r["rows"] if x["engine"] == "tree"]
+    assert tree and all(x["max_over_rms"] <= x["tol"] for x in tree)
     assert max(x["N"] for x in r["rows"]) >= 29_000

@@ -290,7 +290,8 @@ def read_mesh(path: str | Path, *, units: str = "m") -> tuple[FloatArray, IntArr
     meshio = require("meshio")
     path = Path(path)
     try:
-        m = meshio.read(path)
+        with np.errstate(over="ignore"):  # meshio's binary-STL size check overflows a uint32
+            m = meshio.read(path)
     except Exception as err:
         raise HeadMeshError(f"{path}: cannot read the mesh ({type(err).__name__}: {err})") from err
     pts = np.asarray(m.points, dtype=np.float64)

@@ -217,7 +217,7 @@ def test_head_surface_written_for_paraview(tmp_path):
     assert (
         f'NumberOfPolys="{len(h.faces)}"' in text and f'NumberOfPoints="{len(h.vertices)}"' in text
     )
-    q = meshio.read(h.write(tmp_path / "head.stl"))
+    q = meshio.read(h.write(tmp_path / "head.ply"))
     assert len(q.cells_dict["triangle"]) == len(h.faces)
 
 

@@ -290,3 +290,18 @@ def test_per_node_parameters_must_match_the_nodes(tmp_path):
         warnings.simplefilter("error")
         e, g = sub(np.zeros((4, 3)))
     assert e > 0 and g.shape == (4, 3)
+
+
+def test_fem_head_constants_match_the_mesh_script():
+    """hairfield.fem builds the same parametric head as OCC solids: keep the numbers in step."""
+    import importlib.util
+    from pathlib import Path
+
+    fem_mesh = pytest.importorskip("hairfield.fem.mesh")
+    spec = importlib.util.spec_from_file_location(
+        "make_head", Path(__file__).resolve().parents[1] / "meshes" / "make_head.py"
+    )
+    mk = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mk)
+    assert tuple(fem_mesh.PARAMETRIC_ELLIPSOIDS) == (mk.CRANIUM, mk.FACE, mk.NOSE)
+    assert tuple(fem_mesh.PARAMETRIC_NECK) == mk.NECK

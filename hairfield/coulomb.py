@@ -257,9 +257,7 @@ def _mixed_kernel(sx, sy, sz, q, tx, ty, tz, order, inv_scale, lo2, inv_w, out):
                 bz[j] = (sz[s0 + j] - cz) * inv_scale
                 bq[j] = q[s0 + j]
             for k in range(t1 - t0):
-                p, fx, fy, fz = _source_chunk32(
-                    bx[:m], by[:m], bz[:m], bq[:m], px[k], py[k], pz[k], lo2, inv_w
-                )
+                p, fx, fy, fz = _source_chunk32(bx[:m], by[:m], bz[:m], bq[:m], px[k], py[k], pz[k], lo2, inv_w)
                 acc[0, k] += p
                 acc[1, k] += fx
                 acc[2, k] += fy
@@ -271,9 +269,19 @@ def _mixed_kernel(sx, sy, sz, q, tx, ty, tz, order, inv_scale, lo2, inv_w, out):
 
 
 def _mixed_raw(
-    sources: FloatArray, charges: FloatArray, targets: FloatArray | None, threads: int | None
-) -> tuple[FloatArray, FloatArray]:
+    sources: FloatArray,
+    charges: FloatArray,
+    targets: FloatArray | None,
+    threads: int | None,
+    a: float = 0.0,
+) -> tuple[FloatArray, FloatArray, int]:
     """Mixed-precision direct sum, in the convention of `_direct_raw`.
+
+    Its near list (pairs closer than `MIXED_NEAR_RADIUS`) holds every pair closer than
+    the regularisation radius `a` (when a <= the fade start), so the ball kernel is
+    applied there directly, with no second KD-tree and no add-then-subtract of the
+    huge bare terms; the third return value counts those pairs (-1: not applied, the
+    caller corrects as for the other engines).
 
     Why our own engine: on the tress (29,700 charges) the float64 direct sum is
     bounded by AVX-512 square roots and divisions, and the fmm3dpy wheel is
@@ -327,7 +335,8 @@ def _mixed_raw(
             numba.set_num_threads(old)
     pot = out[0] * (qscale / scale)
     field = np.ascontiguousarray(out[1:].T) * (qscale / scale**2)
-    # near part in float64: the complement (1 - w) of the fade, bare 1/r, r = 0 skipped
+    # near part in float64: the complement (1 - w) of the fade, the ball kernel inside a
+    own_reg = 0.0 <= a <= r_lo
     if targets is None:
         pairs = tree_y.query_pairs(rc, output_type="ndarray")
         i = np.concatenate([pairs[:, 0], pairs[:, 1]]).astype(np.int64)
@@ -336,17 +345,23 @@ def _mixed_raw(
         sdm = tree_y.sparse_distance_matrix(cKDTree(sources), rc, output_type="ndarray")
         i = sdm["i"].astype(np.int64)
         j = sdm["j"].astype(np.int64)
+    nclose = 0
     if len(i):
         d = y[i] - sources[j]
         r2 = np.einsum("ij,ij->i", d, d)
         w = np.clip((r2 / scale**2 - lo2) * inv_w, 0.0, 1.0)
-        keep = (r2 > 0) & (w < 1.0)
+        keep = ((r2 > 0) | (own_reg and a > 0)) & (w < 1.0)
         i, j, d, r2, w = i[keep], j[keep], d[keep], r2[keep], w[keep]
-        inv = 1.0 / np.sqrt(r2)
-        qw = charges[j] * (1.0 - w) * inv
-        np.add.at(pot, i, qw)
-        np.add.at(field, i, (qw * inv * inv)[:, None] * d)
-    return pot, field
+        if own_reg and a > 0:
+            big_g, small_g = regularised_kernel(np.sqrt(r2), a)
+            nclose = int(np.count_nonzero(r2 < a * a))
+        else:
+            big_g = 1.0 / np.sqrt(r2)
+            small_g = big_g**3
+        qw = charges[j] * (1.0 - w)
+        np.add.at(pot, i, qw * big_g)
+        np.add.at(field, i, (qw * small_g)[:, None] * d)
+    return pot, field, (nclose if own_reg else -1)
 
 
 def _with_threads(threads: int | None, fn: Any, *args: Any) -> Any:
@@ -380,15 +395,11 @@ def _fmm_raw(
         out = fmm3dpy.lfmm3d(eps=eps, sources=src, charges=q, pg=2)
         pot, grad = out.pot, out.grad
     else:
-        out = fmm3dpy.lfmm3d(
-            eps=eps, sources=src, charges=q, targets=np.ascontiguousarray(targets.T), pgt=2
-        )
+        out = fmm3dpy.lfmm3d(eps=eps, sources=src, charges=q, targets=np.ascontiguousarray(targets.T), pgt=2)
         pot, grad = out.pottarg, out.gradtarg
     ier = int(getattr(out, "ier", 0) or 0)
     if ier != 0:
-        raise RuntimeError(
-            f"fmm3dpy.lfmm3d failed with ier = {ier} (eps = {eps:g}, {len(q)} sources)"
-        )
+        raise RuntimeError(f"fmm3dpy.lfmm3d failed with ier = {ier} (eps = {eps:g}, {len(q)} sources)")
     four_pi = 4.0 * math.pi
     return np.asarray(pot) * four_pi, np.ascontiguousarray(np.asarray(grad).T) * (-four_pi)
 
@@ -539,9 +550,7 @@ def estimate_seconds(
     return fixed + (n_sources + n_targets) * per_point
 
 
-def choose_method(
-    n_sources: int, n_targets: int, tolerance: float, *, targets: bool = False
-) -> str:
+def choose_method(n_sources: int, n_targets: int, tolerance: float, *, targets: bool = False) -> str:
     """Return the engine ``method="auto"`` picks for a problem size and tolerance.
 
     The fastest engine by the measured cost model (`estimate_seconds`) among those
@@ -628,33 +637,23 @@ def evaluate(
     x = _check_points("positions", positions)
     q = np.asarray(charges, dtype=np.float64)
     if q.ndim != 1 or q.shape[0] != x.shape[0]:
-        raise ValueError(
-            f"charges has shape {q.shape}; expected ({x.shape[0]},) to match positions"
-        )
+        raise ValueError(f"charges has shape {q.shape}; expected ({x.shape[0]},) to match positions")
     if not np.all(np.isfinite(q)):
         raise ValueError("charges has a non-finite (NaN or inf) entry")
     y = None if targets is None else _check_points("targets", targets)
     if method not in METHODS:
-        raise ValueError(
-            f"method = {method!r}: must be one of {', '.join(repr(m) for m in METHODS)}"
-        )
+        raise ValueError(f"method = {method!r}: must be one of {', '.join(repr(m) for m in METHODS)}")
     if not (isinstance(tolerance, int | float) and math.isfinite(tolerance) and tolerance > 0):
-        raise ValueError(
-            f"tolerance = {tolerance!r}: must be a finite number > 0 (relative field error)"
-        )
+        raise ValueError(f"tolerance = {tolerance!r}: must be a finite number > 0 (relative field error)")
     if not (math.isfinite(regularisation) and regularisation >= 0):
         raise ValueError(f"regularisation = {regularisation!r}: must be a radius >= 0 in metres")
     m = x.shape[0] if y is None else y.shape[0]
-    chosen = (
-        choose_method(x.shape[0], m, tolerance, targets=y is not None)
-        if method == "auto"
-        else method
-    )
+    chosen = choose_method(x.shape[0], m, tolerance, targets=y is not None) if method == "auto" else method
     t0 = time.perf_counter()
     if chosen == "direct":
         pot, e = _direct_raw(x, q, x if y is None else y, threads)
     elif chosen == "mixed":
-        pot, e = _mixed_raw(x, q, y, threads)
+        pot, e, ncorr = _mixed_raw(x, q, y, threads, regularisation)
     elif chosen == "tree":
         from .treecode import tree_raw
 
@@ -662,7 +661,8 @@ def evaluate(
     else:
         pot, e = _fmm_raw(x, q, y, FMM_EPS_FACTOR * tolerance)
     t1 = time.perf_counter()
-    ncorr = _close_pair_correction(x, q, y, regularisation, pot, e)
+    if chosen != "mixed" or ncorr < 0:
+        ncorr = _close_pair_correction(x, q, y, regularisation, pot, e)
     t2 = time.perf_counter()
     log.debug(
         "coulomb %s: %d sources, %d targets, %.3f s + %d close pairs in %.3f s",

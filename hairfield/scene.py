@@ -326,7 +326,7 @@ class Head:
 class Coulomb:
     """``[coulomb]``: which engine evaluates the Coulomb field, and how accurately."""
 
-    method: str = field(default="auto", metadata=spec(choice("auto", "direct", "fmm"), "Coulomb engine"))
+    method: str = field(default="auto", metadata=spec(choice("auto", "direct", "mixed", "tree", "fmm"), "Coulomb engine"))
     tolerance: float = field(default=1e-6, metadata=spec(quantity("dimensionless", gt=0, lt=1), "relative field error"))
     regularisation: float = field(
         default=5e-5,

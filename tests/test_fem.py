@@ -557,3 +557,34 @@ def test_direct_solver_matches_cg_and_non_convergence_is_reported(cache: Path) -
     with pytest.warns(ConvergenceWarning, match="did not converge"):
         bad = solve(m, ORIGIN, Q1, degree=2, max_iterations=2)
     assert not bad.solver.converged and bad.solver.reason < 0 and bad.summary()["converged"] is False
+
+
+def test_triangle_mesh_head_matches_image_charge(cache: Path) -> None:
+    """A head given as a triangle surface (a mesh file) is a conductor boundary too."""
+    from hairfield.fem import HeadSurface
+    from hairfield.head import ellipsoid_mesh
+
+    a, d = 0.05, 0.08
+    v, f = ellipsoid_mesh((a, a, a), subdivisions=4)
+    xq = np.array([[d, 0.0, 0.0]])
+    qi, xi = -Q1 * a / d, np.array([[a * a / d, 0.0, 0.0]])
+    pts = np.array([[0.12, 0.0, 0.0], [0.0, 0.09, 0.0], [0.06, 0.0, 0.06]])
+    head = HeadSurface(v, f, name="sphere")
+    assert head.contains(np.array([[0.0, 0.0, 0.0], [0.07, 0.0, 0.0]])).tolist() == [True, False]
+    spec = MeshSpec(
+        center=tuple(xq[0]),
+        outer_radius=0.6,
+        charge_points=xq,
+        mesh_size=0.007,
+        probe_points=pts,
+        probe_mesh_size=0.007,
+        head=head,
+        grading=0.3,
+        outer_size=0.075,
+    )
+    m = build_mesh(spec, cache_dir=cache)
+    s = solve(m, xq, Q1, degree=2, head="grounded")
+    phi, _ = s.evaluate(pts)
+    pe, _ = direct_sum(np.vstack([xq, xi]), np.concatenate([Q1, qi]), pts)
+    assert rel_max(phi, pe) < 2e-2  # the inscribed polyhedron is a slightly smaller sphere
+    assert s.head_charge == pytest.approx(qi[0], rel=3e-2)

@@ -11,12 +11,13 @@ The package imports neither gmsh nor DOLFINx until a function needs them:
 
 from __future__ import annotations
 
-from .mesh import HeadShape, MeshResult, MeshSpec, Patch, build_mesh
+from .mesh import HeadShape, HeadSurface, MeshResult, MeshSpec, Patch, build_mesh
 from .solve import EPS0, FemSolution, SolverResult, evaluate, solve
 
 __all__ = [
     "EPS0",
     "HeadShape",
+    "HeadSurface",
     "FemSolution",
     "MeshResult",
     "MeshSpec",

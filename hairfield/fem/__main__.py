@@ -19,13 +19,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Run the FEM of a scene; returns the exit status."""
     from ..errors import ConvergenceWarning, HairfieldError, SceneError
 
-    ap = argparse.ArgumentParser(
-        prog="hairfield fem", description="The FEM field solve of a scene (MPI-parallel)."
-    )
+    ap = argparse.ArgumentParser(prog="hairfield fem", description="The FEM field solve of a scene (MPI-parallel).")
     ap.add_argument("scene", help="scene file (TOML) with a [fem] section")
-    ap.add_argument(
-        "-o", "--out", help="output folder: OUT/fem/{summary.json, potential.xdmf, field.xdmf}"
-    )
+    ap.add_argument("-o", "--out", help="output folder: OUT/fem/{summary.json, potential.xdmf, field.xdmf}")
     args = ap.parse_args(argv)
     from mpi4py import MPI
 

@@ -28,6 +28,7 @@ import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -113,9 +114,7 @@ class HeadShape:
     @staticmethod
     def ellipsoid(center: Vec3, semi_axes: Vec3) -> HeadShape:
         """An ellipsoid head with `semi_axes` about `center`, m."""
-        return HeadShape(
-            ((tuple(map(float, center)), tuple(map(float, semi_axes))),), (), "ellipsoid"
-        )  # type: ignore[arg-type]
+        return HeadShape(((tuple(map(float, center)), tuple(map(float, semi_axes))),), (), "ellipsoid")  # type: ignore[arg-type]
 
     @staticmethod
     def parametric(center: Vec3 = (0.0, 0.0, 0.0)) -> HeadShape:
@@ -157,6 +156,41 @@ class HeadShape:
         return inside
 
 
+@dataclass(frozen=True, eq=False)
+class HeadSurface:
+    """A conductor head given as a closed triangle surface (a head mesh file), m.
+
+    Its triangles become the head boundary of the air mesh as they are (gmsh discrete
+    surface; the volume is meshed with gmsh's Delaunay: HXT took 20x longer on discrete
+    boundaries here).
+
+    Attributes
+    ----------
+    vertices : (V, 3) float64
+    faces : (T, 3) int64
+        Outward-oriented triangles.
+    name : str
+    """
+
+    vertices: FloatArray
+    faces: NDArray[np.int64]
+    name: str = "mesh"
+
+    def bounds(self) -> tuple[FloatArray, FloatArray]:
+        """Axis-aligned bounding box (lo, hi), m."""
+        v = np.asarray(self.vertices, dtype=np.float64)
+        return v.min(axis=0), v.max(axis=0)
+
+    def contains(self, points: FloatArray) -> NDArray[np.bool_]:
+        """Whether points (n, 3) lie inside (signed distance < 0, `hairfield.head.compute_sdf`)."""
+        from ..head import compute_sdf
+
+        p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        if not len(p):
+            return np.zeros(0, dtype=bool)
+        return np.asarray(compute_sdf(self.vertices, self.faces, p, workers=1) < 0.0)
+
+
 @dataclass(frozen=True)
 class MeshSpec:
     """Everything that determines the mesh (and its cache key).
@@ -191,7 +225,7 @@ class MeshSpec:
     mesh_size: float
     probe_points: FloatArray = field(default_factory=lambda: np.zeros((0, 3)))
     probe_mesh_size: float = 0.005
-    head: HeadShape | None = None
+    head: HeadShape | HeadSurface | None = None
     head_mesh_size: float = 0.01
     grading: float = DEFAULT_GRADING
     outer_size: float | None = None
@@ -208,9 +242,14 @@ class MeshSpec:
             "hh": round(self.head_mesh_size, 7),
             "g": round(self.grading, 6),
             "hmax": None if self.outer_size is None else round(self.outer_size, 6),
-            "head": None if self.head is None else [self.head.ellipsoids, self.head.cylinders],
+            "head": None
+            if self.head is None or isinstance(self.head, HeadSurface)
+            else [self.head.ellipsoids, self.head.cylinders],
         }
         h.update(json.dumps(meta, sort_keys=True).encode())
+        if isinstance(self.head, HeadSurface):
+            h.update(np.round(np.asarray(self.head.vertices) * 1e7).astype(np.int64).tobytes())
+            h.update(np.asarray(self.head.faces, dtype=np.int64).tobytes())
         for a in (self.charge_points, self.probe_points):
             h.update(np.round(np.asarray(a, dtype=np.float64) * 1e5).astype(np.int64).tobytes())
         return h.hexdigest()[:20]
@@ -358,10 +397,66 @@ def _check_spec(spec: MeshSpec) -> None:
         )
 
 
+def _check_head_inside(spec: MeshSpec) -> None:
+    assert spec.head is not None
+    lo, hi = spec.head.bounds()
+    c = np.asarray(spec.center)
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    far = float(np.linalg.norm(corners - c, axis=1).max())
+    if far >= spec.outer_radius:
+        raise ValueError(
+            f"outer_radius = {spec.outer_radius:g} m: the head reaches {far:.3g} m from the centre; "
+            "the outer sphere must enclose the head"
+        )
+
+
+def _discrete_volume(g: Any, spec: MeshSpec, hmax: float) -> tuple[int, list[int], list[int]]:
+    """Air volume between a triangulated outer sphere and a triangle-mesh head (geo kernel)."""
+    assert isinstance(spec.head, HeadSurface)
+    _check_head_inside(spec)
+    model = g.model
+    name = model.getCurrent()
+    c = spec.center
+    # the outer sphere's triangles, from OCC in a scratch model
+    model.add("hairfield-outer-sphere")
+    model.occ.addSphere(c[0], c[1], c[2], spec.outer_radius)
+    model.occ.synchronize()
+    g.option.setNumber("Mesh.MeshSizeMin", hmax)
+    g.option.setNumber("Mesh.MeshSizeMax", hmax)
+    model.mesh.generate(2)
+    tags, xyz, _ = model.mesh.getNodes(2, -1, includeBoundary=True)
+    _, _, enodes = model.mesh.getElements(2)
+    lut = np.full(int(tags.max()) + 1, -1, dtype=np.int64)
+    lut[tags.astype(np.int64)] = np.arange(len(tags))
+    sv = xyz.reshape(-1, 3)
+    sf = lut[np.concatenate(enodes).astype(np.int64)].reshape(-1, 3)
+    model.remove()
+    model.setCurrent(name)
+    g.option.setNumber("Mesh.MeshSizeMin", 0.0)
+    g.option.setNumber("Mesh.MeshSizeMax", 1e22)
+    hv = np.asarray(spec.head.vertices, dtype=np.float64)
+    hf = np.asarray(spec.head.faces, dtype=np.int64)
+    node0, elem0 = 1, 1
+    for tag, (v, f) in ((1, (sv, sf)), (2, (hv, hf))):
+        model.addDiscreteEntity(2, tag)
+        model.mesh.addNodes(2, tag, list(range(node0, node0 + len(v))), v.ravel().tolist())
+        model.mesh.addElementsByType(tag, 2, list(range(elem0, elem0 + len(f))), (f + node0).ravel().tolist())
+        node0 += len(v)
+        elem0 += len(f)
+    model.mesh.createTopology()
+    loop = model.geo.addSurfaceLoop([1, 2])
+    vol = model.geo.addVolume([loop])
+    model.geo.synchronize()
+    return vol, [1], [2]
+
+
 def _mesh_model(gmsh: object, spec: MeshSpec, threads: int) -> int:
     g = gmsh  # the gmsh module
     occ = g.model.occ  # type: ignore[attr-defined]
     c = spec.center
+    hmax = spec.outer_size if spec.outer_size is not None else spec.outer_radius / 4
+    if isinstance(spec.head, HeadSurface):
+        return _mesh_discrete(g, spec, threads, hmax)
     ball = occ.addSphere(c[0], c[1], c[2], spec.outer_radius)
     vols = [(3, ball)]
     if spec.head is not None:
@@ -374,13 +469,7 @@ def _mesh_model(gmsh: object, spec: MeshSpec, threads: int) -> int:
             parts.append((3, occ.addCylinder(b[0], b[1], b[2], a[0], a[1], a[2], r)))
         if len(parts) > 1:
             parts, _ = occ.fuse(parts[:1], parts[1:])
-        lo, hi = spec.head.bounds()
-        far = max(np.linalg.norm(lo - np.asarray(c)), np.linalg.norm(hi - np.asarray(c)))
-        if far >= spec.outer_radius:
-            raise ValueError(
-                f"outer_radius = {spec.outer_radius:g} m: the head reaches {far:.3g} m from the centre; "
-                "the outer sphere must enclose the head"
-            )
+        _check_head_inside(spec)
         vols, _ = occ.cut([(3, ball)], parts)
         if len(vols) != 1:
             raise ValueError("the head must lie inside the outer sphere")
@@ -399,15 +488,31 @@ def _mesh_model(gmsh: object, spec: MeshSpec, threads: int) -> int:
     model.addPhysicalGroup(2, outer, OUTER, name="outer")
     if head:
         model.addPhysicalGroup(2, head, HEAD, name="head")
+    return _size_and_mesh(g, occ, spec, threads, hmax, head, algorithm3d=10)
 
+
+def _mesh_discrete(g: Any, spec: MeshSpec, threads: int, hmax: float) -> int:
+    vol, outer, head = _discrete_volume(g, spec, hmax)
+    model = g.model
+    model.addPhysicalGroup(3, [vol], AIR, name="air")
+    model.addPhysicalGroup(2, outer, OUTER, name="outer")
+    model.addPhysicalGroup(2, head, HEAD, name="head")
+    # the head's own triangles set the size at the head; no surface distance field
+    return _size_and_mesh(g, model.geo, spec, threads, hmax, [], algorithm3d=1)
+
+
+def _size_and_mesh(
+    g: Any, kernel: Any, spec: MeshSpec, threads: int, hmax: float, head: list[int], *, algorithm3d: int
+) -> int:
+    model = g.model
     fields = model.mesh.field
     sizes = []
 
     def graded(points: FloatArray, h0: float) -> None:
         if not len(points):
             return
-        tags = [occ.addPoint(float(x), float(y), float(z)) for x, y, z in points]
-        occ.synchronize()
+        tags = [kernel.addPoint(float(x), float(y), float(z)) for x, y, z in points]
+        kernel.synchronize()
         d = fields.add("Distance")
         fields.setNumbers(d, "PointsList", tags)
         m = fields.add("MathEval")
@@ -416,8 +521,7 @@ def _mesh_model(gmsh: object, spec: MeshSpec, threads: int) -> int:
 
     graded(sample_points(spec.charge_points), spec.mesh_size)
     graded(np.asarray(spec.probe_points, dtype=np.float64), spec.probe_mesh_size)
-    hmax = spec.outer_size if spec.outer_size is not None else spec.outer_radius / 4
-    if spec.head is not None:
+    if head:
         # fine on the head surface: distance to the head's boundary surfaces
         d = fields.add("Distance")
         fields.setNumbers(d, "SurfacesList", head)
@@ -431,12 +535,12 @@ def _mesh_model(gmsh: object, spec: MeshSpec, threads: int) -> int:
     mn = fields.add("Min")
     fields.setNumbers(mn, "FieldsList", sizes)
     fields.setAsBackgroundMesh(mn)
-    opt = g.option  # type: ignore[attr-defined]
+    opt = g.option
     opt.setNumber("Mesh.MeshSizeExtendFromBoundary", 0)
     opt.setNumber("Mesh.MeshSizeFromPoints", 0)
     opt.setNumber("Mesh.MeshSizeFromCurvature", 0)
     opt.setNumber("Mesh.Algorithm", 6)
-    opt.setNumber("Mesh.Algorithm3D", 10)
+    opt.setNumber("Mesh.Algorithm3D", algorithm3d)
     opt.setNumber("Mesh.ElementOrder", 1)
     opt.setNumber("General.NumThreads", threads if threads > 0 else (os.cpu_count() or 1))
     model.mesh.generate(3)

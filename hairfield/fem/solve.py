@@ -190,11 +190,7 @@ class FemSolution:
             "converged": self.solver.converged,
             "head_potential": self.head_potential,
             "head_charge": self.head_charge,
-            **{
-                k: v
-                for k, v in self.settings.items()
-                if k in ("boundary", "head", "outer_radius", "solver")
-            },
+            **{k: v for k, v in self.settings.items() if k in ("boundary", "head", "outer_radius", "solver")},
         }
 
 
@@ -232,9 +228,7 @@ def _geometry(msh: Any) -> tuple[FloatArray, NDArray[np.int32]]:
     return g.x, np.asarray(dm)
 
 
-def _barycentric(
-    x: FloatArray, cells: NDArray[np.int32], msh: Any
-) -> tuple[FloatArray, FloatArray]:
+def _barycentric(x: FloatArray, cells: NDArray[np.int32], msh: Any) -> tuple[FloatArray, FloatArray]:
     """Reference coordinates (m, 3) of points x (m, 3) in affine tets `cells`, and J^-1."""
     gx, dm = _geometry(msh)
     v = gx[dm[cells]]  # (m, 4, 3)
@@ -305,9 +299,7 @@ def locate(msh: Any, points: FloatArray, *, tree: Any = None) -> Located:
     src = comm.bcast(src, root=0)
     idx = np.flatnonzero(src == comm.rank).astype(np.int64)
     dest = np.asarray(own.dest_points).reshape(-1, 3)
-    if len(dest) != len(idx) or not np.allclose(
-        dest, pts[idx], rtol=0, atol=1e-12 * (1 + np.abs(pts).max())
-    ):
+    if len(dest) != len(idx) or not np.allclose(dest, pts[idx], rtol=0, atol=1e-12 * (1 + np.abs(pts).max())):
         # order not as expected: match by coordinates
         order = np.lexsort(pts[idx].T[::-1])
         dorder = np.lexsort(dest.T[::-1])
@@ -341,17 +333,13 @@ def _tabulate(V: Any, ref: FloatArray, nderiv: int) -> FloatArray:
     """Basis values (and reference derivatives) at reference points: (1+3*nd, m, ndofs)."""
     el = V.ufl_element().basix_element
     if V.element.needs_dof_transformations:
-        raise NotImplementedError(
-            "point evaluation assumes a Lagrange space (no dof transformations)"
-        )
+        raise NotImplementedError("point evaluation assumes a Lagrange space (no dof transformations)")
     tab = np.asarray(el.tabulate(nderiv, ref))
     return tab[..., 0] if tab.ndim == 4 else tab
 
 
 # --------------------------------------------------------------------------- evaluation
-def evaluate(
-    phi: Any, points: FloatArray, located: Located | None = None
-) -> tuple[FloatArray, FloatArray]:
+def evaluate(phi: Any, points: FloatArray, located: Located | None = None) -> tuple[FloatArray, FloatArray]:
     """Phi (n,) V and E = -grad phi (n, 3) V/m of a DOLFINx function at points (n, 3) m.
 
     Collective; every rank returns all values. E is the gradient in the containing cell.
@@ -378,9 +366,7 @@ def evaluate(
     if len(loc.missing):
         pot[loc.missing] = np.nan
         fld[loc.missing] = np.nan
-        warnings.warn(
-            f"{len(loc.missing)} point(s) outside the FEM mesh: NaN", RuntimeWarning, stacklevel=2
-        )
+        warnings.warn(f"{len(loc.missing)} point(s) outside the FEM mesh: NaN", RuntimeWarning, stacklevel=2)
     return pot, fld
 
 
@@ -503,9 +489,7 @@ def solve(
         from ..coulomb import evaluate as coulomb_evaluate
 
         xyz = V.tabulate_dof_coordinates()[head_dofs]
-        phi0_head = coulomb_evaluate(
-            pos, q, xyz, method="auto", tolerance=1e-9, regularisation=0.0
-        )[0]
+        phi0_head = coulomb_evaluate(pos, q, xyz, method="auto", tolerance=1e-9, regularisation=0.0)[0]
     if head != "transparent":
         bcs.append(dolfinx.fem.dirichletbc(head_bc_value, head_dofs))
     a_form = dolfinx.fem.form(a)
@@ -522,14 +506,10 @@ def solve(
     src = (
         point_source_vector(V, loc, q / EPS0)
         if not correction
-        else np.zeros(
-            (V.dofmap.index_map.size_local + V.dofmap.index_map.num_ghosts) * V.dofmap.index_map_bs
-        )
+        else np.zeros((V.dofmap.index_map.size_local + V.dofmap.index_map.num_ghosts) * V.dofmap.index_map_bs)
     )
     if g_form is not None:
-        gb = dolfinx.fem.petsc.assemble_vector(
-            g_form
-        )  # ghost contributions left for the reverse scatter
+        gb = dolfinx.fem.petsc.assemble_vector(g_form)  # ghost contributions left for the reverse scatter
         with gb.localForm() as gl:
             src += gl.array
         gb.destroy()
@@ -640,9 +620,7 @@ def _free_space_on_outer(V: Any, ft: Any, pos: FloatArray, q: FloatArray) -> tup
     gs = dolfinx.fem.Function(W)
     if len(dofs):
         pot, e = coulomb_evaluate(pos, q, xyz, method="auto", tolerance=1e-9, regularisation=0.0)
-        ps.x.array[dofs] = (
-            pot  # V; the boundary data are not scaled (only the sources are, by 1/eps0)
-        )
+        ps.x.array[dofs] = pot  # V; the boundary data are not scaled (only the sources are, by 1/eps0)
         g = gs.x.array.reshape(-1, 3)
         g[dofs] = -e  # grad phi_0 = -E_0
     ps.x.scatter_forward()
@@ -689,9 +667,7 @@ def _ksp(comm: Any, A: Any, solver: str, rtol: float, max_iterations: int) -> An
         if "mumps" in _solver_types():
             opts[f"{prefix}pc_factor_mat_solver_type"] = "mumps"
         elif comm.size > 1:
-            raise ValueError(
-                "solver = 'direct' in parallel needs PETSc with MUMPS; use solver = 'cg'"
-            )
+            raise ValueError("solver = 'direct' in parallel needs PETSc with MUMPS; use solver = 'cg'")
     ksp.setFromOptions()
     for k in list(opts.getAll()):
         if k.startswith(prefix):
@@ -728,9 +704,7 @@ def _check_inputs(
     if degree not in (1, 2, 3):
         raise ValueError(f"degree = {degree!r}: must be 1, 2 or 3")
     if boundary not in BOUNDARIES:
-        raise ValueError(
-            f"boundary = {boundary!r}: must be one of {', '.join(map(repr, BOUNDARIES))}"
-        )
+        raise ValueError(f"boundary = {boundary!r}: must be one of {', '.join(map(repr, BOUNDARIES))}")
     if head not in HEADS:
         raise ValueError(f"head = {head!r}: must be one of {', '.join(map(repr, HEADS))}")
     if solver not in SOLVERS:

@@ -25,6 +25,7 @@ from numpy.typing import NDArray
 
 from .mesh import (
     HeadShape,
+    HeadSurface,
     MeshResult,
     MeshSpec,
     Patch,
@@ -58,7 +59,7 @@ class FemSettings:
     spec: MeshSpec
     patch: Patch | None = None
     patch_resolution: int = 0
-    head_shape: HeadShape | None = None
+    head_shape: HeadShape | HeadSurface | None = None
 
 
 @dataclass
@@ -85,15 +86,17 @@ class FemStageResult:
     files: dict[str, Path] = field(default_factory=dict)
 
 
-def head_shape_of(scene: Any) -> HeadShape | None:
+def head_shape_of(scene: Any) -> HeadShape | HeadSurface | None:
     """The conductor head of a scene for the FEM (None: no head or ``[fem] head = transparent``)."""
     fem, head = scene.fem, scene.head
     if fem is None or fem.head == "transparent" or head is None:
         return None
     if head.mesh is not None:
-        from ..errors import NotImplementedYetError
+        from ..head import check_mesh, read_mesh
 
-        raise NotImplementedYetError("head.mesh", str(head.mesh), "the FEM takes the parametric or ellipsoid head")
+        v, f = read_mesh(head.mesh, units=head.units)
+        v, f, _ = check_mesh(v + np.asarray(head.center, dtype=np.float64), f, name=str(head.mesh))
+        return HeadSurface(v, f, name=str(head.mesh))
     if head.shape == "ellipsoid":
         return HeadShape.ellipsoid(head.center, head.semi_axes)
     if head.shape == "parametric":

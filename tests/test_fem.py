@@ -373,8 +373,10 @@ vtp = false
     return p
 
 
-def test_pipeline_fem_stage_summary_and_files(tmp_path: Path) -> None:
+def test_pipeline_fem_stage_summary_and_files(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     from hairfield.pipeline import run
+
+    monkeypatch.setenv("HAIRFIELD_CACHE", str(tmp_path / "cache"))
 
     r = run(_fem_scene(tmp_path), tmp_path / "out")
     fem = r.summary["fem"]
@@ -388,6 +390,10 @@ def test_pipeline_fem_stage_summary_and_files(tmp_path: Path) -> None:
     assert (tmp_path / "out" / "fem" / "field.xdmf").is_file()
     saved = json.loads((tmp_path / "out" / "summary.json").read_text())
     assert saved["probes"]["side"]["fem"]["potential"] == pytest.approx(pr["fem"]["potential"])
+    assert not fem["mesh_cached"] and fem["mesh_seconds"] > 0
+    again = run(_fem_scene(tmp_path))  # the same scene: the mesh comes from the cache
+    assert again.summary["fem"]["mesh_cached"] and again.summary["fem"]["mesh_seconds"] == 0.0
+    assert again.summary["probes"]["side"]["fem"]["potential"] == pytest.approx(pr["fem"]["potential"], rel=1e-8)
 
 
 def test_no_fem_section_imports_no_gmsh_or_dolfinx(tmp_path: Path) -> None:
@@ -525,9 +531,11 @@ def test_head_correction_potential_gradient_and_sign(cache: Path) -> None:
 
 
 @pytest.mark.slow
-def test_pipeline_scalp_on_a_grounded_head(tmp_path: Path) -> None:
+def test_pipeline_scalp_on_a_grounded_head(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """[head] + [fem] head = grounded: the head takes the opposite charge and shields the probe."""
     from hairfield.pipeline import plan, run
+
+    monkeypatch.setenv("HAIRFIELD_CACHE", str(tmp_path / "cache"))
 
     scene = {
         "hair": {"layout": "scalp", "region": "half", "count": 100, "length": "8 cm", "segments": 16},

@@ -596,3 +596,40 @@ def test_triangle_mesh_head_matches_image_charge(cache: Path) -> None:
     pe, _ = direct_sum(np.vstack([xq, xi]), np.concatenate([Q1, qi]), pts)
     assert rel_max(phi, pe) < 2e-2  # the inscribed polyhedron is a slightly smaller sphere
     assert s.head_charge == pytest.approx(qi[0], rel=3e-2)
+
+
+def test_head_corrected_equilibrium_pulls_a_charged_fiber_towards_a_grounded_head(cache: Path) -> None:
+    from hairfield.charged import solve_charged
+    from hairfield.fem.coupling import head_corrected_equilibrium
+    from hairfield.layouts import system_for_scene
+    from hairfield.material import from_scene
+    from hairfield.scene import load_scene
+    from hairfield.tracers import tracer_map_for_system
+
+    # one straight fiber hanging 2 cm from a grounded sphere of radius 5 cm centred at x = -7 cm
+    sc = load_scene({"hair": {"layout": "single", "length": "10 cm", "segments": 20, "root": ["0 cm", "0 cm", "0 cm"]}})
+    system = system_for_scene(sc, from_scene(0.65, sc.material))[1]
+    tm = tracer_map_for_system(system, line_density=-2e-9, tracer_density=330.0)  # strongly charged
+    head = HeadShape.ellipsoid((-0.07, 0.0, -0.05), (0.05, 0.05, 0.05))
+
+    def eq(potentials):  # type: ignore[no-untyped-def]
+        return solve_charged(system, tm, coupling="monolithic", method="direct", potentials=potentials)
+
+    def spec_of(pos: np.ndarray) -> MeshSpec:
+        return MeshSpec(
+            center=tuple(pos.mean(axis=0)),
+            outer_radius=0.5,
+            charge_points=pos,
+            mesh_size=0.006,
+            head=head,
+            head_mesh_size=0.006,
+            grading=0.3,
+            outer_size=0.06,
+        )
+
+    free = eq([])
+    res, info = head_corrected_equilibrium(eq, tm, spec_of, rounds=2, cache_dir=cache)
+    assert res.success and info["head_charge"] > 0
+    tip_free, tip = free.equilibrium.nodes[-1], res.equilibrium.nodes[-1]
+    assert tip[0] < tip_free[0] - 1e-4  # attracted by its image, towards -x
+    assert info["node_shift"][1] < 0.5 * info["node_shift"][0]  # the staggered rounds contract

@@ -72,3 +72,87 @@ class HeadCorrectionPotential:
         energy = float(q @ (s * psi))
         grad = -np.asarray(self.tracers.to_nodes(q[:, None] * (s * e)))
         return energy, grad
+
+
+def head_corrected_equilibrium(
+    solve_equilibrium: Any,
+    tracers: Any,
+    mesh_spec_of: Any,
+    *,
+    head: str = "grounded",
+    head_potential: float = 0.0,
+    head_charge: float = 0.0,
+    degree: int = 2,
+    rounds: int = 2,
+    cache_dir: Any = None,
+) -> tuple[Any, dict[str, Any]]:
+    """The charged equilibrium with the FEM head correction, staggered.
+
+    Round 0 is the equilibrium without the correction; every further round computes
+    psi on the last equilibrium's tracers and solves again with the frozen
+    `HeadCorrectionPotential`.
+
+    Parameters
+    ----------
+    solve_equilibrium : callable
+        ``solve_equilibrium(potentials) -> ChargedResult`` (e.g. a closure over
+        `hairfield.charged.solve_charged` with the scene's settings), given the extra
+        node potentials.
+    tracers : hairfield.tracers.TracerMap
+    mesh_spec_of : callable
+        ``mesh_spec_of(tracer_positions) -> MeshSpec`` with the conductor head.
+    head, head_potential, head_charge, degree
+        As in `hairfield.fem.solve.solve`.
+    rounds : int
+        Correction rounds (>= 1).
+    cache_dir : Path, optional
+        Mesh cache.
+
+    Returns
+    -------
+    result : ChargedResult
+        The last equilibrium.
+    info : dict
+        ``rounds``, ``tip_shift`` (largest node move per round, m), ``head_charge``,
+        ``head_potential``, ``fem_seconds``.
+    """
+    import time
+
+    from .mesh import build_mesh
+    from .solve import solve
+
+    if rounds < 1:
+        raise ValueError(f"rounds = {rounds!r}: must be >= 1")
+    res = solve_equilibrium([])
+    shifts: list[float] = []
+    fem_seconds = 0.0
+    corr = None
+    for _ in range(rounds):
+        nodes = res.equilibrium.nodes
+        pos = np.asarray(tracers.positions(nodes))
+        t = time.perf_counter()
+        m = build_mesh(mesh_spec_of(pos), cache_dir=cache_dir)
+        corr = solve(
+            m,
+            pos,
+            np.asarray(tracers.charges),
+            degree=degree,
+            head=head,
+            head_potential=head_potential,
+            head_charge=head_charge,
+            correction=True,
+        )
+        fem_seconds += time.perf_counter() - t
+        new = solve_equilibrium([HeadCorrectionPotential(corr, tracers)])
+        shifts.append(float(np.linalg.norm(new.equilibrium.nodes - nodes, axis=1).max()))
+        res = new
+        log.info("head correction round %d: largest node shift %.3g m", len(shifts), shifts[-1])
+    assert corr is not None
+    info = {
+        "rounds": rounds,
+        "node_shift": shifts,
+        "head_charge": corr.head_charge,
+        "head_potential": corr.head_potential,
+        "fem_seconds": fem_seconds,
+    }
+    return res, info

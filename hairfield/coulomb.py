@@ -493,18 +493,20 @@ def _check_points(name: str, x: Any) -> FloatArray:
     return np.ascontiguousarray(arr)
 
 
-#: measured throughput on 2 threads, source-target pairs per second
-#: (validation/bench_coulomb.py; development machine, other jobs running)
-PAIRS_PER_SECOND = {"direct": 1.1e9, "mixed": 2.2e9}
+# The cost model below was measured in one run of validation/bench_coulomb.py on the
+# 2-core development machine while other jobs kept its load average near 6: absolute
+# figures are about 2x pessimistic, the ratios between engines (what "auto" uses) hold.
+#: direct-sum throughput on 2 threads, source-target pairs per second
+PAIRS_PER_SECOND = {"direct": 5.0e8, "mixed": 1.04e9}
 #: fixed and per-point overheads (KD-tree of the near pairs, FMM tree set-up), s
 OVERHEAD_SECONDS = {"direct": 1e-4, "mixed": 2e-3, "tree": 2e-3, "fmm": 5e-3}
 OVERHEAD_SECONDS_PER_POINT = {"direct": 0.0, "mixed": 2e-6, "tree": 0.0, "fmm": 0.0}
-#: measured treecode cost per point (sources + targets) at theta = 0.5, 2 threads, s;
-#: it grows about as theta^-3 (validation/bench_coulomb.py)
-TREE_SECONDS_PER_POINT = 4.2e-6
+#: treecode cost per point (sources + targets) at theta = 0.5 and N = 3e4, 2 threads, s;
+#: it grows as theta^-3 and by (1 + log10(N / 3e4)) (measured 3e4 to 1e6)
+TREE_SECONDS_PER_POINT = 2.6e-6
 #: measured fmm3dpy wheel (single-threaded) cost per point (sources + targets), s,
 #: at eps 1e-3 and 1e-6, same benchmark; interpolated log-linearly in the digits
-FMM_SECONDS_PER_POINT = {3: 3.3e-5, 6: 1.2e-4}
+FMM_SECONDS_PER_POINT = {3: 2.0e-5, 6: 6.0e-5}
 #: the mixed engine is offered by "auto" from this tolerance up (its measured error on
 #: the tress: relative L2 3e-8, largest pointwise 6e-7 of the RMS field)
 MIXED_MIN_TOLERANCE = 1e-6
@@ -542,7 +544,9 @@ def estimate_seconds(
     if method == "tree":
         from .treecode import theta_for_tolerance
 
+        n = n_sources + n_targets
         per = TREE_SECONDS_PER_POINT * (0.5 / theta_for_tolerance(tolerance)) ** 3
+        per *= 1.0 + max(0.0, math.log10(n / 6e4))
         return fixed + (n_sources + n_targets) * per
     digits = -math.log10(max(min(tolerance, 1.0), 1e-15))
     c3, c6 = FMM_SECONDS_PER_POINT[3], FMM_SECONDS_PER_POINT[6]
@@ -555,9 +559,11 @@ def choose_method(n_sources: int, n_targets: int, tolerance: float, *, targets: 
 
     The fastest engine by the measured cost model (`estimate_seconds`) among those
     whose measured error meets the tolerance: ``mixed`` from `MIXED_MIN_TOLERANCE`,
-    ``fmm`` from `AUTO_FMM_MIN_TOLERANCE`, ``direct`` always. On the development
-    machine the crossovers for a sources-only evaluation (M = N) are N = 1.5e5
-    (mixed against fmm at 1e-3) and N = 5e5 at 1e-6.
+    ``tree`` and ``fmm`` from `AUTO_FMM_MIN_TOLERANCE`, ``direct`` always. Measured
+    crossovers for a sources-only evaluation on hair-like charges (M = N,
+    validation/bench_coulomb.py): the fmm3dpy wheel at 1e-3 beats the float64 direct
+    sum from N = 2.4e4 and the mixed sum from N = 6e4; at 1e-6 from 1.1e5 and 1.6e5;
+    our treecode beats the wheel at 1e-3 up to N = 4.7e5.
 
     Parameters
     ----------

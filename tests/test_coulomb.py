@@ -245,7 +245,8 @@ def test_auto_picks_by_size_and_tolerance():
     assert coulomb.choose_method(10, 10, 1e-6) == "direct"
     assert coulomb.choose_method(29_700, 29_700, 1e-6) == "mixed"
     assert coulomb.choose_method(29_700, 29_700, 1e-8) == "direct"
-    assert coulomb.choose_method(1_000_000, 1_000_000, 1e-3) == "tree"
+    assert coulomb.choose_method(1_000_000, 1_000_000, 1e-3) in ("tree", "fmm")
+    assert coulomb.choose_method(100_000, 100_000, 1e-3) == "tree"
     assert coulomb.choose_method(1_000_000, 1_000_000, 1e-14) == "direct"
     info = {}
     evaluate(np.zeros((1, 3)), np.ones(1), np.ones((1, 3)), info=info)

@@ -14,7 +14,7 @@ themselves with the self term excluded. Engines (``method=``):
 - ``"mixed"``: the same O(N M) sum with float32 pair arithmetic (hardware reciprocal
   square root), differences formed in float64 per target block, float64 accumulation,
   and the pairs closer than 1 mm in float64 (`_mixed_raw` says why and how). About
-  2-3 times faster than ``direct``; measured field error on the tress 3e-8 (L2).
+  2 times faster than ``direct``; measured field error on the tress 2.7e-8 (L2).
 - ``"tree"``: our Barnes-Hut treecode with quadrupoles (`hairfield.treecode` says why
   we wrote one), parallel, O(N log N), theta set from the tolerance.
 - ``"fmm"``: the fast multipole method of FMM3D (`fmm3dpy.lfmm3d`), wrapped in one
@@ -44,20 +44,26 @@ field at distance r are
 
 continuous with its first derivative at r = a, finite at r = 0, and exactly Coulomb
 beyond a: the field away from the fibers (farther than a from every tracer) is not
-changed at all, unlike Plummer softening 1/sqrt(r^2 + a^2), whose long tail changes a
-quarter of the forces in a tress by more than 1 %. The kernel is symmetric in the two
+changed at all, unlike Plummer softening 1/sqrt(r^2 + a^2), whose long tail changes
+every field a little (validation/fig3_fmm_accuracy.py, on the tress with a = 50 um:
+the ball changes 1.3 % of the fields by more than 1 %, Plummer 39 %). The kernel is symmetric in the two
 points, so forces obey Newton's third law and derive from the energy
 1/2 sum_i q_i phi_i (what the coupled equilibrium needs).
 
-Every engine computes the plain 1/r sum (pairs at zero distance skipped, which is how
+The engines compute the plain 1/r sum (pairs at zero distance skipped, which is how
 the self term is excluded); `_close_pair_correction` then replaces 1/r by G for the
-few pairs closer than a, found with scipy's cKDTree. The correction is the same code
-for every engine, so the engines agree to their own accuracy whatever a is.
-``regularisation=0`` gives the bare Coulomb sum.
+few pairs closer than a, found with scipy's cKDTree (the same formula for every
+engine; ``mixed`` applies it inside its own float64 near list). ``regularisation=0``
+gives the bare Coulomb sum. Near-coincident pairs cost the FMM digits: its own
+rounding of their huge bare terms (0.6 um apart: 1.8e9 V/m) does not cancel with the
+correction, which floors its error near 7e-7 of the RMS field on the tress.
 
-Threads: the direct engine runs on numba's thread pool (``numba.set_num_threads``;
-default all cores, override with the ``threads`` argument or NUMBA_NUM_THREADS). The
-fmm3dpy wheel is single-threaded (built without OpenMP), so it ignores ``threads``.
+Threads: ``direct``, ``mixed`` and ``tree`` run on numba's thread pool; its size is
+numba's default (all cores: ``NUMBA_NUM_THREADS``), and ``threads=`` sets it for one
+call (``numba.set_num_threads``, restored afterwards). On a loaded machine one thread
+can be as fast as two (validation/fig3_fmm_accuracy.py reports both). The fmm3dpy
+wheel is single-threaded (it links no OpenMP runtime), so ``threads`` and
+OMP_NUM_THREADS do not change it.
 """
 
 from __future__ import annotations

@@ -55,6 +55,35 @@ def tress_tracers() -> tuple[np.ndarray, np.ndarray]:
     return tm.positions(eq.nodes), tm.charges
 
 
+def plummer_field(x: np.ndarray, q: np.ndarray, a: float) -> np.ndarray:
+    """Field with Plummer softening, k q d / (r^2 + a^2)^(3/2) (for comparison only), V/m."""
+    import numba
+
+    @numba.njit(parallel=True, fastmath=True, cache=False)
+    def kern(x, q, a2, out):
+        n = x.shape[0]
+        for i in numba.prange(n):
+            fx = 0.0
+            fy = 0.0
+            fz = 0.0
+            for j in range(n):
+                dx = x[i, 0] - x[j, 0]
+                dy = x[i, 1] - x[j, 1]
+                dz = x[i, 2] - x[j, 2]
+                r2 = dx * dx + dy * dy + dz * dz + a2
+                w = q[j] / (r2 * np.sqrt(r2))
+                fx += w * dx
+                fy += w * dy
+                fz += w * dz
+            out[i, 0] = fx
+            out[i, 1] = fy
+            out[i, 2] = fz
+
+    out = np.empty_like(x)
+    kern(np.ascontiguousarray(x), q, a * a, out)
+    return out * coulomb.K_COULOMB
+
+
 def errors(e: np.ndarray, e0: np.ndarray) -> dict[str, float]:
     """Field errors of `e` against the reference `e0`, both (N, 3)."""
     m0 = np.linalg.norm(e0, axis=1)
@@ -114,9 +143,7 @@ def run(resolution: str = "coarse") -> dict:
         }
     )
     for th in (2, 1):
-        tm, (_, em) = _timed(
-            lambda th=th: coulomb.evaluate(x, q, method="mixed", threads=th), repeat
-        )
+        tm, (_, em) = _timed(lambda th=th: coulomb.evaluate(x, q, method="mixed", threads=th), repeat)
         rows.append(
             {
                 "engine": "mixed float32/64",
@@ -129,9 +156,7 @@ def run(resolution: str = "coarse") -> dict:
         )
     eps_list = [1e-2, 1e-3, 1e-4, 1e-6, 1e-8, 1e-10] if full else [1e-2, 1e-3, 1e-6, 1e-9]
     for eps in eps_list:
-        tf, (_, ef) = _timed(
-            lambda eps=eps: coulomb.evaluate(x, q, method="fmm", tolerance=eps), repeat
-        )
+        tf, (_, ef) = _timed(lambda eps=eps: coulomb.evaluate(x, q, method="fmm", tolerance=eps), repeat)
         rows.append(
             {
                 "engine": "fmm3dpy wheel",
@@ -144,9 +169,7 @@ def run(resolution: str = "coarse") -> dict:
         )
     coulomb.evaluate(x[:100], q[:100], method="tree", tolerance=1e-3)
     for eps in [1e-2, 1e-3, 1e-4] if full else [1e-2, 1e-3]:
-        tt, (_, et) = _timed(
-            lambda eps=eps: coulomb.evaluate(x, q, method="tree", tolerance=eps), repeat
-        )
+        tt, (_, et) = _timed(lambda eps=eps: coulomb.evaluate(x, q, method="tree", tolerance=eps), repeat)
         rows.append(
             {
                 "engine": "hairfield treecode",
@@ -170,7 +193,11 @@ def run(resolution: str = "coarse") -> dict:
     npairs = len(cKDTree(x).query_pairs(coulomb.DEFAULT_REGULARISATION))
     t_kd = time.perf_counter() - t
     nn = cKDTree(x).query(x, k=2)[0][:, 1]
+    ep = plummer_field(x, q, coulomb.DEFAULT_REGULARISATION)
+    changed_plummer = np.linalg.norm(ep - eb, axis=1) / magb
     reg = {
+        "plummer_fraction_changed_1pct": float(np.mean(changed_plummer > 0.01)),
+        "plummer_max_over_mean": float(np.linalg.norm(ep, axis=1).max() / np.linalg.norm(ep, axis=1).mean()),
         "radius": coulomb.DEFAULT_REGULARISATION,
         "mean_field": float(mag0.mean()),
         "max_over_mean": float(mag0.max() / mag0.mean()),
@@ -180,9 +207,7 @@ def run(resolution: str = "coarse") -> dict:
         "kdtree_seconds": t_kd,
         "fraction_changed_1pct": float(np.mean(changed > 0.01)),
         "closest_pair": float(nn.min()),
-        "fraction_with_neighbour_within_radius": float(
-            np.mean(nn < coulomb.DEFAULT_REGULARISATION)
-        ),
+        "fraction_with_neighbour_within_radius": float(np.mean(nn < coulomb.DEFAULT_REGULARISATION)),
     }
     return {
         "tracers": n,
@@ -255,7 +280,10 @@ def main(argv=None) -> int:
         f"the radius; {reg['close_pairs']} pairs corrected, found in {reg['kdtree_seconds'] * 1e3:.0f} ms; "
         f"{reg['fraction_changed_1pct'] * 100:.1f} % of the fields change by more than 1 %. Beyond the radius "
         "the kernel is exactly 1/r, so the field away from the fibers is unchanged "
-        "(tests/test_coulomb.py).",
+        "(tests/test_coulomb.py). Plummer softening with the same length, "
+        "1/sqrt(r^2 + a^2), for comparison: "
+        f"{reg['plummer_fraction_changed_1pct'] * 100:.1f} % of the fields change by more than 1 %, "
+        f"largest {reg['plummer_max_over_mean']:.1f} x the mean.",
     ]
     (d / "report.md").write_text("\n".join(lines) + "\n")
     import matplotlib
@@ -277,17 +305,13 @@ def main(argv=None) -> int:
             "o-",
             label="fmm3dpy wheel",
         )
-        axis.loglog(
-            [max(x[key], floor) for x in tree], [x["seconds"] for x in tree], "v-", label="treecode"
-        )
+        axis.loglog([max(x[key], floor) for x in tree], [x["seconds"] for x in tree], "v-", label="treecode")
         for x in fmm + tree:
             axis.annotate(f"{x['tolerance']:.0e}", (max(x[key], floor), x["seconds"]), fontsize=7)
         for x in rows:
             if x["method"] in ("direct", "mixed") and x["threads"] == 2:
                 mk = "s" if x["method"] == "direct" else "^"
-                axis.loglog(
-                    [max(x[key], floor)], [x["seconds"]], mk, label=f"{x['engine']} (2 threads)"
-                )
+                axis.loglog([max(x[key], floor)], [x["seconds"]], mk, label=f"{x['engine']} (2 threads)")
         axis.set_xlabel(label)
         axis.set_ylabel("wall time (s)")
         axis.grid(True, which="both", alpha=0.3)

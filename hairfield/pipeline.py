@@ -318,6 +318,7 @@ def run(
 
     t = time.perf_counter()
     charged_result = None
+    fem_correction: dict[str, Any] | None = None
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ConvergenceWarning)
         if sc.charged:
@@ -327,14 +328,23 @@ def run(
             assert sc.charge is not None
             tmap = tracer_map_for_system(system, line_density=sc.charge.line_density,
                                          tracer_density=sc.charge.tracer_density)
-            charged_result = solve_charged(
-                system, tmap, coupling=sc.solver.coupling, steps=sc.charge.steps, tolerance=sc.solver.tolerance,
-                max_iterations=sc.solver.max_iterations, max_outer=sc.solver.max_outer,
-                relaxation=sc.solver.relaxation, near_radius=sc.solver.near_radius, method=sc.coulomb.method,
-                coulomb_tolerance=sc.coulomb.tolerance, regularisation=sc.coulomb.regularisation,
-                potentials=potentials,
-                progress=(lambda d, n: progress("charging", d, n)) if progress else None,
-            )
+            def _solve_charged(extra: list[Any]) -> Any:
+                assert sc.charge is not None
+                return solve_charged(
+                    system, tmap, coupling=sc.solver.coupling, steps=sc.charge.steps, tolerance=sc.solver.tolerance,
+                    max_iterations=sc.solver.max_iterations, max_outer=sc.solver.max_outer,
+                    relaxation=sc.solver.relaxation, near_radius=sc.solver.near_radius, method=sc.coulomb.method,
+                    coulomb_tolerance=sc.coulomb.tolerance, regularisation=sc.coulomb.regularisation,
+                    potentials=[*potentials, *extra],
+                    progress=(lambda d, n: progress("charging", d, n)) if progress else None,
+                )
+
+            if sc.fem is not None and sc.fem.correct_equilibrium:
+                from .fem.stage import corrected_charged  # [fem] correct_equilibrium: the head's image forces
+
+                charged_result, fem_correction = corrected_charged(sc, _solve_charged, tmap)
+            else:
+                charged_result = _solve_charged([])
             eq = charged_result.equilibrium
             eq.success, eq.message, eq.residual = charged_result.success, charged_result.message, charged_result.residual
         else:
@@ -429,6 +439,8 @@ def run(
         from .fem.stage import merge_summary
 
         merge_summary(summary, fem_stage)
+    if fem_correction is not None:
+        summary.setdefault("fem", {})["equilibrium_correction"] = fem_correction
     out_path: Path | None = None
     if out is not None:
         from .output import staged_directory, write_fibers_npz, write_summary, write_vtp

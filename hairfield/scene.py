@@ -398,6 +398,10 @@ class Fem:
     )
     solver: str = field(default="cg", metadata=spec(choice("cg", "direct"), "linear solver: CG + GAMG, or LU"))
     field_space: str = field(default="P1", metadata=spec(choice("P1", "DG0"), "space of E in field.xdmf"))
+    correct_equilibrium: bool = field(
+        default=False,
+        metadata=spec(boolean(), "add the conductor head's image forces (FEM correction) to the charged equilibrium"),
+    )
     plane: FemPlane | None = field(default=None, metadata=spec(table(FemPlane), "a square field-map patch, meshed fine as a whole"))
 
 

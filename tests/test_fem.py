@@ -633,3 +633,24 @@ def test_head_corrected_equilibrium_pulls_a_charged_fiber_towards_a_grounded_hea
     tip_free, tip = free.equilibrium.nodes[-1], res.equilibrium.nodes[-1]
     assert tip[0] < tip_free[0] - 1e-4  # attracted by its image, towards -x
     assert info["node_shift"][1] < 0.5 * info["node_shift"][0]  # the staggered rounds contract
+
+
+@pytest.mark.slow
+def test_pipeline_correct_equilibrium_on_a_grounded_head(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from hairfield.pipeline import plan, run
+
+    monkeypatch.setenv("HAIRFIELD_CACHE", str(tmp_path / "cache"))
+    scene = {
+        "hair": {"layout": "scalp", "region": "half", "count": 60, "length": "8 cm", "segments": 16},
+        "head": {"shape": "parametric", "sdf_resolution": 48},
+        "charge": {"line_density": "-7.7e-4 statC/cm"},
+        "fem": {"head": "grounded", "correct_equilibrium": True},
+        "output": {"png": False, "vtp": False},
+    }
+    with pytest.raises(SceneError, match="fem.correct_equilibrium"):
+        plan({**scene, "fem": {"correct_equilibrium": True}})  # transparent head: nothing to correct
+    r = run(scene)
+    assert r.converged
+    c = r.summary["fem"]["equilibrium_correction"]
+    assert c["rounds"] == 2 and c["head_charge"] > 0
+    assert 0 < c["node_shift"][1] < c["node_shift"][0]

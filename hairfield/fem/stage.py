@@ -120,6 +120,12 @@ def settings(
     pos = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
     probes = np.zeros((0, 3)) if probe_points is None else np.asarray(probe_points, dtype=np.float64).reshape(-1, 3)
     hs = head_shape_of(scene)
+    if fem.correct_equilibrium and (fem.head == "transparent" or not scene.charged):
+        raise SceneError(
+            "fem.correct_equilibrium",
+            True,
+            "needs a conductor head ([fem] head = grounded | potential | floating) and charge",
+        )
     if fem.head != "transparent" and hs is None:
         raise SceneError(
             "fem.head",
@@ -439,3 +445,31 @@ def tracers_of(scene: Any, nodes: FloatArray, *, line_density: float | None = No
     flat = np.concatenate([np.asarray(nodes)[f, : counts[f]] for f in range(system.n_fibers)], axis=0)
     tm = tracer_map_for_system(system, line_density=lam, tracer_density=rho)
     return tm.positions(flat), tm.charges
+
+
+def corrected_charged(scene: Any, solve_charged: Any, tracers: Any, *, rounds: int = 2) -> tuple[Any, dict[str, Any]]:
+    """``[fem] correct_equilibrium``: the charged equilibrium with the head's image forces.
+
+    `solve_charged(extra_potentials) -> ChargedResult` is the pipeline's charged solve;
+    the correction psi is recomputed on each round's tracers
+    (`hairfield.fem.coupling.head_corrected_equilibrium`).
+    """
+    from .coupling import head_corrected_equilibrium
+
+    fem = scene.fem
+    probes = np.array([p.position for p in scene.probes], dtype=np.float64).reshape(-1, 3)
+
+    def spec_of(pos: FloatArray) -> MeshSpec:
+        return settings(scene, pos, probes).spec
+
+    res, info = head_corrected_equilibrium(
+        solve_charged,
+        tracers,
+        spec_of,
+        head=fem.head,
+        head_potential=fem.head_potential,
+        head_charge=fem.head_charge,
+        degree=fem.degree,
+        rounds=rounds,
+    )
+    return res, info

@@ -669,11 +669,12 @@ def evaluate(
     elif chosen == "tree":
         from .treecode import tree_raw
 
-        pot, e = _with_threads(threads, tree_raw, x, q, y, tolerance)
+        pot, e, tree_reg = _with_threads(threads, tree_raw, x, q, y, tolerance, regularisation)
+        ncorr = 0 if tree_reg else -1
     else:
         pot, e = _fmm_raw(x, q, y, FMM_EPS_FACTOR * tolerance)
     t1 = time.perf_counter()
-    if chosen != "mixed" or ncorr < 0:
+    if chosen not in ("mixed", "tree") or ncorr < 0:
         ncorr = _close_pair_correction(x, q, y, regularisation, pot, e)
     t2 = time.perf_counter()
     log.debug(

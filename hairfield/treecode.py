@@ -19,7 +19,12 @@ Method (Barnes & Hut 1986, with target grouping as in Barnes 1990):
    of radius r_s at distance d from a target leaf of radius r_t is far when
    (r_s + r_t) < theta d: its expansion is evaluated at every target of the leaf
    (error about (theta / (1 + theta))^3 of the box's field). Otherwise its children
-   are visited, and a near leaf is summed directly (float64, pairs at r = 0 skipped).
+   are visited, and a near leaf is summed directly. The near field dominates the cost
+   (measured: 11 of 14 s for 3e5 hair charges), so from `NEAR32_MIN_TOLERANCE` up it
+   is summed in float32 with coordinates relative to the target leaf (formed in
+   float64 first) and the close-pair ball kernel applied in place, which runs about 3x
+   faster and adds about 1e-5 of error; below it in float64, pairs at r = 0 skipped,
+   with the caller's close-pair correction.
 
 `theta_for_tolerance` maps the requested field tolerance to theta, calibrated on
 hair-like sets (tests/test_coulomb.py and validation/bench_coulomb.py measure it).
@@ -63,9 +68,7 @@ def _morton(x, lo, inv_cell):  # type: ignore[no-untyped-def]
         iy = min(max(int((x[i, 1] - lo[1]) * inv_cell), 0), top)
         iz = min(max(int((x[i, 2] - lo[2]) * inv_cell), 0), top)
         codes[i] = (
-            _spread(np.uint64(ix))
-            | (_spread(np.uint64(iy)) << np.uint64(1))
-            | (_spread(np.uint64(iz)) << np.uint64(2))
+            _spread(np.uint64(ix)) | (_spread(np.uint64(iy)) << np.uint64(1)) | (_spread(np.uint64(iz)) << np.uint64(2))
         )
     return codes
 
@@ -200,6 +203,39 @@ def _near(sx, sy, sz, q, xi, yi, zi):  # type: ignore[no-untyped-def]
     return p, fx, fy, fz
 
 
+_F32 = np.float32
+
+
+@numba.njit(cache=True, fastmath=True, inline="always")
+def _near32(sx, sy, sz, q, xi, yi, zi, a2, ball_c, ball_k, ia3, skip):  # type: ignore[no-untyped-def]
+    """Float32 near-field sums with the ball kernel inside a (scaled units).
+
+    G = ball_c - ball_k r^2 and g = ia3 for r^2 < a2 (a uniformly charged ball),
+    1/r and 1/r^3 outside; index `skip` (the target itself) contributes nothing, and
+    with a2 = 0 neither does a pair at r = 0.
+    """
+    p = _F32(0.0)
+    fx = _F32(0.0)
+    fy = _F32(0.0)
+    fz = _F32(0.0)
+    for j in range(sx.shape[0]):
+        dx = xi - sx[j]
+        dy = yi - sy[j]
+        dz = zi - sz[j]
+        r2 = dx * dx + dy * dy + dz * dz
+        inv = _F32(1.0) / np.sqrt(r2) if r2 > _F32(0.0) else _F32(0.0)
+        inside = r2 < a2
+        big_g = ball_c - ball_k * r2 if inside else inv
+        small_g = ia3 if inside else inv * inv * inv
+        w = q[j] if j != skip else _F32(0.0)
+        p += w * big_g
+        w3 = w * small_g
+        fx += w3 * dx
+        fy += w3 * dy
+        fz += w3 * dz
+    return p, fx, fy, fz
+
+
 @numba.njit(cache=True, parallel=True, fastmath=_FLAGS)
 def _walk(
     sx,
@@ -223,6 +259,12 @@ def _walk(
     t_rad,
     theta,
     out,
+    near32,
+    same,
+    inv_scale,
+    qscale,
+    a_scaled,
+    max_leaf,
 ):  # type: ignore[no-untyped-def]
     """Raw sums at the (sorted) targets into out (4, M) (1/r kernel, r = 0 skipped)."""
     nl = t_leaves.shape[0]
@@ -233,6 +275,29 @@ def _walk(
         m = t1 - t0
         acc = np.zeros((4, m))
         stack = np.empty(8 * (_LEVELS + 2) + 8, dtype=np.int64)
+        cxl = t_cen[leaf, 0]
+        cyl = t_cen[leaf, 1]
+        czl = t_cen[leaf, 2]
+        px32 = np.empty(m, dtype=np.float32)
+        py32 = np.empty(m, dtype=np.float32)
+        pz32 = np.empty(m, dtype=np.float32)
+        bx32 = np.empty(max_leaf, dtype=np.float32)
+        by32 = np.empty(max_leaf, dtype=np.float32)
+        bz32 = np.empty(max_leaf, dtype=np.float32)
+        bq32 = np.empty(max_leaf, dtype=np.float32)
+        if near32:
+            for k in range(m):
+                px32[k] = (tx[t0 + k] - cxl) * inv_scale
+                py32[k] = (ty[t0 + k] - cyl) * inv_scale
+                pz32[k] = (tz[t0 + k] - czl) * inv_scale
+        a2 = _F32(a_scaled * a_scaled)
+        ball_c = _F32(1.5 / a_scaled) if a_scaled > 0 else _F32(0.0)
+        ball_k = _F32(0.5 / a_scaled**3) if a_scaled > 0 else _F32(0.0)
+        ia3 = _F32(1.0 / a_scaled**3) if a_scaled > 0 else _F32(0.0)
+        # far-field and float64 sums are in metres and coulombs, float32 ones scaled:
+        # u converts the latter (potential q/(r), field q/r^2 units)
+        u_pot = qscale * inv_scale
+        u_field = qscale * inv_scale * inv_scale
         sp = 0
         stack[0] = 0
         sp = 1
@@ -282,16 +347,44 @@ def _walk(
             elif s_nchild[c] == 0:
                 s0 = s_start[c]
                 s1 = s_end[c]
-                bx = sx[s0:s1]
-                by = sy[s0:s1]
-                bz = sz[s0:s1]
-                bq = sq[s0:s1]
-                for k in range(m):
-                    p, fx, fy, fz = _near(bx, by, bz, bq, tx[t0 + k], ty[t0 + k], tz[t0 + k])
-                    acc[0, k] += p
-                    acc[1, k] += fx
-                    acc[2, k] += fy
-                    acc[3, k] += fz
+                if near32:
+                    ns = s1 - s0
+                    for j in range(ns):
+                        bx32[j] = (sx[s0 + j] - cxl) * inv_scale
+                        by32[j] = (sy[s0 + j] - cyl) * inv_scale
+                        bz32[j] = (sz[s0 + j] - czl) * inv_scale
+                        bq32[j] = sq[s0 + j] / qscale
+                    for k in range(m):
+                        skip = t0 + k - s0 if same else -1
+                        p, fx, fy, fz = _near32(
+                            bx32[:ns],
+                            by32[:ns],
+                            bz32[:ns],
+                            bq32[:ns],
+                            px32[k],
+                            py32[k],
+                            pz32[k],
+                            a2,
+                            ball_c,
+                            ball_k,
+                            ia3,
+                            skip,
+                        )
+                        acc[0, k] += p * u_pot
+                        acc[1, k] += fx * u_field
+                        acc[2, k] += fy * u_field
+                        acc[3, k] += fz * u_field
+                else:
+                    bx = sx[s0:s1]
+                    by = sy[s0:s1]
+                    bz = sz[s0:s1]
+                    bq = sq[s0:s1]
+                    for k in range(m):
+                        p, fx, fy, fz = _near(bx, by, bz, bq, tx[t0 + k], ty[t0 + k], tz[t0 + k])
+                        acc[0, k] += p
+                        acc[1, k] += fx
+                        acc[2, k] += fy
+                        acc[3, k] += fz
             else:
                 for ch in range(s_nchild[c]):
                     stack[sp] = s_child0[c] + ch
@@ -336,9 +429,19 @@ def theta_for_tolerance(tolerance: float) -> float:
     return float(min(max(t, 0.05), 0.7))
 
 
+#: from this tolerance up the near field is summed in float32 (with the ball kernel
+#: applied inside it): its rounding, about 1e-5 of the field next to a fiber, is far
+#: below the tolerance, and it runs about 3x faster than the float64 near field
+NEAR32_MIN_TOLERANCE = 3e-4
+
+
 def tree_raw(
-    sources: FloatArray, charges: FloatArray, targets: FloatArray | None, tolerance: float
-) -> tuple[FloatArray, FloatArray]:
+    sources: FloatArray,
+    charges: FloatArray,
+    targets: FloatArray | None,
+    tolerance: float,
+    regularisation: float = 0.0,
+) -> tuple[FloatArray, FloatArray, bool]:
     """Treecode sums in the convention of `hairfield.coulomb._direct_raw`.
 
     Parameters
@@ -350,14 +453,18 @@ def tree_raw(
     targets : (M, 3) float64 or None
         None: at the sources, self term excluded.
     tolerance : float
-        Requested relative field error (sets theta).
+        Requested relative field error (sets theta, and the near-field precision).
+    regularisation : float
+        Ball radius a, m; applied inside the float32 near field.
 
     Returns
     -------
     pot : (M,) float64
-        sum q / r.
+        sum q G(r).
     field : (M, 3) float64
-        sum q (x - y) / r^3.
+        sum q g(r) (x - y).
+    regularised : bool
+        Whether the ball kernel was applied here (else the caller corrects close pairs).
     """
     y = sources if targets is None else targets
     lo = np.minimum(sources.min(axis=0), y.min(axis=0))
@@ -366,37 +473,22 @@ def tree_raw(
     theta = theta_for_tolerance(tolerance)
     src = _Tree(sources, charges, lo, size)
     tgt = src if targets is None else _Tree(targets, np.ones(len(targets)), lo, size)
+    near32 = tolerance >= NEAR32_MIN_TOLERANCE
+    qscale = float(np.max(np.abs(charges))) or 1.0
+    max_leaf = int(np.max(src.end[src.leaves] - src.start[src.leaves]))
     out = np.empty((4, y.shape[0]))
     s = src.xt
     t = tgt.xt
     _walk(
-        s[0],
-        s[1],
-        s[2],
-        src.q,
-        src.start,
-        src.end,
-        src.child0,
-        src.nchild,
-        src.cen,
-        src.rad,
-        src.mom,
-        t[0],
-        t[1],
-        t[2],
-        tgt.leaves,
-        tgt.start,
-        tgt.end,
-        tgt.cen,
-        tgt.rad,
-        theta,
-        out,
-    )
+        s[0], s[1], s[2], src.q, src.start, src.end, src.child0, src.nchild, src.cen, src.rad, src.mom,
+        t[0], t[1], t[2], tgt.leaves, tgt.start, tgt.end, tgt.cen, tgt.rad, theta, out,
+        near32, targets is None, 1.0 / size, qscale, regularisation / size if near32 else 0.0, max_leaf,
+    )  # fmt: skip
     pot = np.empty(y.shape[0])
     field = np.empty((y.shape[0], 3))
     pot[tgt.order] = out[0]
     field[tgt.order] = out[1:].T
-    return pot, field
+    return pot, field, near32
 
 
-__all__ = ["LEAF_SIZE", "theta_for_tolerance", "tree_raw"]
+__all__ = ["LEAF_SIZE", "NEAR32_MIN_TOLERANCE", "theta_for_tolerance", "tree_raw"]

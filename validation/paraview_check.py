@@ -5,7 +5,8 @@ Writes the FEM potential and field of the paper's tress (``potential.xdmf``,
 ``xvfb-run``: the Xdmf3 reader opens the field (absolute paths: the reader mis-resolves
 relative HDF5 paths when its working folder differs), a Calculator forms |E|, a Slice
 through the tress shows it on a log colour scale with the fibers on top, and the PNG is
-saved. Debian packages: ``paraview``, ``xvfb``.
+saved. Debian packages: ``paraview``, ``python3-paraview`` (``paraview.simple`` for
+pvbatch), ``xvfb``.
 
     python validation/paraview_check.py
 """
@@ -126,7 +127,7 @@ def run(resolution: str = "coarse") -> dict:
     """Write the files, render with pvbatch under xvfb-run, and check the PNG."""
     pvbatch, xvfb = tools()
     if pvbatch is None or xvfb is None:
-        raise FileNotFoundError("pvbatch and xvfb-run are needed: apt-get install paraview xvfb")
+        raise FileNotFoundError("pvbatch and xvfb-run are needed: apt-get install paraview python3-paraview xvfb")
     work = Path(tempfile.mkdtemp(prefix="hairfield-pv-"))
     args = write_inputs(work)
     out = output_dir("paraview_check")

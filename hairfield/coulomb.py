@@ -500,19 +500,19 @@ def _check_points(name: str, x: Any) -> FloatArray:
 
 
 # The cost model below was measured in one run of validation/bench_coulomb.py on the
-# 2-core development machine while other jobs kept its load average near 6: absolute
-# figures are about 2x pessimistic, the ratios between engines (what "auto" uses) hold.
+# 2-core development machine while other jobs kept its load average near 4: absolute
+# figures are pessimistic, the ratios between engines (what "auto" uses) hold.
 #: direct-sum throughput on 2 threads, source-target pairs per second
-PAIRS_PER_SECOND = {"direct": 5.0e8, "mixed": 1.04e9}
+PAIRS_PER_SECOND = {"direct": 7.1e8, "mixed": 1.37e9}
 #: fixed and per-point overheads (KD-tree of the near pairs, FMM tree set-up), s
 OVERHEAD_SECONDS = {"direct": 1e-4, "mixed": 2e-3, "tree": 2e-3, "fmm": 5e-3}
 OVERHEAD_SECONDS_PER_POINT = {"direct": 0.0, "mixed": 2e-6, "tree": 0.0, "fmm": 0.0}
 #: treecode cost per point (sources + targets) at theta = 0.5 and N = 3e4, 2 threads, s;
 #: it grows as theta^-3 and by (1 + log10(N / 3e4)) (measured 3e4 to 1e6)
-TREE_SECONDS_PER_POINT = 2.6e-6
+TREE_SECONDS_PER_POINT = 1.4e-6
 #: measured fmm3dpy wheel (single-threaded) cost per point (sources + targets), s,
 #: at eps 1e-3 and 1e-6, same benchmark; interpolated log-linearly in the digits
-FMM_SECONDS_PER_POINT = {3: 2.0e-5, 6: 6.0e-5}
+FMM_SECONDS_PER_POINT = {3: 1.0e-5, 6: 3.0e-5}
 #: the mixed engine is offered by "auto" from this tolerance up (its measured error on
 #: the tress: relative L2 3e-8, largest pointwise 6e-7 of the RMS field)
 MIXED_MIN_TOLERANCE = 1e-6
@@ -568,8 +568,8 @@ def choose_method(n_sources: int, n_targets: int, tolerance: float, *, targets: 
     ``tree`` and ``fmm`` from `AUTO_FMM_MIN_TOLERANCE`, ``direct`` always. Measured
     crossovers for a sources-only evaluation on hair-like charges (M = N,
     validation/bench_coulomb.py): the fmm3dpy wheel at 1e-3 beats the float64 direct
-    sum from N = 2.4e4 and the mixed sum from N = 6e4; at 1e-6 from 1.1e5 and 1.6e5;
-    our treecode beats the wheel at 1e-3 up to N = 4.7e5.
+    sum from N = 2.1e4 and the mixed sum from N = 4.4e4; at 1e-6 from 7.9e4 and
+    1.5e5; our treecode beats the wheel at 1e-3 up to N = 2.0e5.
 
     Parameters
     ----------

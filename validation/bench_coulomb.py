@@ -107,9 +107,7 @@ def run(resolution: str = "coarse") -> dict:
         sub = np.sort(rng.choice(n, size=min(n, 2000), replace=False))
         # reference: float64 direct at the subset (field from all sources)
         if n <= full_direct_max:
-            dt, mem, (_, e0full) = _measure(
-                lambda x=x, q=q: coulomb.evaluate(x, q, method="direct")
-            )
+            dt, mem, (_, e0full) = _measure(lambda x=x, q=q: coulomb.evaluate(x, q, method="direct"))
             e0 = e0full[sub]
             rows.append(
                 {
@@ -172,9 +170,7 @@ def run(resolution: str = "coarse") -> dict:
                 }
             )
         for tol in (1e-3,):
-            dt, mem, (_, e) = _measure(
-                lambda tol=tol, x=x, q=q: coulomb.evaluate(x, q, method="tree", tolerance=tol)
-            )
+            dt, mem, (_, e) = _measure(lambda tol=tol, x=x, q=q: coulomb.evaluate(x, q, method="tree", tolerance=tol))
             l2, mx = _err(e[sub], e0)
             rows.append(
                 {
@@ -189,9 +185,7 @@ def run(resolution: str = "coarse") -> dict:
                 }
             )
         for tol in (1e-3, 1e-6):
-            dt, mem, (_, e) = _measure(
-                lambda tol=tol, x=x, q=q: coulomb.evaluate(x, q, method="fmm", tolerance=tol)
-            )
+            dt, mem, (_, e) = _measure(lambda tol=tol, x=x, q=q: coulomb.evaluate(x, q, method="fmm", tolerance=tol))
             l2, mx = _err(e[sub], e0)
             rows.append(
                 {
@@ -220,9 +214,7 @@ def run(resolution: str = "coarse") -> dict:
             if len(k):
                 i = k[0]
                 f = -ratio[i] / (ratio[i + 1] - ratio[i])
-                cross[f"{eng}_vs_fmm_{tol:.0e}"] = float(
-                    np.exp(np.log(ns[i]) + f * np.log(ns[i + 1] / ns[i]))
-                )
+                cross[f"{eng}_vs_fmm_{tol:.0e}"] = float(np.exp(np.log(ns[i]) + f * np.log(ns[i + 1] / ns[i])))
             else:
                 cross[f"{eng}_vs_fmm_{tol:.0e}"] = None
     return {
@@ -234,11 +226,35 @@ def run(resolution: str = "coarse") -> dict:
     }
 
 
+def half_scalp(n: int = 6_400_000, tolerance: float = 1e-3) -> dict:
+    """The half scalp's 6.4 million charges with the treecode (the wheel does not fit)."""
+    x, q = hair_like(n)
+    rng = np.random.default_rng(2)
+    sub = np.sort(rng.choice(len(q), size=1000, replace=False))
+    t = time.perf_counter()
+    _, e0 = coulomb.evaluate(x, q, x[sub], method="direct")
+    t_ref = (time.perf_counter() - t) * len(q) / len(sub)
+    dt, mem, (_, e) = _measure(lambda: coulomb.evaluate(x, q, method="tree", tolerance=tolerance))
+    l2, mx = _err(e[sub], e0)
+    return {
+        "N": len(q),
+        "engine": "tree",
+        "tol": tolerance,
+        "seconds": dt,
+        "memory_mb": mem,
+        "l2": l2,
+        "max_over_rms": mx,
+        "direct_estimate_seconds": t_ref,
+    }
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--resolution", default="medium", choices=["coarse", "medium", "full"])
     a = ap.parse_args(argv)
     r = run(a.resolution)
+    if a.resolution == "full":
+        r["half_scalp"] = half_scalp()
     d = output_dir("bench_coulomb")
 
     def fmt_mem(v):
@@ -293,9 +309,18 @@ def main(argv=None) -> int:
         "Goals (issue 3, section 7): a million charges at 1e-3 in at most 8 s; see the tree and fmm rows "
         "at N = 1,000,000 above.",
         "",
-        "Not run: the half scalp's 6.4 million charges (the fmm3dpy wheel needs an estimated 26-37 GB; "
-        "a direct sum is 4e13 pairs).",
+        "Not run: the half scalp's 6.4 million charges with the fmm3dpy wheel (it needs an estimated "
+        "26-37 GB) or a direct sum (4e13 pairs).",
     ]
+    if "half_scalp" in r:
+        h = r["half_scalp"]
+        lines += [
+            "",
+            f"Half scalp, {h['N']:,} hair-like charges, treecode at {h['tol']:.0e}: {h['seconds']:.1f} s, "
+            f"peak extra memory {h['memory_mb']:.0f} MB, L2 error {h['l2']:.2e}, largest error / rms "
+            f"{h['max_over_rms']:.2e} (at 1,000 charges against the float64 sum; a full direct sum "
+            f"would take about {h['direct_estimate_seconds']:.0f} s).",
+        ]
     (d / "report.md").write_text("\n".join(lines) + "\n")
     import matplotlib
 

@@ -227,25 +227,20 @@ def run(resolution: str = "coarse") -> dict:
 
 
 def half_scalp(n: int = 6_400_000, tolerance: float = 1e-3) -> dict:
-    """The half scalp's 6.4 million charges with the treecode (the wheel does not fit)."""
+    """The half scalp's 6.4 million charges: treecode and fmm3dpy wheel, one run."""
     x, q = hair_like(n)
     rng = np.random.default_rng(2)
     sub = np.sort(rng.choice(len(q), size=1000, replace=False))
     t = time.perf_counter()
     _, e0 = coulomb.evaluate(x, q, x[sub], method="direct")
     t_ref = (time.perf_counter() - t) * len(q) / len(sub)
-    dt, mem, (_, e) = _measure(lambda: coulomb.evaluate(x, q, method="tree", tolerance=tolerance))
-    l2, mx = _err(e[sub], e0)
-    return {
-        "N": len(q),
-        "engine": "tree",
-        "tol": tolerance,
-        "seconds": dt,
-        "memory_mb": mem,
-        "l2": l2,
-        "max_over_rms": mx,
-        "direct_estimate_seconds": t_ref,
-    }
+    out = {"N": len(q), "tol": tolerance, "direct_estimate_seconds": t_ref}
+    for m in ("tree", "fmm"):
+        dt, mem, (_, e) = _measure(lambda m=m: coulomb.evaluate(x, q, method=m, tolerance=tolerance))
+        l2, mx = _err(e[sub], e0)
+        out[m] = {"seconds": dt, "memory_mb": mem, "l2": l2, "max_over_rms": mx}
+        del e
+    return out
 
 
 def main(argv=None) -> int:
@@ -309,18 +304,22 @@ def main(argv=None) -> int:
         "Goals (issue 3, section 7): a million charges at 1e-3 in at most 8 s; see the tree and fmm rows "
         "at N = 1,000,000 above.",
         "",
-        "Not run: the half scalp's 6.4 million charges with the fmm3dpy wheel (it needs an estimated "
-        "26-37 GB) or a direct sum (4e13 pairs).",
+        "The half scalp (6.4 million charges) runs with `--resolution full` (treecode and fmm3dpy "
+        "wheel at 1e-3; a direct sum would be 4e13 pairs).",
     ]
     if "half_scalp" in r:
         h = r["half_scalp"]
         lines += [
             "",
-            f"Half scalp, {h['N']:,} hair-like charges, treecode at {h['tol']:.0e}: {h['seconds']:.1f} s, "
-            f"peak extra memory {h['memory_mb']:.0f} MB, L2 error {h['l2']:.2e}, largest error / rms "
-            f"{h['max_over_rms']:.2e} (at 1,000 charges against the float64 sum; a full direct sum "
-            f"would take about {h['direct_estimate_seconds']:.0f} s).",
+            f"Half scalp, {h['N']:,} hair-like charges at {h['tol']:.0e} (errors at 1,000 charges "
+            f"against the float64 sum, which would take about {h['direct_estimate_seconds']:.0f} s in full):",
         ]
+        for m, name in (("tree", "treecode"), ("fmm", "fmm3dpy wheel")):
+            v = h[m]
+            lines.append(
+                f"- {name}: {v['seconds']:.1f} s, peak extra memory {v['memory_mb']:.0f} MB, "
+                f"L2 error {v['l2']:.2e}, largest error / rms {v['max_over_rms']:.2e}"
+            )
     (d / "report.md").write_text("\n".join(lines) + "\n")
     import matplotlib
 

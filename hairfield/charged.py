@@ -20,10 +20,10 @@ Couplings (`[solver] coupling`):
   electric forces are a small perturbation of gravity (the paper's charge: 0.7 % of
   the weight) a handful of evaluations reach the equilibrium.
 
-- ``split``: the close tracer pairs (within `near_radius`, 1 mm) exact inside the rod
+- ``split``: the close tracer pairs (within `near_radius`, 2 mm) exact inside the rod
   minimisation, the far field frozen between outer iterations (`_split` says why).
-- ``auto`` (default): ``split`` for a few outer iterations, then ``monolithic`` from
-  there if the far field is too stiff (strong charge) for the split to converge.
+- ``auto`` (default): ``split`` while it contracts, then ``monolithic`` from there if
+  the far field is too stiff (strong charge) for the split to converge.
 
 All stop on the same criterion: the relative torque residual of the *total* energy,
 evaluated with fresh Coulomb forces (`hairfield.statics`), and say which criterion
@@ -64,8 +64,11 @@ _HISTORIES: list[list[float]] = []
 
 #: couplings of `solve_charged`
 COUPLINGS = ("auto", "monolithic", "staggered", "split")
-#: outer iterations of the split scheme before `auto` finishes monolithically
-AUTO_SPLIT_OUTER = 8
+#: `auto` leaves the split scheme when the residual shrinks by less than this per outer
+#: iteration twice in a row (measured factors: 0.4-0.5 at the paper's charge, ~1 at 30x)
+SPLIT_STALL_RATIO = 0.8
+#: up to this many tracers `auto` finishes monolithically with the float64 direct sum
+AUTO_DIRECT_FINISH_MAX = 60_000
 
 
 def charging_schedule(steps: int) -> FloatArray:
@@ -203,7 +206,7 @@ def solve_charged(
     coulomb_tolerance: float = 1e-6,
     regularisation: float | None = None,
     potentials: Sequence[NodePotential] = (),
-    near_radius: float = 1e-3,
+    near_radius: float = 2e-3,
     progress: Callable[[int, int], None] | None = None,
 ) -> ChargedResult:
     """Equilibrium of charged fibers under gravity, Coulomb forces and extra potentials.
@@ -270,15 +273,24 @@ def solve_charged(
                 outer = eq.nit
             elif coupling in ("split", "auto"):
                 eq, outer, residual, force_change, crit, ok, hist = _split(
-                    system, coul, theta, grav, tolerance, max_iterations,
-                    max_outer if coupling == "split" else AUTO_SPLIT_OUTER, near_radius, potentials)
+                    system, coul, theta, grav, tolerance, max_iterations, max_outer, near_radius, potentials,
+                    stall_exit=coupling == "auto")
                 theta = eq.theta
                 nit += outer
                 energies.extend(hist)
                 if coupling == "auto" and not ok and np.all(np.isfinite(theta)):
-                    # strong charge: the far field is collectively stiff, finish monolithically
+                    # strong charge: the far field is collectively stiff, finish monolithically. The
+                    # line search needs an energy free of engine noise: float64 direct sum where affordable.
+                    n_tr = len(coul.charges)
+                    fin = coul
+                    if coul.method != "direct" and n_tr <= AUTO_DIRECT_FINISH_MAX:
+                        fin = CoulombPotential(tracers, scale=coul.scale, method="direct", tolerance=coul.tolerance,
+                                               regularisation=coul.regularisation)
                     eq = solve_equilibrium(system, theta0=theta, tolerance=tolerance, max_iterations=max_iterations,
-                                           potentials=[coul, *potentials], chunk=None)
+                                           potentials=[fin, *potentials], chunk=None)
+                    if fin is not coul:
+                        coul.evaluations += fin.evaluations
+                        coul.seconds += fin.seconds
                     _HISTORIES.append(eq.history)
                     theta = eq.theta
                     nit += eq.nit
@@ -395,7 +407,8 @@ class NearField:
         return e, -np.asarray(self.tracers.to_nodes(f))
 
 
-def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near_radius, potentials):  # type: ignore[no-untyped-def]
+def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near_radius, potentials,  # type: ignore[no-untyped-def]
+           stall_exit=False):
     """Exact near field inside the minimisation, frozen far field between outer iterations.
 
     Why: the stiff part of the Coulomb coupling is the few close pairs between
@@ -417,6 +430,7 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
     residual = math.inf
     change = math.nan
     f_prev = None
+    slow = 0
     for outer in range(1, max_outer + 1):
         nodes, _ = system.positions(theta)
         pos, phi, e_full = coul.fields(nodes)
@@ -428,7 +442,10 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
         if t_ref is None:
             t_ref = reference_torque(system, forces)
         if outer > 1:
+            prev_residual = residual
             residual, _ = _total_residual(system, theta, forces, t_ref)
+            # stalled: the far field is collectively too stiff for the frozen iteration
+            slow = slow + 1 if residual > SPLIT_STALL_RATIO * prev_residual else 0
             scale = float(np.abs(f_nodes).max()) or 1.0
             change = float(np.abs(f_nodes - f_prev).max()) / scale
             hist.append(float(eq.energy))  # type: ignore[union-attr]
@@ -436,6 +453,8 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
                 return eq, outer - 1, residual, change, "diverged", False, hist
             if residual <= tolerance:
                 return eq, outer - 1, residual, change, "torque residual", True, hist
+            if stall_exit and slow >= 2:
+                return eq, outer - 1, residual, change, "stalled", False, hist
         f_prev = f_nodes
         pairs = cKDTree(pos).query_pairs(near_radius, output_type="ndarray")
         near = NearField(coul.tracers, pairs.astype(np.int64), q, a)

@@ -347,7 +347,7 @@ class Solver:
         default="auto", metadata=spec(choice("auto", "monolithic", "staggered", "split"), "Coulomb-rod coupling")
     )
     near_radius: float = field(
-        default=1e-3, metadata=spec(quantity("length", gt=0, le=0.1), "split coupling: close pairs kept exact within this")
+        default=2e-3, metadata=spec(quantity("length", gt=0, le=0.1), "split coupling: close pairs kept exact within this")
     )
     max_outer: int = field(default=50, metadata=spec(integer(ge=1, le=10_000), "outer iterations (staggered, split)"))
     relaxation: float = field(

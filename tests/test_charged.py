@@ -75,13 +75,17 @@ def test_zero_charge_is_the_uncharged_equilibrium():
 
 @pytest.mark.parametrize("coupling", ["split", "auto"])
 def test_couplings_agree_with_the_monolithic_minimum(coupling):
-    s = _tress()
+    # straight fibers that do not cross: one minimum (curly fibers that wind around each other
+    # have several, and different paths may end in different ones)
+    sc = load_scene({"hair": {"layout": "tress", "count": 8, "length": "12 cm", "segments": 30,
+                              "cross_section": ["4 mm", "3 mm"]}})
+    s = system_for_scene(sc, from_scene(0.65, sc.material))[1]
     tm = tracer_map_for_system(s, line_density=LAMBDA * 30, tracer_density=330)
     ref = solve_charged(s, tm, coupling="monolithic", method="direct", tolerance=1e-8)
     assert ref.success and ref.criterion == "torque residual"
-    r = solve_charged(s, tm, coupling=coupling, method="direct", tolerance=1e-8, max_outer=200)
+    r = solve_charged(s, tm, coupling=coupling, method="direct", tolerance=3e-8, max_outer=200)
     assert r.success
-    np.testing.assert_allclose(r.equilibrium.nodes, ref.equilibrium.nodes, atol=2e-5)
+    np.testing.assert_allclose(r.equilibrium.nodes, ref.equilibrium.nodes, atol=1e-5)
 
 
 def test_staggered_converges_without_close_pairs_and_agrees():

@@ -72,7 +72,7 @@ def _expm(wx: float, wy: float, wz: float, out: FloatArray) -> None:
 
 @numba.njit(cache=True, inline="always")
 def _jr_transpose_times(wx: float, wy: float, wz: float, v: FloatArray, out: FloatArray) -> None:
-    """out = J_r(w)^T v with the right Jacobian J_r(w) = I - b [w] + c [w]^2."""
+    """Out = J_r(w)^T v with the right Jacobian J_r(w) = I - b [w] + c [w]^2."""
     t2 = wx * wx + wy * wy + wz * wz
     if t2 < 1e-8:
         b = 0.5 - t2 / 24.0 + t2 * t2 / 720.0
@@ -94,44 +94,16 @@ def _jr_transpose_times(wx: float, wy: float, wz: float, v: FloatArray, out: Flo
 
 
 # ----------------------------------------------------------------------------- kernels
-@numba.njit(cache=True)
-def _chain(theta, joint_off, h, root_pos, root_frame, nodes, frames):  # type: ignore[no-untyped-def]
-    """Frames and node positions of every fiber (see module docstring)."""
-    nf = h.shape[0]
-    e = np.empty((3, 3))
-    for f in numba.prange(nf):
-        j0 = joint_off[f]
-        j1 = joint_off[f + 1]
-        n0 = j0 + f
-        r = root_frame[f].copy()
-        nodes[n0] = root_pos[f]
-        for k in range(j0, j1):
-            _expm(theta[k, 0], theta[k, 1], theta[k, 2], e)
-            frames[k] = r @ e
-            r = frames[k].copy()
-            m = n0 + (k - j0) + 1
-            for i in range(3):
-                nodes[m, i] = nodes[m - 1, i] + h[f] * r[i, 2]
-
-
-def _energy_grad_py(theta, rest_theta, stiff_over_l, joint_off, h, root_pos, root_frame, forces, nodes, frames, grad, energy):  # type: ignore[no-untyped-def]
-    """Energy per fiber and gradient in theta, for dead nodal loads `forces` (N, 3).
-
-    Written without temporaries inside the loops: allocation, not arithmetic, bounded
-    an earlier version (200 ns per joint).
-    """
+def _chain_py(theta, joint_off, h, root_pos, root_frame, nodes, frames):  # type: ignore[no-untyped-def]
+    """Frames and node positions of every fiber (see module docstring), no temporaries in the loops."""
     nf = h.shape[0]
     for f in numba.prange(nf):
         j0 = joint_off[f]
         j1 = joint_off[f + 1]
         n0 = j0 + f
         e = np.empty((3, 3))
-        tau = np.empty(3)
-        loc = np.empty(3)
-        g3 = np.empty(3)
         for i in range(3):
             nodes[n0, i] = root_pos[f, i]
-        el = 0.0
         for k in range(j0, j1):
             _expm(theta[k, 0], theta[k, 1], theta[k, 2], e)
             for i in range(3):
@@ -144,9 +116,19 @@ def _energy_grad_py(theta, rest_theta, stiff_over_l, joint_off, h, root_pos, roo
             m = n0 + (k - j0) + 1
             for i in range(3):
                 nodes[m, i] = nodes[m - 1, i] + h[f] * frames[k, i, 2]
-                d = theta[k, i] - rest_theta[k, i]
-                el += 0.5 * stiff_over_l[k, i] * d * d
-        # potential of dead loads, relative to the root; suffix sums of force and moment
+
+
+def _grad_py(theta, rest_theta, stiff_over_l, joint_off, h, forces, nodes, frames, grad, energy):  # type: ignore[no-untyped-def]
+    """Energy per fiber and gradient in theta from a computed chain (nodes, frames) and dead loads."""
+    nf = h.shape[0]
+    for f in numba.prange(nf):
+        j0 = joint_off[f]
+        j1 = joint_off[f + 1]
+        n0 = j0 + f
+        tau = np.empty(3)
+        loc = np.empty(3)
+        g3 = np.empty(3)
+        el = 0.0
         pot = 0.0
         sf0 = sf1 = sf2 = 0.0
         sm0 = sm1 = sm2 = 0.0
@@ -179,15 +161,21 @@ def _energy_grad_py(theta, rest_theta, stiff_over_l, joint_off, h, root_pos, roo
                 loc[i] = frames[k, 0, i] * tau[0] + frames[k, 1, i] * tau[1] + frames[k, 2, i] * tau[2]
             _jr_transpose_times(theta[k, 0], theta[k, 1], theta[k, 2], loc, g3)
             for i in range(3):
-                grad[k, i] = stiff_over_l[k, i] * (theta[k, i] - rest_theta[k, i]) - g3[i]
+                d = theta[k, i] - rest_theta[k, i]
+                el += 0.5 * stiff_over_l[k, i] * d * d
+                grad[k, i] = stiff_over_l[k, i] * d - g3[i]
         energy[f] = el + pot
 
 
-# Two compiled variants: the parallel one pays a thread wake-up of several milliseconds
-# per call after the optimiser has run in between (measured: 6 ms against 0.08 ms for one
-# 100-segment fiber), so small problems use the serial one.
-_energy_grad_serial = numba.njit(cache=True)(_energy_grad_py)
-_energy_grad_parallel = numba.njit(cache=True, parallel=True)(_energy_grad_py)
+# Two compiled variants of each kernel: the parallel one pays a thread wake-up of several
+# milliseconds per call after the optimiser has run in between (measured: 6 ms against
+# 0.08 ms for one 100-segment fiber), so small problems use the serial one. The chain and
+# the gradient are separate kernels so that position-dependent loads (potentials) can be
+# evaluated between them without computing the chain twice.
+_chain_serial = numba.njit(cache=True)(_chain_py)
+_chain_parallel = numba.njit(cache=True, parallel=True)(_chain_py)
+_grad_serial = numba.njit(cache=True)(_grad_py)
+_grad_parallel = numba.njit(cache=True, parallel=True)(_grad_py)
 #: fibers from which the parallel kernel is used
 PARALLEL_MIN_FIBERS = 64
 
@@ -288,8 +276,26 @@ class RodSystem:
         """Node positions (N, 3) and segment frames (J, 3, 3) for joint rotations theta (J, 3)."""
         nodes = np.empty((self.n_nodes, 3))
         frames = np.empty((self.n_joints, 3, 3))
-        _chain(_c(theta), self.joint_offsets, self.segment_length, self.root_position, self.root_frame, nodes, frames)
+        kernel = _chain_parallel if self.n_fibers >= PARALLEL_MIN_FIBERS else _chain_serial
+        kernel(_c(theta), self.joint_offsets, self.segment_length, self.root_position, self.root_frame, nodes, frames)
         return nodes, frames
+
+    def energy_gradient_at(
+        self, theta: FloatArray, nodes: FloatArray, frames: FloatArray, forces: FloatArray,
+        *, stiff_over_l: FloatArray | None = None,
+    ) -> tuple[FloatArray, FloatArray]:
+        """Energy per fiber (F,) and gradient (J, 3) from a chain already computed by `positions`.
+
+        Saves the chain when the loads depend on the node positions (potentials).
+        """
+        if stiff_over_l is None:
+            stiff_over_l = self.stiffness_over_length
+        grad = np.empty((self.n_joints, 3))
+        energy = np.empty(self.n_fibers)
+        kernel = _grad_parallel if self.n_fibers >= PARALLEL_MIN_FIBERS else _grad_serial
+        kernel(_c(theta), self.rest_theta, stiff_over_l, self.joint_offsets, self.segment_length, _c(forces),
+               nodes, frames, grad, energy)
+        return energy, grad
 
     def energy_gradient(
         self, theta: FloatArray, forces: FloatArray, *, stiff_over_l: FloatArray | None = None
@@ -314,17 +320,8 @@ class RodSystem:
         nodes : (N, 3) float64
         frames : (J, 3, 3) float64
         """
-        if stiff_over_l is None:
-            stiff_over_l = self.stiffness_over_length
-        nodes = np.empty((self.n_nodes, 3))
-        frames = np.empty((self.n_joints, 3, 3))
-        grad = np.empty((self.n_joints, 3))
-        energy = np.empty(self.n_fibers)
-        kernel = _energy_grad_parallel if self.n_fibers >= PARALLEL_MIN_FIBERS else _energy_grad_serial
-        kernel(
-            _c(theta), self.rest_theta, stiff_over_l, self.joint_offsets, self.segment_length,
-            self.root_position, self.root_frame, _c(forces), nodes, frames, grad, energy,
-        )
+        nodes, frames = self.positions(theta)
+        energy, grad = self.energy_gradient_at(theta, nodes, frames, forces, stiff_over_l=stiff_over_l)
         return energy, grad, nodes, frames
 
     def nodes_by_fiber(self, nodes: FloatArray) -> FloatArray:

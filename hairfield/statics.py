@@ -141,6 +141,25 @@ def _subsystem(system: RodSystem, f0: int, f1: int) -> tuple[RodSystem, slice, s
     return sub, js, ns
 
 
+def _subsystem_of(system: RodSystem, fibers: NDArray[np.int64]) -> tuple[RodSystem, NDArray[np.int64], NDArray[np.int64]]:
+    """The fibers `fibers` (any order) as a RodSystem of their own, with their joint and node indices."""
+    jo, no = system.joint_offsets, system.node_offsets
+    js = np.concatenate([np.arange(jo[f], jo[f + 1]) for f in fibers])
+    ns = np.concatenate([np.arange(no[f], no[f + 1]) for f in fibers])
+    seg = system.segments_per_fiber[fibers]
+    sub = RodSystem(
+        joint_offsets=np.concatenate([[0], np.cumsum(seg)]).astype(np.int64),
+        segment_length=system.segment_length[fibers],
+        root_position=np.ascontiguousarray(system.root_position[fibers]),
+        root_frame=np.ascontiguousarray(system.root_frame[fibers]),
+        stiffness=np.ascontiguousarray(system.stiffness[fibers]),
+        rest_theta=np.ascontiguousarray(system.rest_theta[js]),
+        node_mass=system.node_mass[ns],
+        gravity=system.gravity,
+    )
+    return sub, js, ns
+
+
 def solve_equilibrium(
     system: RodSystem,
     *,
@@ -229,6 +248,20 @@ def solve_equilibrium(
             messages.append(f"fibers {f0}-{f1 - 1}: {r.message}")
         if progress is not None:
             progress(f1, nf)
+    # Retry the fibers that missed the tolerance on their own: in a chunk of thousands, the
+    # summed energy can no longer resolve their last gains in float64 (L-BFGS stops on the
+    # relative reduction of F), while alone they converge in a few dozen iterations
+    # (measured on the half scalp: 29 of 2,048 fibers, 31 iterations, 1.6 s).
+    failed = np.flatnonzero(fres > tolerance)
+    if step < nf and 0 < failed.size < nf:
+        sub, js, ns = _subsystem_of(system, failed)
+        ext = None if external_forces is None else external_forces[ns]
+        r = _minimise(sub, ext, theta[js], tolerance, max_iterations, list(potentials))
+        theta[js], nodes[ns], frames[js], fres[failed] = r.theta, r.nodes, r.frames, r.fiber_residual
+        nfev += r.nfev
+        log.info("retried %d fibers alone: %s", failed.size, r.message)
+        if r.success:
+            messages = []
     residual = float(fres.max()) if nf else 0.0
     success = residual <= tolerance and not messages
     if success:
@@ -265,7 +298,6 @@ def _minimise(  # noqa: C901 - one closure-based objective
     max_iterations: int,
     potentials: Sequence[NodePotential] = (),
 ) -> EquilibriumResult:
-    from scipy.optimize import minimize
 
     forces = system.gravity_forces()
     if ext is not None:
@@ -281,7 +313,8 @@ def _minimise(  # noqa: C901 - one closure-based objective
         """Dead loads plus -grad of the potentials at th; energy correction terms."""
         if not potentials:
             return forces, 0.0, np.zeros(0)
-        nodes, _ = system.positions(th)
+        nodes, frames = system.positions(th)
+        state["chain"] = (th, nodes, frames)
         ep = 0.0
         gp = np.zeros_like(nodes)
         for pot in potentials:
@@ -298,7 +331,11 @@ def _minimise(  # noqa: C901 - one closure-based objective
     def fun(z: FloatArray) -> tuple[float, FloatArray]:
         th = rest + z.reshape(-1, 3) / scale
         ftot, corr, _ = total_forces(th)
-        e, g, nodes, frames = system.energy_gradient(th, ftot, stiff_over_l=k_over_l)
+        if potentials:
+            _, nodes, frames = state["chain"]  # type: ignore[misc]
+            e, g = system.energy_gradient_at(th, nodes, frames, ftot, stiff_over_l=k_over_l)
+        else:
+            e, g, nodes, frames = system.energy_gradient(th, ftot, stiff_over_l=k_over_l)
         state["nfev"] = int(state["nfev"]) + 1  # type: ignore[call-overload]
         etot = float(e.sum()) + corr
         state["last"] = (z.copy(), g, e, nodes, frames, etot)

@@ -157,3 +157,19 @@ def test_energy_never_increases_during_the_minimisation():
     h = np.array(r.history)
     assert len(h) == r.nit >= 5
     assert np.all(np.diff(h) <= 1e-12 * np.abs(h).max())
+
+
+def test_subsystem_of_scattered_fibers_solves_like_the_whole():
+    from hairfield.layouts import system_for_scene
+    from hairfield.material import from_scene
+    from hairfield.scene import load_scene
+    from hairfield.statics import _subsystem_of
+
+    sc = load_scene({"hair": {"layout": "tress", "count": 5, "length": "10 cm", "segments": 20, "direction": [1, 0, 0],
+                              "curl": {"radius": "4 mm", "pitch": "2 cm"}}})
+    s = system_for_scene(sc, from_scene(0.65, sc.material))[1]
+    whole = solve_equilibrium(s, tolerance=1e-9)
+    sub, js, ns = _subsystem_of(s, np.array([3, 0]))
+    part = solve_equilibrium(sub, tolerance=1e-9)
+    np.testing.assert_allclose(part.nodes, whole.nodes[ns], atol=1e-9)
+    np.testing.assert_allclose(sub.rest_theta, s.rest_theta[js])

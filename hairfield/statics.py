@@ -256,7 +256,7 @@ def solve_equilibrium(
     if step < nf and 0 < failed.size < nf:
         sub, js, ns = _subsystem_of(system, failed)
         ext = None if external_forces is None else external_forces[ns]
-        r = _minimise(sub, ext, theta[js], tolerance, max_iterations, list(potentials))
+        r = _minimise(sub, ext, theta[js], tolerance, max_iterations, [_restricted(p, ns, nn) for p in potentials])
         theta[js], nodes[ns], frames[js], fres[failed] = r.theta, r.nodes, r.frames, r.fiber_residual
         nfev += r.nfev
         log.info("retried %d fibers alone: %s", failed.size, r.message)
@@ -277,8 +277,14 @@ def solve_equilibrium(
     )
 
 
-def _restricted(pot: NodePotential, ns: slice, n_total: int) -> NodePotential:
-    """A separable potential evaluated on a slice of the nodes (for chunked solves)."""
+def _restricted(pot: NodePotential, ns: slice | NDArray[np.int64], n_total: int) -> NodePotential:
+    """A separable potential evaluated on a subset of the nodes (for chunked solves).
+
+    A potential with per-node parameters offers ``restrict(ns)`` (a slice or an index
+    array); otherwise it acts node by node and the subset's nodes are enough.
+    """
+    if hasattr(pot, "restrict"):
+        return pot.restrict(ns)  # type: ignore[no-any-return]
 
     class _Sub:
         separable = True

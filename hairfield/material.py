@@ -19,7 +19,7 @@ from __future__ import annotations
 import csv
 import math
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cache, lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -64,7 +64,7 @@ def table() -> tuple[TablePoint, ...]:
     return tuple(rows)
 
 
-@lru_cache(maxsize=None)
+@cache
 def _interpolant(quantity: str):  # type: ignore[no-untyped-def]
     from scipy.interpolate import PchipInterpolator
 

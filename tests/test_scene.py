@@ -4,7 +4,7 @@ import pytest
 
 from hairfield import load_scene
 from hairfield.errors import NotImplementedYetError, SceneError
-from hairfield.scene import builtin_scene_path, schema_rows, scene_to_dict
+from hairfield.scene import builtin_scene_path, scene_to_dict, schema_rows
 
 
 def test_builtin_default_is_the_papers_tress():

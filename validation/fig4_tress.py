@@ -70,9 +70,11 @@ def _metrics(res: hairfield.pipeline.RunResult) -> dict[str, Any]:
     return out
 
 
-def run(resolution: str = "coarse") -> dict[str, Any]:
+def run(resolution: str = "coarse", curve_resolution: str | None = None) -> dict[str, Any]:
+    """The four scenes at `resolution`; the charge curve and the steps test at `curve_resolution`."""
     warnings.simplefilter("ignore")
-    results: dict[str, Any] = {"resolution": resolution}
+    curve_resolution = curve_resolution or resolution
+    results: dict[str, Any] = {"resolution": resolution, "curve_resolution": curve_resolution}
     scenes = {
         "uncharged, 65 % RH": _scene(resolution),
         "charged, 65 % RH": _scene(resolution, multiple=1),
@@ -87,18 +89,19 @@ def run(resolution: str = "coarse") -> dict[str, Any]:
         results[name] = _metrics(r)
         results[name]["wall"] = time.perf_counter() - t
     results["_runs"] = runs
-    multiples = {"coarse": [1, 10, 30, 100], "medium": [1, 3, 10, 17, 30, 100], "full": [1, 3, 10, 17, 30, 60, 100]}[resolution]
+    multiples = {"coarse": [1, 10, 30, 100], "medium": [1, 3, 10, 17, 30, 100],
+                 "full": [1, 3, 10, 17, 30, 60, 100]}[curve_resolution]
     curve = []
     for m in multiples:
-        r = hairfield.run(_scene(resolution, multiple=m))
+        r = hairfield.run(_scene(curve_resolution, multiple=m))
         met = _metrics(r)
         curve.append({"multiple": m, **{k: v for k, v in met.items() if not k.startswith("_")}})
         if m == max(multiples):
             results["_strong"] = r
     results["curve"] = curve
     strong = 30
-    one = hairfield.run(_scene(resolution, multiple=strong, steps=1))
-    many = hairfield.run(_scene(resolution, multiple=strong, steps=5))
+    one = hairfield.run(_scene(curve_resolution, multiple=strong, steps=1))
+    many = hairfield.run(_scene(curve_resolution, multiple=strong, steps=5))
     results["steps"] = {"multiple": strong, "one": _metrics(one), "five": _metrics(many),
                         "max_tip_difference_mm": float(np.abs(one.nodes[:, -1] - many.nodes[:, -1]).max() * 1e3)}
     return results
@@ -106,9 +109,10 @@ def run(resolution: str = "coarse") -> dict[str, Any]:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--resolution", default="medium", choices=list(SIZES))
+    ap.add_argument("--resolution", default="full", choices=list(SIZES))
+    ap.add_argument("--curve-resolution", default="medium", choices=list(SIZES))
     a = ap.parse_args(argv)
-    r = run(a.resolution)
+    r = run(a.resolution, a.curve_resolution)
     d = output_dir("fig4_tress")
     keys = ["converged", "spread_x_cm", "spread_y_cm", "tip_mean_z_cm", "mean_field_kV_m", "electric_to_gravity",
             "coulomb_evaluations", "wall"]
@@ -117,7 +121,8 @@ def main(argv: list[str] | None = None) -> int:
     lines = [f"# Fig. 4 experiments: curly tress ({count} fibers, {segments} segments, {length})", "",
              f"Paper's charge {PAPER_LINE_DENSITY} = {PAPER_C_PER_M:.4g} C/m per fiber, 330 tracers/m.", "",
              md_table(["scene", *keys], [[n, *[r[n][k] for k in keys]] for n in names]), "",
-             "## Spread against charge (multiples of the paper's density, 65 % RH)", "",
+             f"## Spread against charge (multiples of the paper's density, 65 % RH; {SIZES[r['curve_resolution']][0]} "
+             f"fibers, {SIZES[r['curve_resolution']][1]} segments, {SIZES[r['curve_resolution']][2]})", "",
              md_table(["multiple", "spread x (cm)", "spread y (cm)", "tip z (cm)", "mean |E| (kV/m)", "F_el / F_g",
                        "converged", "time (s)"],
                       [[c["multiple"], c["spread_x_cm"], c["spread_y_cm"], c["tip_mean_z_cm"], c["mean_field_kV_m"],

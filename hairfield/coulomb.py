@@ -406,6 +406,8 @@ def _fmm_raw(
     ier = int(getattr(out, "ier", 0) or 0)
     if ier != 0:
         raise RuntimeError(f"fmm3dpy.lfmm3d failed with ier = {ier} (eps = {eps:g}, {len(q)} sources)")
+    if not (np.all(np.isfinite(pot)) and np.all(np.isfinite(grad))):
+        raise RuntimeError(f"fmm3dpy.lfmm3d returned non-finite values (eps = {eps:g}, {len(q)} sources)")
     four_pi = 4.0 * math.pi
     return np.asarray(pot) * four_pi, np.ascontiguousarray(np.asarray(grad).T) * (-four_pi)
 
@@ -671,6 +673,11 @@ def evaluate(
 
         pot, e, tree_reg = _with_threads(threads, tree_raw, x, q, y, tolerance, regularisation)
         ncorr = 0 if tree_reg else -1
+    elif np.ptp(x if y is None else np.concatenate([x, y]), axis=0).max() == 0.0:
+        # FMM3D divides by its box size: all points coincident gives NaN (measured)
+        log.debug("coulomb fmm: all points coincide, using the direct sum")
+        chosen = "direct"
+        pot, e = _direct_raw(x, q, x if y is None else y, threads)
     else:
         pot, e = _fmm_raw(x, q, y, FMM_EPS_FACTOR * tolerance)
     t1 = time.perf_counter()

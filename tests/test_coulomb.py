@@ -66,9 +66,7 @@ def test_charged_ring_on_its_axis(method):
     pot, e = evaluate(x, q, t, method=method, tolerance=1e-9)
     d = r_ring**2 + z**2
     np.testing.assert_allclose(pot, K * total / np.sqrt(d), rtol=1e-8)
-    np.testing.assert_allclose(
-        e[:, 2], K * total * z / d**1.5, rtol=1e-7, atol=1e-8 * K * total / r_ring**2
-    )
+    np.testing.assert_allclose(e[:, 2], K * total * z / d**1.5, rtol=1e-7, atol=1e-8 * K * total / r_ring**2)
     np.testing.assert_allclose(e[:, :2], 0.0, atol=1e-6 * K * total / r_ring**2)
 
 
@@ -138,6 +136,18 @@ def test_tree_meets_its_tolerance(tolerance, signs):
     assert field_error(et, et0) <= tolerance
 
 
+@pytest.mark.parametrize("method", ["direct", "mixed", "tree", "fmm"])
+def test_single_and_coincident_charges_are_finite_everywhere(method):
+    # one charge: no field on itself; two coincident: the ball's centre potential 3kq/(2a)
+    for x in (np.zeros((1, 3)), np.zeros((2, 3))):
+        q = np.full(len(x), 1e-12)
+        pot, e = evaluate(x, q, method=method, tolerance=1e-3)
+        assert np.all(np.isfinite(pot)) and np.all(np.isfinite(e))
+        expect = 0.0 if len(x) == 1 else 1.5 * K * 1e-12 / coulomb.DEFAULT_REGULARISATION
+        np.testing.assert_allclose(pot, expect, rtol=1e-6)
+        np.testing.assert_allclose(e, 0.0, atol=1e-9)
+
+
 def test_tree_handles_duplicates_and_degenerate_sets():
     # all charges on a line, and coincident points deeper than the Morton resolution
     x = np.zeros((500, 3))
@@ -187,12 +197,8 @@ def test_regularisation_is_exactly_coulomb_beyond_its_radius_and_finite_inside()
     np.testing.assert_allclose(e[out], eb[out[1:]], rtol=1e-13)
     # inside: uniformly charged ball, finite, continuous at r = a
     inside = ~out
-    np.testing.assert_allclose(
-        pot[inside], K * 1e-12 * (3 * a**2 - r[inside] ** 2) / (2 * a**3), rtol=1e-10
-    )
-    np.testing.assert_allclose(
-        e[inside, 0], K * 1e-12 * r[inside] / a**3, rtol=1e-10, atol=1e-12 * K * 1e-12 / a**2
-    )
+    np.testing.assert_allclose(pot[inside], K * 1e-12 * (3 * a**2 - r[inside] ** 2) / (2 * a**3), rtol=1e-10)
+    np.testing.assert_allclose(e[inside, 0], K * 1e-12 * r[inside] / a**3, rtol=1e-10, atol=1e-12 * K * 1e-12 / a**2)
     assert np.all(np.isfinite(pot)) and np.all(np.isfinite(e))
     assert e[0, 0] == 0.0 and pot[0] == pytest.approx(1.5 * K * 1e-12 / a)
     assert e[3, 0] == pytest.approx(K * 1e-12 / a**2, rel=0.03)  # nearly the surface value
@@ -305,9 +311,7 @@ def test_tracer_energy_gradient_is_minus_the_nodal_coulomb_force():
     f1 = f0 + [0.0, 2e-5, 0.0]
     f2 = np.stack([np.full(11, 0.02), s_ - 0.02, np.full(11, 0.001)], axis=1)
     nodes = np.concatenate([f0, f1, f2]) + rng.normal(scale=2e-6, size=(33, 3))
-    tm = tracer_map(
-        np.array([0, 11, 22, 33]), np.full(3, 0.004), line_density=-2.6e-11, tracer_density=500.0
-    )
+    tm = tracer_map(np.array([0, 11, 22, 33]), np.full(3, 0.004), line_density=-2.6e-11, tracer_density=500.0)
     pot = coulomb.TracerCoulombPotential(tm, method="direct", regularisation=5e-5)
     u0, g = pot(nodes)
     assert pot.last_info["close_pairs"] > 0 and not pot.separable

@@ -265,6 +265,7 @@ def _walk(
     qscale,
     a_scaled,
     max_leaf,
+    a_far,
 ):  # type: ignore[no-untyped-def]
     """Raw sums at the (sorted) targets into out (4, M) (1/r kernel, r = 0 skipped)."""
     nl = t_leaves.shape[0]
@@ -309,7 +310,9 @@ def _walk(
             dz0 = s_cen[c, 2] - t_cen[leaf, 2]
             d2 = dx0 * dx0 + dy0 * dy0 + dz0 * dz0
             rr = s_rad[c] + t_rad[leaf]
-            if rr * rr < theta * theta * d2:
+            # far: the MAC, and no pair of the two boxes closer than the ball radius
+            # (so every regularised pair is summed in the near field)
+            if rr * rr < theta * theta * d2 and (rr + a_far) * (rr + a_far) < d2:
                 qm = s_mom[c, 0]
                 px = s_mom[c, 1]
                 py = s_mom[c, 2]
@@ -483,6 +486,7 @@ def tree_raw(
         s[0], s[1], s[2], src.q, src.start, src.end, src.child0, src.nchild, src.cen, src.rad, src.mom,
         t[0], t[1], t[2], tgt.leaves, tgt.start, tgt.end, tgt.cen, tgt.rad, theta, out,
         near32, targets is None, 1.0 / size, qscale, regularisation / size if near32 else 0.0, max_leaf,
+        regularisation,
     )  # fmt: skip
     pot = np.empty(y.shape[0])
     field = np.empty((y.shape[0], 3))

@@ -24,7 +24,7 @@ $(STAMP): pyproject.toml .python-version
 	if [ "$$ver" != "$(PYVER)" ]; then echo "error: $$py is Python $$ver, .python-version asks for $(PYVER)" >&2; exit 2; fi; \
 	if [ ! -x $(PY) ]; then echo "creating $(VENV) with $$py ($$ver)"; "$$py" -m venv $(VENV); fi
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e ".[fem,dev]"
+	$(PY) -m pip install --quiet -e ".[fem,dev,usd]"
 	@touch $(STAMP)
 
 demo: $(STAMP)

@@ -32,6 +32,7 @@ def test_bench_rod_coarse_converges_at_second_order():
     # case of the benchmark) measures 7.3e-4, a straight one 2.6e-4 (see bench_rod's report)
     assert at100["tip_error_rel"] < 1e-3
     assert r["straight"]["tip_error_rel"] < 5e-4
+    assert r["hanging"]["tip_error_rel"] < 5e-4
     assert r["tress"]["converged"]
 
 

@@ -68,6 +68,10 @@ def run(resolution: str = "coarse") -> dict:
     sref = solve_equilibrium(_system(1, 1600, curl=False), tolerance=tol).nodes[-1]
     s100 = solve_equilibrium(_system(1, 100, curl=False), tolerance=1e-7).nodes[-1]
     straight = {"segments": 100, "tip_error_rel": float(np.linalg.norm(s100 - sref)) / 0.30}
+    # the curly fiber hanging from its root (the paper's tress), same measure
+    href = solve_equilibrium(_system(1, 1600, direction=(0.0, 0.0, -1.0)), tolerance=tol).nodes[-1]
+    h100 = solve_equilibrium(_system(1, 100, direction=(0.0, 0.0, -1.0)), tolerance=1e-7).nodes[-1]
+    hanging = {"segments": 100, "tip_error_rel": float(np.linalg.norm(h100 - href)) / 0.30}
     ns = np.array([r["segments"] for r in rows], float)
     errs = np.array([r["tip_error_rel"] for r in rows])
     rate = float(-np.polyfit(np.log(ns), np.log(errs), 1)[0])
@@ -80,7 +84,7 @@ def run(resolution: str = "coarse") -> dict:
         t_loop, _ = _timed(lambda: solve_equilibrium(tress, chunk=1))
     tress_h = _system(300, 100, direction=(1.0, 0.0, 0.0))
     t_h, rh = _timed(lambda: solve_equilibrium(tress_h), repeat=2)
-    out = {"single": rows, "rate": rate, "reference_segments": 1600, "straight": straight,
+    out = {"single": rows, "rate": rate, "reference_segments": 1600, "straight": straight, "hanging": hanging,
            "tress": {"seconds": t_batched, "iterations": rb.nit, "converged": rb.success,
                      "per_fiber_loop_seconds": t_loop,
                      "horizontal_seconds": t_h, "horizontal_iterations": rh.nit, "horizontal_converged": rh.success}}
@@ -107,7 +111,8 @@ def main(argv=None) -> int:
                       [[x["segments"], round(x["nodes_per_cm"], 2), x["seconds"] * 1e3, x["iterations"],
                         x["tip_error_rel"], x["converged"]] for x in r["single"]]),
              "", f"Fitted convergence rate of the tip: {r['rate']:.2f}. A straight horizontal fiber at 100 "
-             f"segments: tip error / L = {r['straight']['tip_error_rel']:.2g}.", ""]
+             f"segments: tip error / L = {r['straight']['tip_error_rel']:.2g}; the curly fiber hanging from its root "
+             f"(the paper's tress): {r['hanging']['tip_error_rel']:.2g}.", ""]
     t = r["tress"]
     lines.append(f"300-fiber tress, 100 segments, hanging: {t['seconds']:.3f} s ({t['iterations']} iterations, "
                  f"converged {t['converged']}); horizontal roots: {t['horizontal_seconds']:.3f} s "

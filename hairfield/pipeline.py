@@ -269,6 +269,26 @@ def tip_statistics(nodes: FloatArray, direction: FloatArray) -> dict[str, Any]:
     }
 
 
+def resolve_probes(probes: tuple[Any, ...], nodes: FloatArray) -> tuple[Any, ...]:
+    """Place ``from_surface`` probes: `from_surface` beyond the settled fibers along `along`.
+
+    The probe lies on the line through the centroid of the nodes (N, 3) along `along`,
+    that far beyond the nodes' farthest extent in that direction: "12 cm from the tress
+    surface along +y", as the fieldmeter of the patent measurement the paper cites.
+    """
+    import dataclasses
+
+    from .fem.stage import point_from_surface  # numpy only
+
+    out = []
+    for pr in probes:
+        if pr.relative:
+            pos = point_from_surface(nodes, np.asarray(pr.along), float(pr.from_surface))
+            pr = dataclasses.replace(pr, position=tuple(float(v) for v in pos))
+        out.append(pr)
+    return tuple(out)
+
+
 def run(
     scene: Any = None,
     out: str | Path | None = None,
@@ -361,6 +381,8 @@ def run(
         eq.success = False
         eq.message = "non-finite node positions"
 
+    if any(pr.relative for pr in sc.probes) and np.all(np.isfinite(eq.nodes)):
+        sc = sc.replace(probes=resolve_probes(sc.probes, eq.nodes))
     coulomb_stage = None
     if sc.charged and np.all(np.isfinite(eq.nodes)):
         from .fieldmap import coulomb_stage as _coulomb_stage

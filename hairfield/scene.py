@@ -361,6 +361,17 @@ class Probe:
 
     name: str = field(default="", metadata=spec(string(), "probe name"))
     position: tuple[float, float, float] = field(default=(0.0, 0.0, 0.0), metadata=spec(vector("length"), "probe position"))
+    from_surface: float | None = field(
+        default=None, metadata=spec(quantity("length", ge=0), "instead of position: this far beyond the fibers along `along`")
+    )
+    along: tuple[float, float, float] = field(
+        default=(0.0, 1.0, 0.0), metadata=spec(vector("dimensionless", nonzero=True), "direction of a from_surface probe")
+    )
+
+    @property
+    def relative(self) -> bool:
+        """Whether the position is placed relative to the fibers once they have settled."""
+        return self.from_surface is not None
 
 
 @dataclass(frozen=True)
@@ -521,8 +532,10 @@ def _from_mapping(raw: Mapping[str, Any], ctx: _Context, source: str) -> Scene:
                 raise SceneError("probe", body, "expected an array of tables: [[probe]] name = ..., position = [...]")
             probes = []
             for i, b in enumerate(body):
-                if "position" not in b:
-                    raise SceneError(f"probe[{i}].position", None, "required: a point [x, y, z]")
+                if ("position" in b) == ("from_surface" in b):
+                    raise SceneError(f"probe[{i}].position", b.get("position"),
+                                     "give exactly one of position = [x, y, z] or from_surface = \"12 cm\" "
+                                     "(with along = [0, 1, 0])")
                 p = _parse_dataclass(Probe, b, f"probe[{i}]", ctx)
                 if not p.name:
                     p = dataclasses.replace(p, name=f"probe{i}")

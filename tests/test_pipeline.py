@@ -41,3 +41,26 @@ def test_temperature_other_than_25_is_noted_in_the_plan():
 def test_invalid_scene_raises_scene_error_before_work():
     with pytest.raises(hairfield.SceneError, match="hair.count"):
         hairfield.run({"hair": {"count": -1}})
+
+
+def test_probe_relative_to_the_settled_fibers():
+    raw = {"hair": {"layout": "tress", "count": 6, "length": "10 cm", "segments": 20},
+           "charge": {"line_density": "-2e-2 statC/cm"},
+           "probe": [{"name": "fieldmeter", "from_surface": "12 cm", "along": [0, 1, 0]},
+                     {"name": "fixed", "position": ["0 cm", "20 cm", "-5 cm"]}]}
+    r = hairfield.run(raw)
+    assert r.converged
+    nodes = r.nodes.reshape(-1, 3)
+    pos = np.array(r.summary["probes"]["fieldmeter"]["position"])
+    assert pos[1] == pytest.approx(nodes[:, 1].max() + 0.12)
+    np.testing.assert_allclose(pos[[0, 2]], nodes.mean(axis=0)[[0, 2]])
+    np.testing.assert_allclose(r.summary["probes"]["fixed"]["position"], [0, 0.2, -0.05])
+    e = np.linalg.norm(r.summary["probes"]["fieldmeter"]["field"])
+    assert e > 0
+
+
+def test_probe_needs_exactly_one_placement():
+    with pytest.raises(hairfield.SceneError, match="exactly one"):
+        hairfield.load_scene({"probe": [{"name": "p", "position": [0, 0, 0], "from_surface": "1 cm"}]})
+    with pytest.raises(hairfield.SceneError, match="exactly one"):
+        hairfield.load_scene({"probe": [{"name": "p"}]})

@@ -59,9 +59,6 @@ log = logging.getLogger(__name__)
 FloatArray = NDArray[np.float64]
 
 
-# energy histories of the minimisations of the current solve (reset per call)
-_HISTORIES: list[list[float]] = []
-
 #: couplings of `solve_charged`
 COUPLINGS = ("auto", "monolithic", "staggered", "split")
 #: `auto` leaves the split scheme when the residual shrinks by less than this per outer
@@ -243,7 +240,7 @@ def solve_charged(
     if not 0 < relaxation <= 1:
         raise ValueError(f"relaxation = {relaxation!r}: must be in (0, 1]")
     schedule = charging_schedule(steps)
-    _HISTORIES.clear()
+    histories: list[list[float]] = []  # energy after every L-BFGS iteration, per minimisation
     coul = CoulombPotential(tracers, method=method, tolerance=coulomb_tolerance, regularisation=regularisation)
     grav = system.gravity_forces()
     theta = system.rest_theta.copy()
@@ -263,7 +260,7 @@ def solve_charged(
             if coupling == "monolithic":
                 eq = solve_equilibrium(system, theta0=theta, tolerance=tolerance, max_iterations=max_iterations,
                                        potentials=[coul, *potentials], chunk=None)
-                _HISTORIES.append(eq.history)
+                histories.append(eq.history)
                 theta = eq.theta
                 nit += eq.nit
                 residual = eq.residual
@@ -274,7 +271,7 @@ def solve_charged(
             elif coupling in ("split", "auto"):
                 eq, outer, residual, force_change, crit, ok, hist = _split(
                     system, coul, theta, grav, tolerance, max_iterations, max_outer, near_radius, potentials,
-                    stall_exit=coupling == "auto")
+                    histories, stall_exit=coupling == "auto")
                 theta = eq.theta
                 nit += outer
                 energies.extend(hist)
@@ -291,7 +288,7 @@ def solve_charged(
                     if fin is not coul:
                         coul.evaluations += fin.evaluations
                         coul.seconds += fin.seconds
-                    _HISTORIES.append(eq.history)
+                    histories.append(eq.history)
                     theta = eq.theta
                     nit += eq.nit
                     outer += eq.nit
@@ -302,7 +299,7 @@ def solve_charged(
             else:
                 eq, outer, residual, force_change, crit, ok, hist = _staggered(
                     system, coul, theta, grav, tolerance, max_iterations, max_outer, relaxation, force_tolerance,
-                    potentials,
+                    potentials, histories,
                 )
                 theta = eq.theta
                 nit += outer
@@ -328,10 +325,11 @@ def solve_charged(
         success = False
         message = "not converged: non-finite node positions"
     return ChargedResult(success, message, criterion, nit, coul.evaluations, coul.seconds, residual, force_change,
-                         eq, step_log, energies, [list(h) for h in _HISTORIES])
+                         eq, step_log, energies, [list(h) for h in histories])
 
 
-def _staggered(system, coul, theta, grav, tolerance, max_iterations, max_outer, relaxation, force_tolerance, potentials):  # type: ignore[no-untyped-def]
+def _staggered(system, coul, theta, grav, tolerance, max_iterations, max_outer, relaxation,  # type: ignore[no-untyped-def]
+               force_tolerance, potentials, histories):
     """Outer loop of the staggered scheme at one charging fraction."""
     omega = relaxation
     nodes, _ = system.positions(theta)
@@ -344,7 +342,7 @@ def _staggered(system, coul, theta, grav, tolerance, max_iterations, max_outer, 
     for outer in range(1, max_outer + 1):
         eq = solve_equilibrium(system, external_forces=f_c, theta0=theta, tolerance=tolerance * 0.5,
                                max_iterations=max_iterations, potentials=potentials)
-        _HISTORIES.append(eq.history)
+        histories.append(eq.history)
         theta = eq.theta
         f_new = coul.node_forces(eq.nodes)
         # residual of the total energy with fresh Coulomb forces (and the potentials)
@@ -408,7 +406,7 @@ class NearField:
 
 
 def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near_radius, potentials,  # type: ignore[no-untyped-def]
-           stall_exit=False):
+           histories, stall_exit=False):
     """Exact near field inside the minimisation, frozen far field between outer iterations.
 
     Why: the stiff part of the Coulomb coupling is the few close pairs between
@@ -463,7 +461,7 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
         inner_tol = max(0.5 * tolerance, 0.05 * residual) if np.isfinite(residual) else max(0.5 * tolerance, 1e-4)
         eq = solve_equilibrium(system, external_forces=f_far_nodes, theta0=theta, tolerance=inner_tol,
                                max_iterations=max_iterations, potentials=[near, *potentials], chunk=None)
-        _HISTORIES.append(eq.history)
+        histories.append(eq.history)
         theta = eq.theta
         log.debug("split outer %d: %d near pairs, inner %d iterations, residual %.2e", outer, len(pairs), eq.nit, residual)
     assert eq is not None

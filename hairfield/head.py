@@ -422,6 +422,36 @@ def ellipsoid_mesh(
 
 
 # ----------------------------------------------------------------------------- grid
+@numba.njit(cache=True, inline="always")
+def _clamp_to_cell(x, origin, spacing, dims, c, idx, t, inside):  # type: ignore[no-untyped-def]
+    """Clamp point x (3,) to the grid box into c; cell index idx, local coordinate t, per axis.
+
+    inside[a] is False where x lay outside the box along axis a; returns |x - c|^2.
+    """
+    ext2 = 0.0
+    for a in range(3):
+        lo = origin[a]
+        hi = origin[a] + spacing[a] * (dims[a] - 1)
+        if x[a] < lo:
+            c[a] = lo
+            inside[a] = False
+        elif x[a] > hi:
+            c[a] = hi
+            inside[a] = False
+        else:
+            c[a] = x[a]
+        ext2 += (x[a] - c[a]) ** 2
+        s = (c[a] - lo) / spacing[a]
+        i = int(np.floor(s))
+        if i > dims[a] - 2:
+            i = dims[a] - 2
+        if i < 0:
+            i = 0
+        idx[a] = i
+        t[a] = s - i
+    return ext2
+
+
 @numba.njit(cache=True, parallel=True)
 def _trilinear(points, origin, spacing, values, out_d, out_g):  # type: ignore[no-untyped-def]
     """Trilinear interpolant of `values` and its exact gradient at `points` (inside or outside)."""
@@ -433,29 +463,7 @@ def _trilinear(points, origin, spacing, values, out_d, out_g):  # type: ignore[n
         idx = np.empty(3, dtype=np.int64)
         t = np.empty(3)
         inside = np.ones(3, dtype=np.bool_)
-        dims = (nx, ny, nz)
-        ext2 = 0.0
-        for a in range(3):
-            lo = origin[a]
-            hi = origin[a] + spacing[a] * (dims[a] - 1)
-            x = points[p, a]
-            if x < lo:
-                c[a] = lo
-                inside[a] = False
-            elif x > hi:
-                c[a] = hi
-                inside[a] = False
-            else:
-                c[a] = x
-            ext2 += (x - c[a]) ** 2
-            s = (c[a] - lo) / spacing[a]
-            i = int(np.floor(s))
-            if i > dims[a] - 2:
-                i = dims[a] - 2
-            if i < 0:
-                i = 0
-            idx[a] = i
-            t[a] = s - i
+        ext2 = _clamp_to_cell(points[p], origin, spacing, (nx, ny, nz), c, idx, t, inside)
         i, j, k = idx[0], idx[1], idx[2]
         tx, ty, tz = t[0], t[1], t[2]
         c000 = values[i, j, k]
@@ -519,31 +527,12 @@ def _tricubic(points, origin, spacing, values, out_d, out_g):  # type: ignore[no
         c = np.empty(3)
         idx = np.empty(3, dtype=np.int64)
         inside = np.ones(3, dtype=np.bool_)
+        t = np.empty(3)
         w = np.empty((3, 4))
         dw = np.empty((3, 4))
-        dims = (nx, ny, nz)
-        ext2 = 0.0
+        ext2 = _clamp_to_cell(points[p], origin, spacing, (nx, ny, nz), c, idx, t, inside)
         for a in range(3):
-            lo = origin[a]
-            hi = origin[a] + spacing[a] * (dims[a] - 1)
-            x = points[p, a]
-            if x < lo:
-                c[a] = lo
-                inside[a] = False
-            elif x > hi:
-                c[a] = hi
-                inside[a] = False
-            else:
-                c[a] = x
-            ext2 += (x - c[a]) ** 2
-            s = (c[a] - lo) / spacing[a]
-            i = int(np.floor(s))
-            if i > dims[a] - 2:
-                i = dims[a] - 2
-            if i < 0:
-                i = 0
-            idx[a] = i
-            _catmull_rom(s - i, w[a], dw[a])
+            _catmull_rom(t[a], w[a], dw[a])
         d = 0.0
         gx = 0.0
         gy = 0.0

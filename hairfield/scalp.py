@@ -128,6 +128,27 @@ def sample_surface(
     return pts, fid[pick], bary
 
 
+@numba.njit(cache=True, inline="always")
+def _sift_down(heap, pos, w, i, size):  # type: ignore[no-untyped-def]
+    """Sift entry i of the indexed max-heap (keys w[heap]) down; pos maps item -> slot."""
+    while True:
+        l_ = 2 * i + 1
+        r_ = l_ + 1
+        big = i
+        if l_ < size and w[heap[l_]] > w[heap[big]]:
+            big = l_
+        if r_ < size and w[heap[r_]] > w[heap[big]]:
+            big = r_
+        if big == i:
+            break
+        a = heap[i]
+        heap[i] = heap[big]
+        heap[big] = a
+        pos[heap[i]] = i
+        pos[heap[big]] = big
+        i = big
+
+
 @numba.njit(cache=True)
 def _eliminate(n_keep, nbr_off, nbr_idx, nbr_w):  # type: ignore[no-untyped-def]
     """Weighted sample elimination: remove the point of largest weight until n_keep remain."""
@@ -142,22 +163,7 @@ def _eliminate(n_keep, nbr_off, nbr_idx, nbr_w):  # type: ignore[no-untyped-def]
     # heapify
     for start in range(m // 2 - 1, -1, -1):
         i = start
-        while True:
-            l_ = 2 * i + 1
-            r_ = l_ + 1
-            big = i
-            if l_ < m and w[heap[l_]] > w[heap[big]]:
-                big = l_
-            if r_ < m and w[heap[r_]] > w[heap[big]]:
-                big = r_
-            if big == i:
-                break
-            a = heap[i]
-            heap[i] = heap[big]
-            heap[big] = a
-            pos[heap[i]] = i
-            pos[heap[big]] = big
-            i = big
+        _sift_down(heap, pos, w, i, m)
     alive = np.ones(m, dtype=np.bool_)
     size = m
     while size > n_keep:
@@ -169,22 +175,7 @@ def _eliminate(n_keep, nbr_off, nbr_idx, nbr_w):  # type: ignore[no-untyped-def]
         pos[last] = 0
         # sift down from root
         i = 0
-        while True:
-            l_ = 2 * i + 1
-            r_ = l_ + 1
-            big = i
-            if l_ < size and w[heap[l_]] > w[heap[big]]:
-                big = l_
-            if r_ < size and w[heap[r_]] > w[heap[big]]:
-                big = r_
-            if big == i:
-                break
-            a = heap[i]
-            heap[i] = heap[big]
-            heap[big] = a
-            pos[heap[i]] = i
-            pos[heap[big]] = big
-            i = big
+        _sift_down(heap, pos, w, i, size)
         # neighbours lose the removed point's contribution: their weights fall, sift down
         for k in range(nbr_off[top], nbr_off[top + 1]):
             j = nbr_idx[k]
@@ -192,22 +183,7 @@ def _eliminate(n_keep, nbr_off, nbr_idx, nbr_w):  # type: ignore[no-untyped-def]
                 continue
             w[j] -= nbr_w[k]
             i = pos[j]
-            while True:
-                l_ = 2 * i + 1
-                r_ = l_ + 1
-                big = i
-                if l_ < size and w[heap[l_]] > w[heap[big]]:
-                    big = l_
-                if r_ < size and w[heap[r_]] > w[heap[big]]:
-                    big = r_
-                if big == i:
-                    break
-                a = heap[i]
-                heap[i] = heap[big]
-                heap[big] = a
-                pos[heap[i]] = i
-                pos[heap[big]] = big
-                i = big
+            _sift_down(heap, pos, w, i, size)
     return alive
 
 

@@ -36,6 +36,8 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
+from .coulomb import _source_chunk
+
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
@@ -182,25 +184,8 @@ def _moments(x, q, start, end):  # type: ignore[no-untyped-def]
     return cen, rad, mom
 
 
-@numba.njit(cache=True, fastmath=_FLAGS, inline="always")
-def _near(sx, sy, sz, q, xi, yi, zi):  # type: ignore[no-untyped-def]
-    p = 0.0
-    fx = 0.0
-    fy = 0.0
-    fz = 0.0
-    for j in range(sx.shape[0]):
-        dx = xi - sx[j]
-        dy = yi - sy[j]
-        dz = zi - sz[j]
-        r2 = dx * dx + dy * dy + dz * dz
-        inv = 1.0 / np.sqrt(r2) if r2 > 0.0 else 0.0
-        qi = q[j] * inv
-        p += qi
-        qi3 = qi * inv * inv
-        fx += qi3 * dx
-        fy += qi3 * dy
-        fz += qi3 * dz
-    return p, fx, fy, fz
+# the near field is the direct engine's source-chunk kernel (same fastmath flags)
+_near = _source_chunk
 
 
 _F32 = np.float32

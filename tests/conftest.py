@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
+VALIDATION = REPO / "validation"
 SHARED_DATA = REPO.parent / "shared" / "data"
 
 
@@ -30,3 +31,16 @@ def horizontal_frame() -> np.ndarray:
 def vertical_frame() -> np.ndarray:
     """Root frame with tangent d3 = +z, d1 = +x, d2 = +y."""
     return np.eye(3)
+
+
+def load_validation(name: str):
+    """Import validation/<name>.py as a module (the scripts are not a package)."""
+    import importlib.util
+    import sys
+
+    if str(VALIDATION) not in sys.path:
+        sys.path.insert(0, str(VALIDATION))  # the scripts import their _common helper
+    spec = importlib.util.spec_from_file_location(name, VALIDATION / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod

@@ -1,18 +1,8 @@
 """The head benchmark at its coarsest setting, with numbers pinned from it."""
 
-import importlib.util
-from pathlib import Path
-
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1] / "validation"
-
-
-def _load(name):
-    spec = importlib.util.spec_from_file_location(name, ROOT / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+from .conftest import load_validation as _load
 
 
 @pytest.mark.slow

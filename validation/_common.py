@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 from pathlib import Path
+import time
+from collections.abc import Callable
 from typing import Any
 
 ROOT = Path(__file__).resolve().parent
@@ -25,3 +27,14 @@ def md_table(header: list[str], rows: list[list[Any]]) -> str:
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     lines += ["| " + " | ".join(f(v) for v in r) + " |" for r in rows]
     return "\n".join(lines)
+
+
+def timed(fn: Callable[[], Any], repeat: int = 1) -> tuple[float, Any]:
+    """Best wall time of `repeat` calls of fn, and the result of the last call."""
+    best = float("inf")
+    out = None
+    for _ in range(repeat):
+        t = time.perf_counter()
+        out = fn()
+        best = min(best, time.perf_counter() - t)
+    return best, out

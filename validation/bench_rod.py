@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 import warnings
 from pathlib import Path
 
@@ -22,6 +21,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import md_table, output_dir  # noqa: E402
+from _common import timed as _timed  # noqa: E402
 
 from hairfield.layouts import system_for_scene  # noqa: E402
 from hairfield.material import from_scene  # noqa: E402
@@ -38,16 +38,6 @@ def _system(count: int, segments: int, direction=(1.0, 0.0, 0.0), curl=True):
         raw["hair"]["curl"] = {"radius": "5 mm", "pitch": "2 cm"}
     sc = load_scene(raw)
     return system_for_scene(sc, from_scene(sc.environment.humidity, sc.material))[1]
-
-
-def _timed(fn, repeat=1):
-    best = np.inf
-    out = None
-    for _ in range(repeat):
-        t = time.perf_counter()
-        out = fn()
-        best = min(best, time.perf_counter() - t)
-    return best, out
 
 
 def run(resolution: str = "coarse") -> dict:

@@ -30,6 +30,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import md_table, output_dir  # noqa: E402
+from _common import timed as _timed  # noqa: E402
 
 from hairfield import coulomb  # noqa: E402
 from hairfield.tracers import tracer_map_for_system  # noqa: E402
@@ -99,16 +100,6 @@ def errors(e: np.ndarray, e0: np.ndarray) -> dict[str, float]:
         "l2": float(np.linalg.norm(e - e0) / np.linalg.norm(e0)),
         "max_over_rms": float(d.max() / rms),
     }
-
-
-def _timed(fn, repeat: int) -> tuple[float, object]:
-    best = np.inf
-    out = None
-    for _ in range(repeat):
-        t = time.perf_counter()
-        out = fn()
-        best = min(best, time.perf_counter() - t)
-    return best, out
 
 
 def run(resolution: str = "coarse") -> dict:

@@ -204,6 +204,7 @@ def solve_charged(
     regularisation: float | None = None,
     potentials: Sequence[NodePotential] = (),
     near_radius: float = 2e-3,
+    group_size: int | None = None,
     progress: Callable[[int, int], None] | None = None,
 ) -> ChargedResult:
     """Equilibrium of charged fibers under gravity, Coulomb forces and extra potentials.
@@ -232,6 +233,11 @@ def solve_charged(
         Passed to `hairfield.coulomb.evaluate`.
     potentials : sequence of NodePotential
         Further conservative loads (scalp repulsion, head barrier).
+    near_radius : float
+        Split coupling: tracer pairs closer than this (m) are exact inside the rod solve.
+    group_size : int, optional
+        Split coupling: scenes with more fibers solve the inner problem in groups of this
+        many spatial neighbours (`_grouped_inner`); default `GROUP_FIBERS`.
     progress : callable, optional
         ``progress(done, total)`` over the charging steps.
     """
@@ -271,7 +277,7 @@ def solve_charged(
             elif coupling in ("split", "auto"):
                 eq, outer, residual, force_change, crit, ok, hist = _split(
                     system, coul, theta, grav, tolerance, max_iterations, max_outer, near_radius, potentials,
-                    histories, stall_exit=coupling == "auto")
+                    histories, stall_exit=coupling == "auto", group_size=group_size)
                 theta = eq.theta
                 nit += outer
                 energies.extend(hist)
@@ -406,7 +412,7 @@ class NearField:
 
 
 def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near_radius, potentials,  # type: ignore[no-untyped-def]
-           histories, stall_exit=False):
+           histories, stall_exit=False, group_size=None):
     """Exact near field inside the minimisation, frozen far field between outer iterations.
 
     Why: the stiff part of the Coulomb coupling is the few close pairs between
@@ -421,6 +427,7 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
     from .coulomb import DEFAULT_REGULARISATION
 
     a = DEFAULT_REGULARISATION if coul.regularisation is None else coul.regularisation
+    group_size = GROUP_FIBERS if group_size is None else int(group_size)
     q = coul.charges
     hist: list[float] = []
     eq = None
@@ -459,13 +466,167 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
         _, f_near = near.tracer_forces(pos)
         f_far_nodes = np.asarray(coul.tracers.to_nodes(f_full - f_near))
         inner_tol = max(0.5 * tolerance, 0.05 * residual) if np.isfinite(residual) else max(0.5 * tolerance, 1e-4)
-        eq = solve_equilibrium(system, external_forces=f_far_nodes, theta0=theta, tolerance=inner_tol,
-                               max_iterations=max_iterations, potentials=[near, *potentials], chunk=None)
+        if system.n_fibers > group_size:
+            eq = _grouped_inner(system, coul.tracers, theta, f_far_nodes, pos, q, a, pairs.astype(np.int64),
+                                potentials, inner_tol, max_iterations, group_size)
+        else:
+            eq = solve_equilibrium(system, external_forces=f_far_nodes, theta0=theta, tolerance=inner_tol,
+                                   max_iterations=max_iterations, potentials=[near, *potentials], chunk=None)
         histories.append(eq.history)
         theta = eq.theta
         log.debug("split outer %d: %d near pairs, inner %d iterations, residual %.2e", outer, len(pairs), eq.nit, residual)
     assert eq is not None
     return eq, max_outer, residual, change, "max_iterations", False, hist
+
+
+#: the split coupling's inner rod solve works on groups of at most this many fibers
+#: (spatial neighbours) when a scene has more; one problem up to it (`_grouped_inner`)
+GROUP_FIBERS = 2048
+
+
+def fiber_groups(system: RodSystem, nodes: FloatArray, size: int) -> list[NDArray[np.int64]]:
+    """Fibers cut into groups of at most `size` spatial neighbours.
+
+    Fibers are sorted along a Morton (Z-order) curve of their node centroids and the
+    sorted list is cut into equal runs, so that fibers lying side by side - the ones
+    whose close tracer pairs matter - mostly share a group.
+
+    Parameters
+    ----------
+    system : RodSystem
+    nodes : (N, 3) float64
+        Current node positions, m.
+    size : int
+        Most fibers per group (>= 1).
+
+    Returns
+    -------
+    list of (g,) int64
+        Fiber indices of every group; together a permutation of all fibers.
+    """
+    if size < 1:
+        raise ValueError(f"size = {size!r}: must be >= 1")
+    no = system.node_offsets
+    cnt = np.diff(no).astype(np.float64)
+    cen = np.add.reduceat(nodes, no[:-1], axis=0) / cnt[:, None]
+    lo = cen.min(axis=0)
+    ext = float(np.max(cen.max(axis=0) - lo)) or 1.0
+    cell = np.minimum((cen - lo) / ext * 1023.0, 1023.0).astype(np.uint64)
+    code = np.zeros(len(cen), dtype=np.uint64)
+    for bit in range(10):
+        for ax in range(3):
+            code |= ((cell[:, ax] >> np.uint64(bit)) & np.uint64(1)) << np.uint64(3 * bit + ax)
+    order = np.argsort(code, kind="stable").astype(np.int64)
+    n_groups = -(-len(order) // size)
+    return [np.sort(g) for g in np.array_split(order, n_groups)]
+
+
+class _GroupNear:
+    """Close-pair energy of one group of fibers with the tracers outside it held fixed.
+
+    E = k sum_(i<j, both in the group) q_i q_j G_a(|p_i - p_j|)
+      + k sum_(i in the group, j outside) q_i q_j G_a(|p_i - p_j^fixed|),
+
+    the group's part of `NearField` for a block Gauss-Seidel sweep over the groups.
+    """
+
+    separable = False
+
+    def __init__(self, matrix: Any, q: FloatArray, ii: NDArray[np.int64], jj: NDArray[np.int64],
+                 ci: NDArray[np.int64], cpos: FloatArray, cq: FloatArray, a: float) -> None:
+        self.w = matrix
+        self.wt = matrix.T.tocsr()
+        self.q = q
+        self.ii, self.jj, self.qq = ii, jj, q[ii] * q[jj]
+        self.ci, self.cpos, self.cqq = ci, cpos, q[ci] * cq
+        self.a = a
+
+    def __call__(self, nodes: FloatArray) -> tuple[float, FloatArray]:
+        from .coulomb import K_COULOMB, regularised_kernel
+
+        pos = np.asarray(self.w @ nodes)
+        m = len(self.q)
+        f = np.zeros((m, 3))
+        energy = 0.0
+        for i, d, qq, sym in ((self.ii, pos[self.ii] - pos[self.jj], self.qq, True),
+                              (self.ci, pos[self.ci] - self.cpos, self.cqq, False)):
+            if len(i) == 0:
+                continue
+            big_g, small_g = regularised_kernel(np.sqrt(np.einsum("ij,ij->i", d, d)), self.a)
+            energy += K_COULOMB * float(qq @ big_g)
+            fij = (K_COULOMB * qq * small_g)[:, None] * d
+            for c in range(3):
+                f[:, c] += np.bincount(i, weights=fij[:, c], minlength=m)
+                if sym:
+                    f[:, c] -= np.bincount(self.jj, weights=fij[:, c], minlength=m)
+        return energy, -np.asarray(self.wt @ f)
+
+
+def _grouped_inner(system, tracers, theta, f_far_nodes, pos, q, a, pairs, potentials, tolerance,  # type: ignore[no-untyped-def]
+                   max_iterations, group_size):
+    """The split coupling's inner rod solve, one group of neighbouring fibers at a time.
+
+    Why: with the far field frozen, the inner problem couples fibers only through the
+    close pairs, which join neighbours, not the whole head of hair. Solving it as one
+    L-BFGS problem over 65,000 fibers costs the iterations of the slowest fiber for
+    all of them (the contact with the head needs hundreds); in groups of
+    `GROUP_FIBERS` spatial neighbours (`fiber_groups`) each group stops when it is
+    done, and a group sees the tracers of the others as fixed at their latest
+    positions (block Gauss-Seidel). Pairs across groups are thereby lagged by one
+    sweep; the outer iteration's residual, computed with all forces fresh, is what
+    judges convergence, so the lag can cost outer iterations but not accuracy.
+    """
+    from .statics import _restricted, _subsystem_of
+
+    t0 = time.perf_counter()
+    nodes0, _ = system.positions(theta)
+    groups = fiber_groups(system, nodes0, group_size)
+    toff = np.asarray(tracers.offsets)
+    tfib = np.asarray(tracers.fiber)
+    gid = np.empty(system.n_fibers, dtype=np.int64)
+    for k, g in enumerate(groups):
+        gid[g] = k
+    pos = pos.copy()
+    gi, gj = gid[tfib[pairs[:, 0]]], gid[tfib[pairs[:, 1]]]
+    theta = theta.copy()
+    nodes = np.empty((system.n_nodes, 3))
+    frames = np.empty((system.n_joints, 3, 3))
+    fres = np.empty(system.n_fibers)
+    energy = 0.0
+    nit = nfev = 0
+    failed: list[str] = []
+    loc = np.full(len(q), -1, dtype=np.int64)
+    for k, g in enumerate(groups):
+        sub, js, ns = _subsystem_of(system, g)
+        tr = np.concatenate([np.arange(toff[f], toff[f + 1]) for f in g])
+        loc[tr] = np.arange(len(tr))
+        w = tracers.matrix[tr][:, ns]
+        in_i, in_j = gi == k, gj == k
+        intra = pairs[in_i & in_j]
+        c1 = pairs[in_i & ~in_j]
+        c2 = pairs[in_j & ~in_i]
+        ci = np.concatenate([loc[c1[:, 0]], loc[c2[:, 1]]])
+        cj = np.concatenate([c1[:, 1], c2[:, 0]])
+        near = _GroupNear(w, q[tr], loc[intra[:, 0]], loc[intra[:, 1]], ci, pos[cj], q[cj], a)
+        pots = [_restricted(p, ns, system.n_nodes) for p in potentials]
+        r = solve_equilibrium(sub, external_forces=f_far_nodes[ns], theta0=theta[js], tolerance=tolerance,
+                              max_iterations=max_iterations, potentials=[near, *pots], chunk=None)
+        theta[js], nodes[ns], frames[js], fres[g] = r.theta, r.nodes, r.frames, r.fiber_residual
+        pos[tr] = np.asarray(w @ r.nodes)
+        loc[tr] = -1
+        energy += r.energy
+        nit = max(nit, r.nit)
+        nfev += r.nfev
+        if not r.success:
+            failed.append(f"group {k} ({len(g)} fibers): {r.message}")
+        log.debug("group %d/%d: %d fibers, %d intra and %d cross pairs, %d iterations", k + 1, len(groups), len(g),
+                  len(intra), len(ci), r.nit)
+    residual = float(fres.max())
+    ok = not failed
+    msg = "converged" if ok else "not converged: " + "; ".join(failed)
+    return EquilibriumResult(success=ok, message=msg, nit=nit, nfev=nfev, residual=residual, energy=energy,
+                             theta=theta, nodes=nodes, frames=frames, fiber_residual=fres,
+                             seconds=time.perf_counter() - t0, history=[])
 
 
 def force_ratio(tracers: Any, field: FloatArray, system: RodSystem) -> float:

@@ -1,7 +1,10 @@
+import logging
+import re
+
 import numpy as np
 import pytest
 
-from hairfield.charged import CoulombPotential, NearField, charging_schedule, solve_charged
+from hairfield.charged import CoulombPotential, NearField, charging_schedule, fiber_groups, solve_charged
 from hairfield.errors import ConvergenceWarning
 from hairfield.layouts import system_for_scene
 from hairfield.material import from_scene
@@ -86,6 +89,45 @@ def test_couplings_agree_with_the_monolithic_minimum(coupling):
     r = solve_charged(s, tm, coupling=coupling, method="direct", tolerance=3e-8, max_outer=200)
     assert r.success
     np.testing.assert_allclose(r.equilibrium.nodes, ref.equilibrium.nodes, atol=1e-5)
+
+
+def test_grouped_split_reaches_the_monolithic_minimum(caplog):
+    # 12 straight fibers in groups of 3 spatial neighbours: pairs across groups are lagged
+    # by one Gauss-Seidel sweep, yet the outer iteration (fresh forces) must end at the same
+    # minimum as the one-problem solve
+    sc = load_scene({"hair": {"layout": "tress", "count": 12, "length": "12 cm", "segments": 30,
+                              "cross_section": ["4 mm", "3 mm"]}})
+    s = system_for_scene(sc, from_scene(0.65, sc.material))[1]
+    tm = tracer_map_for_system(s, line_density=LAMBDA * 30, tracer_density=330)
+    ref = solve_charged(s, tm, coupling="monolithic", method="direct", tolerance=1e-8)
+    with caplog.at_level(logging.DEBUG, logger="hairfield.charged"):
+        r = solve_charged(s, tm, coupling="split", method="direct", tolerance=3e-8, max_outer=200, group_size=3,
+                          near_radius=3e-3)
+    assert ref.success and r.success and r.criterion == "torque residual"
+    cross = [int(m.group(1)) for m in re.finditer(r"group \d+/4: 3 fibers, \d+ intra and (\d+) cross", caplog.text)]
+    assert len(cross) >= 4 and max(cross) > 0  # four groups, coupled by lagged pairs
+    np.testing.assert_allclose(r.equilibrium.nodes, ref.equilibrium.nodes, atol=1e-5)
+
+
+def test_fiber_groups_are_a_partition_of_spatial_neighbours():
+    s = _tress(count=40, segments=10)
+    nodes, _ = s.positions(s.rest_theta)
+    groups = fiber_groups(s, nodes, 7)
+    assert [len(g) for g in groups] == [7, 7, 7, 7, 6, 6]
+    np.testing.assert_array_equal(np.sort(np.concatenate(groups)), np.arange(40))
+    # neighbours share a group: the distance of fiber centroids from their group's mean
+    # is well below that of random groups of the same sizes
+    root = np.add.reduceat(nodes, s.node_offsets[:-1], axis=0)  # centroids (x count)
+
+    def spread(gs):
+        return np.mean([np.linalg.norm(root[g] - root[g].mean(axis=0), axis=1).mean() for g in gs])
+
+    rng = np.random.default_rng(0)
+    perm = rng.permutation(40)
+    rand = np.split(perm, np.cumsum([len(g) for g in groups])[:-1])
+    assert spread(groups) < 0.6 * spread(rand)
+    with pytest.raises(ValueError, match="size"):
+        fiber_groups(s, nodes, 0)
 
 
 def test_staggered_converges_without_close_pairs_and_agrees():

@@ -514,14 +514,54 @@ def _catmull_rom(t: float, w: FloatArray, dw: FloatArray) -> None:
     dw[3] = 0.5 * (3.0 * t2 - 2.0 * t)
 
 
-@numba.njit(cache=True, parallel=True)
-def _tricubic(points, origin, spacing, values, out_d, out_g):  # type: ignore[no-untyped-def]
-    """Tricubic Catmull-Rom interpolant (C^1) of `values` and its exact gradient at `points`.
+@numba.njit(cache=True, inline="always")
+def tricubic_at(x, origin, spacing, values, c, idx, t, inside, w, dw):  # type: ignore[no-untyped-def]
+    """Tricubic Catmull-Rom interpolant (C^1) of `values` and its exact gradient at one point x (3,).
 
-    Indices beyond the grid are clamped (the end slopes become one-sided), so the
-    interpolant stays C^1 inside the box; outside it d = d(c) + |p - c| as for `_trilinear`.
+    Returns (d, gx, gy, gz). Indices beyond the grid are clamped (the end slopes become
+    one-sided), so the interpolant stays C^1 inside the box; outside it d = d(c) + |x - c|
+    as for `_trilinear`. c, t (3,) float, idx (3,) int, inside (3,) bool, w, dw (3, 4)
+    float are work arrays.
     """
     nx, ny, nz = values.shape
+    for a in range(3):
+        inside[a] = True
+    ext2 = _clamp_to_cell(x, origin, spacing, (nx, ny, nz), c, idx, t, inside)
+    for a in range(3):
+        _catmull_rom(t[a], w[a], dw[a])
+    d = 0.0
+    gx = 0.0
+    gy = 0.0
+    gz = 0.0
+    for ii in range(4):
+        xi = min(max(idx[0] - 1 + ii, 0), nx - 1)
+        for jj in range(4):
+            yj = min(max(idx[1] - 1 + jj, 0), ny - 1)
+            wxy = w[0, ii] * w[1, jj]
+            dxy = dw[0, ii] * w[1, jj]
+            xdy = w[0, ii] * dw[1, jj]
+            for kk in range(4):
+                zk = min(max(idx[2] - 1 + kk, 0), nz - 1)
+                v = values[xi, yj, zk]
+                d += wxy * w[2, kk] * v
+                gx += dxy * w[2, kk] * v
+                gy += xdy * w[2, kk] * v
+                gz += wxy * dw[2, kk] * v
+    gx /= spacing[0]
+    gy /= spacing[1]
+    gz /= spacing[2]
+    if ext2 > 0.0:
+        e = np.sqrt(ext2)
+        d += e
+        gx = (gx if inside[0] else 0.0) + (x[0] - c[0]) / e
+        gy = (gy if inside[1] else 0.0) + (x[1] - c[1]) / e
+        gz = (gz if inside[2] else 0.0) + (x[2] - c[2]) / e
+    return d, gx, gy, gz
+
+
+@numba.njit(cache=True, parallel=True)
+def _tricubic(points, origin, spacing, values, out_d, out_g):  # type: ignore[no-untyped-def]
+    """Tricubic interpolant of `values` and its exact gradient at `points` (see `tricubic_at`)."""
     n = points.shape[0]
     for p in numba.prange(n):
         c = np.empty(3)
@@ -530,36 +570,7 @@ def _tricubic(points, origin, spacing, values, out_d, out_g):  # type: ignore[no
         t = np.empty(3)
         w = np.empty((3, 4))
         dw = np.empty((3, 4))
-        ext2 = _clamp_to_cell(points[p], origin, spacing, (nx, ny, nz), c, idx, t, inside)
-        for a in range(3):
-            _catmull_rom(t[a], w[a], dw[a])
-        d = 0.0
-        gx = 0.0
-        gy = 0.0
-        gz = 0.0
-        for ii in range(4):
-            xi = min(max(idx[0] - 1 + ii, 0), nx - 1)
-            for jj in range(4):
-                yj = min(max(idx[1] - 1 + jj, 0), ny - 1)
-                wxy = w[0, ii] * w[1, jj]
-                dxy = dw[0, ii] * w[1, jj]
-                xdy = w[0, ii] * dw[1, jj]
-                for kk in range(4):
-                    zk = min(max(idx[2] - 1 + kk, 0), nz - 1)
-                    v = values[xi, yj, zk]
-                    d += wxy * w[2, kk] * v
-                    gx += dxy * w[2, kk] * v
-                    gy += xdy * w[2, kk] * v
-                    gz += wxy * dw[2, kk] * v
-        gx /= spacing[0]
-        gy /= spacing[1]
-        gz /= spacing[2]
-        if ext2 > 0.0:
-            e = np.sqrt(ext2)
-            d += e
-            gx = (gx if inside[0] else 0.0) + (points[p, 0] - c[0]) / e
-            gy = (gy if inside[1] else 0.0) + (points[p, 1] - c[1]) / e
-            gz = (gz if inside[2] else 0.0) + (points[p, 2] - c[2]) / e
+        d, gx, gy, gz = tricubic_at(points[p], origin, spacing, values, c, idx, t, inside, w, dw)
         out_d[p] = d
         out_g[p, 0] = gx
         out_g[p, 1] = gy

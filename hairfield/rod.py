@@ -94,28 +94,81 @@ def _jr_transpose_times(wx: float, wy: float, wz: float, v: FloatArray, out: Flo
 
 
 # ----------------------------------------------------------------------------- kernels
+@numba.njit(cache=True, inline="always")
+def chain_fiber(theta, h, root_pos, root_frame, nodes, frames, e):  # type: ignore[no-untyped-def]
+    """Frames (n, 3, 3) and nodes (n + 1, 3) of one fiber from its joint rotations theta (n, 3).
+
+    All arguments are the fiber's own views; e is a (3, 3) work array.
+    """
+    for i in range(3):
+        nodes[0, i] = root_pos[i]
+    for k in range(theta.shape[0]):
+        _expm(theta[k, 0], theta[k, 1], theta[k, 2], e)
+        for i in range(3):
+            for j in range(3):
+                if k == 0:
+                    acc = root_frame[i, 0] * e[0, j] + root_frame[i, 1] * e[1, j] + root_frame[i, 2] * e[2, j]
+                else:
+                    acc = frames[k - 1, i, 0] * e[0, j] + frames[k - 1, i, 1] * e[1, j] + frames[k - 1, i, 2] * e[2, j]
+                frames[k, i, j] = acc
+        for i in range(3):
+            nodes[k + 1, i] = nodes[k, i] + h * frames[k, i, 2]
+
+
+@numba.njit(cache=True, inline="always")
+def grad_fiber(theta, rest_theta, stiff_over_l, forces, nodes, frames, grad, loc, g3):  # type: ignore[no-untyped-def]
+    """Energy of one fiber (returned, J) and its gradient dU/dtheta into grad (n, 3).
+
+    From its computed chain (nodes (n + 1, 3), frames (n, 3, 3)) and the dead loads at its
+    nodes, forces (n + 1, 3); all are the fiber's own views, loc and g3 (3,) work arrays.
+    """
+    el = 0.0
+    pot = 0.0
+    sf0 = sf1 = sf2 = 0.0
+    sm0 = sm1 = sm2 = 0.0
+    x00 = nodes[0, 0]
+    x01 = nodes[0, 1]
+    x02 = nodes[0, 2]
+    for k in range(theta.shape[0] - 1, -1, -1):
+        m = k + 1  # node at the far end of segment k
+        px = nodes[m, 0] - x00
+        py = nodes[m, 1] - x01
+        pz = nodes[m, 2] - x02
+        fx = forces[m, 0]
+        fy = forces[m, 1]
+        fz = forces[m, 2]
+        pot -= fx * px + fy * py + fz * pz
+        sf0 += fx
+        sf1 += fy
+        sf2 += fz
+        sm0 += py * fz - pz * fy
+        sm1 += pz * fx - px * fz
+        sm2 += px * fy - py * fx
+        # torque about x_k (node at the near end of segment k)
+        qx = nodes[k, 0] - x00
+        qy = nodes[k, 1] - x01
+        qz = nodes[k, 2] - x02
+        t0 = sm0 - (qy * sf2 - qz * sf1)
+        t1 = sm1 - (qz * sf0 - qx * sf2)
+        t2 = sm2 - (qx * sf1 - qy * sf0)
+        for i in range(3):
+            loc[i] = frames[k, 0, i] * t0 + frames[k, 1, i] * t1 + frames[k, 2, i] * t2
+        _jr_transpose_times(theta[k, 0], theta[k, 1], theta[k, 2], loc, g3)
+        for i in range(3):
+            d = theta[k, i] - rest_theta[k, i]
+            el += 0.5 * stiff_over_l[k, i] * d * d
+            grad[k, i] = stiff_over_l[k, i] * d - g3[i]
+    return el + pot
+
+
 def _chain_py(theta, joint_off, h, root_pos, root_frame, nodes, frames):  # type: ignore[no-untyped-def]
-    """Frames and node positions of every fiber (see module docstring), no temporaries in the loops."""
+    """Frames and node positions of every fiber (see module docstring)."""
     nf = h.shape[0]
     for f in numba.prange(nf):
         j0 = joint_off[f]
         j1 = joint_off[f + 1]
-        n0 = j0 + f
         e = np.empty((3, 3))
-        for i in range(3):
-            nodes[n0, i] = root_pos[f, i]
-        for k in range(j0, j1):
-            _expm(theta[k, 0], theta[k, 1], theta[k, 2], e)
-            for i in range(3):
-                for j in range(3):
-                    if k == j0:
-                        acc = root_frame[f, i, 0] * e[0, j] + root_frame[f, i, 1] * e[1, j] + root_frame[f, i, 2] * e[2, j]
-                    else:
-                        acc = frames[k - 1, i, 0] * e[0, j] + frames[k - 1, i, 1] * e[1, j] + frames[k - 1, i, 2] * e[2, j]
-                    frames[k, i, j] = acc
-            m = n0 + (k - j0) + 1
-            for i in range(3):
-                nodes[m, i] = nodes[m - 1, i] + h[f] * frames[k, i, 2]
+        chain_fiber(theta[j0:j1], h[f], root_pos[f], root_frame[f], nodes[j0 + f : j1 + f + 1], frames[j0:j1], e)
 
 
 def _grad_py(theta, rest_theta, stiff_over_l, joint_off, h, forces, nodes, frames, grad, energy):  # type: ignore[no-untyped-def]
@@ -125,46 +178,10 @@ def _grad_py(theta, rest_theta, stiff_over_l, joint_off, h, forces, nodes, frame
         j0 = joint_off[f]
         j1 = joint_off[f + 1]
         n0 = j0 + f
-        tau = np.empty(3)
         loc = np.empty(3)
         g3 = np.empty(3)
-        el = 0.0
-        pot = 0.0
-        sf0 = sf1 = sf2 = 0.0
-        sm0 = sm1 = sm2 = 0.0
-        x00 = nodes[n0, 0]
-        x01 = nodes[n0, 1]
-        x02 = nodes[n0, 2]
-        for k in range(j1 - 1, j0 - 1, -1):
-            m = n0 + (k - j0) + 1  # node at the far end of segment k
-            px = nodes[m, 0] - x00
-            py = nodes[m, 1] - x01
-            pz = nodes[m, 2] - x02
-            fx = forces[m, 0]
-            fy = forces[m, 1]
-            fz = forces[m, 2]
-            pot -= fx * px + fy * py + fz * pz
-            sf0 += fx
-            sf1 += fy
-            sf2 += fz
-            sm0 += py * fz - pz * fy
-            sm1 += pz * fx - px * fz
-            sm2 += px * fy - py * fx
-            # torque about x_k (node at the near end of segment k)
-            qx = nodes[m - 1, 0] - x00
-            qy = nodes[m - 1, 1] - x01
-            qz = nodes[m - 1, 2] - x02
-            tau[0] = sm0 - (qy * sf2 - qz * sf1)
-            tau[1] = sm1 - (qz * sf0 - qx * sf2)
-            tau[2] = sm2 - (qx * sf1 - qy * sf0)
-            for i in range(3):
-                loc[i] = frames[k, 0, i] * tau[0] + frames[k, 1, i] * tau[1] + frames[k, 2, i] * tau[2]
-            _jr_transpose_times(theta[k, 0], theta[k, 1], theta[k, 2], loc, g3)
-            for i in range(3):
-                d = theta[k, i] - rest_theta[k, i]
-                el += 0.5 * stiff_over_l[k, i] * d * d
-                grad[k, i] = stiff_over_l[k, i] * d - g3[i]
-        energy[f] = el + pot
+        energy[f] = grad_fiber(theta[j0:j1], rest_theta[j0:j1], stiff_over_l[j0:j1], forces[n0 : j1 + f + 1],
+                               nodes[n0 : j1 + f + 1], frames[j0:j1], grad[j0:j1], loc, g3)
 
 
 # Two compiled variants of each kernel: the parallel one pays a thread wake-up of several

@@ -52,7 +52,7 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
-from .head import HeadModel
+from .head import HeadModel, _clamp_to_cell, tricubic_at
 
 if TYPE_CHECKING:
     from .rod import RodSystem
@@ -439,6 +439,114 @@ class HeadBarrier:
         ex = None if self.exclude is None else self.exclude[nodes]
         return HeadBarrier(self.head, k, thickness=self.thickness, exclude=ex)
 
+    def grid_kernel(self) -> BarrierGrid | None:
+        """The barrier as plain arrays for compiled per-fiber solvers (`barrier_fiber`).
+
+        None when it cannot be expressed so: per-node stiffness, excluded nodes, or a
+        distance field that is not tricubic.
+        """
+        fld = self.head.field
+        if self.stiffness.ndim != 0 or self.exclude is not None or fld.order != 3:
+            return None
+        cached = getattr(self, "_grid", None)
+        if cached is None:
+            cells = _barrier_cells(fld.values, self.thickness)
+            cached = BarrierGrid(float(self.stiffness), self.thickness, fld.origin, fld.spacing, fld.values, cells)
+            self._grid = cached
+        return cached
+
+
+@dataclass(frozen=True)
+class BarrierGrid:
+    """A `HeadBarrier` as the arrays its compiled kernel `barrier_fiber` reads.
+
+    Attributes
+    ----------
+    stiffness : float
+        k per node, N/m.
+    thickness : float
+        delta, m.
+    origin, spacing : (3,) float64
+        The distance grid's corner and steps, m.
+    values : (nx, ny, nz) float64
+        Signed distance at the grid points, m.
+    cells : (nx - 1, ny - 1, nz - 1) uint8
+        1 where the tricubic distance may fall below delta inside the cell (the barrier
+        may act), 0 where it provably cannot (`_barrier_cells`).
+    """
+
+    stiffness: float
+    thickness: float
+    origin: FloatArray
+    spacing: FloatArray
+    values: FloatArray
+    cells: NDArray[np.uint8]
+
+
+@numba.njit(cache=True, parallel=True)
+def _barrier_cells(values, delta):  # type: ignore[no-untyped-def]
+    """(nx-1, ny-1, nz-1) uint8: 1 where the tricubic interpolant may be below delta in the cell.
+
+    The Catmull-Rom weights of a cell's 4x4x4 stencil sum to one and their negative
+    parts to at most (1.25^3 - 1) / 2 < 0.48, so the interpolant is at least
+    v_min - 0.48 (v_max - v_min) over the stencil; beyond the grid box the distance only
+    grows (d(c) + |x - c|). Cells whose bound (with 0.5) is >= delta cannot touch the barrier.
+    """
+    nx, ny, nz = values.shape
+    out = np.zeros((nx - 1, ny - 1, nz - 1), dtype=np.uint8)
+    for i in numba.prange(nx - 1):
+        for j in range(ny - 1):
+            for k in range(nz - 1):
+                lo = np.inf
+                hi = -np.inf
+                for ii in range(-1, 3):
+                    xi = min(max(i + ii, 0), nx - 1)
+                    for jj in range(-1, 3):
+                        yj = min(max(j + jj, 0), ny - 1)
+                        for kk in range(-1, 3):
+                            v = values[xi, yj, min(max(k + kk, 0), nz - 1)]
+                            lo = min(lo, v)
+                            hi = max(hi, v)
+                if lo - 0.5 * (hi - lo) < delta:
+                    out[i, j, k] = 1
+    return out
+
+
+@numba.njit(cache=True, inline="always")
+def barrier_fiber(nodes, forces, k, delta, origin, spacing, values, cells):  # type: ignore[no-untyped-def]
+    """Barrier of one fiber: add its forces -dU/dx to forces (n, 3); return (energy, sum_m g_m . (x_m - x_0)).
+
+    U = k/2 (delta - d)^2 per node where d < delta (module docstring), d the tricubic
+    distance; nodes (n, 3) are the fiber's, node 0 its root. The second value, with
+    g = dU/dx, lets the caller turn the rod energy of dead loads F - g into U_rod + U.
+    """
+    nx, ny, nz = values.shape
+    c = np.empty(3)
+    idx = np.empty(3, dtype=np.int64)
+    t = np.empty(3)
+    inside = np.ones(3, dtype=np.bool_)
+    w = np.empty((3, 4))
+    dw = np.empty((3, 4))
+    energy = 0.0
+    work = 0.0
+    for m in range(nodes.shape[0]):
+        x = nodes[m]
+        _clamp_to_cell(x, origin, spacing, (nx, ny, nz), c, idx, t, inside)
+        if cells[idx[0], idx[1], idx[2]] == 0:
+            continue
+        d, gx, gy, gz = tricubic_at(x, origin, spacing, values, c, idx, t, inside, w, dw)
+        pen = delta - d
+        if pen > 0.0:
+            energy += 0.5 * k * pen * pen
+            fx = k * pen * gx
+            fy = k * pen * gy
+            fz = k * pen * gz
+            forces[m, 0] += fx
+            forces[m, 1] += fy
+            forces[m, 2] += fz
+            work -= fx * (x[0] - nodes[0, 0]) + fy * (x[1] - nodes[0, 1]) + fz * (x[2] - nodes[0, 2])
+    return energy, work
+
 
 def _check_size(arr: NDArray[np.generic], nodes: FloatArray, what: str) -> None:
     """Per-node parameters must match the nodes (a chunked solve passes only a chunk's)."""
@@ -569,11 +677,13 @@ def plan_stage(scene: Scene) -> tuple[bool, str, float]:
 
 
 __all__ = [
+    "BarrierGrid",
     "EPSILON_0",
     "HeadBarrier",
     "K_COULOMB",
     "ScalpRepulsion",
     "ScalpRoots",
+    "barrier_fiber",
     "barrier_stiffness",
     "blue_noise",
     "comb",

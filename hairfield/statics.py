@@ -27,11 +27,13 @@ from dataclasses import dataclass, field
 from functools import lru_cache
 from typing import Protocol
 
+import numba
 import numpy as np
 from numpy.typing import NDArray
 
 from .errors import ConvergenceWarning
-from .rod import RodSystem
+from .rod import RodSystem, chain_fiber, grad_fiber
+from .scalp import BarrierGrid, barrier_fiber
 
 log = logging.getLogger(__name__)
 FloatArray = NDArray[np.float64]
@@ -141,7 +143,9 @@ def _subsystem(system: RodSystem, f0: int, f1: int) -> tuple[RodSystem, slice, s
     return sub, js, ns
 
 
-def _subsystem_of(system: RodSystem, fibers: NDArray[np.int64]) -> tuple[RodSystem, NDArray[np.int64], NDArray[np.int64]]:
+def _subsystem_of(
+    system: RodSystem, fibers: NDArray[np.int64]
+) -> tuple[RodSystem, NDArray[np.int64], NDArray[np.int64]]:
     """The fibers `fibers` (any order) as a RodSystem of their own, with their joint and node indices."""
     jo, no = system.joint_offsets, system.node_offsets
     js = np.concatenate([np.arange(jo[f], jo[f + 1]) for f in fibers])
@@ -170,6 +174,7 @@ def solve_equilibrium(
     chunk: int | None = DEFAULT_CHUNK,
     progress: Callable[[int, int], None] | None = None,
     potentials: Sequence[NodePotential] = (),
+    method: str = "auto",
 ) -> EquilibriumResult:
     """Minimise the rod energy under gravity and dead external point loads.
 
@@ -192,6 +197,15 @@ def solve_equilibrium(
         Extra conservative loads (energy of the node positions). Their forces
         -dE/dx enter the gradient through the same torque sums as dead loads. A
         non-separable one (e.g. Coulomb) makes the whole set one problem.
+    method : {"auto", "fibers", "chunks"}
+        ``"chunks"``: scipy's L-BFGS-B on `chunk` fibers at a time, one shared memory of
+        20 pairs. ``"fibers"``: every fiber its own compiled L-BFGS (own memory and line
+        search, stops when that fiber meets the tolerance), fibers spread over the cores;
+        needs separable loads that compile: dead loads and at most one `HeadBarrier`
+        (`HeadBarrier.grid_kernel`). Under contact a shared memory has to model thousands
+        of unrelated contacts at once: on the half scalp a fiber alone converges in about
+        30 iterations, a chunk of 2,048 in 500. ``"auto"``: ``"fibers"`` when the
+        potentials are one such barrier, else ``"chunks"``; ``history`` stays empty then.
 
     Returns
     -------
@@ -214,11 +228,23 @@ def solve_equilibrium(
         theta0 = np.asarray(theta0, dtype=np.float64)
         if theta0.shape != (system.n_joints, 3):
             raise ValueError(f"theta0 has shape {theta0.shape}; expected ({system.n_joints}, 3)")
+    if method not in ("auto", "fibers", "chunks"):
+        raise ValueError(f"method = {method!r}: must be 'auto', 'fibers' or 'chunks'")
     t_start = time.perf_counter()
     nf = system.n_fibers
-    if any(not getattr(p, "separable", False) for p in potentials):
+    coupled = any(not getattr(p, "separable", False) for p in potentials)
+    if coupled:
         chunk = None  # coupled fibers: one problem
     step = nf if chunk is None else max(1, int(chunk))
+    grids = [p.grid_kernel() if hasattr(p, "grid_kernel") else None for p in potentials]
+    compiles = not coupled and len(potentials) <= 1 and all(g is not None for g in grids)
+    if method == "fibers" and not compiles:
+        raise ValueError("method = 'fibers' needs separable loads: dead loads and at most one HeadBarrier "
+                         "with a scalar stiffness on a tricubic distance field")
+    if method == "fibers" or (method == "auto" and compiles and len(potentials) == 1):
+        return _equilibrium_per_fiber(system, external_forces, theta0, tolerance, max_iterations,
+                                      grids[0] if grids else None, potentials, max(1, int(chunk or DEFAULT_CHUNK)),
+                                      progress, t_start)
     theta = np.empty((system.n_joints, 3))
     nodes = np.empty((nn, 3))
     frames = np.empty((system.n_joints, 3, 3))
@@ -263,12 +289,65 @@ def solve_equilibrium(
         if r.success:
             messages = []
     residual = float(fres.max()) if nf else 0.0
+    return _finish(residual, tolerance, messages, nit, nfev, energy, theta, nodes, frames, fres, t_start, history, 3)
+
+
+def _equilibrium_per_fiber(
+    system: RodSystem,
+    external_forces: FloatArray | None,
+    theta0: FloatArray | None,
+    tolerance: float,
+    max_iterations: int,
+    barrier: BarrierGrid | None,
+    potentials: Sequence[NodePotential],
+    step: int,
+    progress: Callable[[int, int], None] | None,
+    t_start: float,
+) -> EquilibriumResult:
+    """`solve_equilibrium` with ``method="fibers"`` (arguments validated there)."""
+    nf = system.n_fibers
+    theta, nodes, frames, energies, fres, nits, nfevs, status = _solve_per_fiber(
+        system, external_forces, theta0, tolerance, max_iterations, barrier, step, progress
+    )
+    nfev = int(nfevs.sum())
+    failed = np.flatnonzero((fres > tolerance) | (status != _CONVERGED))
+    log.info("per-fiber L-BFGS: %d fibers, iterations mean %.1f, max %d; %d missed the tolerance",
+             nf, float(nits.mean()) if nf else 0.0, int(nits.max()) if nf else 0, failed.size)
+    messages = []
+    if failed.size:
+        why = ", ".join(f"{_STATUS_TEXT.get(int(c), 'residual above tolerance')} {int(n)}"
+                        for c, n in zip(*np.unique(status[failed], return_counts=True), strict=True))
+        messages.append(f"{failed.size} of {nf} fibers missed the tolerance ({why})")
+        # a second chance with scipy's L-BFGS-B on those fibers alone
+        sub, js, ns = _subsystem_of(system, failed)
+        ext = None if external_forces is None else external_forces[ns]
+        r = _minimise(sub, ext, theta[js], tolerance, max_iterations,
+                      [_restricted(p, ns, system.n_nodes) for p in potentials])
+        theta[js], nodes[ns], frames[js], fres[failed] = r.theta, r.nodes, r.frames, r.fiber_residual
+        nfev += r.nfev
+        log.info("retried %d fibers with L-BFGS-B: %s", failed.size, r.message)
+        kept = np.ones(nf, dtype=bool)
+        kept[failed] = False
+        energy = float(energies[kept].sum()) + r.energy
+        if r.success:
+            messages = []
+    else:
+        energy = float(energies.sum())
+    residual = float(fres.max()) if nf else 0.0
+    nit = int(nits.max()) if nf else 0
+    return _finish(residual, tolerance, messages, nit, nfev, energy, theta, nodes, frames, fres, t_start, [], 4)
+
+
+def _finish(residual: float, tolerance: float, messages: list[str], nit: int, nfev: int, energy: float,
+            theta: FloatArray, nodes: FloatArray, frames: FloatArray, fres: FloatArray, t_start: float,
+            history: list[float], stacklevel: int) -> EquilibriumResult:
+    """The result object; a ConvergenceWarning (at the caller of `solve_equilibrium`) when the tolerance was missed."""
     success = residual <= tolerance and not messages
     if success:
         message = f"converged: torque residual {residual:.2e} <= tolerance {tolerance:.1e}"
     else:
         message = "not converged: " + ("; ".join(messages) or f"torque residual {residual:.2e} > {tolerance:.1e}")
-        warnings.warn(message, ConvergenceWarning, stacklevel=2)
+        warnings.warn(message, ConvergenceWarning, stacklevel=stacklevel)
     log.info("rod equilibrium: %s (%d iterations, %d evaluations)", message, nit, nfev)
     return EquilibriumResult(
         success=success, message=message, nit=nit, nfev=nfev, residual=residual, energy=energy,
@@ -396,6 +475,273 @@ def _run_lbfgs(fun, converged_at, callback, z0, rest, scale, system, t_ref, stat
     )
 
 
+# ----------------------------------------------------------------------------- per-fiber L-BFGS
+#: L-BFGS memory (pairs), as scipy's maxcor above
+_MEMORY = 20
+#: sufficient decrease and curvature constants of the weak Wolfe line search
+_C1, _C2 = 1e-4, 0.9
+#: energy rounding allowance of the approximate Wolfe test (Hager & Zhang 2005), relative
+_EPS_ENERGY = 1e-12
+#: trial steps per line search
+_MAX_TRIALS = 40
+#: per-fiber status codes
+_CONVERGED, _MAX_ITER, _LINE_SEARCH, _NOT_FINITE = 0, 1, 2, 3
+_STATUS_TEXT = {_MAX_ITER: "iteration limit", _LINE_SEARCH: "line search found no decrease",
+                _NOT_FINITE: "non-finite energy"}
+
+
+@numba.njit(cache=True)
+def _fiber_eval(x, f, n0, rest, scale, stiff_over_l, u, h, root_pos, root_frame, node_mass, gravity, ext, has_ext,
+                bar_k, bar_delta, origin, spacing, values, cells, th, nd, fr, forces, grad, g, e33, loc, g3):  # type: ignore[no-untyped-def]
+    """Scaled energy U / u and gradient g = dU/dz / u of fiber f at z = x; returns (U / u, max |dU/dtheta|).
+
+    Writes the fiber's theta, nodes and frames (th, nd, fr: views into the outputs) and
+    its total dead loads plus barrier forces into forces (n + 1, 3).
+    """
+    nj = th.shape[0]
+    for k in range(nj):
+        for i in range(3):
+            th[k, i] = rest[k, i] + x[3 * k + i] / scale[k, i]
+    chain_fiber(th, h, root_pos, root_frame, nd, fr, e33)
+    for m in range(nj + 1):
+        for i in range(3):
+            forces[m, i] = node_mass[n0 + m] * gravity[i] + (ext[n0 + m, i] if has_ext else 0.0)
+    e_bar = 0.0
+    w_bar = 0.0
+    if bar_k > 0.0:
+        e_bar, w_bar = barrier_fiber(nd, forces, bar_k, bar_delta, origin, spacing, values, cells)
+    # grad_fiber counts -sum F.(x - x0) with F = dead - dU_bar/dx: undo the barrier's part, add U_bar
+    e = grad_fiber(th, rest, stiff_over_l, forces, nd, fr, grad, loc, g3) - w_bar + e_bar
+    gmax = 0.0
+    for k in range(nj):
+        for i in range(3):
+            g[3 * k + i] = grad[k, i] / (scale[k, i] * u)
+            gmax = max(gmax, abs(grad[k, i]))
+    return e / u, gmax
+
+
+@numba.njit(cache=True)
+def _dot(a, b):  # type: ignore[no-untyped-def]
+    s = 0.0
+    for i in range(a.shape[0]):
+        s += a[i] * b[i]
+    return s
+
+
+@numba.njit(cache=True, nogil=True, parallel=True)
+def _lbfgs_fibers(fibers, joint_off, h, root_pos, root_frame, stiffness, rest_theta, node_mass, gravity, ext, has_ext,
+                  bar_k, bar_delta, origin, spacing, values, cells, tol, max_iter,
+                  theta, nodes, frames, energy, fres, nit, nfev, status):  # type: ignore[no-untyped-def]
+    """Minimise every fiber in `fibers` on its own: L-BFGS with its own memory and line search.
+
+    theta holds the initial joint rotations on entry and the solution on return; nodes
+    and frames the matching chain. Per fiber: energy (J), relative torque residual
+    (max |dU/dtheta| / T_ref with T_ref from the loads at the start, as
+    `reference_torque`), iterations, evaluations and status (_CONVERGED, ...).
+    """
+    mh = _MEMORY
+    for i in numba.prange(fibers.shape[0]):
+        f = fibers[i]
+        j0 = joint_off[f]
+        j1 = joint_off[f + 1]
+        nj = j1 - j0
+        n0 = j0 + f
+        n = 3 * nj
+        th = theta[j0:j1]
+        nd = nodes[n0 : j1 + f + 1]
+        fr = frames[j0:j1]
+        rest = rest_theta[j0:j1]
+        # z = sqrt(C / (l_k u)) (theta - rest_theta): the elastic Hessian is the identity
+        length = h[f] * nj
+        u = max(stiffness[f, 0], max(stiffness[f, 1], stiffness[f, 2])) / length
+        sol = np.empty((nj, 3))
+        scale = np.empty((nj, 3))
+        for k in range(nj):
+            lk = 0.5 * h[f] if k == 0 else h[f]
+            for a in range(3):
+                sol[k, a] = stiffness[f, a] / lk
+                scale[k, a] = np.sqrt(sol[k, a] / u)
+        x = np.empty(n)
+        for k in range(nj):
+            for a in range(3):
+                x[3 * k + a] = (th[k, a] - rest[k, a]) * scale[k, a]
+        xt = np.empty(n)
+        g = np.empty(n)
+        gt = np.empty(n)
+        d = np.empty(n)
+        s_hist = np.empty((mh, n))
+        y_hist = np.empty((mh, n))
+        rho = np.empty(mh)
+        alpha = np.empty(mh)
+        forces = np.empty((nj + 1, 3))
+        grad = np.empty((nj, 3))
+        e33 = np.empty((3, 3))
+        loc = np.empty(3)
+        g3 = np.empty(3)
+        phi, gmax = _fiber_eval(x, f, n0, rest, scale, sol, u, h[f], root_pos[f], root_frame[f], node_mass, gravity,
+                                ext, has_ext, bar_k, bar_delta, origin, spacing, values, cells, th, nd, fr, forces,
+                                grad, g, e33, loc, g3)
+        evals = 1
+        load = 0.0
+        for m in range(nj + 1):
+            load += np.sqrt(forces[m, 0] ** 2 + forces[m, 1] ** 2 + forces[m, 2] ** 2)
+        t_ref = max(u, length * load)
+        it = 0
+        st = _MAX_ITER
+        n_hist = 0
+        newest = -1
+        gamma = 1.0
+        while True:
+            if not np.isfinite(phi):
+                st = _NOT_FINITE
+                break
+            if gmax <= tol * t_ref:
+                st = _CONVERGED
+                break
+            if it >= max_iter:
+                break
+            # search direction: the two-loop recursion over this fiber's pairs
+            for j in range(n):
+                d[j] = g[j]
+            for q in range(n_hist):
+                c = (newest - q) % mh
+                alpha[c] = rho[c] * _dot(s_hist[c], d)
+                for j in range(n):
+                    d[j] -= alpha[c] * y_hist[c, j]
+            for j in range(n):
+                d[j] *= -gamma
+            for q in range(n_hist - 1, -1, -1):
+                c = (newest - q) % mh
+                b = rho[c] * _dot(y_hist[c], d)
+                for j in range(n):
+                    d[j] -= s_hist[c, j] * (alpha[c] + b)
+            dg = _dot(d, g)
+            if not dg < 0.0:
+                if n_hist == 0:
+                    st = _LINE_SEARCH
+                    break
+                n_hist = 0  # lost descent: restart from steepest descent
+                gamma = 1.0
+                continue
+            a = 1.0 if n_hist > 0 else min(1.0, 1.0 / np.sqrt(_dot(g, g)))
+            # weak Wolfe line search by bracketing (Lewis & Overton): [lo, hi] around a
+            lo = 0.0
+            hi = np.inf
+            ok = False
+            phit = phi
+            gmaxt = gmax
+            for _ in range(_MAX_TRIALS):
+                for j in range(n):
+                    xt[j] = x[j] + a * d[j]
+                phit, gmaxt = _fiber_eval(xt, f, n0, rest, scale, sol, u, h[f], root_pos[f], root_frame[f],
+                                          node_mass, gravity, ext, has_ext, bar_k, bar_delta, origin, spacing,
+                                          values, cells, th, nd, fr, forces, grad, gt, e33, loc, g3)
+                evals += 1
+                dgt = _dot(gt, d)
+                armijo = phit <= phi + _C1 * a * dg
+                # near the minimum the energy change drowns in rounding: approximate Wolfe
+                approx = phit <= phi + _EPS_ENERGY * abs(phi) and dgt <= -(1.0 - 2.0 * _C1) * dg
+                if np.isfinite(phit) and (armijo or approx):
+                    if dgt >= _C2 * dg:
+                        ok = True
+                        break
+                    lo = a
+                else:
+                    if hi == np.inf and lo == 0.0 and np.isfinite(phit):
+                        # first failure: minimum of the interpolating quadratic, safeguarded
+                        den = 2.0 * (phit - phi - dg * a)
+                        aq = -dg * a * a / den if den > 0.0 else 0.5 * a
+                        hi = a
+                        a = min(max(aq, 0.1 * a), 0.5 * a)
+                        continue
+                    hi = a
+                a = 0.5 * (lo + hi) if hi < np.inf else 2.0 * a
+            if not ok:
+                if n_hist > 0:
+                    n_hist = 0  # a poor quasi-Newton model: restart from steepest descent
+                    gamma = 1.0
+                    continue
+                st = _LINE_SEARCH
+                break
+            # new pair s = xt - x, y = gt - g (weak Wolfe keeps s.y > 0)
+            sy = 0.0
+            yy = 0.0
+            for j in range(n):
+                yj = gt[j] - g[j]
+                sy += (xt[j] - x[j]) * yj
+                yy += yj * yj
+            if sy > 1e-16 * yy and yy > 0.0:
+                nxt = (newest + 1) % mh
+                for j in range(n):
+                    s_hist[nxt, j] = xt[j] - x[j]
+                    y_hist[nxt, j] = gt[j] - g[j]
+                rho[nxt] = 1.0 / sy
+                gamma = sy / yy
+                newest = nxt
+                n_hist = min(n_hist + 1, mh)
+            for j in range(n):
+                x[j] = xt[j]
+                g[j] = gt[j]
+            phi = phit
+            gmax = gmaxt
+            it += 1
+        # the outputs hold the last trial point: evaluate at the accepted one
+        phi, gmax = _fiber_eval(x, f, n0, rest, scale, sol, u, h[f], root_pos[f], root_frame[f], node_mass, gravity,
+                                ext, has_ext, bar_k, bar_delta, origin, spacing, values, cells, th, nd, fr, forces,
+                                grad, g, e33, loc, g3)
+        evals += 1
+        energy[f] = phi * u
+        fres[f] = gmax / t_ref
+        nit[f] = it
+        nfev[f] = evals
+        status[f] = st if (st != _CONVERGED or gmax <= tol * t_ref) else _MAX_ITER
+
+
+def _solve_per_fiber(
+    system: RodSystem,
+    ext: FloatArray | None,
+    theta0: FloatArray | None,
+    tolerance: float,
+    max_iterations: int,
+    barrier: BarrierGrid | None,
+    step: int,
+    progress: Callable[[int, int], None] | None,
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray, NDArray[np.int64], NDArray[np.int64],
+           NDArray[np.int64]]:
+    """Every fiber minimised on its own by the compiled `_lbfgs_fibers`, on all cores.
+
+    Returns theta, nodes, frames, energy (F,), residual (F,), iterations (F,),
+    evaluations (F,), status (F,).
+    """
+    nf = system.n_fibers
+    theta = np.array(system.rest_theta if theta0 is None else theta0, dtype=np.float64, order="C")
+    nodes = np.empty((system.n_nodes, 3))
+    frames = np.empty((system.n_joints, 3, 3))
+    energy = np.empty(nf)
+    fres = np.empty(nf)
+    nit = np.zeros(nf, dtype=np.int64)
+    nfev = np.zeros(nf, dtype=np.int64)
+    status = np.zeros(nf, dtype=np.int64)
+    has_ext = ext is not None
+    ext_ = np.ascontiguousarray(ext, dtype=np.float64) if ext is not None else np.zeros((1, 3))
+    if barrier is not None:
+        b = barrier
+        bar = (b.stiffness, b.thickness, b.origin, b.spacing, np.ascontiguousarray(b.values), b.cells)
+    else:
+        bar = (0.0, 0.0, np.zeros(3), np.ones(3), np.zeros((2, 2, 2)), np.zeros((1, 1, 1), dtype=np.uint8))
+    for f0 in range(0, nf, step):
+        f1 = min(nf, f0 + step)
+        # small work packets: fibers differ by 4x in cost, and the cores are shared
+        with numba.parallel_chunksize(8):
+            _lbfgs_fibers(np.arange(f0, f1, dtype=np.int64), system.joint_offsets, system.segment_length,
+                          system.root_position, system.root_frame, system.stiffness, system.rest_theta,
+                          system.node_mass, system.gravity, ext_, has_ext, *bar, float(tolerance),
+                          int(max_iterations), theta, nodes, frames, energy, fres, nit, nfev, status)
+        if progress is not None:
+            progress(f1, nf)
+    return theta, nodes, frames, energy, fres, nit, nfev, status
+
+
 # ----------------------------------------------------------------------------- follower loads
 @dataclass
 class FollowerResult:
@@ -483,7 +829,8 @@ def solve_follower(
     ok_all = True
     message = "converged"
     for p in loads:
-        t_ref = float(max(system.stiffness.max() / system.lengths[0], system.lengths[0] * (abs(p) + np.abs(grav).sum())))
+        length = system.lengths[0]
+        t_ref = float(max(system.stiffness.max() / length, length * (abs(p) + np.abs(grav).sum())))
         x = theta.ravel().copy()
         r = residual(x.reshape(nj, 3), p)
         ok = False

@@ -64,6 +64,11 @@ COUPLINGS = ("auto", "monolithic", "staggered", "split")
 #: `auto` leaves the split scheme when the residual shrinks by less than this per outer
 #: iteration twice in a row (measured factors: 0.4-0.5 at the paper's charge, ~1 at 30x)
 SPLIT_STALL_RATIO = 0.8
+#: depth of the Anderson acceleration of the split coupling's outer iteration (0: plain
+#: frozen-field iteration); see `_Anderson`. Off by default: on a 60-fiber tress it cost
+#: one more evaluation at the paper's charge (7 against 6); at 30x it reached 2e-3 in 5
+#: outer iterations instead of 11 but then stalled near 1e-4 like the plain iteration
+SPLIT_ANDERSON_DEPTH = 0
 #: up to this many tracers `auto` finishes monolithically with the float64 direct sum
 AUTO_DIRECT_FINISH_MAX = 60_000
 
@@ -205,6 +210,7 @@ def solve_charged(
     potentials: Sequence[NodePotential] = (),
     near_radius: float = 2e-3,
     group_size: int | None = None,
+    anderson: int | None = None,
     progress: Callable[[int, int], None] | None = None,
 ) -> ChargedResult:
     """Equilibrium of charged fibers under gravity, Coulomb forces and extra potentials.
@@ -238,6 +244,9 @@ def solve_charged(
     group_size : int, optional
         Split coupling: scenes with more fibers solve the inner problem in groups of this
         many spatial neighbours (`_grouped_inner`); default `GROUP_FIBERS`.
+    anderson : int, optional
+        Split coupling: depth of the Anderson acceleration of the outer iteration
+        (0 = plain frozen-field iteration); default `SPLIT_ANDERSON_DEPTH`.
     progress : callable, optional
         ``progress(done, total)`` over the charging steps.
     """
@@ -277,7 +286,8 @@ def solve_charged(
             elif coupling in ("split", "auto"):
                 eq, outer, residual, force_change, crit, ok, hist = _split(
                     system, coul, theta, grav, tolerance, max_iterations, max_outer, near_radius, potentials,
-                    histories, stall_exit=coupling == "auto", group_size=group_size)
+                    histories, stall_exit=coupling == "auto", group_size=group_size,
+                    anderson=anderson)
                 theta = eq.theta
                 nit += outer
                 energies.extend(hist)
@@ -373,6 +383,65 @@ def _staggered(system, coul, theta, grav, tolerance, max_iterations, max_outer, 
     return eq, max_outer, residual, change, "max_iterations", False, hist
 
 
+class _Anderson:
+    """Anderson acceleration (type II; Walker & Ni 2011, Alg. AA) of a fixed-point map u -> g(u).
+
+    The split coupling's outer iteration is a fixed-point iteration on the frozen far
+    field: the far-field node forces u it solves the rods with give a configuration
+    whose far field is g(u). Plain iteration (u <- g) contracts by the ratio of the
+    collective electric stiffness to the elastic one (measured 0.4-0.5 per outer
+    iteration at the paper's charge, ~1 at 30x). With the last `depth` residuals
+    r = g - u it takes
+
+        u_new = g_k - (dU + dR) gamma,   gamma = argmin || r_k - dR gamma ||_2,
+
+    dU, dR the differences of successive inputs and residuals (a secant model of the
+    few collective modes that make the iteration slow). `reset` drops the history.
+    """
+
+    def __init__(self, depth: int) -> None:
+        if depth < 0:
+            raise ValueError(f"anderson depth = {depth!r}: must be >= 0")
+        self.depth = depth
+        self.inputs: list[FloatArray] = []
+        self.residuals: list[FloatArray] = []
+        self.last_input: FloatArray | None = None
+
+    def reset(self) -> None:
+        self.inputs.clear()
+        self.residuals.clear()
+
+    def next_input(self, g: FloatArray) -> FloatArray:
+        """The next input, given the map's output g for the last input."""
+        u_prev = self.last_input
+        if u_prev is None or self.depth == 0:
+            self.last_input = g
+            return g
+        r = g - u_prev
+        self.inputs.append(u_prev)
+        self.residuals.append(r)
+        if len(self.inputs) > self.depth + 1:
+            self.inputs.pop(0)
+            self.residuals.pop(0)
+        u = g
+        k = len(self.inputs) - 1
+        if k >= 1:
+            d_r = [self.residuals[i + 1] - self.residuals[i] for i in range(k)]
+            d_u = [self.inputs[i + 1] - self.inputs[i] for i in range(k)]
+            gram = np.array([[float(np.vdot(a, b)) for b in d_r] for a in d_r])
+            rhs = np.array([float(np.vdot(a, r)) for a in d_r])
+            # small Tikhonov term: successive residuals can be nearly parallel
+            gram += 1e-10 * np.trace(gram) * np.eye(k) / k
+            try:
+                gamma = np.linalg.solve(gram, rhs)
+            except np.linalg.LinAlgError:
+                gamma = np.zeros(k)
+            for c in range(k):
+                u = u - gamma[c] * (d_u[c] + d_r[c])
+        self.last_input = u
+        return u
+
+
 class NearField:
     """Exact Coulomb energy of a fixed list of close tracer pairs.
 
@@ -412,7 +481,7 @@ class NearField:
 
 
 def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near_radius, potentials,  # type: ignore[no-untyped-def]
-           histories, stall_exit=False, group_size=None):
+           histories, stall_exit=False, group_size=None, anderson=None):
     """Exact near field inside the minimisation, frozen far field between outer iterations.
 
     Why: the stiff part of the Coulomb coupling is the few close pairs between
@@ -428,6 +497,8 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
 
     a = DEFAULT_REGULARISATION if coul.regularisation is None else coul.regularisation
     group_size = GROUP_FIBERS if group_size is None else int(group_size)
+    depth = SPLIT_ANDERSON_DEPTH if anderson is None else int(anderson)
+    mixer = _Anderson(depth)
     q = coul.charges
     hist: list[float] = []
     eq = None
@@ -460,11 +531,13 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
                 return eq, outer - 1, residual, change, "torque residual", True, hist
             if stall_exit and slow >= 2:
                 return eq, outer - 1, residual, change, "stalled", False, hist
+            if residual > prev_residual:
+                mixer.reset()  # the history no longer describes the map near here
         f_prev = f_nodes
         pairs = cKDTree(pos).query_pairs(near_radius, output_type="ndarray")
         near = NearField(coul.tracers, pairs.astype(np.int64), q, a)
         _, f_near = near.tracer_forces(pos)
-        f_far_nodes = np.asarray(coul.tracers.to_nodes(f_full - f_near))
+        f_far_nodes = mixer.next_input(np.asarray(coul.tracers.to_nodes(f_full - f_near)))
         inner_tol = max(0.5 * tolerance, 0.05 * residual) if np.isfinite(residual) else max(0.5 * tolerance, 1e-4)
         if system.n_fibers > group_size:
             eq = _grouped_inner(system, coul.tracers, theta, f_far_nodes, pos, q, a, pairs.astype(np.int64),

@@ -4,7 +4,7 @@ import re
 import numpy as np
 import pytest
 
-from hairfield.charged import CoulombPotential, NearField, charging_schedule, fiber_groups, solve_charged
+from hairfield.charged import _Anderson, CoulombPotential, NearField, charging_schedule, fiber_groups, solve_charged
 from hairfield.errors import ConvergenceWarning
 from hairfield.layouts import system_for_scene
 from hairfield.material import from_scene
@@ -210,3 +210,26 @@ def test_charged_run_writes_fields_for_paraview(tmp_path):
     # the forces handed to the nodes are the tracer forces (same total)
     np.testing.assert_allclose(fd["coulomb_force"].sum(axis=0), (td["charge"][:, None] * td["field"]).sum(axis=0),
                                rtol=1e-9, atol=1e-20)
+
+
+def test_anderson_acceleration_solves_a_slow_linear_fixed_point():
+    # u -> A u + b with spectral radius 0.95: plain iteration needs ~400 steps to 1e-8,
+    # Anderson of depth 3 on a 3-dimensional map is exact after a few secant steps
+    rng = np.random.default_rng(0)
+    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    a = q @ np.diag([0.95, 0.5, -0.3]) @ q.T
+    b = rng.normal(size=3)
+    fixed = np.linalg.solve(np.eye(3) - a, b)
+
+    def steps(depth):
+        mix, u = _Anderson(depth), np.zeros(3)
+        for k in range(1, 1000):
+            u = mix.next_input(a @ u + b)
+            if np.linalg.norm(u - fixed) < 1e-8 * np.linalg.norm(fixed):
+                return k
+        return 1000
+
+    assert steps(0) > 300
+    assert steps(3) <= 8
+    with pytest.raises(ValueError, match="anderson depth"):
+        _Anderson(-1)

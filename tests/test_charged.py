@@ -4,7 +4,7 @@ import re
 import numpy as np
 import pytest
 
-from hairfield.charged import _Anderson, CoulombPotential, NearField, charging_schedule, fiber_groups, solve_charged
+from hairfield.charged import CoulombPotential, NearField, _Anderson, charging_schedule, fiber_groups, solve_charged
 from hairfield.errors import ConvergenceWarning
 from hairfield.layouts import system_for_scene
 from hairfield.material import from_scene

@@ -190,7 +190,7 @@ MIXED_FADE_START = 0.5
 _F32 = np.float32
 
 
-@numba.njit(cache=True, fastmath=True, inline="always")
+@numba.njit(cache=True, fastmath=True, error_model="numpy", inline="always")
 def _source_chunk32(sx, sy, sz, q, xi, yi, zi, lo2, inv_w):  # type: ignore[no-untyped-def]
     """Float32 sums of w(r) q/r and w(r) q d/r^3 over one chunk, w the near-field fade.
 
@@ -221,7 +221,7 @@ def _source_chunk32(sx, sy, sz, q, xi, yi, zi, lo2, inv_w):  # type: ignore[no-u
 _MIXED_SOURCE_BLOCK = 1024
 
 
-@numba.njit(cache=True, parallel=True, fastmath=True)
+@numba.njit(cache=True, parallel=True, fastmath=True, error_model="numpy")
 def _mixed_kernel(sx, sy, sz, q, tx, ty, tz, order, inv_scale, lo2, inv_w, out):  # type: ignore[no-untyped-def]
     """Far part of the mixed engine into out (4, M), in scaled units.
 
@@ -301,9 +301,11 @@ def _mixed_raw(
     with a continuous fade between the two parts. Measured on the tress against the
     float64 sum: relative L2 field error about 1e-9 (validation/fig3_fmm_accuracy.py).
     """
+    if targets is None:
+        return _mixed_sym_raw(sources, charges, threads, a)
     from scipy.spatial import cKDTree
 
-    y = sources if targets is None else targets
+    y = targets
     lo = np.minimum(sources.min(axis=0), y.min(axis=0))
     hi = np.maximum(sources.max(axis=0), y.max(axis=0))
     scale = float(max(np.max(hi - lo), MIXED_NEAR_RADIUS))
@@ -368,6 +370,295 @@ def _mixed_raw(
         np.add.at(pot, i, qw * big_g)
         np.add.at(field, i, (qw * small_g)[:, None] * d)
     return pot, field, (nclose if own_reg else -1)
+
+
+# ----------------------------------------------------------------------------- mixed, symmetric
+#: points per block of the symmetric mixed engine (its unit of near/far classification)
+_SYM_BLOCK = 64
+#: far blocks summed in one pass of its inner loop (inner loop length up to 4 x 64)
+_SYM_SPAN = 4
+_SYM_STRIDE = _SYM_BLOCK * _SYM_SPAN
+#: a block pair is "near" (float64) when its boxes are closer than this fraction of the
+#: larger box, as well as when closer than `MIXED_NEAR_RADIUS`: it bounds the float32
+#: rounding of a far pair's difference, relative to its distance, by about 11 ulp
+MIXED_NEAR_BOX_FRACTION = 0.1
+
+
+@numba.njit(cache=True, fastmath=True, error_model="numpy", inline="always")
+def _far_row32(xi, yi, zi, qi, buf, m):  # type: ignore[no-untyped-def]
+    """One target against m sources in float32, both ways (Newton's third law).
+
+    `buf` holds the sources' x, y, z, q and then their potential and field
+    accumulators, `_SYM_STRIDE` apart (one array with constant offsets: the loop
+    vectorises, with separate arrays LLVM cannot rule out aliasing and does not).
+    Returns the target's sums; adds the target's terms to the sources' accumulators.
+    No r = 0 branch: far pairs are at least the near radius apart.
+    """
+    p = _F32(0.0)
+    fx = _F32(0.0)
+    fy = _F32(0.0)
+    fz = _F32(0.0)
+    for j in range(m):
+        dx = xi - buf[j]
+        dy = yi - buf[_SYM_STRIDE + j]
+        dz = zi - buf[2 * _SYM_STRIDE + j]
+        r2 = dx * dx + dy * dy + dz * dz
+        inv = _F32(1.0) / np.sqrt(r2)
+        inv2 = inv * inv
+        pj = buf[3 * _SYM_STRIDE + j] * inv
+        p += pj
+        cj = pj * inv2
+        fx += cj * dx
+        fy += cj * dy
+        fz += cj * dz
+        pi = qi * inv
+        buf[4 * _SYM_STRIDE + j] += pi
+        ci = pi * inv2
+        buf[5 * _SYM_STRIDE + j] -= ci * dx
+        buf[6 * _SYM_STRIDE + j] -= ci * dy
+        buf[7 * _SYM_STRIDE + j] -= ci * dz
+    return p, fx, fy, fz
+
+
+@numba.njit(cache=True, fastmath=True, error_model="numpy")
+def _far_span32(tx, ty, tz, tq, buf, m, tacc):  # type: ignore[no-untyped-def]
+    """A target block (float32 coordinates tx, ty, tz, charges tq) against the m sources in buf."""
+    for k in range(tx.shape[0]):
+        p, fx, fy, fz = _far_row32(tx[k], ty[k], tz[k], tq[k], buf, m)
+        tacc[0, k] += p
+        tacc[1, k] += fx
+        tacc[2, k] += fy
+        tacc[3, k] += fz
+
+
+@numba.njit(cache=True, fastmath=_FLAGS, error_model="numpy", inline="always")
+def _near_row64(xi, yi, zi, qi, buf, a2, c3a2, h, ia3):  # type: ignore[no-untyped-def]
+    """One target against one source block in float64 with the ball kernel, both ways.
+
+    `buf` as in `_far_row32` with stride `_SYM_BLOCK`. G = 1/r, g = 1/r^3 beyond a;
+    G = (3 a^2 - r^2) / (2 a^3), g = 1/a^3 inside (a = 0: never inside); pairs at r = 0
+    add G(0) = 3 / (2a) to the potential and nothing to the field (nothing at all when
+    a = 0). Also returns how many sources are closer than a.
+    """
+    p = 0.0
+    fx = 0.0
+    fy = 0.0
+    fz = 0.0
+    nclose = 0.0
+    for j in range(_SYM_BLOCK):
+        dx = xi - buf[j]
+        dy = yi - buf[_SYM_BLOCK + j]
+        dz = zi - buf[2 * _SYM_BLOCK + j]
+        r2 = dx * dx + dy * dy + dz * dz
+        inv = 1.0 / np.sqrt(r2) if r2 > 0.0 else 0.0
+        inside = r2 < a2
+        big = (c3a2 - r2) * h if inside else inv
+        small = ia3 if inside else inv * inv * inv
+        nclose += 1.0 if inside else 0.0
+        pj = buf[3 * _SYM_BLOCK + j]
+        p += pj * big
+        cj = pj * small
+        fx += cj * dx
+        fy += cj * dy
+        fz += cj * dz
+        buf[4 * _SYM_BLOCK + j] += qi * big
+        ci = qi * small
+        buf[5 * _SYM_BLOCK + j] -= ci * dx
+        buf[6 * _SYM_BLOCK + j] -= ci * dy
+        buf[7 * _SYM_BLOCK + j] -= ci * dz
+    return p, fx, fy, fz, nclose
+
+
+@numba.njit(cache=True, fastmath=_FLAGS, error_model="numpy")
+def _near_pair64(xs, qs, t0, s0, buf, a, tacc):  # type: ignore[no-untyped-def]
+    """Block t0 against block s0 (float64, ball kernel); s0 == t0: one-sided, self excluded.
+
+    Leaves the source block's accumulators in buf[4 B:] and returns the number of
+    ordered pairs closer than a (self pairs not counted).
+    """
+    b = _SYM_BLOCK
+    for c in range(3):
+        for j in range(b):
+            buf[c * b + j] = xs[c, s0 + j]
+    for j in range(b):
+        buf[3 * b + j] = qs[s0 + j]
+    for j in range(4 * b, 8 * b):
+        buf[j] = 0.0
+    a2 = a * a
+    h = 0.5 / (a * a2) if a > 0.0 else 0.0
+    ia3 = 2.0 * h
+    diag = s0 == t0
+    n = 0.0
+    for k in range(b):
+        i = t0 + k
+        if diag:
+            buf[3 * b + k] = 0.0  # the self term: no charge in the target's own slot
+        p, fx, fy, fz, nc = _near_row64(xs[0, i], xs[1, i], xs[2, i], qs[i], buf, a2, 3.0 * a2, h, ia3)
+        if diag:
+            buf[3 * b + k] = qs[i]
+            if a > 0.0:
+                nc -= 1.0  # the own slot (r = 0) counted as inside
+        n += nc
+        tacc[0, k] += p
+        tacc[1, k] += fx
+        tacc[2, k] += fy
+        tacc[3, k] += fz
+    return n
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _sym_row(xs, qs, q32, lo, hi, ext, I, rnear, frac, a, acc):  # type: ignore[no-untyped-def]
+    """Block row I of the symmetric mixed engine: block I against itself and every J > I.
+
+    Adds block I's sums and every J's share to acc (4, Np); returns the close pairs.
+    Consecutive far blocks go through the float32 inner loop together (up to
+    `_SYM_SPAN`), with coordinates relative to the centre of block I rounded from
+    float64, so a difference's rounding is relative to the distance from block I.
+    """
+    b = _SYM_BLOCK
+    nb = lo.shape[1]
+    t0 = I * b
+    cx = 0.5 * (lo[0, I] + hi[0, I])
+    cy = 0.5 * (lo[1, I] + hi[1, I])
+    cz = 0.5 * (lo[2, I] + hi[2, I])
+    tx = np.empty(b, dtype=np.float32)
+    ty = np.empty(b, dtype=np.float32)
+    tz = np.empty(b, dtype=np.float32)
+    tq = np.empty(b, dtype=np.float32)
+    for k in range(b):
+        tx[k] = xs[0, t0 + k] - cx
+        ty[k] = xs[1, t0 + k] - cy
+        tz[k] = xs[2, t0 + k] - cz
+        tq[k] = q32[t0 + k]
+    tacc = np.zeros((4, b))
+    buf32 = np.empty(8 * _SYM_STRIDE, dtype=np.float32)
+    buf64 = np.empty(8 * b)
+    nclose = _near_pair64(xs, qs, t0, t0, buf64, a, tacc)
+    J = I + 1
+    while J < nb:
+        # box gap between blocks I and J against the near radius of the pair
+        gap2 = 0.0
+        for c in range(3):
+            g = max(lo[c, J] - hi[c, I], lo[c, I] - hi[c, J], 0.0)
+            gap2 += g * g
+        rn = max(rnear, frac * max(ext[I], ext[J]))
+        if gap2 < rn * rn:
+            s0 = J * b
+            nclose += 2.0 * _near_pair64(xs, qs, t0, s0, buf64, a, tacc)
+            for c in range(4):
+                for j in range(b):
+                    acc[c, s0 + j] += buf64[(4 + c) * b + j]
+            J += 1
+            continue
+        # a span of consecutive far blocks J0 .. J - 1
+        J0 = J
+        J += 1
+        while J < nb and J - J0 < _SYM_SPAN:
+            gap2 = 0.0
+            for c in range(3):
+                g = max(lo[c, J] - hi[c, I], lo[c, I] - hi[c, J], 0.0)
+                gap2 += g * g
+            rn = max(rnear, frac * max(ext[I], ext[J]))
+            if gap2 < rn * rn:
+                break
+            J += 1
+        s0 = J0 * b
+        m = (J - J0) * b
+        for j in range(m):
+            buf32[j] = xs[0, s0 + j] - cx
+            buf32[_SYM_STRIDE + j] = xs[1, s0 + j] - cy
+            buf32[2 * _SYM_STRIDE + j] = xs[2, s0 + j] - cz
+            buf32[3 * _SYM_STRIDE + j] = q32[s0 + j]
+        for c in range(4, 8):
+            for j in range(m):
+                buf32[c * _SYM_STRIDE + j] = 0.0
+        _far_span32(tx, ty, tz, tq, buf32, m, tacc)
+        for c in range(4):
+            for j in range(m):
+                acc[c, s0 + j] += buf32[(4 + c) * _SYM_STRIDE + j]
+    for c in range(4):
+        for k in range(b):
+            acc[c, t0 + k] += tacc[c, k]
+    return nclose
+
+
+@numba.njit(cache=True, parallel=True, error_model="numpy")
+def _sym_kernel(xs, qs, q32, lo, hi, ext, rnear, frac, a, acc, counts):  # type: ignore[no-untyped-def]
+    """All block rows; thread t adds into acc[t]. Row I goes with row nb-1-I (equal work)."""
+    nb = lo.shape[1]
+    for w in numba.prange((nb + 1) // 2):
+        t = numba.get_thread_id()
+        n = _sym_row(xs, qs, q32, lo, hi, ext, w, rnear, frac, a, acc[t])
+        if nb - 1 - w != w:
+            n += _sym_row(xs, qs, q32, lo, hi, ext, nb - 1 - w, rnear, frac, a, acc[t])
+        counts[w] = n
+
+
+def _mixed_sym_raw(
+    x: FloatArray, charges: FloatArray, threads: int | None, a: float
+) -> tuple[FloatArray, FloatArray, int]:
+    """Symmetric mixed-precision sum at the charges themselves (self term excluded).
+
+    The points are sorted along a KD-tree (scipy's cKDTree, leaf order) and cut into
+    blocks of `_SYM_BLOCK` (the last padded with zero charges far outside the cloud).
+    Every pair of blocks I <= J is visited once and each pair's terms go to both ends
+    (Newton's third law: half the pair arithmetic of a one-sided sum). Block pairs
+    whose bounding boxes come closer than max(`MIXED_NEAR_RADIUS`, a,
+    `MIXED_NEAR_BOX_FRACTION` x the larger box) are summed in float64 with the ball
+    kernel in place - they hold every pair closer than a, so no KD-tree pass and no
+    correction afterwards; the rest in float32 with no fade and no r = 0 branch.
+    Each thread accumulates into its own arrays, summed at the end.
+    Coordinates are scaled to the cloud and charges to the largest, as in `_mixed_raw`.
+    """
+    from scipy.spatial import cKDTree
+
+    n = x.shape[0]
+    b = _SYM_BLOCK
+    lo0 = x.min(axis=0)
+    scale = float(max(np.max(x.max(axis=0) - lo0), MIXED_NEAR_RADIUS))
+    qscale = float(np.max(np.abs(charges))) or 1.0
+    order = cKDTree(x, leafsize=b, balanced_tree=False, compact_nodes=False).indices
+    nb = (n + b - 1) // b
+    npad = nb * b
+    xs = np.empty((3, npad))
+    xs[:, :n] = ((x[order] - lo0) / scale).T
+    # padding: zero charges on a diagonal line outside the cloud, farther than a from
+    # every point and from each other (so they count as no close pair)
+    a_s = a / scale
+    xs[:, n:] = 4.0 + 2.0 * a_s + np.arange(npad - n) * max(1.0 / b, 2.0 * a_s)
+    qs = np.zeros(npad)
+    qs[:n] = charges[order] / qscale
+    # bounding boxes of the real points of each block
+    full = n // b
+    lo = np.empty((3, nb))
+    hi = np.empty((3, nb))
+    blocks = xs[:, : full * b].reshape(3, full, b)
+    lo[:, :full] = blocks.min(axis=2)
+    hi[:, :full] = blocks.max(axis=2)
+    if full < nb:
+        lo[:, full] = xs[:, full * b : n].min(axis=1)
+        hi[:, full] = xs[:, full * b : n].max(axis=1)
+    ext = np.ascontiguousarray((hi - lo).max(axis=0))
+    rnear = max(MIXED_NEAR_RADIUS, a) / scale
+    old = numba.get_num_threads()
+    if threads is not None:
+        numba.set_num_threads(max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS)))
+    try:
+        acc = np.zeros((numba.get_num_threads(), 4, npad))
+        counts = np.zeros((nb + 1) // 2)
+        with numba.parallel_chunksize(1):
+            _sym_kernel(
+                xs, qs, qs.astype(np.float32), lo, hi, ext, rnear, MIXED_NEAR_BOX_FRACTION, a_s, acc, counts
+            )
+    finally:
+        if threads is not None:
+            numba.set_num_threads(old)
+    tot = acc.sum(axis=0) if acc.shape[0] > 1 else acc[0]
+    pot = np.empty(n)
+    field = np.empty((n, 3))
+    pot[order] = tot[0, :n] * (qscale / scale)
+    field[order] = tot[1:, :n].T * (qscale / scale**2)
+    return pot, field, int(round(float(counts.sum())))
 
 
 def _with_threads(threads: int | None, fn: Any, *args: Any) -> Any:

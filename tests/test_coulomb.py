@@ -238,6 +238,85 @@ def test_regularisation_leaves_the_field_away_from_the_charges_unchanged():
     np.testing.assert_array_equal(p1, p0)
 
 
+def planted_hair(seed=5):
+    """hair_cloud(80, 40) with pairs 1-30 um apart (inside a), exact duplicates (r = 0)
+    and pairs around the mixed engine's near radius (0.6 mm)."""
+    x = hair_cloud(80, 40, seed=seed)
+    rng = np.random.default_rng(seed + 100)
+    idx = rng.choice(len(x), 40, replace=False)
+    x[idx[:10]] = x[idx[10:20]] + rng.normal(scale=1e-5, size=(10, 3))
+    x[idx[20:25]] = x[idx[25:30]]
+    x[idx[30:35]] = x[idx[35:40]] + rng.normal(scale=6e-4, size=(5, 3))
+    return x
+
+
+@pytest.mark.parametrize("regularisation", [0.0, 5e-5, 3e-3])
+def test_symmetric_mixed_matches_direct_with_close_pairs_and_duplicates(regularisation):
+    # sources-only "mixed" is the symmetric engine: every pair once, float64 near blocks
+    x = planted_hair()
+    q = np.full(len(x), -7.8e-14)
+    i0, i1 = {}, {}
+    p0, e0 = evaluate(x, q, method="direct", regularisation=regularisation, info=i0)
+    p, e = evaluate(x, q, method="mixed", regularisation=regularisation, info=i1)
+    assert i1["method"] == "mixed"
+    assert np.all(np.isfinite(p)) and np.all(np.isfinite(e))
+    assert field_error(e, e0) <= 1e-6  # measured 2e-9 to 2e-7
+    assert np.max(np.abs(p - p0)) <= 1e-6 * np.sqrt(np.mean(p0**2))
+    # the same close pairs (ordered, duplicates included) as the KD-tree correction
+    assert i1["close_pairs"] == i0["close_pairs"]
+    assert (i0["close_pairs"] >= 30) == (regularisation > 0)
+    # Newton's third law holds in the sum itself: internal forces cancel
+    f = q[:, None] * e
+    assert np.linalg.norm(f.sum(axis=0)) <= 1e-9 * np.abs(f).sum()
+
+
+@pytest.mark.parametrize("n", [2, 63, 64, 65, 300, 5000])
+def test_symmetric_mixed_on_generic_clouds_of_any_size(n):
+    # clouds of both signs in a 10 cm cube; sizes around the 64-point block and its padding
+    rng = np.random.default_rng(n)
+    x = rng.uniform(-0.05, 0.05, size=(n, 3))
+    q = rng.normal(size=n) * 1e-12
+    p0, e0 = evaluate(x, q, method="direct")
+    p, e = evaluate(x, q, method="mixed")
+    assert field_error(e, e0) <= 1e-6
+    assert np.max(np.abs(p - p0)) <= 1e-6 * np.max(np.abs(p0))
+
+
+def test_symmetric_mixed_across_its_near_radius():
+    # two tight clusters of 64 charges swept through the float32/float64 block hand-over
+    rng = np.random.default_rng(11)
+    c = rng.normal(scale=5e-5, size=(64, 3))
+    q = np.full(128, 1e-13)
+    for d in coulomb.MIXED_NEAR_RADIUS * np.array([0.3, 0.9, 1.0, 1.1, 2.0, 5.0]) + 4e-4:
+        x = np.concatenate([c, c[::-1] + [d, 0.0, 0.0]])
+        _, e0 = evaluate(x, q, method="direct")
+        _, e = evaluate(x, q, method="mixed")
+        assert field_error(e, e0) <= 1e-6
+
+
+def test_mixed_targets_path_is_one_sided_and_matches_direct():
+    # probes at sources (r = 0: the ball's centre), inside a, and around the fibers
+    x = planted_hair(seed=6)
+    q = np.full(len(x), -7.8e-14)
+    rng = np.random.default_rng(13)
+    t = x[rng.choice(len(x), 300, replace=False)] + rng.normal(scale=2e-4, size=(300, 3))
+    t[:20] = x[:20]
+    t[20:40] = x[20:40] + 2e-5
+    i0, i1 = {}, {}
+    p0, e0 = evaluate(x, q, t, method="direct", info=i0)
+    p, e = evaluate(x, q, t, method="mixed", info=i1)
+    assert i1["method"] == "mixed" and i1["close_pairs"] == i0["close_pairs"] >= 40
+    assert field_error(e, e0) <= 1e-6
+    assert np.max(np.abs(p - p0)) <= 1e-6 * np.sqrt(np.mean(p0**2))
+    # targets equal to the charges: the self ball counts there (it is excluded only when
+    # targets is None), identically in both engines
+    pt0, et0 = evaluate(x, q, x, method="direct")
+    pt, et = evaluate(x, q, x, method="mixed")
+    ps, es = evaluate(x, q, method="mixed")
+    assert field_error(et, et0) <= 1e-6
+    np.testing.assert_allclose(pt - ps, 1.5 * K * q / coulomb.DEFAULT_REGULARISATION, rtol=1e-5)
+
+
 @pytest.mark.parametrize("method", ["direct", "mixed"])
 def test_threads_do_not_change_the_sum(method):
     x = hair_cloud(20, 50, seed=8)

@@ -117,10 +117,12 @@ class CoulombPotential:
         kw: dict[str, Any] = {"method": self.method, "tolerance": self.tolerance}
         if self.regularisation is not None:
             kw["regularisation"] = self.regularisation
-        phi, e = evaluate(pos, self.charges, **kw)
+        info: dict[str, Any] = {}
+        phi, e = evaluate(pos, self.charges, info=info, **kw)
         self.evaluations += 1
         self.seconds += time.perf_counter() - t
-        self.last = {"positions": pos, "potential": phi, "field": e}
+        self.last = {"positions": pos, "charges": self.charges, "potential": phi, "field": e,
+                     "method": info.get("method", self.method)}
         return pos, phi, e
 
     def node_forces(self, nodes: FloatArray) -> FloatArray:
@@ -162,6 +164,10 @@ class ChargedResult:
         Total energy after every outer iteration (staggered) or step.
     minimisations : list of list of float
         The energy after every L-BFGS iteration of every minimisation it ran.
+    fields : dict
+        The last Coulomb evaluation: ``positions`` (M, 3), ``charges`` (M,),
+        ``potential`` (M,), ``field`` (M, 3), ``method``; at the final nodes when the
+        solve ended on a fresh-force criterion, so the output stage can reuse it.
     """
 
     success: bool
@@ -176,6 +182,7 @@ class ChargedResult:
     steps: list[dict[str, Any]] = field(default_factory=list)
     energy_history: list[float] = field(default_factory=list)
     minimisations: list[list[float]] = field(default_factory=list)
+    fields: dict[str, Any] = field(default_factory=dict)
 
     @property
     def energy_monotone(self) -> bool:
@@ -341,7 +348,7 @@ def solve_charged(
         success = False
         message = "not converged: non-finite node positions"
     return ChargedResult(success, message, criterion, nit, coul.evaluations, coul.seconds, residual, force_change,
-                         eq, step_log, energies, [list(h) for h in histories])
+                         eq, step_log, energies, [list(h) for h in histories], dict(coul.last))
 
 
 def _staggered(system, coul, theta, grav, tolerance, max_iterations, max_outer, relaxation,  # type: ignore[no-untyped-def]

@@ -377,7 +377,7 @@ class CoulombStage:
         }
 
 
-def coulomb_stage(scene: Any, system: Any, nodes: FloatArray) -> CoulombStage:
+def coulomb_stage(scene: Any, system: Any, nodes: FloatArray, *, reuse: dict[str, Any] | None = None) -> CoulombStage:
     """Tracers on the final nodes, the field at the tracers, the probes and the grid.
 
     Parameters
@@ -388,6 +388,10 @@ def coulomb_stage(scene: Any, system: Any, nodes: FloatArray) -> CoulombStage:
         The fibers.
     nodes : (N, 3) float64
         Node positions, m, back to back.
+    reuse : dict, optional
+        A Coulomb evaluation already made (`hairfield.charged.ChargedResult.fields`):
+        used for the tracers when its positions and charges are exactly those of
+        `nodes`, which saves one evaluation (a minute for the half scalp).
 
     Returns
     -------
@@ -408,7 +412,12 @@ def coulomb_stage(scene: Any, system: Any, nodes: FloatArray) -> CoulombStage:
     )
     x = tm.positions(nodes)
     info: dict[str, Any] = {}
-    pot, e = evaluate(x, tm.charges, info=info, **opts)
+    if (reuse and reuse.get("positions") is not None and np.array_equal(reuse["positions"], x)
+            and np.array_equal(reuse["charges"], tm.charges)):
+        pot, e, info["method"] = reuse["potential"], reuse["field"], reuse["method"]
+        log.debug("tracer field reused from the equilibrium's last Coulomb evaluation")
+    else:
+        pot, e = evaluate(x, tm.charges, info=info, **opts)
     sec["tracers"] = time.perf_counter() - t
     t = time.perf_counter()
     probes = probe_values(x, tm.charges, {p.name: p.position for p in scene.probes}, **opts)

@@ -388,7 +388,8 @@ def run(
         from .fieldmap import coulomb_stage as _coulomb_stage
 
         t = time.perf_counter()
-        coulomb_stage = _coulomb_stage(sc, system, eq.nodes)
+        coulomb_stage = _coulomb_stage(sc, system, eq.nodes,
+                                       reuse=charged_result.fields if charged_result is not None else None)
         timings["coulomb"] = time.perf_counter() - t
 
     fem_stage = None

@@ -168,3 +168,34 @@ def test_uncharged_scene_has_no_coulomb_stage(tmp_path):
         and not pl.stage("field map").runs
     )
     assert "tracers" not in pl.sizes
+
+
+def test_charged_run_reuses_the_equilibrium_field_only_where_it_is_exact(tmp_path, caplog):
+    import logging
+
+    from hairfield.coulomb import evaluate
+    from hairfield.fieldmap import coulomb_stage
+    from hairfield.layouts import system_for_scene
+    from hairfield.material import from_scene
+    from hairfield.scene import load_scene
+
+    p = tmp_path / "s.toml"
+    p.write_text(SCENE)
+    sc = load_scene(p)
+    system = system_for_scene(sc, from_scene(sc.environment.humidity, sc.material))[1]
+    nodes, _ = system.positions(system.rest_theta)
+    fresh = coulomb_stage(sc, system, nodes)
+    x, q = fresh.positions, fresh.charges
+    ref_pot, ref_e = evaluate(x, q, method="direct")
+    np.testing.assert_allclose(fresh.field, ref_e, rtol=1e-9)
+    # exact positions and charges: the given evaluation is taken as it is (marked here by a scaled field)
+    marked = {"positions": x.copy(), "charges": q.copy(), "potential": 2 * ref_pot, "field": 2 * ref_e, "method": "mixed"}
+    with caplog.at_level(logging.DEBUG, logger="hairfield.fieldmap"):
+        st = coulomb_stage(sc, system, nodes, reuse=marked)
+    np.testing.assert_array_equal(st.field, 2 * ref_e)
+    assert st.method == "mixed" and "reused" in caplog.text
+    # positions off by a nanometre, or other charges: evaluated afresh
+    moved = {**marked, "positions": x + 1e-9}
+    np.testing.assert_allclose(coulomb_stage(sc, system, nodes, reuse=moved).field, ref_e, rtol=1e-9)
+    other = {**marked, "charges": 0.5 * q}
+    np.testing.assert_allclose(coulomb_stage(sc, system, nodes, reuse=other).field, ref_e, rtol=1e-9)

@@ -31,13 +31,18 @@ Scalp repulsion (`ScalpRepulsion`, paper eq. 8)
 Head barrier (`HeadBarrier`)
     A contact-like penalty that keeps (also uncharged) fibers out of the head:
 
-        U(d) = k / 2 (delta - d)^2   for d < delta,  0 otherwise
+        U(d) = k / 2 (delta - d)^2 + c k / 2 min(d, 0)^2   for d < delta,  0 otherwise
 
     per node, with d the signed distance and delta a thin contact layer above the
     surface. The stiffness k is chosen from the load the layer has to carry (the
     weight of the hair resting on the head), not as large as possible: L-BFGS slows
     down with the condition number, and a stiff penalty (k = 1e-2 N/m per node) needed
-    more than 2,000 iterations, see `barrier_stiffness`.
+    more than 2,000 iterations, see `barrier_stiffness`. That k holds the weight of the
+    hair but not the bending of a fiber whose clamped root lies on or in the head (its
+    first nodes sank 6-10 mm): inside the head the stiffness grows to (1 + c) k,
+    c = `INNER_FACTOR`. The extra term is C^1 at the surface and zero outside the head,
+    so a hair style resting in the layer is unchanged; with c = 1000 the nodes of a
+    tress rooted on top of an ellipsoid stay within 1 mm of the surface.
 """
 
 from __future__ import annotations
@@ -70,6 +75,8 @@ K_COULOMB = 1.0 / (4.0 * math.pi * EPSILON_0)
 #: candidates per root before sample elimination
 OVERSAMPLING = 5
 REGIONS = ("full", "half")
+#: stiffness of the head barrier inside the head, in units of its contact-layer stiffness
+INNER_FACTOR = 1e3
 #: typical energy evaluations of an equilibrium with the head barrier, in rod-evaluation
 #: equivalents: about 480 L-BFGS evaluations per chunk of 2,048 half-scalp fibers
 #: (validation/bench_head.py; gravity alone needs about 60), each costing about 3 rod
@@ -401,6 +408,10 @@ class HeadBarrier:
         delta, m: the barrier acts for signed distances below delta.
     exclude : (N,) bool, optional
         Nodes it does not act on (the clamped roots, which sit on the surface).
+    inner_factor : float
+        Inside the head (d < 0) the stiffness grows to (1 + inner_factor) k: the energy
+        gains inner_factor k / 2 d^2, which is C^1 at the surface and leaves every node
+        outside the head untouched (module docstring). 0: the plain layer penalty.
     """
 
     separable = True
@@ -412,13 +423,17 @@ class HeadBarrier:
         *,
         thickness: float = 2e-3,
         exclude: NDArray[np.bool_] | None = None,
+        inner_factor: float = INNER_FACTOR,
     ) -> None:
         if not thickness > 0:
             raise ValueError(f"thickness = {thickness!r}: must be > 0")
+        if not (inner_factor >= 0 and np.isfinite(inner_factor)):
+            raise ValueError(f"inner_factor = {inner_factor!r}: must be a finite number >= 0")
         self.head = head
         self.stiffness = np.asarray(stiffness, dtype=np.float64)
         self.thickness = float(thickness)
         self.exclude = exclude
+        self.inner_factor = float(inner_factor)
 
     def __call__(self, nodes: FloatArray) -> tuple[float, FloatArray]:
         """Energy (J) and gradient (N, 3) (J/m) at node positions (N, 3), m."""
@@ -427,17 +442,20 @@ class HeadBarrier:
             _check_size(self.exclude, nodes, "exclude")
         d, g = self.head.signed_distance(nodes)
         pen = np.maximum(self.thickness - d, 0.0)
+        deep = np.maximum(-d, 0.0)
         k = np.broadcast_to(self.stiffness, d.shape)
         if self.exclude is not None:
             pen = np.where(self.exclude, 0.0, pen)
-        e = 0.5 * k * pen**2
-        return float(e.sum()), (-(k * pen))[:, None] * g
+            deep = np.where(self.exclude, 0.0, deep)
+        k_in = self.inner_factor * k
+        e = 0.5 * k * pen**2 + 0.5 * k_in * deep**2
+        return float(e.sum()), (-(k * pen + k_in * deep))[:, None] * g
 
     def restrict(self, nodes: slice) -> HeadBarrier:
         """Return the same barrier on a slice of the nodes (per-node arrays sliced)."""
         k = self.stiffness if self.stiffness.ndim == 0 else self.stiffness[nodes]
         ex = None if self.exclude is None else self.exclude[nodes]
-        return HeadBarrier(self.head, k, thickness=self.thickness, exclude=ex)
+        return HeadBarrier(self.head, k, thickness=self.thickness, exclude=ex, inner_factor=self.inner_factor)
 
     def grid_kernel(self) -> BarrierGrid | None:
         """The barrier as plain arrays for compiled per-fiber solvers (`barrier_fiber`).
@@ -451,7 +469,8 @@ class HeadBarrier:
         cached = getattr(self, "_grid", None)
         if cached is None:
             cells = _barrier_cells(fld.values, self.thickness)
-            cached = BarrierGrid(float(self.stiffness), self.thickness, fld.origin, fld.spacing, fld.values, cells)
+            cached = BarrierGrid(float(self.stiffness), self.thickness, self.inner_factor * float(self.stiffness),
+                                 fld.origin, fld.spacing, fld.values, cells)
             self._grid = cached
         return cached
 
@@ -466,6 +485,8 @@ class BarrierGrid:
         k per node, N/m.
     thickness : float
         delta, m.
+    inner_stiffness : float
+        Extra stiffness inside the head (d < 0), N/m.
     origin, spacing : (3,) float64
         The distance grid's corner and steps, m.
     values : (nx, ny, nz) float64
@@ -477,6 +498,7 @@ class BarrierGrid:
 
     stiffness: float
     thickness: float
+    inner_stiffness: float
     origin: FloatArray
     spacing: FloatArray
     values: FloatArray
@@ -513,11 +535,11 @@ def _barrier_cells(values, delta):  # type: ignore[no-untyped-def]
 
 
 @numba.njit(cache=True, inline="always")
-def barrier_fiber(nodes, forces, k, delta, origin, spacing, values, cells):  # type: ignore[no-untyped-def]
+def barrier_fiber(nodes, forces, k, delta, k_in, origin, spacing, values, cells):  # type: ignore[no-untyped-def]
     """Barrier of one fiber: add its forces -dU/dx to forces (n, 3); return (energy, sum_m g_m . (x_m - x_0)).
 
-    U = k/2 (delta - d)^2 per node where d < delta (module docstring), d the tricubic
-    distance; nodes (n, 3) are the fiber's, node 0 its root. The second value, with
+    U = k/2 (delta - d)^2 per node where d < delta, + k_in/2 d^2 where d < 0 (module
+    docstring), d the tricubic distance; nodes (n, 3) are the fiber's, node 0 its root. The second value, with
     g = dU/dx, lets the caller turn the rod energy of dead loads F - g into U_rod + U.
     """
     nx, ny, nz = values.shape
@@ -538,9 +560,13 @@ def barrier_fiber(nodes, forces, k, delta, origin, spacing, values, cells):  # t
         pen = delta - d
         if pen > 0.0:
             energy += 0.5 * k * pen * pen
-            fx = k * pen * gx
-            fy = k * pen * gy
-            fz = k * pen * gz
+            push = k * pen
+            if d < 0.0:
+                energy += 0.5 * k_in * d * d
+                push -= k_in * d
+            fx = push * gx
+            fy = push * gy
+            fz = push * gz
             forces[m, 0] += fx
             forces[m, 1] += fy
             forces[m, 2] += fz
@@ -680,6 +706,7 @@ __all__ = [
     "BarrierGrid",
     "EPSILON_0",
     "HeadBarrier",
+    "INNER_FACTOR",
     "K_COULOMB",
     "ScalpRepulsion",
     "ScalpRoots",

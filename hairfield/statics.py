@@ -175,6 +175,7 @@ def solve_equilibrium(
     progress: Callable[[int, int], None] | None = None,
     potentials: Sequence[NodePotential] = (),
     method: str = "auto",
+    workers: int | None = None,
 ) -> EquilibriumResult:
     """Minimise the rod energy under gravity and dead external point loads.
 
@@ -206,6 +207,9 @@ def solve_equilibrium(
         of unrelated contacts at once: on the half scalp a fiber alone converges in about
         30 iterations, a chunk of 2,048 in 500. ``"auto"``: ``"fibers"`` when the
         potentials are one such barrier, else ``"chunks"``; ``history`` stays empty then.
+    workers : int, optional
+        Threads of the ``"fibers"`` solver (default: numba's thread count, the cores);
+        the result is the same for any number.
 
     Returns
     -------
@@ -228,6 +232,8 @@ def solve_equilibrium(
         theta0 = np.asarray(theta0, dtype=np.float64)
         if theta0.shape != (system.n_joints, 3):
             raise ValueError(f"theta0 has shape {theta0.shape}; expected ({system.n_joints}, 3)")
+    if workers is not None and not (isinstance(workers, int | np.integer) and workers >= 1):
+        raise ValueError(f"workers = {workers!r}: must be an integer >= 1 (or None: the cores)")
     if method not in ("auto", "fibers", "chunks"):
         raise ValueError(f"method = {method!r}: must be 'auto', 'fibers' or 'chunks'")
     t_start = time.perf_counter()
@@ -243,8 +249,7 @@ def solve_equilibrium(
                          "with a scalar stiffness on a tricubic distance field")
     if method == "fibers" or (method == "auto" and compiles and len(potentials) == 1):
         return _equilibrium_per_fiber(system, external_forces, theta0, tolerance, max_iterations,
-                                      grids[0] if grids else None, potentials, max(1, int(chunk or DEFAULT_CHUNK)),
-                                      progress, t_start)
+                                      grids[0] if grids else None, potentials, workers, progress, t_start)
     theta = np.empty((system.n_joints, 3))
     nodes = np.empty((nn, 3))
     frames = np.empty((system.n_joints, 3, 3))
@@ -300,14 +305,14 @@ def _equilibrium_per_fiber(
     max_iterations: int,
     barrier: BarrierGrid | None,
     potentials: Sequence[NodePotential],
-    step: int,
+    workers: int | None,
     progress: Callable[[int, int], None] | None,
     t_start: float,
 ) -> EquilibriumResult:
     """`solve_equilibrium` with ``method="fibers"`` (arguments validated there)."""
     nf = system.n_fibers
     theta, nodes, frames, energies, fres, nits, nfevs, status = _solve_per_fiber(
-        system, external_forces, theta0, tolerance, max_iterations, barrier, step, progress
+        system, external_forces, theta0, tolerance, max_iterations, barrier, progress, workers
     )
     nfev = int(nfevs.sum())
     failed = np.flatnonzero((fres > tolerance) | (status != _CONVERGED))
@@ -484,6 +489,8 @@ _C1, _C2 = 1e-4, 0.9
 _EPS_ENERGY = 1e-12
 #: trial steps per line search
 _MAX_TRIALS = 40
+#: fibers per work packet of the per-fiber solver's threads
+PACKET = 64
 #: per-fiber status codes
 _CONVERGED, _MAX_ITER, _LINE_SEARCH, _NOT_FINITE = 0, 1, 2, 3
 _STATUS_TEXT = {_MAX_ITER: "iteration limit", _LINE_SEARCH: "line search found no decrease",
@@ -491,13 +498,18 @@ _STATUS_TEXT = {_MAX_ITER: "iteration limit", _LINE_SEARCH: "line search found n
 
 
 @numba.njit(cache=True)
-def _fiber_eval(x, f, n0, rest, scale, stiff_over_l, u, h, root_pos, root_frame, node_mass, gravity, ext, has_ext,
-                bar_k, bar_delta, origin, spacing, values, cells, th, nd, fr, forces, grad, g, e33, loc, g3):  # type: ignore[no-untyped-def]
-    """Scaled energy U / u and gradient g = dU/dz / u of fiber f at z = x; returns (U / u, max |dU/dtheta|).
+def _fiber_eval(x, n0, rest, scale, stiff_over_l, u, h, root_pos, root_frame, loads, bar, th, nd, fr, forces, grad, g,
+                work):  # type: ignore[no-untyped-def]
+    """Scaled energy U / u and gradient g = dU/dz / u of one fiber at z = x; returns (U / u, max |dU/dtheta|).
 
+    loads = (node_mass, gravity, ext, has_ext) and bar = (k, delta, k_in, origin,
+    spacing, values, cells) as passed to `_lbfgs_fibers`; n0 is the fiber's first node.
     Writes the fiber's theta, nodes and frames (th, nd, fr: views into the outputs) and
     its total dead loads plus barrier forces into forces (n + 1, 3).
     """
+    node_mass, gravity, ext, has_ext = loads
+    bar_k, bar_delta, bar_in, origin, spacing, values, cells = bar
+    e33, loc, g3 = work
     nj = th.shape[0]
     for k in range(nj):
         for i in range(3):
@@ -509,7 +521,7 @@ def _fiber_eval(x, f, n0, rest, scale, stiff_over_l, u, h, root_pos, root_frame,
     e_bar = 0.0
     w_bar = 0.0
     if bar_k > 0.0:
-        e_bar, w_bar = barrier_fiber(nd, forces, bar_k, bar_delta, origin, spacing, values, cells)
+        e_bar, w_bar = barrier_fiber(nd, forces, bar_k, bar_delta, bar_in, origin, spacing, values, cells)
     # grad_fiber counts -sum F.(x - x0) with F = dead - dU_bar/dx: undo the barrier's part, add U_bar
     e = grad_fiber(th, rest, stiff_over_l, forces, nd, fr, grad, loc, g3) - w_bar + e_bar
     gmax = 0.0
@@ -528,19 +540,22 @@ def _dot(a, b):  # type: ignore[no-untyped-def]
     return s
 
 
-@numba.njit(cache=True, nogil=True, parallel=True)
-def _lbfgs_fibers(fibers, joint_off, h, root_pos, root_frame, stiffness, rest_theta, node_mass, gravity, ext, has_ext,
-                  bar_k, bar_delta, origin, spacing, values, cells, tol, max_iter,
+@numba.njit(cache=True, nogil=True)
+def _lbfgs_fibers(fibers, joint_off, h, root_pos, root_frame, stiffness, rest_theta, loads, bar, tol, max_iter,
                   theta, nodes, frames, energy, fres, nit, nfev, status):  # type: ignore[no-untyped-def]
     """Minimise every fiber in `fibers` on its own: L-BFGS with its own memory and line search.
+
+    loads = (node_mass (N,), gravity (3,), ext (N, 3) dead loads or a dummy, has_ext);
+    bar = (k, delta, k_in, origin, spacing, values, cells) of a `BarrierGrid` (k = 0: none).
 
     theta holds the initial joint rotations on entry and the solution on return; nodes
     and frames the matching chain. Per fiber: energy (J), relative torque residual
     (max |dU/dtheta| / T_ref with T_ref from the loads at the start, as
-    `reference_torque`), iterations, evaluations and status (_CONVERGED, ...).
+    `reference_torque`), iterations, evaluations and status (_CONVERGED, ...). Compiled
+    without the GIL: threads may run it on disjoint sets of fibers at once.
     """
     mh = _MEMORY
-    for i in numba.prange(fibers.shape[0]):
+    for i in range(fibers.shape[0]):
         f = fibers[i]
         j0 = joint_off[f]
         j1 = joint_off[f + 1]
@@ -575,12 +590,9 @@ def _lbfgs_fibers(fibers, joint_off, h, root_pos, root_frame, stiffness, rest_th
         alpha = np.empty(mh)
         forces = np.empty((nj + 1, 3))
         grad = np.empty((nj, 3))
-        e33 = np.empty((3, 3))
-        loc = np.empty(3)
-        g3 = np.empty(3)
-        phi, gmax = _fiber_eval(x, f, n0, rest, scale, sol, u, h[f], root_pos[f], root_frame[f], node_mass, gravity,
-                                ext, has_ext, bar_k, bar_delta, origin, spacing, values, cells, th, nd, fr, forces,
-                                grad, g, e33, loc, g3)
+        work = (np.empty((3, 3)), np.empty(3), np.empty(3))
+        phi, gmax = _fiber_eval(x, n0, rest, scale, sol, u, h[f], root_pos[f], root_frame[f], loads, bar,
+                                th, nd, fr, forces, grad, g, work)
         evals = 1
         load = 0.0
         for m in range(nj + 1):
@@ -633,9 +645,8 @@ def _lbfgs_fibers(fibers, joint_off, h, root_pos, root_frame, stiffness, rest_th
             for _ in range(_MAX_TRIALS):
                 for j in range(n):
                     xt[j] = x[j] + a * d[j]
-                phit, gmaxt = _fiber_eval(xt, f, n0, rest, scale, sol, u, h[f], root_pos[f], root_frame[f],
-                                          node_mass, gravity, ext, has_ext, bar_k, bar_delta, origin, spacing,
-                                          values, cells, th, nd, fr, forces, grad, gt, e33, loc, g3)
+                phit, gmaxt = _fiber_eval(xt, n0, rest, scale, sol, u, h[f], root_pos[f], root_frame[f], loads, bar,
+                                          th, nd, fr, forces, grad, gt, work)
                 evals += 1
                 dgt = _dot(gt, d)
                 armijo = phit <= phi + _C1 * a * dg
@@ -686,9 +697,8 @@ def _lbfgs_fibers(fibers, joint_off, h, root_pos, root_frame, stiffness, rest_th
             gmax = gmaxt
             it += 1
         # the outputs hold the last trial point: evaluate at the accepted one
-        phi, gmax = _fiber_eval(x, f, n0, rest, scale, sol, u, h[f], root_pos[f], root_frame[f], node_mass, gravity,
-                                ext, has_ext, bar_k, bar_delta, origin, spacing, values, cells, th, nd, fr, forces,
-                                grad, g, e33, loc, g3)
+        phi, gmax = _fiber_eval(x, n0, rest, scale, sol, u, h[f], root_pos[f], root_frame[f], loads, bar,
+                                th, nd, fr, forces, grad, g, work)
         evals += 1
         energy[f] = phi * u
         fres[f] = gmax / t_ref
@@ -704,15 +714,20 @@ def _solve_per_fiber(
     tolerance: float,
     max_iterations: int,
     barrier: BarrierGrid | None,
-    step: int,
     progress: Callable[[int, int], None] | None,
+    workers: int | None = None,
 ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray, NDArray[np.int64], NDArray[np.int64],
            NDArray[np.int64]]:
-    """Every fiber minimised on its own by the compiled `_lbfgs_fibers`, on all cores.
+    """Every fiber minimised on its own by the compiled `_lbfgs_fibers`, in `workers` threads.
 
+    Packets of `PACKET` fibers go to the threads as they free up (fibers differ by 4x in
+    cost, and the cores are shared), so the result does not depend on the number of
+    threads. workers=None: numba's thread count (NUMBA_NUM_THREADS, default the cores).
     Returns theta, nodes, frames, energy (F,), residual (F,), iterations (F,),
     evaluations (F,), status (F,).
     """
+    from concurrent.futures import ThreadPoolExecutor, as_completed
+
     nf = system.n_fibers
     theta = np.array(system.rest_theta if theta0 is None else theta0, dtype=np.float64, order="C")
     nodes = np.empty((system.n_nodes, 3))
@@ -726,19 +741,30 @@ def _solve_per_fiber(
     ext_ = np.ascontiguousarray(ext, dtype=np.float64) if ext is not None else np.zeros((1, 3))
     if barrier is not None:
         b = barrier
-        bar = (b.stiffness, b.thickness, b.origin, b.spacing, np.ascontiguousarray(b.values), b.cells)
+        bar = (b.stiffness, b.thickness, b.inner_stiffness, b.origin, b.spacing, np.ascontiguousarray(b.values),
+               b.cells)
     else:
-        bar = (0.0, 0.0, np.zeros(3), np.ones(3), np.zeros((2, 2, 2)), np.zeros((1, 1, 1), dtype=np.uint8))
-    for f0 in range(0, nf, step):
-        f1 = min(nf, f0 + step)
-        # small work packets: fibers differ by 4x in cost, and the cores are shared
-        with numba.parallel_chunksize(8):
-            _lbfgs_fibers(np.arange(f0, f1, dtype=np.int64), system.joint_offsets, system.segment_length,
-                          system.root_position, system.root_frame, system.stiffness, system.rest_theta,
-                          system.node_mass, system.gravity, ext_, has_ext, *bar, float(tolerance),
-                          int(max_iterations), theta, nodes, frames, energy, fres, nit, nfev, status)
-        if progress is not None:
-            progress(f1, nf)
+        bar = (0.0, 0.0, 0.0, np.zeros(3), np.ones(3), np.zeros((2, 2, 2)), np.zeros((1, 1, 1), dtype=np.uint8))
+    args = (system.joint_offsets, system.segment_length, system.root_position, system.root_frame, system.stiffness,
+            system.rest_theta, (system.node_mass, system.gravity, ext_, has_ext), bar, float(tolerance),
+            int(max_iterations), theta, nodes, frames, energy, fres, nit, nfev, status)
+    packets = [np.arange(f0, min(nf, f0 + PACKET), dtype=np.int64) for f0 in range(0, nf, PACKET)]
+    n_workers = max(1, min(len(packets), numba.get_num_threads() if workers is None else int(workers)))
+    done = 0
+    if n_workers == 1:
+        for p in packets:
+            _lbfgs_fibers(p, *args)
+            done += len(p)
+            if progress is not None:
+                progress(done, nf)
+    else:
+        with ThreadPoolExecutor(max_workers=n_workers, thread_name_prefix="hairfield-fibers") as pool:
+            futures = {pool.submit(_lbfgs_fibers, p, *args): len(p) for p in packets}
+            for fut in as_completed(futures):
+                fut.result()
+                done += futures[fut]
+                if progress is not None:
+                    progress(done, nf)
     return theta, nodes, frames, energy, fres, nit, nfev, status
 
 

@@ -238,3 +238,79 @@ def test_charged_scalp_repels_a_charged_fiber(tmp_path):
     assert d1.mean() > d0.mean() + 0.01  # lifted by more than a centimetre on average
     # the repulsion does work: the tip moved away from the head
     assert np.linalg.norm(charged.nodes[-1]) > np.linalg.norm(plain.nodes[-1])
+
+
+@pytest.fixture(scope="module")
+def sphere(tmp_path_factory):
+    radius = 0.09
+    return radius, hd.load("ellipsoid", semi_axes=(radius,) * 3, resolution=40, cache_dir=tmp_path_factory.mktemp("s"))
+
+
+def test_compiled_barrier_matches_the_potential(sphere):
+    """`barrier_fiber` (the per-fiber solver's kernel) against `HeadBarrier.__call__`."""
+    radius, h = sphere
+    rng = np.random.default_rng(0)
+    u = rng.normal(size=(400, 3))
+    pts = u / np.linalg.norm(u, axis=1, keepdims=True) * (radius + rng.uniform(-0.012, 0.03, 400))[:, None]
+    pts[0] = [0.0, 0.0, radius]  # the "root"
+    bar = scalp.HeadBarrier(h, 3e-4, thickness=5e-3)
+    e, g = bar(pts)
+    grid = bar.grid_kernel()
+    assert grid is not None and grid.inner_stiffness == pytest.approx(scalp.INNER_FACTOR * 3e-4)
+    forces = np.zeros_like(pts)
+    e2, work = scalp.barrier_fiber(pts, forces, grid.stiffness, grid.thickness, grid.inner_stiffness,
+                                   grid.origin, grid.spacing, grid.values, grid.cells)
+    d = h.signed_distance(pts)[0]
+    assert (d < 0).sum() > 50 and ((d > 0) & (d < 5e-3)).sum() > 20 and (d > 5e-3).sum() > 100
+    assert e2 == pytest.approx(e, rel=1e-12)
+    np.testing.assert_allclose(forces, -g, rtol=1e-12, atol=1e-18)
+    assert work == pytest.approx(float(np.sum(g * (pts - pts[0]))), rel=1e-12)
+    # what the compiled solver cannot take: per-node stiffness, excluded nodes, trilinear fields
+    assert scalp.HeadBarrier(h, np.full(400, 3e-4)).grid_kernel() is None
+    assert scalp.HeadBarrier(h, 3e-4, exclude=np.zeros(400, bool)).grid_kernel() is None
+
+
+def test_barrier_cells_skip_only_cells_the_barrier_cannot_reach(sphere):
+    radius, h = sphere
+    delta = 5e-3
+    grid = scalp.HeadBarrier(h, 1e-4, thickness=delta).grid_kernel()
+    f = h.field
+    lo = f.origin
+    hi = f.origin + f.spacing * (np.array(f.shape) - 1)
+    pts = np.random.default_rng(1).uniform(lo - 0.01, hi + 0.01, size=(200_000, 3))
+    d = h.signed_distance(pts)[0]
+    cell = np.clip(np.floor((np.clip(pts, lo, hi) - lo) / f.spacing).astype(int), 0, np.array(f.shape) - 2)
+    flagged = grid.cells[cell[:, 0], cell[:, 1], cell[:, 2]] == 1
+    assert np.all(flagged[d < delta])  # never skips a node the barrier acts on
+    # but skips the box away from the head: left are its inside and a shell of a few cells (the
+    # bound is loose by up to 5 cells along a diagonal; measured 0.42 of the cells here at 7 mm,
+    # 0.13 for the parametric head at 128^3)
+    assert grid.cells.mean() < 0.5 and not np.any(flagged[d > delta + 8 * f.spacing.max()])
+
+
+def test_barrier_keeps_fibers_rooted_on_the_head_within_a_millimetre(tmp_path):
+    """A curly tress rooted on the top of an ellipsoid, roots tangent to it (up to 1.7 mm
+    inside): the contact layer alone lets the curl near the clamped roots sink 6.7 mm into
+    the head; the stiffer law inside keeps every node within 1 mm (measured 0.94 mm) at
+    the same cost for a style resting in the layer (validation/bench_head.py)."""
+    from hairfield.head import from_scene as head_from_scene
+    from hairfield.layouts import system_for_scene
+
+    sc = load_scene({"hair": {"layout": "tress", "count": 30, "length": "20 cm", "segments": 40, "root": [0, 0, 0.1],
+                              "direction": [1, 0, 0], "cross_section": ["4 mm", "2 mm"],
+                              "curl": {"radius": "4 mm", "pitch": "2 cm"}},
+                     "head": {"shape": "ellipsoid", "semi_axes": ["7 cm", "9 cm", "10 cm"], "sdf_resolution": 48}})
+    h = head_from_scene(sc.head, cache_dir=tmp_path)
+    system = system_for_scene(sc, from_scene(0.65, sc.material), head=h)[1]
+    bar = scalp.head_potentials(sc, system, h)[0]
+    assert bar.inner_factor == scalp.INNER_FACTOR
+    free = np.ones(system.n_nodes, dtype=bool)
+    free[system.node_offsets[:-1]] = False
+    depth = {}
+    for c in (0.0, scalp.INNER_FACTOR):
+        b = scalp.HeadBarrier(h, bar.stiffness, thickness=bar.thickness, inner_factor=c)
+        r = solve_equilibrium(system, potentials=[b], max_iterations=3000)
+        assert r.success
+        depth[c] = -h.signed_distance(r.nodes[free])[0].min()
+    assert h.signed_distance(system.root_position)[0].min() < -1.5e-3  # roots start inside
+    assert depth[0.0] > 5e-3 and depth[scalp.INNER_FACTOR] < 1e-3

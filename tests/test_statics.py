@@ -173,3 +173,98 @@ def test_subsystem_of_scattered_fibers_solves_like_the_whole():
     part = solve_equilibrium(sub, tolerance=1e-9)
     np.testing.assert_allclose(part.nodes, whole.nodes[ns], atol=1e-9)
     np.testing.assert_allclose(sub.rest_theta, s.rest_theta[js])
+
+
+# ----------------------------------------------------------------------------- per-fiber L-BFGS
+@pytest.fixture(scope="module")
+def draped(tmp_path_factory):
+    """24 fibers grown on half an ellipsoidal head, combed back, with the default head barrier."""
+    from hairfield.head import from_scene as head_from_scene
+    from hairfield.layouts import system_for_scene
+    from hairfield.material import from_scene
+    from hairfield.scalp import head_potentials
+    from hairfield.scene import load_scene
+
+    sc = load_scene({"hair": {"layout": "scalp", "count": 24, "segments": 20, "length": "15 cm",
+                              "comb_direction": [0, -1, -1]},
+                     "head": {"shape": "ellipsoid", "semi_axes": ["7 cm", "9 cm", "10 cm"], "sdf_resolution": 40}})
+    head = head_from_scene(sc.head, cache_dir=tmp_path_factory.mktemp("sdf"))
+    system = system_for_scene(sc, from_scene(0.65, sc.material), head=head)[1]
+    return system, head_potentials(sc, system, head), head
+
+
+def test_per_fiber_solver_agrees_with_the_chunked_one_under_contact(draped):
+    system, pots, head = draped
+    a = solve_equilibrium(system, potentials=pots, method="chunks", max_iterations=3000)
+    b = solve_equilibrium(system, potentials=pots)  # auto: one head barrier -> per fiber
+    assert a.success and b.success and b.history == []
+    assert b.residual <= 1e-7 and np.all(b.fiber_residual <= 1e-7)
+    tips_a = system.nodes_by_fiber(a.nodes)[:, -1]
+    tips_b = system.nodes_by_fiber(b.nodes)[:, -1]
+    assert np.abs(tips_a - tips_b).max() < 2e-5  # m, of 15 cm fibers
+    assert b.energy == pytest.approx(a.energy, rel=1e-8)
+    # the fibers do rest on the head, and no node is inside it
+    d = head.signed_distance(b.nodes)[0]
+    assert np.mean(d < 5e-3) > 0.05 and d.min() > -1e-4
+    # one memory per fiber: a fraction of the shared memory's iterations (measured 33 against 92)
+    assert b.nit < 0.5 * a.nit
+
+
+def test_concurrent_per_fiber_solve_equals_the_serial_one(draped, monkeypatch):
+    import hairfield.statics as st
+
+    system, pots, _ = draped
+    monkeypatch.setattr(st, "PACKET", 3)  # 8 packets for 3 threads
+    serial = solve_equilibrium(system, potentials=pots, workers=1)
+    threads = solve_equilibrium(system, potentials=pots, workers=3)
+    assert serial.success and threads.success
+    np.testing.assert_array_equal(serial.theta, threads.theta)
+    np.testing.assert_array_equal(serial.nodes, threads.nodes)
+    assert serial.nfev == threads.nfev and serial.energy == threads.energy
+    # and a fiber's solution does not depend on its neighbours
+    sub, js, ns = st._subsystem_of(system, np.array([17, 4]))
+    alone = solve_equilibrium(sub, potentials=pots, workers=1)
+    np.testing.assert_array_equal(alone.theta, serial.theta[js])
+
+
+def test_per_fiber_solver_without_contact_matches_the_elastica():
+    L = 0.1
+    ref = cantilever_bvp(L, EI, weight_per_length=MAT.linear_mass * 9.81)
+    r = solve_equilibrium(cantilever(100, L), tolerance=1e-9, method="fibers")
+    assert r.success and r.history == []
+    x, z = ref.tip
+    assert np.hypot(r.nodes[-1, 0] - x, r.nodes[-1, 2] - z) < 5e-4 * L
+    # dead loads as external forces: the same equilibrium as the chunked solver
+    s = cantilever(40, linear_mass=0.0)
+    ext = np.tile([0.0, 2e-6, -3e-6], (s.n_nodes, 1))
+    a = solve_equilibrium(s, external_forces=ext, tolerance=1e-9, method="chunks")
+    b = solve_equilibrium(s, external_forces=ext, tolerance=1e-9, method="fibers")
+    assert a.success and b.success
+    assert np.abs(a.nodes - b.nodes).max() < 1e-7 and b.energy == pytest.approx(a.energy, rel=1e-9)
+
+
+def test_per_fiber_non_convergence_is_reported_not_silent(draped):
+    system, pots, _ = draped
+    with pytest.warns(ConvergenceWarning, match="fibers missed the tolerance"):
+        r = solve_equilibrium(system, potentials=pots, max_iterations=3)
+    assert not r.success and r.residual > 1e-7 and "iteration limit" in r.message
+    assert np.all(np.isfinite(r.nodes))
+
+
+def test_per_fiber_method_is_refused_for_loads_it_cannot_compile(draped):
+    system, pots, _ = draped
+
+    class Other:
+        separable = True
+
+        def __call__(self, nodes):
+            return 0.0, np.zeros_like(nodes)
+
+    with pytest.raises(ValueError, match="HeadBarrier"):
+        solve_equilibrium(system, potentials=[Other()], method="fibers")
+    with pytest.raises(ValueError, match="HeadBarrier"):
+        solve_equilibrium(system, potentials=[*pots, *pots], method="fibers")
+    with pytest.raises(ValueError, match="method"):
+        solve_equilibrium(system, method="newton")
+    with pytest.raises(ValueError, match="workers"):
+        solve_equilibrium(system, potentials=pots, workers=0)

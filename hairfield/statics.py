@@ -72,6 +72,11 @@ class EquilibriumResult:
         Wall time.
     history : list of float
         Energy (J) after every L-BFGS iteration (when the fibers were one problem).
+    method : str
+        The minimiser that ran: ``"chunks"`` (scipy's L-BFGS-B) or ``"fibers"`` (one
+        compiled L-BFGS per fiber).
+    fiber_iterations : (F,) int64
+        Iterations per fiber (``"fibers"`` only; empty otherwise).
     """
 
     success: bool
@@ -86,6 +91,8 @@ class EquilibriumResult:
     fiber_residual: FloatArray
     seconds: float = 0.0
     history: list[float] = field(default_factory=list)
+    method: str = "chunks"
+    fiber_iterations: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
 
 
 class NodePotential(Protocol):
@@ -340,7 +347,9 @@ def _equilibrium_per_fiber(
         energy = float(energies.sum())
     residual = float(fres.max()) if nf else 0.0
     nit = int(nits.max()) if nf else 0
-    return _finish(residual, tolerance, messages, nit, nfev, energy, theta, nodes, frames, fres, t_start, [], 4)
+    out = _finish(residual, tolerance, messages, nit, nfev, energy, theta, nodes, frames, fres, t_start, [], 4)
+    out.method, out.fiber_iterations = "fibers", nits
+    return out
 
 
 def _finish(residual: float, tolerance: float, messages: list[str], nit: int, nfev: int, energy: float,

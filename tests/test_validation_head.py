@@ -18,3 +18,8 @@ def test_bench_head_coarse():
     hs = r["half_scalp"]
     assert hs["converged"] and hs["inside"] == 0 and hs["bare"]["inside"] > 0
     assert hs["iterations"] < 600
+    # per-fiber L-BFGS (measured 66 iterations at most, 34 on average) against the chunked
+    # scipy solver on the same fibers (182), same tips (2.5e-4 mm), same bits on one thread
+    assert hs["method"] == "fibers" and hs["iterations"] < 0.6 * hs["chunks"]["iterations"]
+    assert hs["chunks"]["converged"] and hs["chunks"]["tip_max_mm"] < 0.01
+    assert hs["one_thread"]["same"]

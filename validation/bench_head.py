@@ -11,9 +11,12 @@ Reports, on this machine:
   65,000 fibers; ``--scalp N`` solves N fibers (65000 = the whole case).
 
 Baselines measured in the same run: the exact (libigl) distance query rate against the
-grid interpolation; the same fibers under gravity without the barrier.
+grid interpolation; the same fibers under gravity without the barrier; the same fibers
+with the barrier by the earlier solver (``method="chunks"``: scipy's L-BFGS-B on chunks
+of 2,048 fibers, up to 8,192 fibers, ``--no-baseline`` skips it) with the tip
+differences, and the per-fiber solver on one thread.
 
-Usage: python validation/bench_head.py [--full] [--scalp N]
+Usage: python validation/bench_head.py [--full] [--scalp N] [--no-baseline]
 """
 
 from __future__ import annotations
@@ -114,6 +117,7 @@ def half_scalp(
     segments: int = 100,
     length: float = 0.30,
     thickness: float = 5e-3,
+    baseline: bool = True,
 ) -> dict:
     """The half scalp under gravity with the barrier, `fibers` of the `total` roots."""
     r = scalp.scalp_roots(h, total, region="half", comb_direction=(0, -1, -1))
@@ -153,18 +157,38 @@ def half_scalp(
             "converged": bare.success,
             "inside": int((h.signed_distance(bare.nodes[free])[0] < 0).sum()),
         }
+        barrier = [scalp.HeadBarrier(h, k, thickness=thickness)]
+        solve_equilibrium(_first(system, 4), potentials=barrier)  # compile outside the timing
         t = time.perf_counter()
-        res = solve_equilibrium(
-            system, potentials=[scalp.HeadBarrier(h, k, thickness=thickness)], max_iterations=3000
-        )
+        res = solve_equilibrium(system, potentials=barrier, max_iterations=3000)
         dt = time.perf_counter() - t
+        t = time.perf_counter()
+        one = solve_equilibrium(system, potentials=barrier, max_iterations=3000, workers=1)
+        out["one_thread"] = {"seconds": time.perf_counter() - t, "same": bool(np.array_equal(one.theta, res.theta))}
+        if baseline and nf <= 4 * DEFAULT_CHUNK:
+            t = time.perf_counter()
+            old = solve_equilibrium(system, potentials=barrier, max_iterations=3000, method="chunks")
+            tips = np.linalg.norm(
+                system.nodes_by_fiber(old.nodes)[:, -1] - system.nodes_by_fiber(res.nodes)[:, -1], axis=1
+            )
+            out["chunks"] = {
+                "seconds": time.perf_counter() - t,
+                "iterations": old.nit,
+                "evaluations": old.nfev,
+                "converged": old.success,
+                "residual": old.residual,
+                "tip_max_mm": float(tips.max()) * 1e3,
+                "tip_mean_mm": float(tips.mean()) * 1e3,
+                "tips_over_1mm": int((tips > 1e-3).sum()),
+            }
     d = h.signed_distance(res.nodes[free])[0]
-    chunks = -(-nf // DEFAULT_CHUNK)
     out.update(
         {
             "seconds": dt,
             "iterations": res.nit,
+            "iterations_mean": float(res.fiber_iterations.mean()),
             "evaluations": res.nfev,
+            "method": res.method,
             "converged": res.success,
             "residual": res.residual,
             "fibers_missing_tolerance": int((res.fiber_residual > 1e-7).sum()),
@@ -172,16 +196,20 @@ def half_scalp(
             "min_distance_mm": float(d.min()) * 1e3,
             "in_layer": float(np.mean(d < thickness)),
             "nodes": int(free.sum()),
-            "extrapolated_65000_s": dt / chunks * (-(-total // DEFAULT_CHUNK))
-            if nf >= DEFAULT_CHUNK
-            else dt * total / nf,
+            "extrapolated_65000_s": dt * total / nf,
         }
     )
     out["nodes_xyz"] = system.nodes_by_fiber(res.nodes)
     return out
 
 
-def run(resolution: str = "coarse", scalp_fibers: int | None = None) -> dict:
+def _first(system, n):  # type: ignore[no-untyped-def]
+    from hairfield.statics import _subsystem
+
+    return _subsystem(system, 0, min(n, system.n_fibers))[0]
+
+
+def run(resolution: str = "coarse", scalp_fibers: int | None = None, baseline: bool = True) -> dict:
     cache = Path(tempfile.mkdtemp(prefix="hairfield-bench-"))
     res = {"coarse": [32, 64], "medium": [64, 128], "full": [64, 128, 256]}[resolution]
     rows, base = sdf_rows(res, cache)
@@ -194,6 +222,7 @@ def run(resolution: str = "coarse", scalp_fibers: int | None = None) -> dict:
         fibers,
         total=65_000 if resolution != "coarse" else 5_000,
         segments=100 if resolution != "coarse" else 30,
+        baseline=baseline,
     )
     return {
         "sdf": rows,
@@ -212,9 +241,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--scalp", type=int, default=None, help="fibers of the half scalp to solve (default 2048)"
     )
+    ap.add_argument("--no-baseline", action="store_true", help="skip the earlier (chunked) solver")
     a = ap.parse_args(argv)
     resolution = a.resolution or ("full" if a.full else "medium")
-    r = run(resolution, a.scalp)
+    r = run(resolution, a.scalp, baseline=not a.no_baseline)
     d = output_dir("bench_head")
     b = r["baseline"]
     lines = [
@@ -282,17 +312,28 @@ def main(argv: list[str] | None = None) -> int:
         "30 cm, "
         f"barrier {hs['thickness'] * 1e3:.0f} mm, k = {hs['stiffness']:.3g} N/m per node.",
         "",
-        f"- with the barrier: {hs['seconds']:.1f} s, {hs['iterations']} iterations, "
+        f"- with the barrier ({hs['method']} solver): {hs['seconds']:.1f} s, {hs['iterations']} iterations "
+        f"at most (mean {hs['iterations_mean']:.1f} per fiber), "
         f"{hs['evaluations']} evaluations, converged {hs['converged']} "
         f"(residual {hs['residual']:.2e}, {hs['fibers_missing_tolerance']} fibers above 1e-7), "
         f"{hs['inside']} of {hs['nodes']:,} nodes inside the head, closest node "
         f"{hs['min_distance_mm']:.2f} mm, {hs['in_layer'] * 100:.1f} % of nodes in the "
         "contact layer",
+        f"- the same on one thread: {hs['one_thread']['seconds']:.1f} s "
+        f"(identical result: {hs['one_thread']['same']})",
         f"- baseline, gravity only (no head): {hs['bare']['seconds']:.1f} s, "
         f"{hs['bare']['iterations']} iterations, {hs['bare']['inside']} nodes inside the head",
         f"- extrapolated to all 65,000 fibers: {hs['extrapolated_65000_s'] / 60:.1f} min",
-        "",
     ]
+    if "chunks" in hs:
+        c = hs["chunks"]
+        lines.append(
+            f"- baseline, the earlier solver (scipy L-BFGS-B, chunks of {DEFAULT_CHUNK:,} fibers): "
+            f"{c['seconds']:.1f} s, {c['iterations']} iterations, converged {c['converged']} "
+            f"(residual {c['residual']:.2e}); tips differ by {c['tip_max_mm']:.3g} mm at most, "
+            f"{c['tip_mean_mm']:.2g} mm on average, {c['tips_over_1mm']} by more than 1 mm"
+        )
+    lines.append("")
     (d / "report.md").write_text("\n".join(lines) + "\n")
     import matplotlib
 

@@ -12,9 +12,13 @@ themselves with the self term excluded. Engines (``method=``):
   cache. Float64 throughout: it is the reference every other engine is tested against
   (the pairing of FMM3D's ``lfmm3d`` with ``l3ddir``).
 - ``"mixed"``: the same O(N M) sum with float32 pair arithmetic (hardware reciprocal
-  square root), differences formed in float64 per target block, float64 accumulation,
-  and the pairs closer than 1 mm in float64 (`_mixed_raw` says why and how). About
-  2 times faster than ``direct``; measured field error on the tress 2.7e-8 (L2).
+  square root) where it is accurate enough and float64 where it is not (`_mixed_raw`
+  says why). At the charges themselves every pair is computed once and added to both
+  ends (Newton's third law) over spatially sorted blocks of 64: block pairs closer
+  than 1 mm in float64 with the ball kernel in place, the rest in float32
+  (`_mixed_sym_raw`); at separate targets it is one-sided with a float64 KD-tree near
+  list. On the tress 3.2-3.4 times faster than ``direct`` (1.9 times at targets);
+  measured field error there about 1e-7 of the RMS field (validation/fig3_fmm_accuracy.py).
 - ``"tree"``: our Barnes-Hut treecode with quadrupoles (`hairfield.treecode` says why
   we wrote one), parallel, O(N log N), theta set from the tolerance.
 - ``"fmm"``: the fast multipole method of FMM3D (`fmm3dpy.lfmm3d`), wrapped in one
@@ -53,10 +57,11 @@ points, so forces obey Newton's third law and derive from the energy
 The engines compute the plain 1/r sum (pairs at zero distance skipped, which is how
 the self term is excluded); `_close_pair_correction` then replaces 1/r by G for the
 few pairs closer than a, found with scipy's cKDTree (the same formula for every
-engine; ``mixed`` applies it inside its own float64 near list). ``regularisation=0``
-gives the bare Coulomb sum. Near-coincident pairs cost the FMM digits: its own
-rounding of their huge bare terms (0.6 um apart: 1.8e9 V/m) does not cancel with the
-correction, which floors its error near 7e-7 of the RMS field on the tress.
+engine; ``mixed`` applies it in its float64 near blocks, or near list at targets).
+``regularisation=0`` gives the bare Coulomb sum. Near-coincident pairs cost the FMM
+digits: its own rounding of their huge bare terms (0.6 um apart: 1.8e9 V/m) does not
+cancel with the correction, which floors its error near 7e-7 of the RMS field on the
+tress.
 
 Threads: ``direct``, ``mixed`` and ``tree`` run on numba's thread pool; its size is
 numba's default (all cores: ``NUMBA_NUM_THREADS``), and ``threads=`` sets it for one
@@ -188,6 +193,12 @@ MIXED_NEAR_RADIUS = 1.0e-3
 #: the float32 part fades in linearly in r^2 from this fraction of MIXED_NEAR_RADIUS
 MIXED_FADE_START = 0.5
 _F32 = np.float32
+# The float32 kernels compile with error_model="numpy": under numba's default ("python")
+# every float division checks for zero to raise ZeroDivisionError, and that branch keeps
+# LLVM from vectorising the loop (checked with inspect_asm: scalar vrsqrtss before,
+# vrsqrt14ps on zmm registers after). Numba's inline="always" inlines at its own IR
+# level, so an inlined kernel gets its caller's fastmath and error model: the callers
+# carry the same flags.
 
 
 @numba.njit(cache=True, fastmath=True, error_model="numpy", inline="always")
@@ -283,23 +294,28 @@ def _mixed_raw(
 ) -> tuple[FloatArray, FloatArray, int]:
     """Mixed-precision direct sum, in the convention of `_direct_raw`.
 
-    Its near list (pairs closer than `MIXED_NEAR_RADIUS`) holds every pair closer than
-    the regularisation radius `a` (when a <= the fade start), so the ball kernel is
-    applied there directly, with no second KD-tree and no add-then-subtract of the
-    huge bare terms; the third return value counts those pairs (-1: not applied, the
-    caller corrects as for the other engines).
+    At the charges themselves (``targets is None``) this is the symmetric engine,
+    `_mixed_sym_raw`: every pair computed once. At separate targets the symmetry does
+    not apply and the sum is one-sided (below): `_mixed_kernel` in float32 over spatially
+    sorted target blocks, plus a float64 near list (pairs closer than
+    `MIXED_NEAR_RADIUS`, from a KD-tree) with a continuous fade between the two. That
+    list holds every pair closer than the regularisation radius `a` (when a <= the fade
+    start), so the ball kernel is applied there directly, with no add-then-subtract of
+    the huge bare terms; the third return value counts those pairs (-1: not applied,
+    the caller corrects as for the other engines).
 
-    Why our own engine: on the tress (29,700 charges) the float64 direct sum is
-    bounded by AVX-512 square roots and divisions, and the fmm3dpy wheel is
-    single-threaded without SIMD (several times slower than the float64 sum there).
-    Float32 pair arithmetic with the hardware reciprocal square root runs about 3x
-    faster per core. Its error is controlled by three things: differences are formed
-    in float64 relative to each target block before rounding (so they carry float32's
-    relative precision, not the cloud size's), partial sums over 1,024 sources are
-    accumulated in float64, and pairs closer than `MIXED_NEAR_RADIUS` - the few that
-    dominate a tracer's field - are summed exactly in float64 from a KD-tree list,
-    with a continuous fade between the two parts. Measured on the tress against the
-    float64 sum: relative L2 field error about 1e-9 (validation/fig3_fmm_accuracy.py).
+    Why our own engine: on the tress (29,700 charges) the fmm3dpy wheel is
+    single-threaded without SIMD, 2.5 s at 1e-6 and 0.56 s even at 1e-3 (issue 3; a
+    native AVX-512 FMM3D build 0.34 s at 1e-6 on 2 cores), while the float64 direct sum
+    is bounded by AVX-512 square roots and divisions (0.43 s). Float32 pair arithmetic
+    with the hardware reciprocal square root is several times cheaper per pair, and
+    computing each pair once halves the pairs: the symmetric engine measured 3.2-3.4x
+    faster than the float64 sum in the same runs (validation/fig3_fmm_accuracy.py
+    gives the tress's figures, time and error against direct and fmm3dpy). Its error
+    is controlled by forming differences relative to a nearby centre in float64 before
+    rounding (so they carry float32's relative precision, not the cloud size's), float64
+    accumulation of float32 partial sums, and float64 for the pairs that dominate a
+    tracer's field (those closer than `MIXED_NEAR_RADIUS`).
     """
     if targets is None:
         return _mixed_sym_raw(sources, charges, threads, a)
@@ -345,14 +361,9 @@ def _mixed_raw(
     field = np.ascontiguousarray(out[1:].T) * (qscale / scale**2)
     # near part in float64: the complement (1 - w) of the fade, the ball kernel inside a
     own_reg = 0.0 <= a <= r_lo
-    if targets is None:
-        pairs = tree_y.query_pairs(rc, output_type="ndarray")
-        i = np.concatenate([pairs[:, 0], pairs[:, 1]]).astype(np.int64)
-        j = np.concatenate([pairs[:, 1], pairs[:, 0]]).astype(np.int64)
-    else:
-        sdm = tree_y.sparse_distance_matrix(cKDTree(sources), rc, output_type="ndarray")
-        i = sdm["i"].astype(np.int64)
-        j = sdm["j"].astype(np.int64)
+    sdm = tree_y.sparse_distance_matrix(cKDTree(sources), rc, output_type="ndarray")
+    i = sdm["i"].astype(np.int64)
+    j = sdm["j"].astype(np.int64)
     nclose = 0
     if len(i):
         d = y[i] - sources[j]
@@ -385,57 +396,84 @@ MIXED_NEAR_BOX_FRACTION = 0.1
 
 
 @numba.njit(cache=True, fastmath=True, error_model="numpy", inline="always")
-def _far_row32(xi, yi, zi, qi, buf, m):  # type: ignore[no-untyped-def]
-    """One target against m sources in float32, both ways (Newton's third law).
+def _far_rows32(xa, ya, za, qa, xb, yb, zb, qb, buf, m):  # type: ignore[no-untyped-def]
+    """Two targets a, b against m sources in float32, both ways (Newton's third law).
 
     `buf` holds the sources' x, y, z, q and then their potential and field
     accumulators, `_SYM_STRIDE` apart (one array with constant offsets: the loop
-    vectorises, with separate arrays LLVM cannot rule out aliasing and does not).
-    Returns the target's sums; adds the target's terms to the sources' accumulators.
+    vectorises; with separate arrays LLVM cannot rule out aliasing and does not).
+    Returns the targets' sums and adds their terms to the sources' accumulators; two
+    targets per pass share the loads and stores of the sources (measured 1.1x).
     No r = 0 branch: far pairs are at least the near radius apart.
     """
-    p = _F32(0.0)
-    fx = _F32(0.0)
-    fy = _F32(0.0)
-    fz = _F32(0.0)
+    pa = _F32(0.0)
+    fxa = _F32(0.0)
+    fya = _F32(0.0)
+    fza = _F32(0.0)
+    pb = _F32(0.0)
+    fxb = _F32(0.0)
+    fyb = _F32(0.0)
+    fzb = _F32(0.0)
     for j in range(m):
-        dx = xi - buf[j]
-        dy = yi - buf[_SYM_STRIDE + j]
-        dz = zi - buf[2 * _SYM_STRIDE + j]
-        r2 = dx * dx + dy * dy + dz * dz
-        inv = _F32(1.0) / np.sqrt(r2)
+        sx = buf[j]
+        sy = buf[_SYM_STRIDE + j]
+        sz = buf[2 * _SYM_STRIDE + j]
+        sq = buf[3 * _SYM_STRIDE + j]
+        dx = xa - sx
+        dy = ya - sy
+        dz = za - sz
+        ex = xb - sx
+        ey = yb - sy
+        ez = zb - sz
+        inv = _F32(1.0) / np.sqrt(dx * dx + dy * dy + dz * dz)
+        jnv = _F32(1.0) / np.sqrt(ex * ex + ey * ey + ez * ez)
         inv2 = inv * inv
-        pj = buf[3 * _SYM_STRIDE + j] * inv
-        p += pj
+        jnv2 = jnv * jnv
+        pj = sq * inv
+        pa += pj
         cj = pj * inv2
-        fx += cj * dx
-        fy += cj * dy
-        fz += cj * dz
-        pi = qi * inv
-        buf[4 * _SYM_STRIDE + j] += pi
+        fxa += cj * dx
+        fya += cj * dy
+        fza += cj * dz
+        pk = sq * jnv
+        pb += pk
+        ck = pk * jnv2
+        fxb += ck * ex
+        fyb += ck * ey
+        fzb += ck * ez
+        pi = qa * inv
+        pl = qb * jnv
         ci = pi * inv2
-        buf[5 * _SYM_STRIDE + j] -= ci * dx
-        buf[6 * _SYM_STRIDE + j] -= ci * dy
-        buf[7 * _SYM_STRIDE + j] -= ci * dz
-    return p, fx, fy, fz
+        cl = pl * jnv2
+        buf[4 * _SYM_STRIDE + j] += pi + pl
+        buf[5 * _SYM_STRIDE + j] -= ci * dx + cl * ex
+        buf[6 * _SYM_STRIDE + j] -= ci * dy + cl * ey
+        buf[7 * _SYM_STRIDE + j] -= ci * dz + cl * ez
+    return pa, fxa, fya, fza, pb, fxb, fyb, fzb
 
 
 @numba.njit(cache=True, fastmath=True, error_model="numpy")
 def _far_span32(tx, ty, tz, tq, buf, m, tacc):  # type: ignore[no-untyped-def]
-    """A target block (float32 coordinates tx, ty, tz, charges tq) against the m sources in buf."""
-    for k in range(tx.shape[0]):
-        p, fx, fy, fz = _far_row32(tx[k], ty[k], tz[k], tq[k], buf, m)
-        tacc[0, k] += p
-        tacc[1, k] += fx
-        tacc[2, k] += fy
-        tacc[3, k] += fz
+    """A target block (float32 coordinates tx, ty, tz, charges tq; even length) against the m sources in buf."""
+    for k in range(0, tx.shape[0], 2):
+        pa, fxa, fya, fza, pb, fxb, fyb, fzb = _far_rows32(
+            tx[k], ty[k], tz[k], tq[k], tx[k + 1], ty[k + 1], tz[k + 1], tq[k + 1], buf, m
+        )
+        tacc[0, k] += pa
+        tacc[1, k] += fxa
+        tacc[2, k] += fya
+        tacc[3, k] += fza
+        tacc[0, k + 1] += pb
+        tacc[1, k + 1] += fxb
+        tacc[2, k + 1] += fyb
+        tacc[3, k + 1] += fzb
 
 
 @numba.njit(cache=True, fastmath=_FLAGS, error_model="numpy", inline="always")
 def _near_row64(xi, yi, zi, qi, buf, a2, c3a2, h, ia3):  # type: ignore[no-untyped-def]
     """One target against one source block in float64 with the ball kernel, both ways.
 
-    `buf` as in `_far_row32` with stride `_SYM_BLOCK`. G = 1/r, g = 1/r^3 beyond a;
+    `buf` as in `_far_rows32` with stride `_SYM_BLOCK`. G = 1/r, g = 1/r^3 beyond a;
     G = (3 a^2 - r^2) / (2 a^3), g = 1/a^3 inside (a = 0: never inside); pairs at r = 0
     add G(0) = 3 / (2a) to the potential and nothing to the field (nothing at all when
     a = 0). Also returns how many sources are closer than a.
@@ -470,17 +508,17 @@ def _near_row64(xi, yi, zi, qi, buf, a2, c3a2, h, ia3):  # type: ignore[no-untyp
 
 
 @numba.njit(cache=True, fastmath=_FLAGS, error_model="numpy")
-def _near_pair64(xs, qs, t0, s0, buf, a, tacc):  # type: ignore[no-untyped-def]
+def _near_pair64(x0, x1, x2, qs, t0, s0, buf, a, tacc):  # type: ignore[no-untyped-def]
     """Block t0 against block s0 (float64, ball kernel); s0 == t0: one-sided, self excluded.
 
     Leaves the source block's accumulators in buf[4 B:] and returns the number of
     ordered pairs closer than a (self pairs not counted).
     """
     b = _SYM_BLOCK
-    for c in range(3):
-        for j in range(b):
-            buf[c * b + j] = xs[c, s0 + j]
     for j in range(b):
+        buf[j] = x0[s0 + j]
+        buf[b + j] = x1[s0 + j]
+        buf[2 * b + j] = x2[s0 + j]
         buf[3 * b + j] = qs[s0 + j]
     for j in range(4 * b, 8 * b):
         buf[j] = 0.0
@@ -493,7 +531,7 @@ def _near_pair64(xs, qs, t0, s0, buf, a, tacc):  # type: ignore[no-untyped-def]
         i = t0 + k
         if diag:
             buf[3 * b + k] = 0.0  # the self term: no charge in the target's own slot
-        p, fx, fy, fz, nc = _near_row64(xs[0, i], xs[1, i], xs[2, i], qs[i], buf, a2, 3.0 * a2, h, ia3)
+        p, fx, fy, fz, nc = _near_row64(x0[i], x1[i], x2[i], qs[i], buf, a2, 3.0 * a2, h, ia3)
         if diag:
             buf[3 * b + k] = qs[i]
             if a > 0.0:
@@ -507,90 +545,100 @@ def _near_pair64(xs, qs, t0, s0, buf, a, tacc):  # type: ignore[no-untyped-def]
 
 
 @numba.njit(cache=True, error_model="numpy")
-def _sym_row(xs, qs, q32, lo, hi, ext, I, rnear, frac, a, acc):  # type: ignore[no-untyped-def]
-    """Block row I of the symmetric mixed engine: block I against itself and every J > I.
+def _sym_row(x0, x1, x2, qs, q32, lo, hi, ext, bi, rnear, frac, a, acc):  # type: ignore[no-untyped-def]
+    """Block row bi of the symmetric mixed engine: block bi against itself and every later one.
 
-    Adds block I's sums and every J's share to acc (4, Np); returns the close pairs.
+    Adds block bi's sums and every other block's share to acc (4, Np); returns the close pairs.
     Consecutive far blocks go through the float32 inner loop together (up to
-    `_SYM_SPAN`), with coordinates relative to the centre of block I rounded from
-    float64, so a difference's rounding is relative to the distance from block I.
+    `_SYM_SPAN`), with coordinates relative to the centre of block bi rounded from
+    float64, so a difference's rounding is relative to the distance from block bi.
     """
     b = _SYM_BLOCK
     nb = lo.shape[1]
-    t0 = I * b
-    cx = 0.5 * (lo[0, I] + hi[0, I])
-    cy = 0.5 * (lo[1, I] + hi[1, I])
-    cz = 0.5 * (lo[2, I] + hi[2, I])
+    t0 = bi * b
+    acc0 = acc[0]
+    acc1 = acc[1]
+    acc2 = acc[2]
+    acc3 = acc[3]
+    cx = 0.5 * (lo[0, bi] + hi[0, bi])
+    cy = 0.5 * (lo[1, bi] + hi[1, bi])
+    cz = 0.5 * (lo[2, bi] + hi[2, bi])
     tx = np.empty(b, dtype=np.float32)
     ty = np.empty(b, dtype=np.float32)
     tz = np.empty(b, dtype=np.float32)
     tq = np.empty(b, dtype=np.float32)
     for k in range(b):
-        tx[k] = xs[0, t0 + k] - cx
-        ty[k] = xs[1, t0 + k] - cy
-        tz[k] = xs[2, t0 + k] - cz
+        tx[k] = x0[t0 + k] - cx
+        ty[k] = x1[t0 + k] - cy
+        tz[k] = x2[t0 + k] - cz
         tq[k] = q32[t0 + k]
     tacc = np.zeros((4, b))
     buf32 = np.empty(8 * _SYM_STRIDE, dtype=np.float32)
     buf64 = np.empty(8 * b)
-    nclose = _near_pair64(xs, qs, t0, t0, buf64, a, tacc)
-    J = I + 1
-    while J < nb:
-        # box gap between blocks I and J against the near radius of the pair
+    nclose = _near_pair64(x0, x1, x2, qs, t0, t0, buf64, a, tacc)
+    bj = bi + 1
+    while bj < nb:
+        # box gap between blocks bi and bj against the near radius of the pair
         gap2 = 0.0
         for c in range(3):
-            g = max(lo[c, J] - hi[c, I], lo[c, I] - hi[c, J], 0.0)
+            g = max(lo[c, bj] - hi[c, bi], lo[c, bi] - hi[c, bj], 0.0)
             gap2 += g * g
-        rn = max(rnear, frac * max(ext[I], ext[J]))
+        rn = max(rnear, frac * max(ext[bi], ext[bj]))
         if gap2 < rn * rn:
-            s0 = J * b
-            nclose += 2.0 * _near_pair64(xs, qs, t0, s0, buf64, a, tacc)
-            for c in range(4):
-                for j in range(b):
-                    acc[c, s0 + j] += buf64[(4 + c) * b + j]
-            J += 1
+            s0 = bj * b
+            nclose += 2.0 * _near_pair64(x0, x1, x2, qs, t0, s0, buf64, a, tacc)
+            for j in range(b):
+                acc0[s0 + j] += buf64[4 * b + j]
+                acc1[s0 + j] += buf64[5 * b + j]
+                acc2[s0 + j] += buf64[6 * b + j]
+                acc3[s0 + j] += buf64[7 * b + j]
+            bj += 1
             continue
-        # a span of consecutive far blocks J0 .. J - 1
-        J0 = J
-        J += 1
-        while J < nb and J - J0 < _SYM_SPAN:
+        # a span of consecutive far blocks bj0 .. bj - 1
+        bj0 = bj
+        bj += 1
+        while bj < nb and bj - bj0 < _SYM_SPAN:
             gap2 = 0.0
             for c in range(3):
-                g = max(lo[c, J] - hi[c, I], lo[c, I] - hi[c, J], 0.0)
+                g = max(lo[c, bj] - hi[c, bi], lo[c, bi] - hi[c, bj], 0.0)
                 gap2 += g * g
-            rn = max(rnear, frac * max(ext[I], ext[J]))
+            rn = max(rnear, frac * max(ext[bi], ext[bj]))
             if gap2 < rn * rn:
                 break
-            J += 1
-        s0 = J0 * b
-        m = (J - J0) * b
+            bj += 1
+        s0 = bj0 * b
+        m = (bj - bj0) * b
         for j in range(m):
-            buf32[j] = xs[0, s0 + j] - cx
-            buf32[_SYM_STRIDE + j] = xs[1, s0 + j] - cy
-            buf32[2 * _SYM_STRIDE + j] = xs[2, s0 + j] - cz
+            buf32[j] = x0[s0 + j] - cx
+            buf32[_SYM_STRIDE + j] = x1[s0 + j] - cy
+            buf32[2 * _SYM_STRIDE + j] = x2[s0 + j] - cz
             buf32[3 * _SYM_STRIDE + j] = q32[s0 + j]
         for c in range(4, 8):
             for j in range(m):
                 buf32[c * _SYM_STRIDE + j] = 0.0
         _far_span32(tx, ty, tz, tq, buf32, m, tacc)
-        for c in range(4):
-            for j in range(m):
-                acc[c, s0 + j] += buf32[(4 + c) * _SYM_STRIDE + j]
-    for c in range(4):
-        for k in range(b):
-            acc[c, t0 + k] += tacc[c, k]
+        for j in range(m):
+            acc0[s0 + j] += buf32[4 * _SYM_STRIDE + j]
+            acc1[s0 + j] += buf32[5 * _SYM_STRIDE + j]
+            acc2[s0 + j] += buf32[6 * _SYM_STRIDE + j]
+            acc3[s0 + j] += buf32[7 * _SYM_STRIDE + j]
+    for k in range(b):
+        acc0[t0 + k] += tacc[0, k]
+        acc1[t0 + k] += tacc[1, k]
+        acc2[t0 + k] += tacc[2, k]
+        acc3[t0 + k] += tacc[3, k]
     return nclose
 
 
 @numba.njit(cache=True, parallel=True, error_model="numpy")
-def _sym_kernel(xs, qs, q32, lo, hi, ext, rnear, frac, a, acc, counts):  # type: ignore[no-untyped-def]
-    """All block rows; thread t adds into acc[t]. Row I goes with row nb-1-I (equal work)."""
+def _sym_kernel(x0, x1, x2, qs, q32, lo, hi, ext, rnear, frac, a, acc, counts):  # type: ignore[no-untyped-def]
+    """All block rows; thread t adds into acc[t]. Row w goes with row nb-1-w (equal work)."""
     nb = lo.shape[1]
     for w in numba.prange((nb + 1) // 2):
         t = numba.get_thread_id()
-        n = _sym_row(xs, qs, q32, lo, hi, ext, w, rnear, frac, a, acc[t])
+        n = _sym_row(x0, x1, x2, qs, q32, lo, hi, ext, w, rnear, frac, a, acc[t])
         if nb - 1 - w != w:
-            n += _sym_row(xs, qs, q32, lo, hi, ext, nb - 1 - w, rnear, frac, a, acc[t])
+            n += _sym_row(x0, x1, x2, qs, q32, lo, hi, ext, nb - 1 - w, rnear, frac, a, acc[t])
         counts[w] = n
 
 
@@ -607,8 +655,14 @@ def _mixed_sym_raw(
     `MIXED_NEAR_BOX_FRACTION` x the larger box) are summed in float64 with the ball
     kernel in place - they hold every pair closer than a, so no KD-tree pass and no
     correction afterwards; the rest in float32 with no fade and no r = 0 branch.
-    Each thread accumulates into its own arrays, summed at the end.
+    Each thread accumulates into its own arrays, summed at the end; rows I and
+    nb - 1 - I go together so that work items are equal, handed out one at a time.
     Coordinates are scaled to the cloud and charges to the largest, as in `_mixed_raw`.
+
+    Measured per core (single thread, CPU time): the float32 far loop 2.5e9 pair
+    terms per second (each both ways), the float64 near loop 0.8e9. On the tress 5 %
+    of the block pairs are near, 98 % of the far blocks run in spans of four, and the
+    whole sum takes 0.23 s of CPU time against 0.20 s for its arithmetic alone.
     """
     from scipy.spatial import cKDTree
 
@@ -648,7 +702,19 @@ def _mixed_sym_raw(
         counts = np.zeros((nb + 1) // 2)
         with numba.parallel_chunksize(1):
             _sym_kernel(
-                xs, qs, qs.astype(np.float32), lo, hi, ext, rnear, MIXED_NEAR_BOX_FRACTION, a_s, acc, counts
+                xs[0],
+                xs[1],
+                xs[2],
+                qs,
+                qs.astype(np.float32),
+                lo,
+                hi,
+                ext,
+                rnear,
+                MIXED_NEAR_BOX_FRACTION,
+                a_s,
+                acc,
+                counts,
             )
     finally:
         if threads is not None:
@@ -795,11 +861,14 @@ def _check_points(name: str, x: Any) -> FloatArray:
 # The cost model below was measured in one run of validation/bench_coulomb.py on the
 # 2-core development machine while other jobs kept its load average near 4: absolute
 # figures are pessimistic, the ratios between engines (what "auto" uses) hold.
-#: direct-sum throughput on 2 threads, source-target pairs per second
-PAIRS_PER_SECOND = {"direct": 7.1e8, "mixed": 1.37e9}
-#: fixed and per-point overheads (KD-tree of the near pairs, FMM tree set-up), s
+#: direct-sum throughput on 2 threads, source-target pairs per second. ``mixed`` at the
+#: charges themselves (the symmetric engine, each pair computed once) measured 3.2-3.4
+#: times ``direct`` for N = 1e4 to 3e4 (hair-like charges and the tress, same runs, load
+#: average near 5); at separate targets (one-sided, ``mixed_targets``) 1.9 times
+PAIRS_PER_SECOND = {"direct": 7.1e8, "mixed": 2.3e9, "mixed_targets": 1.3e9}
+#: fixed and per-point overheads (thread launch, KD-tree ordering or near pairs, FMM tree set-up), s
 OVERHEAD_SECONDS = {"direct": 1e-4, "mixed": 2e-3, "tree": 2e-3, "fmm": 5e-3}
-OVERHEAD_SECONDS_PER_POINT = {"direct": 0.0, "mixed": 2e-6, "tree": 0.0, "fmm": 0.0}
+OVERHEAD_SECONDS_PER_POINT = {"direct": 0.0, "mixed": 5e-7, "tree": 0.0, "fmm": 0.0}
 #: treecode cost per point (sources + targets) at theta = 0.5 and N = 3e4, 2 threads, s;
 #: it grows as theta^-3 and by (1 + log10(N / 3e4)) (measured 3e4 to 1e6)
 TREE_SECONDS_PER_POINT = 1.4e-6
@@ -833,13 +902,15 @@ def estimate_seconds(
     tolerance : float
         Requested relative field error.
     targets : bool
-        Whether the evaluation points are separate targets (see `choose_method`).
+        Whether the evaluation points are separate targets (see `choose_method`; the
+        mixed engine is one-sided and slower there).
     """
     if method == "auto":
         method = choose_method(n_sources, n_targets, tolerance, targets=targets)
     fixed = OVERHEAD_SECONDS[method] + OVERHEAD_SECONDS_PER_POINT[method] * (n_sources + n_targets)
     if method in PAIRS_PER_SECOND:
-        return fixed + float(n_sources) * float(n_targets) / PAIRS_PER_SECOND[method]
+        rate = PAIRS_PER_SECOND["mixed_targets" if method == "mixed" and targets else method]
+        return fixed + float(n_sources) * float(n_targets) / rate
     if method == "tree":
         from .treecode import theta_for_tolerance
 

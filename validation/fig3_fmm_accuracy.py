@@ -102,6 +102,40 @@ def errors(e: np.ndarray, e0: np.ndarray) -> dict[str, float]:
     }
 
 
+#: issue 3's goal on the tress: the field to 1e-6 in at most this wall time on 2 cores, s
+GOAL_SECONDS = 0.2
+
+
+def goal_1e6(x: np.ndarray, q: np.ndarray, e0: np.ndarray, repeat: int) -> dict:
+    """The tress field at 1e-6 on 2 threads: mixed, direct and fmm3dpy timed side by side.
+
+    The three engines take turns `repeat` times (so that a change of the machine's load
+    hits them alike); each reports its best wall time. `e0` is the float64 reference.
+    """
+    calls = {
+        "mixed": lambda: coulomb.evaluate(x, q, method="mixed", tolerance=1e-6, threads=2),
+        "direct": lambda: coulomb.evaluate(x, q, method="direct", threads=2),
+        "fmm": lambda: coulomb.evaluate(x, q, method="fmm", tolerance=1e-6),
+    }
+    load = [os.getloadavg()[0]]
+    best = {m: float("inf") for m in calls}
+    err: dict[str, dict[str, float]] = {}
+    for _ in range(repeat):
+        for m, fn in calls.items():
+            t, (_, e) = _timed(fn, 1)
+            best[m] = min(best[m], t)
+            err[m] = errors(e, e0)
+    load.append(os.getloadavg()[0])
+    return {
+        "seconds": best,
+        "errors": err,
+        "repeat": repeat,
+        "load": load,
+        "goal_seconds": GOAL_SECONDS,
+        "met": best["mixed"] <= GOAL_SECONDS and err["mixed"]["max_over_rms"] <= 1e-6,
+    }
+
+
 def run(resolution: str = "coarse") -> dict:
     full = resolution != "coarse"
     repeat = 3 if full else 1
@@ -137,7 +171,7 @@ def run(resolution: str = "coarse") -> dict:
         tm, (_, em) = _timed(lambda th=th: coulomb.evaluate(x, q, method="mixed", threads=th), repeat)
         rows.append(
             {
-                "engine": "mixed float32/64",
+                "engine": "mixed float32/64 (symmetric)",
                 "method": "mixed",
                 "tolerance": None,
                 "threads": th,
@@ -171,6 +205,7 @@ def run(resolution: str = "coarse") -> dict:
                 **errors(et, e0),
             }
         )
+    goal = goal_1e6(x, q, e0, 5 if full else 2)
     info: dict = {}
     coulomb.evaluate(x, q, method="auto", tolerance=1e-6, info=info)
     # regularisation on this geometry
@@ -206,6 +241,7 @@ def run(resolution: str = "coarse") -> dict:
         "auto_1e6": info["method"],
         "auto_1e6_seconds": info["seconds"],
         "regularisation": reg,
+        "goal": goal,
         "cpus": os.cpu_count(),
         "load": (load0, os.getloadavg()[0]),
     }
@@ -219,6 +255,7 @@ def main(argv=None) -> int:
     d = output_dir("fig3_fmm_accuracy")
     rows = r["rows"]
     reg = r["regularisation"]
+    g = r["goal"]
     lines = [
         "# Fig. 3 (right): Coulomb field time and error against tolerance",
         "",
@@ -257,6 +294,19 @@ def main(argv=None) -> int:
         ),
         "",
         f'`method="auto"` at tolerance 1e-6 picks `{r["auto_1e6"]}` ({r["auto_1e6_seconds"]:.3f} s).',
+        "",
+        "## Goal: the tress field to 1e-6 in at most 0.2 s on 2 cores",
+        "",
+        f"Best of {g['repeat']} turns each, the engines alternating, load average {g['load'][0]:.1f} "
+        f"before and {g['load'][1]:.1f} after: "
+        + "; ".join(
+            f"{name} {g['seconds'][m]:.3f} s (max err / rms {g['errors'][m]['max_over_rms']:.1e}, "
+            f"L2 {g['errors'][m]['l2']:.1e})"
+            for m, name in (("mixed", "mixed"), ("direct", "direct float64"), ("fmm", "fmm3dpy eps 1e-6"))
+        )
+        + f". Goal {'met' if g['met'] else 'not met'}: mixed is "
+        f"{g['seconds']['direct'] / g['seconds']['mixed']:.1f}x faster than direct and "
+        f"{g['seconds']['fmm'] / g['seconds']['mixed']:.1f}x faster than fmm3dpy at 1e-6.",
         "",
         "Paper: mean direction deviation 1e-2 rad with two expansion terms down to 1e-9 rad; "
         "largest mean magnitude deviation 0.3 %.",

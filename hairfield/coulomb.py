@@ -545,16 +545,17 @@ def _near_pair64(x0, x1, x2, qs, t0, s0, buf, a, tacc):  # type: ignore[no-untyp
 
 
 @numba.njit(cache=True, error_model="numpy")
-def _sym_row(x0, x1, x2, qs, q32, lo, hi, ext, bi, rnear, frac, a, acc):  # type: ignore[no-untyped-def]
-    """Block row bi of the symmetric mixed engine: block bi against itself and every later one.
+def _sym_row(x0, x1, x2, qs, q32, lo, hi, ext, bi, jlo, jhi, rnear, frac, a, acc):  # type: ignore[no-untyped-def]
+    """Block row bi of the symmetric mixed engine against the blocks max(bi, jlo) .. jhi - 1.
 
+    Block bi against itself if bi is in the range, and against every later block in it.
     Adds block bi's sums and every other block's share to acc (4, Np); returns the close pairs.
     Consecutive far blocks go through the float32 inner loop together (up to
     `_SYM_SPAN`), with coordinates relative to the centre of block bi rounded from
     float64, so a difference's rounding is relative to the distance from block bi.
     """
     b = _SYM_BLOCK
-    nb = lo.shape[1]
+    nb = jhi
     t0 = bi * b
     acc0 = acc[0]
     acc1 = acc[1]
@@ -575,8 +576,11 @@ def _sym_row(x0, x1, x2, qs, q32, lo, hi, ext, bi, rnear, frac, a, acc):  # type
     tacc = np.zeros((4, b))
     buf32 = np.empty(8 * _SYM_STRIDE, dtype=np.float32)
     buf64 = np.empty(8 * b)
-    nclose = _near_pair64(x0, x1, x2, qs, t0, t0, buf64, a, tacc)
-    bj = bi + 1
+    nclose = 0.0
+    bj = max(bi, jlo)
+    if bj == bi:
+        nclose += _near_pair64(x0, x1, x2, qs, t0, t0, buf64, a, tacc)
+        bj += 1
     while bj < nb:
         # box gap between blocks bi and bj against the near radius of the pair
         gap2 = 0.0
@@ -630,15 +634,25 @@ def _sym_row(x0, x1, x2, qs, q32, lo, hi, ext, bi, rnear, frac, a, acc):  # type
     return nclose
 
 
+#: blocks per row group and per column tile of the symmetric engine's work items: a
+#: column tile's sources and accumulators (32 x 64 points, 120 kB) stay in cache while
+#: the 8 rows of a group pass over them
+_SYM_ROWS = 8
+_SYM_COLS = 32
+
+
 @numba.njit(cache=True, parallel=True, error_model="numpy")
-def _sym_kernel(x0, x1, x2, qs, q32, lo, hi, ext, rnear, frac, a, acc, counts):  # type: ignore[no-untyped-def]
-    """All block rows; thread t adds into acc[t]. Row w goes with row nb-1-w (equal work)."""
+def _sym_kernel(x0, x1, x2, qs, q32, lo, hi, ext, rnear, frac, a, items, acc, counts):  # type: ignore[no-untyped-def]
+    """All work items (row group, column tile) of `items` (n, 2); thread t adds into acc[t]."""
     nb = lo.shape[1]
-    for w in numba.prange((nb + 1) // 2):
+    for w in numba.prange(items.shape[0]):
         t = numba.get_thread_id()
-        n = _sym_row(x0, x1, x2, qs, q32, lo, hi, ext, w, rnear, frac, a, acc[t])
-        if nb - 1 - w != w:
-            n += _sym_row(x0, x1, x2, qs, q32, lo, hi, ext, nb - 1 - w, rnear, frac, a, acc[t])
+        g0 = items[w, 0]
+        c0 = items[w, 1]
+        c1 = min(nb, c0 + _SYM_COLS)
+        n = 0.0
+        for bi in range(g0, min(nb, g0 + _SYM_ROWS, c1)):
+            n += _sym_row(x0, x1, x2, qs, q32, lo, hi, ext, bi, c0, c1, rnear, frac, a, acc[t])
         counts[w] = n
 
 
@@ -694,12 +708,19 @@ def _mixed_sym_raw(
         hi[:, full] = xs[:, full * b : n].max(axis=1)
     ext = np.ascontiguousarray((hi - lo).max(axis=0))
     rnear = max(MIXED_NEAR_RADIUS, a) / scale
+    # work items: every (row group, column tile) with some block pair bi <= bj; the
+    # largest first (the tiles farthest right of a group's rows), for the dynamic schedule
+    items = np.array(
+        [(g, c) for g in range(0, nb, _SYM_ROWS) for c in range(0, nb, _SYM_COLS) if c + _SYM_COLS > g],
+        dtype=np.int64,
+    ).reshape(-1, 2)
+    items = items[np.argsort(items[:, 0] - items[:, 1], kind="stable")]
     old = numba.get_num_threads()
     if threads is not None:
         numba.set_num_threads(max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS)))
     try:
         acc = np.zeros((numba.get_num_threads(), 4, npad))
-        counts = np.zeros((nb + 1) // 2)
+        counts = np.zeros(len(items))
         with numba.parallel_chunksize(1):
             _sym_kernel(
                 xs[0],
@@ -713,6 +734,7 @@ def _mixed_sym_raw(
                 rnear,
                 MIXED_NEAR_BOX_FRACTION,
                 a_s,
+                items,
                 acc,
                 counts,
             )

@@ -669,14 +669,16 @@ def _mixed_sym_raw(
     `MIXED_NEAR_BOX_FRACTION` x the larger box) are summed in float64 with the ball
     kernel in place - they hold every pair closer than a, so no KD-tree pass and no
     correction afterwards; the rest in float32 with no fade and no r = 0 branch.
-    Each thread accumulates into its own arrays, summed at the end; rows I and
-    nb - 1 - I go together so that work items are equal, handed out one at a time.
-    Coordinates are scaled to the cloud and charges to the largest, as in `_mixed_raw`.
+    Work items are tiles of `_SYM_ROWS` rows by `_SYM_COLS` column blocks, the largest
+    first, handed out one at a time; each thread accumulates into its own arrays,
+    summed at the end. Coordinates are scaled to the cloud and charges to the largest,
+    as in `_mixed_raw`.
 
     Measured per core (single thread, CPU time): the float32 far loop 2.5e9 pair
     terms per second (each both ways), the float64 near loop 0.8e9. On the tress 5 %
-    of the block pairs are near, 98 % of the far blocks run in spans of four, and the
-    whole sum takes 0.23 s of CPU time against 0.20 s for its arithmetic alone.
+    of the block pairs are near and 98 % of the far blocks run in spans of four; of the
+    sum's 0.23 s of CPU time the far loop takes 0.17 s, the near blocks 0.03 s, and
+    converting and flushing the spans' sources 0.03 s.
     """
     from scipy.spatial import cKDTree
 

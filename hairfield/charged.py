@@ -514,6 +514,8 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
     change = math.nan
     f_prev = None
     slow = 0
+    listed_at: FloatArray | None = None
+    pairs = np.zeros((0, 2), dtype=np.int64)
     for outer in range(1, max_outer + 1):
         nodes, _ = system.positions(theta)
         pos, phi, e_full = coul.fields(nodes)
@@ -541,24 +543,41 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
             if residual > prev_residual:
                 mixer.reset()  # the history no longer describes the map near here
         f_prev = f_nodes
-        pairs = cKDTree(pos).query_pairs(near_radius, output_type="ndarray")
-        near = NearField(coul.tracers, pairs.astype(np.int64), q, a)
+        # Verlet-style list: rebuilt only when a tracer has moved more than a skin since the
+        # last listing. Re-listing at every outer iteration let pairs near the radius hop
+        # between the exact and the frozen part, which kept a 1,024-fiber half scalp in a
+        # two-cycle at a residual of 1e-5 (measured; with the list kept it converged)
+        if listed_at is None or float(np.abs(pos - listed_at).max()) > NEAR_SKIN * near_radius:
+            pairs = cKDTree(pos).query_pairs(near_radius, output_type="ndarray").astype(np.int64)
+            listed_at = pos
+        near = NearField(coul.tracers, pairs, q, a)
         _, f_near = near.tracer_forces(pos)
         f_far_nodes = mixer.next_input(np.asarray(coul.tracers.to_nodes(f_full - f_near)))
         inner_tol = max(0.5 * tolerance, 0.05 * residual) if np.isfinite(residual) else max(0.5 * tolerance, 1e-4)
+        # the inner solve measures its residual against the torque of the forces it starts
+        # from, the outer one against those of the first configuration: convert, so that an
+        # inner "converged" means converged here too (else it stops at once, above tolerance)
+        ratio = float(np.min(t_ref / reference_torque(system, forces)))
+        inner_tol *= min(1.0, max(ratio, INNER_RATIO_FLOOR))
         if system.n_fibers > group_size:
-            eq = _grouped_inner(system, coul.tracers, theta, f_far_nodes, pos, q, a, pairs.astype(np.int64),
+            eq = _grouped_inner(system, coul.tracers, theta, f_far_nodes, pos, q, a, pairs,
                                 potentials, inner_tol, max_iterations, group_size)
         else:
             eq = solve_equilibrium(system, external_forces=f_far_nodes, theta0=theta, tolerance=inner_tol,
                                    max_iterations=max_iterations, potentials=[near, *potentials], chunk=None)
         histories.append(eq.history)
         theta = eq.theta
-        log.debug("split outer %d: %d near pairs, inner %d iterations, residual %.2e", outer, len(pairs), eq.nit, residual)
+        log.debug("split outer %d: %d near pairs, inner %d iterations, residual %.2e (inner tolerance %.1e)", outer,
+                  len(pairs), eq.nit, residual, inner_tol)
     assert eq is not None
     return eq, max_outer, residual, change, "max_iterations", False, hist
 
 
+#: the split coupling re-lists its close pairs when a tracer has moved more than this
+#: fraction of `near_radius` since the last listing
+NEAR_SKIN = 0.25
+#: lower bound of the conversion factor between the inner and outer torque references
+INNER_RATIO_FLOOR = 1e-2
 #: the split coupling's inner rod solve works on groups of at most this many fibers
 #: (spatial neighbours) when a scene has more; one problem up to it (`_grouped_inner`)
 GROUP_FIBERS = 2048

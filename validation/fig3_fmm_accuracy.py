@@ -109,8 +109,9 @@ GOAL_SECONDS = 0.2
 def goal_1e6(x: np.ndarray, q: np.ndarray, e0: np.ndarray, repeat: int) -> dict:
     """The tress field at 1e-6 on 2 threads: mixed, direct and fmm3dpy timed side by side.
 
-    The three engines take turns `repeat` times (so that a change of the machine's load
-    hits them alike); each reports its best wall time. `e0` is the float64 reference.
+    The engines take turns `repeat` times (fmm3dpy, 3 s a call, in the first three
+    turns only), so that a change of the machine's load hits them alike; each reports
+    its best wall time. `e0` is the float64 reference.
     """
     calls = {
         "mixed": lambda: coulomb.evaluate(x, q, method="mixed", tolerance=1e-6, threads=2),
@@ -120,8 +121,10 @@ def goal_1e6(x: np.ndarray, q: np.ndarray, e0: np.ndarray, repeat: int) -> dict:
     load = [os.getloadavg()[0]]
     best = {m: float("inf") for m in calls}
     err: dict[str, dict[str, float]] = {}
-    for _ in range(repeat):
+    for turn in range(repeat):
         for m, fn in calls.items():
+            if m == "fmm" and turn >= 3:
+                continue
             t, (_, e) = _timed(fn, 1)
             best[m] = min(best[m], t)
             err[m] = errors(e, e0)
@@ -205,7 +208,7 @@ def run(resolution: str = "coarse") -> dict:
                 **errors(et, e0),
             }
         )
-    goal = goal_1e6(x, q, e0, 5 if full else 2)
+    goal = goal_1e6(x, q, e0, 10 if full else 2)
     info: dict = {}
     coulomb.evaluate(x, q, method="auto", tolerance=1e-6, info=info)
     # regularisation on this geometry
@@ -297,7 +300,8 @@ def main(argv=None) -> int:
         "",
         "## Goal: the tress field to 1e-6 in at most 0.2 s on 2 cores",
         "",
-        f"Best of {g['repeat']} turns each, the engines alternating, load average {g['load'][0]:.1f} "
+        f"Best of {g['repeat']} turns each (fmm3dpy: of {min(3, g['repeat'])}), the engines alternating, "
+        f"load average {g['load'][0]:.1f} "
         f"before and {g['load'][1]:.1f} after: "
         + "; ".join(
             f"{name} {g['seconds'][m]:.3f} s (max err / rms {g['errors'][m]['max_over_rms']:.1e}, "

@@ -893,9 +893,14 @@ PAIRS_PER_SECOND = {"direct": 7.1e8, "mixed": 2.3e9, "mixed_targets": 1.3e9}
 #: fixed and per-point overheads (thread launch, KD-tree ordering or near pairs, FMM tree set-up), s
 OVERHEAD_SECONDS = {"direct": 1e-4, "mixed": 2e-3, "tree": 2e-3, "fmm": 5e-3}
 OVERHEAD_SECONDS_PER_POINT = {"direct": 0.0, "mixed": 5e-7, "tree": 0.0, "fmm": 0.0}
-#: treecode cost per point (sources + targets) at theta = 0.5 and N = 3e4, 2 threads, s;
-#: it grows as theta^-3 and by (1 + log10(N / 3e4)) (measured 3e4 to 1e6)
-TREE_SECONDS_PER_POINT = 1.4e-6
+#: treecode (our FMM, `hairfield.treecode`) cost per point (sources + targets) at
+#: tolerance 1e-3 (theta 0.5), 2 threads, s, from its 1e5 and 1e6 hair-like runs in
+#: validation/bench_coulomb.py (load average 4-5); the model's theta^-3 and
+#: (1 + log10(N / 6e4)) terms are kept
+TREE_SECONDS_PER_POINT = 2.0e-6
+#: "auto" offers the treecode from this tolerance up: its expansion order and theta
+#: are calibrated, and tested on hair-like sets, from 1e-4 up (tests/test_treecode.py)
+TREE_AUTO_MIN_TOLERANCE = 1e-4
 #: measured fmm3dpy wheel (single-threaded) cost per point (sources + targets), s,
 #: at eps 1e-3 and 1e-6, same benchmark; interpolated log-linearly in the digits
 FMM_SECONDS_PER_POINT = {3: 1.0e-5, 6: 3.0e-5}
@@ -953,7 +958,8 @@ def choose_method(n_sources: int, n_targets: int, tolerance: float, *, targets: 
 
     The fastest engine by the measured cost model (`estimate_seconds`) among those
     whose measured error meets the tolerance: ``mixed`` from `MIXED_MIN_TOLERANCE`,
-    ``tree`` and ``fmm`` from `AUTO_FMM_MIN_TOLERANCE`, ``direct`` always. Measured
+    ``fmm`` from `AUTO_FMM_MIN_TOLERANCE`, ``tree`` from `TREE_AUTO_MIN_TOLERANCE`,
+    ``direct`` always. Measured
     crossovers for a sources-only evaluation on hair-like charges (M = N,
     validation/bench_coulomb.py): the fmm3dpy wheel at 1e-3 beats the float64 direct
     sum from N = 2.1e4 and the mixed sum from N = 4.4e4; at 1e-6 from 7.9e4 and
@@ -980,7 +986,9 @@ def choose_method(n_sources: int, n_targets: int, tolerance: float, *, targets: 
     if tolerance >= MIXED_MIN_TOLERANCE and not targets:
         options.append("mixed")
     if tolerance >= AUTO_FMM_MIN_TOLERANCE:
-        options.extend(["tree", "fmm"])
+        options.append("fmm")
+    if tolerance >= TREE_AUTO_MIN_TOLERANCE:
+        options.append("tree")
     return min(options, key=lambda m: estimate_seconds(n_sources, n_targets, m, tolerance))
 
 

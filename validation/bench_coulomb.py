@@ -11,11 +11,16 @@ Where the full float64 direct sum would take too long (large N), the reference a
 its time are taken at a random subset of 2,000 of the charges as targets (the field
 there from all N sources) and the full time is extrapolated from it (marked "est").
 
-The half scalp's 6.4 million charges are not run: the fmm3dpy wheel would need an
-estimated 26-37 GB (issue 3), more than this machine's 24 GB, and a direct sum 4e13
-pairs.
+The large-N part (`large_n`, issue 3's goals) runs 1e5, 1e6 and the half scalp's 6.4
+million charges at tolerance 1e-3 with our FMM (``method="tree"``), the earlier
+Barnes-Hut treecode (loaded from git as the in-run baseline) and the fmm3dpy wheel;
+issue 3 estimated 26-37 GB for the wheel at 6.4 million (more than this machine's 24
+GB), but it was measured at 6.1 GB, so it runs there unless `--fmm-max-n` is lower (a
+skipped engine is listed with the reason in the report). A direct sum there
+would be 4e13 pairs, so errors are measured at 1,000 random charges.
 
 Usage: python validation/bench_coulomb.py [--resolution coarse|medium|full]
+       python validation/bench_coulomb.py --large-n [--sizes 100000,1000000,6400000]
 """
 
 from __future__ import annotations
@@ -226,31 +231,194 @@ def run(resolution: str = "coarse") -> dict:
     }
 
 
-def half_scalp(n: int = 6_400_000, tolerance: float = 1e-3) -> dict:
-    """The half scalp's 6.4 million charges: treecode and fmm3dpy wheel, one run."""
-    x, q = hair_like(n)
+#: the treecode before issue 3's large-N work (a Barnes-Hut treecode with quadrupoles),
+#: run from git as the in-run baseline of `large_n`
+BASELINE_TREE_COMMIT = "fed67c2^"
+#: the fmm3dpy wheel is not run above this N (`--fmm-max-n`): issue 3 estimated 26-37 GB
+#: for it at 6.4e6, more than this machine's 24 GB; measured here 6.1 GB (README), so
+#: by default it runs at the half scalp too
+FMM_MAX_N = 6_400_000
+
+
+def _baseline_tree():
+    """The earlier treecode's module, loaded from git (None, with the reason, if it cannot be)."""
+    import importlib.util
+    import subprocess
+
+    root = Path(__file__).resolve().parents[1]
+    try:
+        src = subprocess.run(
+            ["git", "show", f"{BASELINE_TREE_COMMIT}:hairfield/treecode.py"],
+            cwd=root,
+            check=True,
+            capture_output=True,
+            text=True,
+        ).stdout
+    except (OSError, subprocess.CalledProcessError) as err:
+        return None, f"git show {BASELINE_TREE_COMMIT}:hairfield/treecode.py failed ({err})"
+    # a real file, so that numba can cache its kernels; imported inside the package
+    path = output_dir("bench_coulomb") / "baseline_treecode.py"
+    path.write_text(src)
+    spec = importlib.util.spec_from_file_location("hairfield._treecode_baseline", path)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod  # numba's cache looks the module up by name
+    spec.loader.exec_module(mod)
+    return mod, ""
+
+
+def large_n(
+    sizes=(100_000, 1_000_000, 6_400_000),
+    tolerance: float = 1e-3,
+    baseline: bool = True,
+    fmm_max_n: int = FMM_MAX_N,
+) -> dict:
+    """Large-N goals of issue 3: our FMM (``tree``) against the baselines, in one run.
+
+    For each N of hair-like charges: ``method="tree"`` (our FMM), the earlier
+    Barnes-Hut treecode (from git, `BASELINE_TREE_COMMIT`) and the fmm3dpy wheel
+    (up to `fmm_max_n`), each timed (wall and process CPU seconds), with its peak
+    extra memory (the process's high-water mark, reset before each) and its field
+    error against the float64 direct sum at 1,000 random charges. The load average is
+    recorded before and after every engine.
+    """
+    a = coulomb.DEFAULT_REGULARISATION
+    xw, qw = hair_like(3000, seed=99)
+    coulomb.evaluate(xw, qw, method="tree", tolerance=tolerance)
+    coulomb.evaluate(xw, qw, method="fmm", tolerance=tolerance)
+    old, why_not = _baseline_tree() if baseline else (None, "not asked for")
+    if old is not None:
+        old.tree_raw(xw, qw, None, tolerance, a)
+    rows = []
     rng = np.random.default_rng(2)
-    sub = np.sort(rng.choice(len(q), size=1000, replace=False))
-    t = time.perf_counter()
-    _, e0 = coulomb.evaluate(x, q, x[sub], method="direct")
-    t_ref = (time.perf_counter() - t) * len(q) / len(sub)
-    out = {"N": len(q), "tol": tolerance, "direct_estimate_seconds": t_ref}
-    for m in ("tree", "fmm"):
-        dt, mem, (_, e) = _measure(lambda m=m: coulomb.evaluate(x, q, method=m, tolerance=tolerance))
-        l2, mx = _err(e[sub], e0)
-        out[m] = {"seconds": dt, "memory_mb": mem, "l2": l2, "max_over_rms": mx}
-        del e
-    return out
+    for n in sizes:
+        x, q = hair_like(n)
+        n = len(q)
+        sub = np.sort(rng.choice(n, size=min(n, 1000), replace=False))
+        t = time.perf_counter()
+        _, e0 = coulomb.evaluate(x, q, x[sub], method="direct")
+        t_ref = (time.perf_counter() - t) * n / len(sub)
+        engines = [("tree", "hairfield FMM (method='tree')")]
+        engines.append(("baseline", "earlier Barnes-Hut treecode") if old is not None else ("baseline", None))
+        engines.append(("fmm", "fmm3dpy wheel") if n <= fmm_max_n else ("fmm", None))
+        for key, name in engines:
+            row = {"N": n, "engine": key, "name": name, "tol": tolerance, "direct_estimate_seconds": t_ref}
+            if name is None:
+                row["skipped"] = (
+                    why_not
+                    if key == "baseline"
+                    else f"N > --fmm-max-n = {fmm_max_n:,} (issue 3 estimated 26-37 GB for the wheel at "
+                    "6.4e6, more than this machine's 24 GB)"
+                )
+                rows.append(row)
+                continue
+            stats: dict = {}
+            if key == "baseline":
+
+                def fn(x=x, q=q):
+                    pot, e, _ = old.tree_raw(x, q, None, tolerance, a)
+                    return pot * coulomb.K_COULOMB, e * coulomb.K_COULOMB
+            elif key == "tree":
+
+                def fn(x=x, q=q, stats=stats):
+                    return coulomb.evaluate(x, q, method="tree", tolerance=tolerance, info=stats)
+            else:
+
+                def fn(x=x, q=q):
+                    return coulomb.evaluate(x, q, method="fmm", tolerance=tolerance)
+
+            load0 = os.getloadavg()[0]
+            c0 = time.process_time()
+            dt, mem, (_, e) = _measure(fn)
+            cpu = time.process_time() - c0
+            # the process's peak resident memory during fn (all its arrays, inputs included)
+            row["process_peak_mb"] = _rss_kb("VmHWM:") / 1024
+            l2, mx = _err(e[sub], e0)
+            row.update(seconds=dt, cpu_seconds=cpu, memory_mb=mem, l2=l2, max_over_rms=mx)
+            row["load"] = (load0, os.getloadavg()[0])
+            rows.append(row)
+            del e
+            print(f"N = {n:,} {key}: {dt:.1f} s, {mem:.0f} MB, max err / rms {mx:.2e}", flush=True)
+        del x, q
+    from hairfield import treecode
+
+    p, theta = treecode.expansion_for_tolerance(tolerance)
+    return {
+        "rows": rows,
+        "order": p,
+        "theta": theta,
+        "cpus": os.cpu_count(),
+        "threads": coulomb.numba.get_num_threads(),
+    }
+
+
+def large_n_report(r: dict) -> list[str]:
+    """Markdown lines of a `large_n` result."""
+    table = md_table(
+        [
+            "N",
+            "engine",
+            "wall (s)",
+            "CPU (s)",
+            "peak extra memory (MB)",
+            "process peak (MB)",
+            "L2 rel error",
+            "max err / rms",
+            "load",
+        ],
+        [
+            [f"{x['N']:,}", x["name"] or x["engine"], "skipped: " + x["skipped"], "", "", "", "", "", ""]
+            if "skipped" in x
+            else [
+                f"{x['N']:,}",
+                x["name"],
+                f"{x['seconds']:.2f}",
+                f"{x['cpu_seconds']:.1f}",
+                f"{x['memory_mb']:.0f}",
+                f"{x['process_peak_mb']:.0f}",
+                f"{x['l2']:.2e}",
+                f"{x['max_over_rms']:.2e}",
+                f"{x['load'][0]:.1f} -> {x['load'][1]:.1f}",
+            ]
+            for x in r["rows"]
+        ],
+    )
+    return [
+        "## Large N: our FMM against the baselines (issue 3 goals)",
+        "",
+        f"Hair-like charges, tolerance {r['rows'][0]['tol']:.0e} (our FMM: p = {r['order']}, theta = "
+        f"{r['theta']}), {r['cpus']} CPUs, numba threads {r['threads']} (the fmm3dpy wheel is "
+        "single-threaded); errors against the float64 direct sum at 1,000 random charges. Load "
+        "average before -> after each engine: other jobs shared the machine, compare within the run "
+        "(CPU seconds are the process's, all threads).",
+        "",
+        table,
+        "",
+        "Goals: 1,000,000 charges at 1e-3 in at most 8 s; 6,400,000 in at most 60 s within 8 GB.",
+    ]
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--resolution", default="medium", choices=["coarse", "medium", "full"])
+    ap.add_argument(
+        "--large-n",
+        action="store_true",
+        help="only the large-N part: our FMM, the earlier treecode and the fmm3dpy wheel at 1e5, 1e6 "
+        "and the half scalp's 6.4e6 charges (report_large_n.md)",
+    )
+    ap.add_argument("--sizes", default="100000,1000000,6400000", help="N of the large-N part, comma-separated")
+    ap.add_argument("--fmm-max-n", type=int, default=FMM_MAX_N, help="largest N at which the fmm3dpy wheel runs")
     a = ap.parse_args(argv)
+    d = output_dir("bench_coulomb")
+    if a.large_n:
+        big = large_n(tuple(int(v) for v in a.sizes.split(",")), fmm_max_n=a.fmm_max_n)
+        lines = large_n_report(big)
+        (d / "report_large_n.md").write_text("\n".join(lines) + "\n")
+        print("\n".join(lines))
+        return 0
     r = run(a.resolution)
     if a.resolution == "full":
-        r["half_scalp"] = half_scalp()
-    d = output_dir("bench_coulomb")
+        r["large_n"] = large_n()
 
     def fmt_mem(v):
         return "" if v is None else f"{v:.0f}"
@@ -304,22 +472,11 @@ def main(argv=None) -> int:
         "Goals (issue 3, section 7): a million charges at 1e-3 in at most 8 s; see the tree and fmm rows "
         "at N = 1,000,000 above.",
         "",
-        "The half scalp (6.4 million charges) runs with `--resolution full` (treecode and fmm3dpy "
-        "wheel at 1e-3; a direct sum would be 4e13 pairs).",
+        "The large-N part (1e5, 1e6 and the half scalp's 6.4 million charges: our FMM, the earlier "
+        "treecode and the fmm3dpy wheel) runs with `--resolution full` or `--large-n`.",
     ]
-    if "half_scalp" in r:
-        h = r["half_scalp"]
-        lines += [
-            "",
-            f"Half scalp, {h['N']:,} hair-like charges at {h['tol']:.0e} (errors at 1,000 charges "
-            f"against the float64 sum, which would take about {h['direct_estimate_seconds']:.0f} s in full):",
-        ]
-        for m, name in (("tree", "treecode"), ("fmm", "fmm3dpy wheel")):
-            v = h[m]
-            lines.append(
-                f"- {name}: {v['seconds']:.1f} s, peak extra memory {v['memory_mb']:.0f} MB, "
-                f"L2 error {v['l2']:.2e}, largest error / rms {v['max_over_rms']:.2e}"
-            )
+    if "large_n" in r:
+        lines += [""] + large_n_report(r["large_n"])
     (d / "report.md").write_text("\n".join(lines) + "\n")
     import matplotlib
 

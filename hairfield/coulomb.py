@@ -17,7 +17,7 @@ themselves with the self term excluded. Engines (``method=``):
   ends (Newton's third law) over spatially sorted blocks of 64: block pairs closer
   than 1 mm in float64 with the ball kernel in place, the rest in float32
   (`_mixed_sym_raw`); at separate targets it is one-sided with a float64 KD-tree near
-  list. On the tress 3.2-3.4 times faster than ``direct`` (1.9 times at targets);
+  list. On the tress 3.0-3.4 times faster than ``direct`` (1.9 times at targets);
   measured field error there about 1e-7 of the RMS field (validation/fig3_fmm_accuracy.py).
 - ``"tree"``: our Barnes-Hut treecode with quadrupoles (`hairfield.treecode` says why
   we wrote one), parallel, O(N log N), theta set from the tolerance.
@@ -309,7 +309,7 @@ def _mixed_raw(
     native AVX-512 FMM3D build 0.34 s at 1e-6 on 2 cores), while the float64 direct sum
     is bounded by AVX-512 square roots and divisions (0.43 s). Float32 pair arithmetic
     with the hardware reciprocal square root is several times cheaper per pair, and
-    computing each pair once halves the pairs: the symmetric engine measured 3.2-3.4x
+    computing each pair once halves the pairs: the symmetric engine measured 3.0-3.4x
     faster than the float64 sum in the same runs (validation/fig3_fmm_accuracy.py
     gives the tress's figures, time and error against direct and fmm3dpy). Its error
     is controlled by forming differences relative to a nearby centre in float64 before
@@ -886,7 +886,7 @@ def _check_points(name: str, x: Any) -> FloatArray:
 # 2-core development machine while other jobs kept its load average near 4: absolute
 # figures are pessimistic, the ratios between engines (what "auto" uses) hold.
 #: direct-sum throughput on 2 threads, source-target pairs per second. ``mixed`` at the
-#: charges themselves (the symmetric engine, each pair computed once) measured 3.2-3.4
+#: charges themselves (the symmetric engine, each pair computed once) measured 3.0-3.4
 #: times ``direct`` for N = 1e4 to 3e4 (hair-like charges and the tress, same runs, load
 #: average near 5); at separate targets (one-sided, ``mixed_targets``) 1.9 times
 PAIRS_PER_SECOND = {"direct": 7.1e8, "mixed": 2.3e9, "mixed_targets": 1.3e9}
@@ -905,7 +905,8 @@ TREE_AUTO_MIN_TOLERANCE = 1e-4
 #: at eps 1e-3 and 1e-6, same benchmark; interpolated log-linearly in the digits
 FMM_SECONDS_PER_POINT = {3: 1.0e-5, 6: 3.0e-5}
 #: the mixed engine is offered by "auto" from this tolerance up (its measured error on
-#: the tress: relative L2 3e-8, largest pointwise 6e-7 of the RMS field)
+#: the tress: relative L2 1.1e-8, largest pointwise 1.1e-7 of the RMS field,
+#: validation/fig3_fmm_accuracy.py)
 MIXED_MIN_TOLERANCE = 1e-6
 #: the FMM is offered by "auto" from this tolerance up: below it the near-coincident
 #: tracer pairs of a tress cost FMM3D digits (measured floor about 3e-7 pointwise)

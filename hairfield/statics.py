@@ -12,6 +12,14 @@ segment count. Convergence is judged on the torque residual of every fiber:
 
     max_k |dU/dtheta_k| <= tolerance * T_ref,   T_ref = max(C_max / L, L * sum_m |F_m|)
 
+Fibers that do not interact are minimised in chunks of `DEFAULT_CHUNK` fibers sharing
+one L-BFGS memory (``method="chunks"``), or, when the loads compile (dead loads and the
+head barrier, the contact case), each by its own L-BFGS in numba (``method="fibers"``:
+its own memory of 20 pairs and weak Wolfe line search, Nocedal & Wright Alg. 7.4 with
+Lewis & Overton's bracketing), spread over the cores in threads. Under contact the
+shared memory has to model thousands of unrelated contacts at once (500 iterations for
+2,048 half-scalp fibers) where a fiber alone needs about 35.
+
 Follower loads (configuration dependent, paper Fig. 3 left) have no potential;
 `solve_follower` applies Newton's method to the equilibrium residual with continuation
 in the load.

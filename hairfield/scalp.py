@@ -78,11 +78,11 @@ REGIONS = ("full", "half")
 #: stiffness of the head barrier inside the head, in units of its contact-layer stiffness
 INNER_FACTOR = 1e3
 #: typical energy evaluations of an equilibrium with the head barrier, in rod-evaluation
-#: equivalents: about 480 L-BFGS evaluations per chunk of 2,048 half-scalp fibers
-#: (validation/bench_head.py; gravity alone needs about 60), each costing about 3 rod
-#: evaluations (the solver recomputes the node positions for the potentials, then the
-#: tricubic distance field)
-CONTACT_EVALS = 480 * 3
+#: equivalents: the per-fiber solver (`hairfield.statics`, method "fibers") takes about 42
+#: evaluations per half-scalp fiber, each costing about 3 rod evaluations of CPU (chain,
+#: tricubic distance field, gradient and the fiber's L-BFGS update: 4.6e-7 s per joint),
+#: on 2 cores (measured: 4,096 fibers 8 s of CPU; 65,000 fibers 119 s wall under load)
+CONTACT_EVALS = 42 * 3 // 2
 
 
 # ----------------------------------------------------------------------------- regions

@@ -712,10 +712,9 @@ def _mixed_sym_raw(
     rnear = max(MIXED_NEAR_RADIUS, a) / scale
     # work items: every (row group, column tile) with some block pair bi <= bj; the
     # largest first (the tiles farthest right of a group's rows), for the dynamic schedule
-    items = np.array(
-        [(g, c) for g in range(0, nb, _SYM_ROWS) for c in range(0, nb, _SYM_COLS) if c + _SYM_COLS > g],
-        dtype=np.int64,
-    ).reshape(-1, 2)
+    g, c = np.meshgrid(np.arange(0, nb, _SYM_ROWS), np.arange(0, nb, _SYM_COLS), indexing="ij")
+    keep = c + _SYM_COLS > g
+    items = np.stack([g[keep], c[keep]], axis=1).astype(np.int64)
     items = items[np.argsort(items[:, 0] - items[:, 1], kind="stable")]
     old = numba.get_num_threads()
     if threads is not None:

@@ -557,6 +557,9 @@ def _dot(a, b):  # type: ignore[no-untyped-def]
     return s
 
 
+# numba's on-disk cache of the kernels below is keyed on this file only: after editing the
+# compiled helpers they inline from other modules (rod.chain_fiber, rod.grad_fiber,
+# scalp.barrier_fiber, head.tricubic_at), clear hairfield/__pycache__/statics.*.nbi/nbc.
 @numba.njit(cache=True, nogil=True)
 def _lbfgs_fibers(fibers, joint_off, h, root_pos, root_frame, stiffness, rest_theta, loads, bar, tol, max_iter,
                   theta, nodes, frames, energy, fres, nit, nfev, status):  # type: ignore[no-untyped-def]

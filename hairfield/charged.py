@@ -65,10 +65,16 @@ COUPLINGS = ("auto", "monolithic", "staggered", "split")
 #: iteration twice in a row (measured factors: 0.4-0.5 at the paper's charge, ~1 at 30x)
 SPLIT_STALL_RATIO = 0.8
 #: depth of the Anderson acceleration of the split coupling's outer iteration (0: plain
-#: frozen-field iteration); see `_Anderson`. Off by default: on a 60-fiber tress it cost
-#: one more evaluation at the paper's charge (7 against 6); at 30x it reached 2e-3 in 5
-#: outer iterations instead of 11 but then stalled near 1e-4 like the plain iteration
-SPLIT_ANDERSON_DEPTH = 0
+#: frozen-field iteration); see `_Anderson`. Measured (direct sum, split coupling): a
+#: 1,024-fiber half scalp (50 segments, paper's charge) stalls at a residual of 1.4e-5
+#: without it and reaches 3e-7 in 12 outer iterations with it; a 60-fiber tress needs 6
+#: evaluations either way; at 30x the charge both stall near 1e-4 (`auto` then finishes
+#: monolithically)
+SPLIT_ANDERSON_DEPTH = 4
+#: the Anderson history is dropped when the residual grows by more than this factor (a
+#: reset on any growth, 1.0, kept a 1,024-fiber half scalp, whose residual wobbles by 1 %
+#: per outer iteration near its plateau, from ever building a history)
+ANDERSON_RESET_GROWTH = 2.0
 #: up to this many tracers `auto` finishes monolithically with the float64 direct sum
 AUTO_DIRECT_FINISH_MAX = 60_000
 
@@ -540,7 +546,7 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
                 return eq, outer - 1, residual, change, "torque residual", True, hist
             if stall_exit and slow >= 2:
                 return eq, outer - 1, residual, change, "stalled", False, hist
-            if residual > prev_residual:
+            if residual > ANDERSON_RESET_GROWTH * prev_residual:
                 mixer.reset()  # the history no longer describes the map near here
         f_prev = f_nodes
         # Verlet-style list: rebuilt only when a tracer has moved more than a skin since the

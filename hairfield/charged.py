@@ -75,7 +75,9 @@ SPLIT_ANDERSON_DEPTH = 4
 #: reset on any growth, 1.0, kept a 1,024-fiber half scalp, whose residual wobbles by 1 %
 #: per outer iteration near its plateau, from ever building a history)
 ANDERSON_RESET_GROWTH = 2.0
-#: up to this many tracers `auto` finishes monolithically with the float64 direct sum
+#: up to this many tracers `auto` finishes monolithically with the float64 direct sum;
+#: above it, a monolithic minimisation (one full evaluation per line-search step, with
+#: the engine's noise in its energy) is out of reach and `auto` stays with the split
 AUTO_DIRECT_FINISH_MAX = 60_000
 
 
@@ -299,7 +301,7 @@ def solve_charged(
             elif coupling in ("split", "auto"):
                 eq, outer, residual, force_change, crit, ok, hist = _split(
                     system, coul, theta, grav, tolerance, max_iterations, max_outer, near_radius, potentials,
-                    histories, stall_exit=coupling == "auto", group_size=group_size,
+                    histories, stall_exit=coupling == "auto" and len(coul.charges) <= AUTO_DIRECT_FINISH_MAX, group_size=group_size,
                     anderson=anderson)
                 theta = eq.theta
                 nit += outer

@@ -427,7 +427,9 @@ def run(
             "stiffness": mat.stiffness.tolist(),
         },
         "solver": {
-            "method": "L-BFGS-B (scipy), scaled exponential-map coordinates",
+            "method": ("L-BFGS per fiber (compiled, hairfield.statics), scaled exponential-map coordinates"
+                       if getattr(eq, "method", "chunks") == "fibers"
+                       else "L-BFGS-B (scipy), scaled exponential-map coordinates"),
             "tolerance": sc.solver.tolerance,
             "residual": eq.residual,
             "iterations": eq.nit,

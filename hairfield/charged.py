@@ -274,6 +274,20 @@ def solve_charged(
     coul = CoulombPotential(tracers, method=method, tolerance=coulomb_tolerance, regularisation=regularisation)
     grav = system.gravity_forces()
     theta = system.rest_theta.copy()
+    if coupling in ("split", "auto"):
+        # Start from the uncharged equilibrium: at the paper's charge the electric force is
+        # ~1 % of the weight, and without Coulomb the loads are separable, so the fast
+        # per-fiber solver of `hairfield.statics` does the large first move (hair falling
+        # onto the head) that the coupled inner solve would otherwise do (measured on a
+        # 4,096-fiber half scalp: 300 coupled L-BFGS iterations in the first outer step)
+        from .scalp import HeadBarrier
+
+        t_w = time.perf_counter()
+        eq0 = solve_equilibrium(system, tolerance=max(tolerance, 1e-4), max_iterations=max_iterations,
+                                potentials=[p for p in potentials if isinstance(p, HeadBarrier)])
+        if np.all(np.isfinite(eq0.theta)):
+            theta = eq0.theta
+        log.info("warm start from the uncharged equilibrium: %d iterations, %.1f s", eq0.nit, time.perf_counter() - t_w)
     nit = 0
     step_log: list[dict[str, Any]] = []
     energies: list[float] = []

@@ -14,7 +14,7 @@ direct sum, all in one run:
 
 It also reports what the close-pair regularisation does on this geometry.
 
-Usage: python validation/fig3_fmm_accuracy.py [--resolution coarse|full]
+Usage: python validation/fig3_fmm_accuracy.py [--resolution coarse|full] [--goal-only]
 """
 
 from __future__ import annotations
@@ -139,6 +139,24 @@ def goal_1e6(x: np.ndarray, q: np.ndarray, e0: np.ndarray, repeat: int) -> dict:
     }
 
 
+def _goal_lines(g: dict, n: int) -> list[str]:
+    """The markdown section of the 1e-6 goal (`goal_1e6`'s result) for n tracers."""
+    return [
+        "## Goal: the tress field to 1e-6 in at most 0.2 s on 2 cores",
+        "",
+        f"{n:,} tracers. Best of {g['repeat']} turns each (fmm3dpy: of {min(3, g['repeat'])}), the engines "
+        f"alternating, load average {g['load'][0]:.1f} before and {g['load'][1]:.1f} after: "
+        + "; ".join(
+            f"{name} {g['seconds'][m]:.3f} s (max err / rms {g['errors'][m]['max_over_rms']:.1e}, "
+            f"L2 {g['errors'][m]['l2']:.1e})"
+            for m, name in (("mixed", "mixed"), ("direct", "direct float64"), ("fmm", "fmm3dpy eps 1e-6"))
+        )
+        + f". Goal {'met' if g['met'] else 'not met'}: mixed is "
+        f"{g['seconds']['direct'] / g['seconds']['mixed']:.1f}x faster than direct and "
+        f"{g['seconds']['fmm'] / g['seconds']['mixed']:.1f}x faster than fmm3dpy at 1e-6.",
+    ]
+
+
 def run(resolution: str = "coarse") -> dict:
     full = resolution != "coarse"
     repeat = 3 if full else 1
@@ -253,12 +271,25 @@ def run(resolution: str = "coarse") -> dict:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--resolution", default="full", choices=["coarse", "full"])
+    ap.add_argument(
+        "--goal-only",
+        action="store_true",
+        help="time only the 1e-6 goal (mixed, direct, fmm3dpy alternating; 10 turns), a minute",
+    )
     a = ap.parse_args(argv)
-    r = run(a.resolution)
     d = output_dir("fig3_fmm_accuracy")
+    if a.goal_only:
+        x, q = tress_tracers()
+        for m in ("direct", "mixed"):
+            coulomb.evaluate(x[:100], q[:100], method=m)
+        _, e0 = coulomb.evaluate(x, q, method="direct")
+        text = "\n".join(_goal_lines(goal_1e6(x, q, e0, 10), len(q)))
+        (d / "goal.md").write_text(text + "\n")
+        print(text)
+        return 0
+    r = run(a.resolution)
     rows = r["rows"]
     reg = r["regularisation"]
-    g = r["goal"]
     lines = [
         "# Fig. 3 (right): Coulomb field time and error against tolerance",
         "",
@@ -298,19 +329,7 @@ def main(argv=None) -> int:
         "",
         f'`method="auto"` at tolerance 1e-6 picks `{r["auto_1e6"]}` ({r["auto_1e6_seconds"]:.3f} s).',
         "",
-        "## Goal: the tress field to 1e-6 in at most 0.2 s on 2 cores",
-        "",
-        f"Best of {g['repeat']} turns each (fmm3dpy: of {min(3, g['repeat'])}), the engines alternating, "
-        f"load average {g['load'][0]:.1f} "
-        f"before and {g['load'][1]:.1f} after: "
-        + "; ".join(
-            f"{name} {g['seconds'][m]:.3f} s (max err / rms {g['errors'][m]['max_over_rms']:.1e}, "
-            f"L2 {g['errors'][m]['l2']:.1e})"
-            for m, name in (("mixed", "mixed"), ("direct", "direct float64"), ("fmm", "fmm3dpy eps 1e-6"))
-        )
-        + f". Goal {'met' if g['met'] else 'not met'}: mixed is "
-        f"{g['seconds']['direct'] / g['seconds']['mixed']:.1f}x faster than direct and "
-        f"{g['seconds']['fmm'] / g['seconds']['mixed']:.1f}x faster than fmm3dpy at 1e-6.",
+        *_goal_lines(r["goal"], r["tracers"]),
         "",
         "Paper: mean direction deviation 1e-2 rad with two expansion terms down to 1e-9 rad; "
         "largest mean magnitude deviation 0.3 %.",

@@ -825,11 +825,11 @@ class _Tree:
         self.xt = np.ascontiguousarray(self.x.T)
 
     def tasks(self, threads: int, per_thread: int) -> IntArray:
-        """Disjoint subtrees covering every leaf, about TASKS_PER_THREAD per thread.
+        """Disjoint subtrees covering every leaf, about `per_thread` per thread.
 
-        The topmost boxes of at most n / (TASKS_PER_THREAD threads) points (or leaves),
-        largest first and dealt round-robin so that numba's static split of the
-        parallel loop gives every thread a similar mix.
+        The topmost boxes of at most n / (per_thread threads) points (or leaves),
+        largest first (`tree_raw` hands them out one at a time) and dealt round-robin,
+        so that even a static split of the loop gives every thread a similar mix.
         """
         npts = self.end - self.start
         cut = max(1, len(self.w) // (per_thread * threads))
@@ -937,13 +937,10 @@ TARGET_RADIUS_WEIGHT = 2.0
 #: below the tolerance, and it runs about 3x faster than the float64 near field
 NEAR32_MIN_TOLERANCE = 3e-4
 
-_TABLES: dict[int, _Tables] = {}
-
-
+@functools.lru_cache(maxsize=16)
 def _tables(p: int) -> _Tables:
-    if p not in _TABLES:
-        _TABLES[p] = _Tables(p)
-    return _TABLES[p]
+    """The multi-index tables of order p, built once."""
+    return _Tables(p)
 
 
 def _far_field(

@@ -41,10 +41,14 @@ both ways is summed once for both leaves (Newton's third law: 35 % fewer pair
 evaluations at 1e6 hair charges). Below `NEAR32_MIN_TOLERANCE` the near field is
 float64 with the caller's close-pair correction.
 
-Measured on 1e6 hair-like charges (validation/bench_coulomb.py `hair_like`, p = 5,
-theta = 0.5, 2 threads): 22,000 leaves of 46 points, 7.0e6 M2L (about 250 ns each on
-one core at p = 5) and 3.2e9 near pairs, 5.2 CPU seconds in all: near field 45 %,
-M2L 40 %, tree, moments, walk and L2P 15 %. Leaf sizes 96-256 change it by < 5 %.
+Measured on 1e6 hair-like charges (validation/bench_coulomb.py `hair_like`, theta =
+0.5): 22,000 leaves of 46 points, 7.0e6 M2L (about 250 ns each on one core at p = 5,
+420 ns at p = 6) and 3.2e9 near pairs; 4.8 CPU seconds in all at p = 5 (near field
+45 %, M2L 40 %, tree, moments, walk and L2P 15 %) and 6.2-6.7 at p = 6, the choice for
+1e-3. Leaf sizes 96-256 change it by < 5 %. Against the fmm3dpy wheel and the earlier
+treecode in one run (load 4-5): 1e6 charges at 1e-3 in 15.4 s (wheel 27.6 s, earlier
+treecode 46.6 s), the half scalp's 6.4e6 in 60 s and 1.5 GB (wheel 165 s and 6.6 GB,
+earlier treecode 405 s); largest errors 6.6e-5 and 5.1e-5 of the RMS field.
 
 `expansion_for_tolerance` picks (p, theta) for a requested tolerance from a measured
 calibration (`CALIBRATION`) and cost model; tests/test_treecode.py checks the result.
@@ -936,6 +940,7 @@ TARGET_RADIUS_WEIGHT = 2.0
 #: applied inside it): its rounding, about 1e-5 of the field next to a fiber, is far
 #: below the tolerance, and it runs about 3x faster than the float64 near field
 NEAR32_MIN_TOLERANCE = 3e-4
+
 
 @functools.lru_cache(maxsize=16)
 def _tables(p: int) -> _Tables:

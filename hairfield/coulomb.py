@@ -885,7 +885,7 @@ def _check_points(name: str, x: Any) -> FloatArray:
 # 2-core development machine while other jobs kept its load average near 4: absolute
 # figures are pessimistic, the ratios between engines (what "auto" uses) hold.
 #: direct-sum throughput on 2 threads, source-target pairs per second. ``mixed`` at the
-#: charges themselves (the symmetric engine, each pair computed once) measured 3.0-3.4
+#: charges themselves (the symmetric engine, each pair computed once) measured 3.0-3.5
 #: times ``direct`` for N = 1e4 to 3e4 (hair-like charges and the tress, same runs, load
 #: average near 5); at separate targets (one-sided, ``mixed_targets``) 1.9 times
 PAIRS_PER_SECOND = {"direct": 7.1e8, "mixed": 2.5e9, "mixed_targets": 1.3e9}
@@ -963,7 +963,9 @@ def choose_method(n_sources: int, n_targets: int, tolerance: float, *, targets: 
     crossovers for a sources-only evaluation on hair-like charges (M = N,
     validation/bench_coulomb.py): the fmm3dpy wheel at 1e-3 beats the float64 direct
     sum from N = 2.1e4 and the mixed sum from N = 4.4e4; at 1e-6 from 7.9e4 and
-    1.5e5; our treecode beats the wheel at 1e-3 up to N = 2.0e5.
+    1.5e5; our treecode beats the wheel at 1e-3 up to N = 2.0e5. (The mixed figures
+    are of the earlier one-sided mixed engine; for the symmetric one the cost model
+    puts them at N = 4.7e4 and 1.5e5, and its crossover with ``direct`` at 1.9e3.)
 
     Parameters
     ----------

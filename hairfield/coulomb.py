@@ -391,7 +391,8 @@ _SYM_SPAN = 4
 _SYM_STRIDE = _SYM_BLOCK * _SYM_SPAN
 #: a block pair is "near" (float64) when its boxes are closer than this fraction of the
 #: larger box, as well as when closer than `MIXED_NEAR_RADIUS`: it bounds the float32
-#: rounding of a far pair's difference, relative to its distance, by about 11 ulp
+#: rounding of a far pair's difference, relative to its distance, by about 11 times
+#: float32's unit roundoff (7e-7) whatever the cloud (the tress: 1 mm decides)
 MIXED_NEAR_BOX_FRACTION = 0.1
 
 

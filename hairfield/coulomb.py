@@ -19,8 +19,8 @@ themselves with the self term excluded. Engines (``method=``):
   (`_mixed_sym_raw`); at separate targets it is one-sided with a float64 KD-tree near
   list. On the tress 3.0-3.4 times faster than ``direct`` (1.9 times at targets);
   measured field error there about 1e-7 of the RMS field (validation/fig3_fmm_accuracy.py).
-- ``"tree"``: our Barnes-Hut treecode with quadrupoles (`hairfield.treecode` says why
-  we wrote one), parallel, O(N log N), theta set from the tolerance.
+- ``"tree"``: our Cartesian fast multipole method (`hairfield.treecode` says why we
+  wrote one), parallel, expansion order and opening angle set from the tolerance.
 - ``"fmm"``: the fast multipole method of FMM3D (`fmm3dpy.lfmm3d`), wrapped in one
   adapter, `_fmm_raw`, that handles its (3, n) layout, its 1/(4 pi r) kernel, the sign
   of its gradient and its error code.

@@ -75,6 +75,11 @@ SPLIT_ANDERSON_DEPTH = 4
 #: reset on any growth, 1.0, kept a 1,024-fiber half scalp, whose residual wobbles by 1 %
 #: per outer iteration near its plateau, from ever building a history)
 ANDERSON_RESET_GROWTH = 2.0
+#: above AUTO_DIRECT_FINISH_MAX tracers `auto` gives up (status "stalled", not converged)
+#: after this many outer iterations in a row that shrink the residual by less than
+#: SPLIT_STALL_RATIO: a 4,096-fiber half scalp with the FMM at 1e-3 levelled off near 4e-4
+#: and would have spent its 50 outer iterations (an hour) there
+SPLIT_STALL_LIMIT_LARGE = 4
 #: up to this many tracers `auto` finishes monolithically with the float64 direct sum;
 #: above it, a monolithic minimisation (one full evaluation per line-search step, with
 #: the engine's noise in its energy) is out of reach and `auto` stays with the split
@@ -313,14 +318,16 @@ def solve_charged(
                 crit = "torque residual" if ok else "max_iterations"
                 outer = eq.nit
             elif coupling in ("split", "auto"):
+                small = len(coul.charges) <= AUTO_DIRECT_FINISH_MAX
                 eq, outer, residual, force_change, crit, ok, hist = _split(
                     system, coul, theta, grav, tolerance, max_iterations, max_outer, near_radius, potentials,
-                    histories, stall_exit=coupling == "auto" and len(coul.charges) <= AUTO_DIRECT_FINISH_MAX, group_size=group_size,
+                    histories, stall_exit=coupling == "auto",
+                    stall_limit=2 if small else SPLIT_STALL_LIMIT_LARGE, group_size=group_size,
                     anderson=anderson)
                 theta = eq.theta
                 nit += outer
                 energies.extend(hist)
-                if coupling == "auto" and not ok and np.all(np.isfinite(theta)):
+                if coupling == "auto" and not ok and small and np.all(np.isfinite(theta)):
                     # strong charge: the far field is collectively stiff, finish monolithically. The
                     # line search needs an energy free of engine noise: float64 direct sum where affordable.
                     n_tr = len(coul.charges)
@@ -365,6 +372,9 @@ def solve_charged(
         message = f"converged ({criterion}): residual {residual:.2e} <= {tolerance:.1e}"
     else:
         message = f"not converged ({criterion}): residual {residual:.2e} > {tolerance:.1e}"
+        if criterion == "stalled":
+            message += (f"; the outer iteration stopped contracting (a floor set by the Coulomb engine's error at "
+                        f"tolerance {coulomb_tolerance:g}, or close pairs beyond near_radius = {near_radius:g} m)")
         warnings.warn(message, ConvergenceWarning, stacklevel=2)
     if not np.all(np.isfinite(eq.nodes)):
         success = False
@@ -510,7 +520,7 @@ class NearField:
 
 
 def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near_radius, potentials,  # type: ignore[no-untyped-def]
-           histories, stall_exit=False, group_size=None, anderson=None):
+           histories, stall_exit=False, group_size=None, anderson=None, stall_limit=2):
     """Exact near field inside the minimisation, frozen far field between outer iterations.
 
     Why: the stiff part of the Coulomb coupling is the few close pairs between
@@ -560,7 +570,7 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
                 return eq, outer - 1, residual, change, "diverged", False, hist
             if residual <= tolerance:
                 return eq, outer - 1, residual, change, "torque residual", True, hist
-            if stall_exit and slow >= 2:
+            if stall_exit and slow >= stall_limit:
                 return eq, outer - 1, residual, change, "stalled", False, hist
             if residual > ANDERSON_RESET_GROWTH * prev_residual:
                 mixer.reset()  # the history no longer describes the map near here

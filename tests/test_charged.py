@@ -233,3 +233,21 @@ def test_anderson_acceleration_solves_a_slow_linear_fixed_point():
     assert steps(3) <= 8
     with pytest.raises(ValueError, match="anderson depth"):
         _Anderson(-1)
+
+
+def test_auto_on_a_large_scene_stops_loudly_when_the_split_stalls(monkeypatch):
+    # above AUTO_DIRECT_FINISH_MAX tracers there is no monolithic finish: a stalled outer
+    # iteration must end as "stalled", not converged, with the likely cause in the message,
+    # long before max_outer (100x the paper's charge on 8 fibers stalls; the small-scene
+    # path finishes it monolithically)
+    import hairfield.charged as ch
+
+    s = _tress(8, 30)
+    tm = tracer_map_for_system(s, line_density=LAMBDA * 100, tracer_density=330)
+    small = solve_charged(s, tm, coupling="auto", method="direct")
+    assert small.success and "monolithic" in small.criterion
+    monkeypatch.setattr(ch, "AUTO_DIRECT_FINISH_MAX", 0)
+    with pytest.warns(ConvergenceWarning, match="stopped contracting"):
+        r = solve_charged(s, tm, coupling="auto", method="direct", max_outer=50)
+    assert not r.success and r.criterion == "stalled"
+    assert r.coulomb_evaluations < 25 and r.residual > 1e-7

@@ -319,14 +319,22 @@ def solve_charged(
                 outer = eq.nit
             elif coupling in ("split", "auto"):
                 small = len(coul.charges) <= AUTO_DIRECT_FINISH_MAX
+                split_state: dict[str, Any] = {}
                 eq, outer, residual, force_change, crit, ok, hist = _split(
                     system, coul, theta, grav, tolerance, max_iterations, max_outer, near_radius, potentials,
                     histories, stall_exit=coupling == "auto",
                     stall_limit=2 if small else SPLIT_STALL_LIMIT_LARGE, group_size=group_size,
-                    anderson=anderson)
+                    anderson=anderson, state=split_state)
                 theta = eq.theta
                 nit += outer
                 energies.extend(hist)
+                if coupling == "auto" and not ok and not small and crit == "stalled" and "t_ref" in split_state:
+                    eq2, residual2, ok2, n_local = _local_finish(system, coul, eq, grav, potentials, tolerance,
+                                                                 max_iterations, split_state)
+                    if residual2 < residual:
+                        eq, residual, ok, theta = eq2, residual2, ok2, eq2.theta
+                        crit = "torque residual (split, then local finish)" if ok else "stalled"
+                    log.info("local finish of %d fibers: residual %.2e", n_local, residual2)
                 if coupling == "auto" and not ok and small and np.all(np.isfinite(theta)):
                     # strong charge: the far field is collectively stiff, finish monolithically. The
                     # line search needs an energy free of engine noise: float64 direct sum where affordable.
@@ -481,6 +489,58 @@ class _Anderson:
         return u
 
 
+def _local_finish(system, coul, eq, grav, potentials, tolerance, max_iterations, state):  # type: ignore[no-untyped-def]
+    """Finish the few fibers a stalled split leaves above tolerance, with the rest held.
+
+    Why: on a half scalp the residual that stops contracting sits on a handful of soft
+    fibers (1,024 fibers: 23 above 1e-7, in one clump near the midline), while a
+    monolithic finish of the whole head is out of reach. The fibers above tolerance and
+    every fiber sharing a close pair with them are minimised together, monolithically,
+    with their mutual Coulomb energy exact (float64 direct sum over their tracers) and
+    the field of all other tracers frozen at its last full evaluation (dead loads).
+    A fresh full evaluation then judges the result, as everywhere in this module.
+
+    Returns (EquilibriumResult of the whole system, residual, converged, fibers solved).
+    """
+    from .statics import _restricted, _subsystem_of
+    from .tracers import TracerMap
+
+    tm = coul.tracers
+    fres, pairs, t_ref = state["fiber_residual"], state["pairs"], state["t_ref"]
+    bad = fres > tolerance
+    tf = np.asarray(tm.fiber)
+    fi, fj = tf[pairs[:, 0]], tf[pairs[:, 1]]
+    fibers = np.unique(np.concatenate([np.flatnonzero(bad), fj[bad[fi]], fi[bad[fj]]])).astype(np.int64)
+    sub, js, ns = _subsystem_of(system, fibers)
+    toff = np.asarray(tm.offsets)
+    tr = np.concatenate([np.arange(toff[f], toff[f + 1]) for f in fibers])
+    cnt = np.array([toff[f + 1] - toff[f] for f in fibers])
+    sub_map = TracerMap(matrix=tm.matrix[tr][:, ns].tocsr(), charges=np.asarray(tm.charges)[tr],
+                        fiber=np.repeat(np.arange(len(fibers)), cnt), offsets=np.concatenate([[0], np.cumsum(cnt)]),
+                        arc_length=np.asarray(tm.arc_length)[tr])
+    own = CoulombPotential(sub_map, scale=coul.scale, method="direct", regularisation=coul.regularisation)
+    q = coul.charges
+    _, _, e_own = own.fields(eq.nodes[ns])
+    e_ext = coul.last["field"][tr] - e_own  # the field of all other tracers, frozen
+    f_ext = np.asarray(sub_map.to_nodes(q[tr][:, None] * e_ext))
+    pots = [_restricted(p, ns, system.n_nodes) for p in potentials]
+    r = solve_equilibrium(sub, external_forces=f_ext, theta0=eq.theta[js], tolerance=0.5 * tolerance,
+                          max_iterations=max_iterations, potentials=[own, *pots], chunk=None)
+    theta = eq.theta.copy()
+    theta[js] = r.theta
+    nodes, frames = system.positions(theta)
+    _, _, e_full = coul.fields(nodes)
+    forces = grav + np.asarray(tm.to_nodes(q[:, None] * e_full))
+    for p in potentials:
+        forces = forces - p(nodes)[1]
+    residual, fr = _total_residual(system, theta, forces, t_ref)
+    ok = residual <= tolerance
+    out = EquilibriumResult(success=ok, message="converged" if ok else "not converged", nit=eq.nit + r.nit,
+                            nfev=eq.nfev + r.nfev, residual=residual, energy=eq.energy, theta=theta, nodes=nodes,
+                            frames=frames, fiber_residual=fr, seconds=eq.seconds + r.seconds, history=[])
+    return out, residual, ok, len(fibers)
+
+
 class NearField:
     """Exact Coulomb energy of a fixed list of close tracer pairs.
 
@@ -520,7 +580,7 @@ class NearField:
 
 
 def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near_radius, potentials,  # type: ignore[no-untyped-def]
-           histories, stall_exit=False, group_size=None, anderson=None, stall_limit=2):
+           histories, stall_exit=False, group_size=None, anderson=None, stall_limit=2, state=None):
     """Exact near field inside the minimisation, frozen far field between outer iterations.
 
     Why: the stiff part of the Coulomb coupling is the few close pairs between
@@ -560,7 +620,9 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
             t_ref = reference_torque(system, forces)
         if outer > 1:
             prev_residual = residual
-            residual, _ = _total_residual(system, theta, forces, t_ref)
+            residual, fres = _total_residual(system, theta, forces, t_ref)
+            if state is not None:
+                state.update(t_ref=t_ref, fiber_residual=fres, pairs=pairs)
             # stalled: the far field is collectively too stiff for the frozen iteration
             slow = slow + 1 if residual > SPLIT_STALL_RATIO * prev_residual else 0
             scale = float(np.abs(f_nodes).max()) or 1.0

@@ -235,11 +235,12 @@ def test_anderson_acceleration_solves_a_slow_linear_fixed_point():
         _Anderson(-1)
 
 
-def test_auto_on_a_large_scene_stops_loudly_when_the_split_stalls(monkeypatch):
-    # above AUTO_DIRECT_FINISH_MAX tracers there is no monolithic finish: a stalled outer
-    # iteration must end as "stalled", not converged, with the likely cause in the message,
-    # long before max_outer (100x the paper's charge on 8 fibers stalls; the small-scene
-    # path finishes it monolithically)
+def test_auto_on_a_large_scene_finishes_locally_or_stops_loudly(monkeypatch):
+    # above AUTO_DIRECT_FINISH_MAX tracers there is no monolithic finish of the whole set:
+    # a stalled split hands the fibers above tolerance (and their close neighbours) to a
+    # local monolithic finish; if that fails too, the result is "stalled", not converged,
+    # with the likely cause in the message, long before max_outer. 100x the paper's charge
+    # on 8 fibers stalls the split.
     import hairfield.charged as ch
 
     s = _tress(8, 30)
@@ -247,7 +248,18 @@ def test_auto_on_a_large_scene_stops_loudly_when_the_split_stalls(monkeypatch):
     small = solve_charged(s, tm, coupling="auto", method="direct")
     assert small.success and "monolithic" in small.criterion
     monkeypatch.setattr(ch, "AUTO_DIRECT_FINISH_MAX", 0)
+    r = solve_charged(s, tm, coupling="auto", method="direct", max_outer=50)
+    assert r.success and r.criterion == "torque residual (split, then local finish)"
+    assert r.residual <= 1e-7 and r.coulomb_evaluations < 25
+    # the residual is judged with fresh full forces: recompute it independently
+    from hairfield.charged import _total_residual
+    from hairfield.statics import reference_torque
+
+    pot = CoulombPotential(tm, method="direct")
+    _, _, e = pot.fields(r.equilibrium.nodes)
+    forces = s.gravity_forces() + tm.to_nodes(tm.charges[:, None] * e)
+    res, _ = _total_residual(s, r.equilibrium.theta, forces, reference_torque(s, forces))
+    assert res < 1e-6
     with pytest.warns(ConvergenceWarning, match="stopped contracting"):
-        r = solve_charged(s, tm, coupling="auto", method="direct", max_outer=50)
-    assert not r.success and r.criterion == "stalled"
-    assert r.coulomb_evaluations < 25 and r.residual > 1e-7
+        bad = solve_charged(s, tm, coupling="auto", method="direct", max_outer=50, max_iterations=3)
+    assert not bad.success and bad.criterion == "stalled"

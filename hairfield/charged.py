@@ -288,8 +288,10 @@ def solve_charged(
         from .scalp import HeadBarrier
 
         t_w = time.perf_counter()
-        eq0 = solve_equilibrium(system, tolerance=max(tolerance, 1e-4), max_iterations=max_iterations,
-                                potentials=[p for p in potentials if isinstance(p, HeadBarrier)])
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", ConvergenceWarning)  # only an initial guess
+            eq0 = solve_equilibrium(system, tolerance=max(tolerance, 1e-4), max_iterations=max_iterations,
+                                    potentials=[p for p in potentials if isinstance(p, HeadBarrier)])
         if np.all(np.isfinite(eq0.theta)):
             theta = eq0.theta
         log.info("warm start from the uncharged equilibrium: %d iterations, %.1f s", eq0.nit, time.perf_counter() - t_w)

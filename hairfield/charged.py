@@ -340,9 +340,8 @@ def solve_charged(
                 if coupling == "auto" and not ok and small and np.all(np.isfinite(theta)):
                     # strong charge: the far field is collectively stiff, finish monolithically. The
                     # line search needs an energy free of engine noise: float64 direct sum where affordable.
-                    n_tr = len(coul.charges)
                     fin = coul
-                    if coul.method != "direct" and n_tr <= AUTO_DIRECT_FINISH_MAX:
+                    if coul.method != "direct":
                         fin = CoulombPotential(tracers, scale=coul.scale, method="direct", tolerance=coul.tolerance,
                                                regularisation=coul.regularisation)
                     eq = solve_equilibrium(system, theta0=theta, tolerance=tolerance, max_iterations=max_iterations,
@@ -505,7 +504,6 @@ def _local_finish(system, coul, eq, grav, potentials, tolerance, max_iterations,
     Returns (EquilibriumResult of the whole system, residual, converged, fibers solved).
     """
     from .statics import _restricted, _subsystem_of
-    from .tracers import TracerMap
 
     tm = coul.tracers
     fres, pairs, t_ref = state["fiber_residual"], state["pairs"], state["t_ref"]
@@ -514,12 +512,7 @@ def _local_finish(system, coul, eq, grav, potentials, tolerance, max_iterations,
     fi, fj = tf[pairs[:, 0]], tf[pairs[:, 1]]
     fibers = np.unique(np.concatenate([np.flatnonzero(bad), fj[bad[fi]], fi[bad[fj]]])).astype(np.int64)
     sub, js, ns = _subsystem_of(system, fibers)
-    toff = np.asarray(tm.offsets)
-    tr = np.concatenate([np.arange(toff[f], toff[f + 1]) for f in fibers])
-    cnt = np.array([toff[f + 1] - toff[f] for f in fibers])
-    sub_map = TracerMap(matrix=tm.matrix[tr][:, ns].tocsr(), charges=np.asarray(tm.charges)[tr],
-                        fiber=np.repeat(np.arange(len(fibers)), cnt), offsets=np.concatenate([[0], np.cumsum(cnt)]),
-                        arc_length=np.asarray(tm.arc_length)[tr])
+    sub_map, tr = tm.subset(fibers, ns)
     own = CoulombPotential(sub_map, scale=coul.scale, method="direct", regularisation=coul.regularisation)
     q = coul.charges
     _, _, e_own = own.fields(eq.nodes[ns])
@@ -543,6 +536,23 @@ def _local_finish(system, coul, eq, grav, potentials, tolerance, max_iterations,
     return out, residual, ok, len(fibers)
 
 
+def _pair_terms(d: FloatArray, qq: FloatArray, a: float) -> tuple[float, FloatArray]:
+    """Energy (J) of pairs at separations d (P, 3) with charge products qq (P,), and the
+    force on the first of each pair from the second (P, 3), N: the regularised kernel of
+    `hairfield.coulomb.regularised_kernel` (repulsive for like charges)."""
+    from .coulomb import K_COULOMB, regularised_kernel
+
+    if len(d) == 0:
+        return 0.0, np.zeros((0, 3))
+    big_g, small_g = regularised_kernel(np.sqrt(np.einsum("ij,ij->i", d, d)), a)
+    return K_COULOMB * float(qq @ big_g), (K_COULOMB * qq * small_g)[:, None] * d
+
+
+def _gather(index: NDArray[np.int64], f: FloatArray, m: int) -> FloatArray:
+    """(m, 3) sums of the rows of f (P, 3) by their target index (P,)."""
+    return np.stack([np.bincount(index, weights=f[:, c], minlength=m) for c in range(3)], axis=1)
+
+
 class NearField:
     """Exact Coulomb energy of a fixed list of close tracer pairs.
 
@@ -563,18 +573,8 @@ class NearField:
 
     def tracer_forces(self, pos: FloatArray) -> tuple[float, FloatArray]:
         """Energy (J) and forces (M, 3) on the tracers from the listed pairs."""
-        from .coulomb import K_COULOMB, regularised_kernel
-
-        d = pos[self.i] - pos[self.j]
-        r = np.sqrt(np.einsum("ij,ij->i", d, d))
-        big_g, small_g = regularised_kernel(r, self.a)
-        energy = K_COULOMB * float(self.qq @ big_g)
-        fij = (K_COULOMB * self.qq * small_g)[:, None] * d  # force on i from j (repulsive for like charges)
-        f = np.zeros((self.m, 3))
-        for c in range(3):
-            f[:, c] = np.bincount(self.i, weights=fij[:, c], minlength=self.m) - np.bincount(
-                self.j, weights=fij[:, c], minlength=self.m)
-        return energy, f
+        energy, fij = _pair_terms(pos[self.i] - pos[self.j], self.qq, self.a)
+        return energy, _gather(self.i, fij, self.m) - _gather(self.j, fij, self.m)
 
     def __call__(self, nodes: FloatArray) -> tuple[float, FloatArray]:
         e, f = self.tracer_forces(self.tracers.positions(nodes))
@@ -656,7 +656,7 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
         ratio = float(np.min(t_ref / reference_torque(system, forces)))
         inner_tol *= min(1.0, max(ratio, INNER_RATIO_FLOOR))
         if system.n_fibers > group_size:
-            eq = _grouped_inner(system, coul.tracers, theta, f_far_nodes, pos, q, a, pairs,
+            eq = _grouped_inner(system, coul.tracers, theta, nodes, f_far_nodes, pos, q, a, pairs,
                                 potentials, inner_tol, max_iterations, group_size)
         else:
             eq = solve_equilibrium(system, external_forces=f_far_nodes, theta0=theta, tolerance=inner_tol,
@@ -704,19 +704,17 @@ def fiber_groups(system: RodSystem, nodes: FloatArray, size: int) -> list[NDArra
     no = system.node_offsets
     cnt = np.diff(no).astype(np.float64)
     cen = np.add.reduceat(nodes, no[:-1], axis=0) / cnt[:, None]
+    from .treecode import _LEVELS, _morton
+
     lo = cen.min(axis=0)
     ext = float(np.max(cen.max(axis=0) - lo)) or 1.0
-    cell = np.minimum((cen - lo) / ext * 1023.0, 1023.0).astype(np.uint64)
-    code = np.zeros(len(cen), dtype=np.uint64)
-    for bit in range(10):
-        for ax in range(3):
-            code |= ((cell[:, ax] >> np.uint64(bit)) & np.uint64(1)) << np.uint64(3 * bit + ax)
+    code = _morton(np.ascontiguousarray(cen), lo, (1 << _LEVELS) / ext)  # clamps to the grid
     order = np.argsort(code, kind="stable").astype(np.int64)
     n_groups = -(-len(order) // size)
     return [np.sort(g) for g in np.array_split(order, n_groups)]
 
 
-class _GroupNear:
+class _GroupNear(NearField):
     """Close-pair energy of one group of fibers with the tracers outside it held fixed.
 
     E = k sum_(i<j, both in the group) q_i q_j G_a(|p_i - p_j|)
@@ -725,40 +723,19 @@ class _GroupNear:
     the group's part of `NearField` for a block Gauss-Seidel sweep over the groups.
     """
 
-    separable = False
+    def __init__(self, tracers: Any, pairs: NDArray[np.int64], charges: FloatArray, regularisation: float,
+                 cross: NDArray[np.int64], cross_positions: FloatArray, cross_charges: FloatArray) -> None:
+        super().__init__(tracers, pairs, charges, regularisation)
+        self.ci, self.cpos, self.cqq = cross, cross_positions, charges[cross] * cross_charges
 
-    def __init__(self, matrix: Any, q: FloatArray, ii: NDArray[np.int64], jj: NDArray[np.int64],
-                 ci: NDArray[np.int64], cpos: FloatArray, cq: FloatArray, a: float) -> None:
-        self.w = matrix
-        self.wt = matrix.T.tocsr()
-        self.q = q
-        self.ii, self.jj, self.qq = ii, jj, q[ii] * q[jj]
-        self.ci, self.cpos, self.cqq = ci, cpos, q[ci] * cq
-        self.a = a
-
-    def __call__(self, nodes: FloatArray) -> tuple[float, FloatArray]:
-        from .coulomb import K_COULOMB, regularised_kernel
-
-        pos = np.asarray(self.w @ nodes)
-        m = len(self.q)
-        f = np.zeros((m, 3))
-        energy = 0.0
-        for i, d, qq, sym in ((self.ii, pos[self.ii] - pos[self.jj], self.qq, True),
-                              (self.ci, pos[self.ci] - self.cpos, self.cqq, False)):
-            if len(i) == 0:
-                continue
-            big_g, small_g = regularised_kernel(np.sqrt(np.einsum("ij,ij->i", d, d)), self.a)
-            energy += K_COULOMB * float(qq @ big_g)
-            fij = (K_COULOMB * qq * small_g)[:, None] * d
-            for c in range(3):
-                f[:, c] += np.bincount(i, weights=fij[:, c], minlength=m)
-                if sym:
-                    f[:, c] -= np.bincount(self.jj, weights=fij[:, c], minlength=m)
-        return energy, -np.asarray(self.wt @ f)
+    def tracer_forces(self, pos: FloatArray) -> tuple[float, FloatArray]:
+        energy, f = super().tracer_forces(pos)
+        e_c, f_c = _pair_terms(pos[self.ci] - self.cpos, self.cqq, self.a)
+        return energy + e_c, f + _gather(self.ci, f_c, self.m)
 
 
-def _grouped_inner(system, tracers, theta, f_far_nodes, pos, q, a, pairs, potentials, tolerance,  # type: ignore[no-untyped-def]
-                   max_iterations, group_size):
+def _grouped_inner(system, tracers, theta, nodes0, f_far_nodes, pos, q, a, pairs, potentials,  # type: ignore[no-untyped-def]
+                   tolerance, max_iterations, group_size):
     """The split coupling's inner rod solve, one group of neighbouring fibers at a time.
 
     Why: with the far field frozen, the inner problem couples fibers only through the
@@ -774,9 +751,7 @@ def _grouped_inner(system, tracers, theta, f_far_nodes, pos, q, a, pairs, potent
     from .statics import _restricted, _subsystem_of
 
     t0 = time.perf_counter()
-    nodes0, _ = system.positions(theta)
     groups = fiber_groups(system, nodes0, group_size)
-    toff = np.asarray(tracers.offsets)
     tfib = np.asarray(tracers.fiber)
     gid = np.empty(system.n_fibers, dtype=np.int64)
     for k, g in enumerate(groups):
@@ -793,21 +768,20 @@ def _grouped_inner(system, tracers, theta, f_far_nodes, pos, q, a, pairs, potent
     loc = np.full(len(q), -1, dtype=np.int64)
     for k, g in enumerate(groups):
         sub, js, ns = _subsystem_of(system, g)
-        tr = np.concatenate([np.arange(toff[f], toff[f + 1]) for f in g])
+        sub_map, tr = tracers.subset(g, ns)
         loc[tr] = np.arange(len(tr))
-        w = tracers.matrix[tr][:, ns]
         in_i, in_j = gi == k, gj == k
         intra = pairs[in_i & in_j]
         c1 = pairs[in_i & ~in_j]
         c2 = pairs[in_j & ~in_i]
         ci = np.concatenate([loc[c1[:, 0]], loc[c2[:, 1]]])
         cj = np.concatenate([c1[:, 1], c2[:, 0]])
-        near = _GroupNear(w, q[tr], loc[intra[:, 0]], loc[intra[:, 1]], ci, pos[cj], q[cj], a)
+        near = _GroupNear(sub_map, loc[intra], q[tr], a, ci, pos[cj], q[cj])
         pots = [_restricted(p, ns, system.n_nodes) for p in potentials]
         r = solve_equilibrium(sub, external_forces=f_far_nodes[ns], theta0=theta[js], tolerance=tolerance,
                               max_iterations=max_iterations, potentials=[near, *pots], chunk=None)
         theta[js], nodes[ns], frames[js], fres[g] = r.theta, r.nodes, r.frames, r.fiber_residual
-        pos[tr] = np.asarray(w @ r.nodes)
+        pos[tr] = sub_map.positions(r.nodes)
         loc[tr] = -1
         energy += r.energy
         nit = max(nit, r.nit)

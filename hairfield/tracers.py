@@ -92,6 +92,37 @@ class TracerMap:
             raise ValueError(f"nodes has shape {nodes.shape}; expected ({self.n_nodes}, 3)")
         return np.asarray(self.matrix @ nodes)
 
+    def subset(self, fibers: IntArray, nodes: IntArray) -> tuple[TracerMap, IntArray]:
+        """The tracers of some fibers, mapped from those fibers' nodes alone.
+
+        Parameters
+        ----------
+        fibers : (G,) int
+            Fiber indices, in the order of the subset.
+        nodes : (n,) int
+            Node indices of those fibers, back to back in the same order (as
+            `hairfield.statics._subsystem_of` returns them).
+
+        Returns
+        -------
+        TracerMap
+            The subset's map (tracer positions from the (n, 3) subset nodes).
+        (m,) int64
+            Indices of its tracers in this map.
+        """
+        fibers = np.asarray(fibers, dtype=np.int64)
+        lo, hi = self.offsets[fibers], self.offsets[fibers + 1]
+        index = np.concatenate([np.arange(a, b) for a, b in zip(lo, hi, strict=True)]).astype(np.int64)
+        count = hi - lo
+        sub = TracerMap(
+            matrix=self.matrix[index][:, np.asarray(nodes)].tocsr(),
+            charges=self.charges[index],
+            fiber=np.repeat(np.arange(len(fibers), dtype=np.int64), count),
+            offsets=np.concatenate([[0], np.cumsum(count)]).astype(np.int64),
+            arc_length=self.arc_length[index],
+        )
+        return sub, index
+
     def to_nodes(self, forces: FloatArray) -> FloatArray:
         """Hand tracer forces to the nodes with the same virtual work (the transpose map).
 

@@ -76,15 +76,20 @@ def test_zero_charge_is_the_uncharged_equilibrium():
     np.testing.assert_allclose(b.equilibrium.nodes, a.nodes, atol=1e-7)
 
 
+def _straight_tress_and_its_minimum(count):
+    """Straight fibers at 30x the paper's charge, their tracers and the monolithic minimum."""
+    sc = load_scene({"hair": {"layout": "tress", "count": count, "length": "12 cm", "segments": 30,
+                              "cross_section": ["4 mm", "3 mm"]}})
+    s = system_for_scene(sc, from_scene(0.65, sc.material))[1]
+    tm = tracer_map_for_system(s, line_density=LAMBDA * 30, tracer_density=330)
+    return s, tm, solve_charged(s, tm, coupling="monolithic", method="direct", tolerance=1e-8)
+
+
 @pytest.mark.parametrize("coupling", ["split", "auto"])
 def test_couplings_agree_with_the_monolithic_minimum(coupling):
     # straight fibers that do not cross: one minimum (curly fibers that wind around each other
     # have several, and different paths may end in different ones)
-    sc = load_scene({"hair": {"layout": "tress", "count": 8, "length": "12 cm", "segments": 30,
-                              "cross_section": ["4 mm", "3 mm"]}})
-    s = system_for_scene(sc, from_scene(0.65, sc.material))[1]
-    tm = tracer_map_for_system(s, line_density=LAMBDA * 30, tracer_density=330)
-    ref = solve_charged(s, tm, coupling="monolithic", method="direct", tolerance=1e-8)
+    s, tm, ref = _straight_tress_and_its_minimum(8)
     assert ref.success and ref.criterion == "torque residual"
     r = solve_charged(s, tm, coupling=coupling, method="direct", tolerance=3e-8, max_outer=200)
     assert r.success
@@ -95,11 +100,7 @@ def test_grouped_split_reaches_the_monolithic_minimum(caplog):
     # 12 straight fibers in groups of 3 spatial neighbours: pairs across groups are lagged
     # by one Gauss-Seidel sweep, yet the outer iteration (fresh forces) must end at the same
     # minimum as the one-problem solve
-    sc = load_scene({"hair": {"layout": "tress", "count": 12, "length": "12 cm", "segments": 30,
-                              "cross_section": ["4 mm", "3 mm"]}})
-    s = system_for_scene(sc, from_scene(0.65, sc.material))[1]
-    tm = tracer_map_for_system(s, line_density=LAMBDA * 30, tracer_density=330)
-    ref = solve_charged(s, tm, coupling="monolithic", method="direct", tolerance=1e-8)
+    s, tm, ref = _straight_tress_and_its_minimum(12)
     with caplog.at_level(logging.DEBUG, logger="hairfield.charged"):
         r = solve_charged(s, tm, coupling="split", method="direct", tolerance=3e-8, max_outer=200, group_size=3,
                           near_radius=3e-3)

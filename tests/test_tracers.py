@@ -101,3 +101,28 @@ def test_tress_has_the_papers_29700_tracers_and_follows_the_rod():
         nf = nodes[system.node_offsets[f] : system.node_offsets[f + 1]]
         d = np.linalg.norm(xf[:, None, :] - nf[None, :, :], axis=2).min(axis=1)
         assert d.max() <= 0.5 * seg_h + 1e-12
+
+
+def test_subset_maps_some_fibers_from_their_own_nodes():
+    from hairfield.layouts import system_for_scene
+    from hairfield.material import from_scene
+    from hairfield.scene import load_scene
+    from hairfield.statics import _subsystem_of
+
+    sc = load_scene({"hair": {"layout": "tress", "count": 6, "length": "10 cm", "segments": 7,
+                              "curl": {"radius": "3 mm", "pitch": "2 cm"}}})
+    _, system = system_for_scene(sc, from_scene(0.65, sc.material))
+    tm = tracer_map_for_system(system, line_density=-2.57e-11, tracer_density=330.0)
+    nodes, _ = system.positions(system.rest_theta + 0.1)
+    fibers = np.array([4, 1])  # any order
+    _, _, ns = _subsystem_of(system, fibers)
+    sub, index = tm.subset(fibers, ns)
+    expect = np.concatenate([np.arange(tm.offsets[f], tm.offsets[f + 1]) for f in fibers])
+    np.testing.assert_array_equal(index, expect)
+    np.testing.assert_allclose(sub.positions(nodes[ns]), tm.positions(nodes)[index], rtol=0, atol=1e-15)
+    np.testing.assert_array_equal(sub.charges, tm.charges[index])
+    assert sub.offsets.tolist() == [0, 33, 66] and sub.fiber.tolist() == [0] * 33 + [1] * 33
+    f = np.random.default_rng(0).normal(size=(len(index), 3))
+    full = np.zeros((tm.n_tracers, 3))
+    full[index] = f
+    np.testing.assert_allclose(sub.to_nodes(f), tm.to_nodes(full)[ns], atol=1e-15)

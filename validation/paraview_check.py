@@ -142,13 +142,12 @@ def run(resolution: str = "coarse") -> dict:
     )
     (work / "render.py").write_text(PVSCRIPT)
     t = time.perf_counter()
-    p = subprocess.run(
-        [xvfb, "-a", pvbatch, str((work / "render.py").resolve()), json.dumps(args)],
-        capture_output=True,
-        text=True,
-        timeout=600,
-        cwd="/",
-    )
+    cmd = [xvfb, "-a", "-s", "-screen 0 1280x1024x24", pvbatch, str((work / "render.py").resolve()), json.dumps(args)]
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd="/")
+    if p.returncode != 0 and "vtkXOpenGLRenderWindow::CreateAWindow" in p.stderr:
+        # seen once in a fresh clone's `make test` (7 runs passed): the X window could not be
+        # made (SIGABRT in CreateAWindow) before anything was read; rerunning passed twice
+        p = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd="/")
     seconds = time.perf_counter() - t
     if p.returncode != 0 or not png.is_file():
         raise RuntimeError(f"pvbatch failed ({p.returncode}): {p.stderr[-2000:]}")

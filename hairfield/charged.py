@@ -61,6 +61,8 @@ FloatArray = NDArray[np.float64]
 
 #: couplings of `solve_charged`
 COUPLINGS = ("auto", "monolithic", "staggered", "split")
+#: inner solves of the split coupling
+INNER_SOLVES = ("auto", "sweeps", "coupled")
 #: `auto` leaves the split scheme when the residual shrinks by less than this per outer
 #: iteration twice in a row (measured factors: 0.4-0.5 at the paper's charge, ~1 at 30x)
 SPLIT_STALL_RATIO = 0.8
@@ -231,6 +233,7 @@ def solve_charged(
     near_radius: float = 2e-3,
     group_size: int | None = None,
     anderson: int | None = None,
+    inner: str = "auto",
     progress: Callable[[int, int], None] | None = None,
 ) -> ChargedResult:
     """Equilibrium of charged fibers under gravity, Coulomb forces and extra potentials.
@@ -267,9 +270,17 @@ def solve_charged(
     anderson : int, optional
         Split coupling: depth of the Anderson acceleration of the outer iteration
         (0 = plain frozen-field iteration); default `SPLIT_ANDERSON_DEPTH`.
+    inner : {"auto", "sweeps", "coupled"}
+        Split coupling: how the inner problem (rods + close pairs, far field frozen) is
+        solved. ``"sweeps"``: fiber by fiber in coloured Gauss-Seidel sweeps with the
+        compiled per-fiber L-BFGS (`hairfield.closepairs`); needs the loads it compiles
+        (a head barrier, soft separable potentials). ``"coupled"``: one L-BFGS problem
+        (in groups of `group_size` fibers above that). ``"auto"``: sweeps where they apply.
     progress : callable, optional
         ``progress(done, total)`` over the charging steps.
     """
+    if inner not in INNER_SOLVES:
+        raise ValueError(f"inner = {inner!r}: must be one of {', '.join(INNER_SOLVES)}")
     if coupling not in COUPLINGS:
         raise ValueError(f"coupling = {coupling!r}: must be one of {', '.join(COUPLINGS)}")
     if not 0 < relaxation <= 1:
@@ -326,7 +337,7 @@ def solve_charged(
                     system, coul, theta, grav, tolerance, max_iterations, max_outer, near_radius, potentials,
                     histories, stall_exit=coupling == "auto",
                     stall_limit=2 if small else SPLIT_STALL_LIMIT_LARGE, group_size=group_size,
-                    anderson=anderson, state=split_state)
+                    anderson=anderson, state=split_state, inner=inner)
                 theta = eq.theta
                 nit += outer
                 energies.extend(hist)
@@ -455,23 +466,34 @@ class _Anderson:
         self.residuals: list[FloatArray] = []
         self.last_input: FloatArray | None = None
 
-    def reset(self) -> None:
+    def reset(self, restart: bool = False) -> None:
+        """Drop the history; restart: also the last input (the next output is taken as it is)."""
         self.inputs.clear()
         self.residuals.clear()
+        if restart:
+            self.last_input = None
 
-    def next_input(self, g: FloatArray) -> FloatArray:
-        """The next input, given the map's output g for the last input."""
+    def next_input(self, g: FloatArray, beta: FloatArray | float = 1.0) -> FloatArray:
+        """The next input, given the map's output g for the last input.
+
+        beta: mixing factor, a scalar or per entry (broadcast against g): the step
+        u_prev + beta r of a damped iteration, with the secant correction damped alike,
+        u_new = u_k + B r_k - (dU + B dR) gamma (B = diag(beta); beta = 1: the above).
+        """
         u_prev = self.last_input
-        if u_prev is None or self.depth == 0:
+        if u_prev is None:
             self.last_input = g
             return g
         r = g - u_prev
+        if self.depth == 0:
+            self.last_input = u_prev + beta * r
+            return self.last_input
         self.inputs.append(u_prev)
         self.residuals.append(r)
         if len(self.inputs) > self.depth + 1:
             self.inputs.pop(0)
             self.residuals.pop(0)
-        u = g
+        u = u_prev + beta * r
         k = len(self.inputs) - 1
         if k >= 1:
             d_r = [self.residuals[i + 1] - self.residuals[i] for i in range(k)]
@@ -485,7 +507,7 @@ class _Anderson:
             except np.linalg.LinAlgError:
                 gamma = np.zeros(k)
             for c in range(k):
-                u = u - gamma[c] * (d_u[c] + d_r[c])
+                u = u - gamma[c] * (d_u[c] + beta * d_r[c])
         self.last_input = u
         return u
 
@@ -582,7 +604,7 @@ class NearField:
 
 
 def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near_radius, potentials,  # type: ignore[no-untyped-def]
-           histories, stall_exit=False, group_size=None, anderson=None, stall_limit=2, state=None):
+           histories, stall_exit=False, group_size=None, anderson=None, stall_limit=2, state=None, inner="auto"):
     """Exact near field inside the minimisation, frozen far field between outer iterations.
 
     Why: the stiff part of the Coulomb coupling is the few close pairs between
@@ -592,12 +614,18 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
     rod minimisation (cheap: a KD-tree pair list, O(pairs)) and freezing only the far
     field needs a handful of full Coulomb evaluations.
     """
-    from scipy.spatial import cKDTree
 
     from .coulomb import DEFAULT_REGULARISATION
 
+    from .closepairs import self_forces, solve_sweeps
+    from .coulomb import K_COULOMB
+
+    tfib = np.asarray(coul.tracers.fiber)
     a = DEFAULT_REGULARISATION if coul.regularisation is None else coul.regularisation
     group_size = GROUP_FIBERS if group_size is None else int(group_size)
+    sweep_loads = _sweep_loads(potentials) if inner in ("auto", "sweeps") else None
+    if inner == "sweeps" and sweep_loads is None:
+        raise ValueError("inner = 'sweeps' needs separable potentials with at most one compiled HeadBarrier")
     depth = SPLIT_ANDERSON_DEPTH if anderson is None else int(anderson)
     mixer = _Anderson(depth)
     q = coul.charges
@@ -610,6 +638,10 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
     slow = 0
     listed_at: FloatArray | None = None
     pairs = np.zeros((0, 2), dtype=np.int64)
+    beta = np.ones(system.n_fibers)  # per-fiber mixing factor of the far field
+    wide = np.zeros(system.n_fibers, dtype=bool)  # fibers with a wider close-pair radius
+    tips_prev: FloatArray | None = None
+    step_prev: FloatArray | None = None
     for outer in range(1, max_outer + 1):
         nodes, _ = system.positions(theta)
         pos, phi, e_full = coul.fields(nodes)
@@ -625,6 +657,15 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
             residual, fres = _total_residual(system, theta, forces, t_ref)
             if state is not None:
                 state.update(t_ref=t_ref, fiber_residual=fres, pairs=pairs)
+            # the few fibers that hold the residual once the rest has settled get all their
+            # pairs within WIDE_FACTOR x near_radius exact (`_wide_pairs`)
+            lagging = fres > max(tolerance, WIDE_SHARE * residual)
+            if sweep_loads is not None and lagging.sum() <= max(8, system.n_fibers // 100) and (lagging & ~wide).any():
+                wide |= lagging
+                listed_at = None  # re-list now
+                mixer.reset(restart=True)  # the far field it mixes loses those pairs: old inputs mislead
+                log.debug("split outer %d: %d fibers get close pairs within %.3g m", outer, int(wide.sum()),
+                          WIDE_FACTOR * near_radius)
             # stalled: the far field is collectively too stiff for the frozen iteration
             slow = slow + 1 if residual > SPLIT_STALL_RATIO * prev_residual else 0
             scale = float(np.abs(f_nodes).max()) or 1.0
@@ -642,20 +683,65 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
         # Verlet-style list: rebuilt only when a tracer has moved more than a skin since the
         # last listing. Re-listing at every outer iteration let pairs near the radius hop
         # between the exact and the frozen part, which kept a 1,024-fiber half scalp in a
-        # two-cycle at a residual of 1e-5 (measured; with the list kept it converged)
+        # two-cycle at a residual of 1e-5 (measured; with the list kept it converged).
+        # With hysteresis: a pair enters within near_radius and leaves beyond
+        # (1 + 2 NEAR_SKIN) near_radius. Without it, two fibers of a 4,096-fiber half scalp
+        # that swing by more than the skin re-listed at every outer iteration, and the
+        # ~150 pairs that fell out of the list at one end of the swing and back in at the
+        # other kept them swinging by 1.46 mm (a two-cycle at a residual of 4e-4, measured)
         if listed_at is None or float(np.abs(pos - listed_at).max()) > NEAR_SKIN * near_radius:
-            pairs = cKDTree(pos).query_pairs(near_radius, output_type="ndarray").astype(np.int64)
+            pairs = _hysteresis_pairs(pos, pairs, near_radius, (1.0 + 2.0 * NEAR_SKIN) * near_radius)
+            if wide.any():
+                pairs = _wide_pairs(pos, pairs, np.flatnonzero(wide[tfib]), WIDE_FACTOR * near_radius)
             listed_at = pos
-        near = NearField(coul.tracers, pairs, q, a)
-        _, f_near = near.tracer_forces(pos)
-        f_far_nodes = mixer.next_input(np.asarray(coul.tracers.to_nodes(f_full - f_near)))
+        if sweep_loads is not None:
+            # the sweeps keep every fiber's own field exact (all its pairs, `closepairs`): frozen,
+            # it anchored a fiber to where it was, and two soft fibers of a 4,096-fiber half scalp
+            # crept 1.45 mm per outer iteration for 16 iterations at a residual of 4e-4 (measured)
+            cross = pairs[tfib[pairs[:, 0]] != tfib[pairs[:, 1]]]
+            _, f_near = NearField(coul.tracers, cross, q, a).tracer_forces(pos)
+            f_near += self_forces(np.asarray(coul.tracers.offsets), pos, q, a, K_COULOMB)
+        else:
+            near = NearField(coul.tracers, pairs, q, a)
+            _, f_near = near.tracer_forces(pos)
+        tips = nodes[system.node_offsets[1:] - 1]
+        if tips_prev is not None:
+            step = tips - tips_prev
+            if step_prev is not None:
+                # a fiber whose tip steps back against its last step by about as much (not a
+                # decaying overshoot) oscillates in the frozen far field: halve its mixing factor
+                dot = np.einsum("ij,ij->i", step, step_prev)
+                n_now, n_prev = np.linalg.norm(step, axis=1), np.linalg.norm(step_prev, axis=1)
+                flip = (dot < -0.5 * n_now * n_prev) & (n_now > OSCILLATION_RATIO * n_prev) & (n_now > 1e-5)
+                beta[flip] = np.maximum(0.5 * beta[flip], BETA_MIN)
+                if flip.any():
+                    log.debug("split outer %d: %d fibers oscillate, mixing factor down to %.3g", outer,
+                              int(flip.sum()), float(beta.min()))
+            step_prev = step
+        tips_prev = tips
+        f_far_nodes = mixer.next_input(np.asarray(coul.tracers.to_nodes(f_full - f_near)),
+                                       beta[system.node_fiber][:, None] if (beta < 1).any() else 1.0)
         inner_tol = max(0.5 * tolerance, 0.05 * residual) if np.isfinite(residual) else max(0.5 * tolerance, 1e-4)
+        inner_tol_outer = inner_tol  # the sweeps measure against t_ref itself
         # the inner solve measures its residual against the torque of the forces it starts
         # from, the outer one against those of the first configuration: convert, so that an
         # inner "converged" means converged here too (else it stops at once, above tolerance)
         ratio = float(np.min(t_ref / reference_torque(system, forces)))
         inner_tol *= min(1.0, max(ratio, INNER_RATIO_FLOOR))
-        if system.n_fibers > group_size:
+        if sweep_loads is not None:
+            barrier, frozen = sweep_loads
+            dead = f_far_nodes.copy()
+            for p in frozen:
+                dead -= p(nodes)[1]
+            sw = solve_sweeps(system, coul.tracers, theta, cross, dead_loads=dead, barrier=barrier, regularisation=a,
+                              t_ref=t_ref, tolerance=inner_tol_outer, max_iterations=max_iterations,
+                              max_sweeps=MAX_SWEEPS, charges=q)
+            eq = EquilibriumResult(success=sw.success, message=sw.message, nit=sw.nit, nfev=sw.nfev,
+                                   residual=float(sw.fiber_residual.max()), energy=sw.energy, theta=sw.theta,
+                                   nodes=sw.nodes, frames=sw.frames, fiber_residual=sw.fiber_residual,
+                                   seconds=sw.seconds, history=sw.history)
+            log.debug("split outer %d: %d colours, %d sweeps: %s", outer, sw.colours, sw.sweeps, sw.message)
+        elif system.n_fibers > group_size:
             eq = _grouped_inner(system, coul.tracers, theta, nodes, f_far_nodes, pos, q, a, pairs,
                                 potentials, inner_tol, max_iterations, group_size)
         else:
@@ -669,6 +755,53 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
     return eq, max_outer, residual, change, "max_iterations", False, hist
 
 
+#: sweeps of the split coupling's coloured inner solve per outer iteration at most
+#: (`hairfield.closepairs.solve_sweeps`)
+MAX_SWEEPS = 10
+
+
+def _sweep_loads(potentials):  # type: ignore[no-untyped-def]
+    """(barrier grid or None, potentials frozen as dead loads) for the coloured sweeps, or None.
+
+    The sweeps compile one `HeadBarrier`; the other separable potentials (the scalp
+    repulsion, paper eq. 8) are frozen at the outer iteration's nodes like the far field.
+    They are soft: the repulsion of a Q_S = 1e-12 C scalp has a stiffness of about 1e-8
+    N/m at 5 mm, against 1e-4 N/m for a close tracer pair. Non-separable extras (the FEM
+    image forces) need the coupled inner solve.
+    """
+    from .scalp import HeadBarrier
+
+    barrier = None
+    frozen = []
+    for p in potentials:
+        if isinstance(p, HeadBarrier) and barrier is None and p.grid_kernel() is not None:
+            barrier = p.grid_kernel()
+        elif getattr(p, "separable", False) and not isinstance(p, HeadBarrier):
+            frozen.append(p)
+        else:
+            return None
+    return barrier, frozen
+
+
+#: smallest per-fiber mixing factor of the split coupling's far field. A fiber whose tip
+#: steps back and forth between outer iterations gets its factor halved (down to this):
+#: on a 4,096-fiber half scalp two soft fibers swung 1.46 mm to and fro for 14 outer
+#: iterations and held the residual at 4e-4 (measured; the frozen field of neighbours
+#: beyond `near_radius` is stiffer than those fibers)
+BETA_MIN = 1.0 / 16.0
+#: ... when its tip steps back by more than this fraction of its last step (and 10 um)
+OSCILLATION_RATIO = 0.7
+
+
+#: once at most 1 % of the fibers (or 8) hold residuals above WIDE_SHARE x the largest
+#: (and the tolerance), those fibers get their close pairs within WIDE_FACTOR x
+#: near_radius: soft fibers (balanced on the midline, resting on others) are
+#: outweighed by the frozen field of neighbours a few mm away. Measured on a 4,096-fiber
+#: half scalp: ten such fibers held the residual near 5e-5-1e-4 over 12 outer iterations
+WIDE_SHARE = 0.1
+WIDE_FACTOR = 4.0
+
+
 #: the split coupling re-lists its close pairs when a tracer has moved more than this
 #: fraction of `near_radius` since the last listing
 NEAR_SKIN = 0.25
@@ -677,6 +810,35 @@ INNER_RATIO_FLOOR = 1e-2
 #: the split coupling's inner rod solve works on groups of at most this many fibers
 #: (spatial neighbours) when a scene has more; one problem up to it (`_grouped_inner`)
 GROUP_FIBERS = 2048
+
+
+def _wide_pairs(pos: FloatArray, pairs: NDArray[np.int64], tracers: NDArray[np.int64], radius: float) -> NDArray[np.int64]:
+    """`pairs` plus every pair of one of `tracers` with any tracer within `radius` ((P', 2), i < j, unique)."""
+    from scipy.spatial import cKDTree
+
+    near = cKDTree(pos).query_ball_point(pos[tracers], radius)
+    cnt = np.array([len(n) for n in near], dtype=np.int64)
+    i = np.repeat(tracers, cnt)
+    j = np.concatenate([np.asarray(n, dtype=np.int64) for n in near]) if len(near) else np.zeros(0, np.int64)
+    extra = np.stack([np.minimum(i, j), np.maximum(i, j)], axis=1)[i != j]
+    m = len(pos)
+    both = np.concatenate([pairs, extra])
+    _, first = np.unique(both[:, 0] * m + both[:, 1], return_index=True)
+    return both[np.sort(first)]
+
+
+def _hysteresis_pairs(pos: FloatArray, old: NDArray[np.int64], enter: float, leave: float) -> NDArray[np.int64]:
+    """(P, 2) tracer pairs (i < j) closer than `enter`, plus those of `old` still closer than `leave`."""
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(pos)
+    if len(old) == 0:
+        return tree.query_pairs(enter, output_type="ndarray").astype(np.int64)
+    cand = tree.query_pairs(leave, output_type="ndarray").astype(np.int64)
+    d = np.linalg.norm(pos[cand[:, 0]] - pos[cand[:, 1]], axis=1)
+    m = len(pos)
+    keep = (d < enter) | np.isin(cand[:, 0] * m + cand[:, 1], old[:, 0] * m + old[:, 1])
+    return cand[keep]
 
 
 def fiber_groups(system: RodSystem, nodes: FloatArray, size: int) -> list[NDArray[np.int64]]:

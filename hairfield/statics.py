@@ -41,6 +41,7 @@ from numpy.typing import NDArray
 
 from .errors import ConvergenceWarning
 from .rod import RodSystem, chain_fiber, grad_fiber
+from .closepairs import near_pairs_fiber, no_near_pairs
 from .scalp import BarrierGrid, barrier_fiber
 
 log = logging.getLogger(__name__)
@@ -515,14 +516,15 @@ _STATUS_TEXT = {_MAX_ITER: "iteration limit", _LINE_SEARCH: "line search found n
 
 
 @numba.njit(cache=True)
-def _fiber_eval(x, n0, rest, scale, stiff_over_l, u, h, root_pos, root_frame, loads, bar, th, nd, fr, forces, grad, g,
-                work):  # type: ignore[no-untyped-def]
+def _fiber_eval(x, f, n0, rest, scale, stiff_over_l, u, h, root_pos, root_frame, loads, bar, near, th, nd, fr, forces,
+                grad, g, work, tp):  # type: ignore[no-untyped-def]
     """Scaled energy U / u and gradient g = dU/dz / u of one fiber at z = x; returns (U / u, max |dU/dtheta|).
 
-    loads = (node_mass, gravity, ext, has_ext) and bar = (k, delta, k_in, origin,
-    spacing, values, cells) as passed to `_lbfgs_fibers`; n0 is the fiber's first node.
-    Writes the fiber's theta, nodes and frames (th, nd, fr: views into the outputs) and
-    its total dead loads plus barrier forces into forces (n + 1, 3).
+    loads = (node_mass, gravity, ext, has_ext), bar = (k, delta, k_in, origin,
+    spacing, values, cells) and near (`near_pairs_fiber`) as passed to `_lbfgs_fibers`;
+    f is the fiber, n0 its first node. Writes the fiber's theta, nodes and frames (th,
+    nd, fr: views into the outputs), its tracer positions into tp (with near pairs) and
+    its total dead loads plus barrier and near-pair forces into forces (n + 1, 3).
     """
     node_mass, gravity, ext, has_ext = loads
     bar_k, bar_delta, bar_in, origin, spacing, values, cells = bar
@@ -539,7 +541,11 @@ def _fiber_eval(x, n0, rest, scale, stiff_over_l, u, h, root_pos, root_frame, lo
     w_bar = 0.0
     if bar_k > 0.0:
         e_bar, w_bar = barrier_fiber(nd, forces, bar_k, bar_delta, bar_in, origin, spacing, values, cells)
-    # grad_fiber counts -sum F.(x - x0) with F = dead - dU_bar/dx: undo the barrier's part, add U_bar
+    if near[0]:
+        e_near, w_near = near_pairs_fiber(f, n0, nd, forces, near, tp)
+        e_bar += e_near
+        w_bar += w_near
+    # grad_fiber counts -sum F.(x - x0) with F = dead - dU_pot/dx: undo the potentials' part, add U_pot
     e = grad_fiber(th, rest, stiff_over_l, forces, nd, fr, grad, loc, g3) - w_bar + e_bar
     gmax = 0.0
     for k in range(nj):
@@ -559,14 +565,17 @@ def _dot(a, b):  # type: ignore[no-untyped-def]
 
 # numba's on-disk cache of the kernels below is keyed on this file only: after editing the
 # compiled helpers they inline from other modules (rod.chain_fiber, rod.grad_fiber,
-# scalp.barrier_fiber, head.tricubic_at), clear hairfield/__pycache__/statics.*.nbi/nbc.
+# scalp.barrier_fiber, head.tricubic_at, closepairs.near_pairs_fiber), clear hairfield/__pycache__/statics.*.nbi/nbc.
 @numba.njit(cache=True, nogil=True)
-def _lbfgs_fibers(fibers, joint_off, h, root_pos, root_frame, stiffness, rest_theta, loads, bar, tol, max_iter,
-                  theta, nodes, frames, energy, fres, nit, nfev, status):  # type: ignore[no-untyped-def]
+def _lbfgs_fibers(fibers, joint_off, h, root_pos, root_frame, stiffness, rest_theta, loads, bar, near, t_ref_in, tol,
+                  max_iter, theta, nodes, frames, energy, fres, nit, nfev, status):  # type: ignore[no-untyped-def]
     """Minimise every fiber in `fibers` on its own: L-BFGS with its own memory and line search.
 
     loads = (node_mass (N,), gravity (3,), ext (N, 3) dead loads or a dummy, has_ext);
-    bar = (k, delta, k_in, origin, spacing, values, cells) of a `BarrierGrid` (k = 0: none).
+    bar = (k, delta, k_in, origin, spacing, values, cells) of a `BarrierGrid` (k = 0: none);
+    near = the close tracer pairs of `near_pairs_fiber` (near[0] False: none); t_ref_in
+    (F,) torque references to use instead of the start's (empty: the start's). With near
+    pairs, the accepted tracer positions of every fiber are written into near's pos.
 
     theta holds the initial joint rotations on entry and the solution on return; nodes
     and frames the matching chain. Per fiber: energy (J), relative torque residual
@@ -611,13 +620,14 @@ def _lbfgs_fibers(fibers, joint_off, h, root_pos, root_frame, stiffness, rest_th
         forces = np.empty((nj + 1, 3))
         grad = np.empty((nj, 3))
         work = (np.empty((3, 3)), np.empty(3), np.empty(3))
-        phi, gmax = _fiber_eval(x, n0, rest, scale, sol, u, h[f], root_pos[f], root_frame[f], loads, bar,
-                                th, nd, fr, forces, grad, g, work)
+        tp = np.empty((near[1][f + 1] - near[1][f] if near[0] else 0, 6))
+        phi, gmax = _fiber_eval(x, f, n0, rest, scale, sol, u, h[f], root_pos[f], root_frame[f], loads, bar,
+                                near, th, nd, fr, forces, grad, g, work, tp)
         evals = 1
         load = 0.0
         for m in range(nj + 1):
             load += np.sqrt(forces[m, 0] ** 2 + forces[m, 1] ** 2 + forces[m, 2] ** 2)
-        t_ref = max(u, length * load)
+        t_ref = max(u, length * load) if t_ref_in.shape[0] == 0 else t_ref_in[f]
         it = 0
         st = _MAX_ITER
         n_hist = 0
@@ -665,8 +675,8 @@ def _lbfgs_fibers(fibers, joint_off, h, root_pos, root_frame, stiffness, rest_th
             for _ in range(_MAX_TRIALS):
                 for j in range(n):
                     xt[j] = x[j] + a * d[j]
-                phit, gmaxt = _fiber_eval(xt, n0, rest, scale, sol, u, h[f], root_pos[f], root_frame[f], loads, bar,
-                                          th, nd, fr, forces, grad, gt, work)
+                phit, gmaxt = _fiber_eval(xt, f, n0, rest, scale, sol, u, h[f], root_pos[f], root_frame[f], loads,
+                                          bar, near, th, nd, fr, forces, grad, gt, work, tp)
                 evals += 1
                 dgt = _dot(gt, d)
                 armijo = phit <= phi + _C1 * a * dg
@@ -717,9 +727,15 @@ def _lbfgs_fibers(fibers, joint_off, h, root_pos, root_frame, stiffness, rest_th
             gmax = gmaxt
             it += 1
         # the outputs hold the last trial point: evaluate at the accepted one
-        phi, gmax = _fiber_eval(x, n0, rest, scale, sol, u, h[f], root_pos[f], root_frame[f], loads, bar,
-                                th, nd, fr, forces, grad, g, work)
+        phi, gmax = _fiber_eval(x, f, n0, rest, scale, sol, u, h[f], root_pos[f], root_frame[f], loads, bar,
+                                near, th, nd, fr, forces, grad, g, work, tp)
         evals += 1
+        if near[0]:
+            pos = near[8]
+            t0 = near[1][f]
+            for i in range(tp.shape[0]):
+                for c in range(3):
+                    pos[t0 + i, c] = tp[i, c]
         energy[f] = phi * u
         fres[f] = gmax / t_ref
         nit[f] = it
@@ -746,8 +762,6 @@ def _solve_per_fiber(
     Returns theta, nodes, frames, energy (F,), residual (F,), iterations (F,),
     evaluations (F,), status (F,).
     """
-    from concurrent.futures import ThreadPoolExecutor, as_completed
-
     nf = system.n_fibers
     theta = np.array(system.rest_theta if theta0 is None else theta0, dtype=np.float64, order="C")
     nodes = np.empty((system.n_nodes, 3))
@@ -759,33 +773,50 @@ def _solve_per_fiber(
     status = np.zeros(nf, dtype=np.int64)
     has_ext = ext is not None
     ext_ = np.ascontiguousarray(ext, dtype=np.float64) if ext is not None else np.zeros((1, 3))
-    if barrier is not None:
-        b = barrier
-        bar = (b.stiffness, b.thickness, b.inner_stiffness, b.origin, b.spacing, np.ascontiguousarray(b.values),
-               b.cells)
-    else:
-        bar = (0.0, 0.0, 0.0, np.zeros(3), np.ones(3), np.zeros((2, 2, 2)), np.zeros((1, 1, 1), dtype=np.uint8))
     args = (system.joint_offsets, system.segment_length, system.root_position, system.root_frame, system.stiffness,
-            system.rest_theta, (system.node_mass, system.gravity, ext_, has_ext), bar, float(tolerance),
-            int(max_iterations), theta, nodes, frames, energy, fres, nit, nfev, status)
-    packets = [np.arange(f0, min(nf, f0 + PACKET), dtype=np.int64) for f0 in range(0, nf, PACKET)]
+            system.rest_theta, (system.node_mass, system.gravity, ext_, has_ext), _barrier_args(barrier),
+            no_near_pairs(), np.zeros(0),
+            float(tolerance), int(max_iterations), theta, nodes, frames, energy, fres, nit, nfev, status)
+    _run_packets(_lbfgs_fibers, np.arange(nf, dtype=np.int64), args, workers, progress)
+    return theta, nodes, frames, energy, fres, nit, nfev, status
+
+
+def _barrier_args(barrier: BarrierGrid | None) -> tuple:  # type: ignore[type-arg]
+    """The `bar` argument of `_lbfgs_fibers` for a compiled head barrier (None: none)."""
+    if barrier is None:
+        return (0.0, 0.0, 0.0, np.zeros(3), np.ones(3), np.zeros((2, 2, 2)), np.zeros((1, 1, 1), dtype=np.uint8))
+    b = barrier
+    return (b.stiffness, b.thickness, b.inner_stiffness, b.origin, b.spacing, np.ascontiguousarray(b.values), b.cells)
+
+
+def _run_packets(kernel, fibers, args, workers=None, progress=None):  # type: ignore[no-untyped-def]
+    """Run kernel(packet, *args) over `fibers` in packets of `PACKET`, in `workers` threads.
+
+    Packets go to the threads as they free up (fibers differ by 4x in cost, and the
+    cores are shared); the kernel writes only its own fibers' rows, so the result does
+    not depend on the number of threads. workers=None: numba's thread count.
+    progress(done, total) after every packet.
+    """
+    from concurrent.futures import ThreadPoolExecutor, as_completed
+
+    nf = len(fibers)
+    packets = [fibers[f0:f0 + PACKET] for f0 in range(0, nf, PACKET)]
     n_workers = max(1, min(len(packets), numba.get_num_threads() if workers is None else int(workers)))
     done = 0
     if n_workers == 1:
         for p in packets:
-            _lbfgs_fibers(p, *args)
+            kernel(p, *args)
             done += len(p)
             if progress is not None:
                 progress(done, nf)
-    else:
-        with ThreadPoolExecutor(max_workers=n_workers, thread_name_prefix="hairfield-fibers") as pool:
-            futures = {pool.submit(_lbfgs_fibers, p, *args): len(p) for p in packets}
-            for fut in as_completed(futures):
-                fut.result()
-                done += futures[fut]
-                if progress is not None:
-                    progress(done, nf)
-    return theta, nodes, frames, energy, fres, nit, nfev, status
+        return
+    with ThreadPoolExecutor(max_workers=n_workers, thread_name_prefix="hairfield-fibers") as pool:
+        futures = {pool.submit(kernel, p, *args): len(p) for p in packets}
+        for fut in as_completed(futures):
+            fut.result()
+            done += futures[fut]
+            if progress is not None:
+                progress(done, nf)
 
 
 # ----------------------------------------------------------------------------- follower loads

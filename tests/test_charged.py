@@ -103,7 +103,7 @@ def test_grouped_split_reaches_the_monolithic_minimum(caplog):
     s, tm, ref = _straight_tress_and_its_minimum(12)
     with caplog.at_level(logging.DEBUG, logger="hairfield.charged"):
         r = solve_charged(s, tm, coupling="split", method="direct", tolerance=3e-8, max_outer=200, group_size=3,
-                          near_radius=3e-3)
+                          near_radius=3e-3, inner="coupled")
     assert ref.success and r.success and r.criterion == "torque residual"
     cross = [int(m.group(1)) for m in re.finditer(r"group \d+/4: 3 fibers, \d+ intra and (\d+) cross", caplog.text)]
     assert len(cross) >= 4 and max(cross) > 0  # four groups, coupled by lagged pairs
@@ -234,6 +234,40 @@ def test_anderson_acceleration_solves_a_slow_linear_fixed_point():
     assert steps(3) <= 8
     with pytest.raises(ValueError, match="anderson depth"):
         _Anderson(-1)
+
+
+def test_damped_mixing_settles_a_map_that_plain_iteration_swings_in():
+    # u -> -1.5 u + b (one oscillating mode per entry) diverges as a plain iteration; a mixing
+    # factor beta = 0.4 makes it 1 - beta (1 + 1.5) = 0 on the damped entries, with or without
+    # the secant history
+    b = np.array([1.0, 2.0])
+    fixed = b / 2.5
+    for depth in (0, 3):
+        mix, u = _Anderson(depth), np.zeros(2)
+        for _ in range(30):
+            u = mix.next_input(-1.5 * u + b, beta=np.array([0.4, 0.4]))
+        np.testing.assert_allclose(u, fixed, rtol=1e-9)
+    mix, u = _Anderson(0), np.zeros(2)
+    for _ in range(30):
+        u = mix.next_input(-1.5 * u + b)
+    assert np.abs(u - fixed).max() > 1e3
+
+
+def test_close_pair_list_has_hysteresis_and_wide_fibers_get_all_partners():
+    from hairfield.charged import _hysteresis_pairs, _wide_pairs
+
+    pos = np.array([[0.0, 0, 0], [1.5e-3, 0, 0], [0, 2.5e-3, 0], [0, 0, 9e-3]])
+    first = _hysteresis_pairs(pos, np.zeros((0, 2), dtype=np.int64), 2e-3, 3e-3)
+    assert first.tolist() == [[0, 1]]
+    # 0-1 moves to 2.6 mm (still listed: below 3 mm), 0-2 stays at 2.5 mm (not listed: it never entered)
+    moved = pos.copy()
+    moved[1, 0] = 2.6e-3
+    assert _hysteresis_pairs(moved, first, 2e-3, 3e-3).tolist() == [[0, 1]]
+    moved[1, 0] = 3.1e-3
+    assert _hysteresis_pairs(moved, first, 2e-3, 3e-3).tolist() == []
+    # a wide tracer (3) gets every partner within 1 cm, the list stays unique and ordered i < j
+    got = _wide_pairs(pos, first, np.array([3]), 1e-2)
+    assert sorted(map(tuple, got.tolist())) == [(0, 1), (0, 3), (1, 3), (2, 3)]
 
 
 def test_auto_on_a_large_scene_finishes_locally_or_stops_loudly(monkeypatch):

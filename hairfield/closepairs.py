@@ -1,0 +1,417 @@
+"""Close tracer pairs solved fiber by fiber: a coloured nonlinear Gauss-Seidel sweep.
+
+The split coupling (`hairfield.charged`) freezes the far Coulomb field between full
+evaluations and keeps the close tracer pairs (within ``near_radius``) exact inside the
+rod minimisation. Those pairs join neighbouring fibers, so that inner problem is
+coupled; as one L-BFGS problem over thousands of fibers it costs the iterations of
+the slowest fiber for all of them (measured on a 4,096-fiber half scalp: 80-160
+iterations of the whole set, 1-1.5 min per outer iteration, and 20 min projected for
+65,000 fibers).
+
+Here the fibers are coloured so that no two fibers of one colour share a close pair
+(`fiber_colouring`, greedy). One sweep minimises the fibers colour after colour, each
+fiber on its own with the compiled per-fiber L-BFGS of `hairfield.statics` and its
+partners on other fibers held at their latest positions:
+
+    U_f(x_f) = U_rod,f + U_barrier,f - F_dead . x_f
+               + k sum_(i in f, j not in f, (i, j) close) q_i q_j G_a(|p_i - p_j|)
+               + k/2 sum_(i, j in f, (i, j) close) q_i q_j G_a(|p_i - p_j|)
+
+(`near_pairs_fiber`; G_a the regularised kernel of `hairfield.coulomb`). Fibers of
+one colour do not interact through the listed pairs, so each colour step is an exact
+block minimisation of the inner energy and the sweep cannot raise it (block
+Gauss-Seidel); repeated sweeps reach the inner minimum. A fiber whose residual is
+already below the tolerance is not touched again.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numba
+import numpy as np
+from numpy.typing import NDArray
+
+log = logging.getLogger(__name__)
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+
+
+@numba.njit(cache=True, inline="always")
+def _pair(dx, dy, dz, a):  # type: ignore[no-untyped-def]
+    """(G_a(r), g_a(r)) of `hairfield.coulomb.regularised_kernel` at separation (dx, dy, dz)."""
+    r2 = dx * dx + dy * dy + dz * dz
+    r = np.sqrt(r2)
+    if r < a:
+        return (3.0 * a * a - r2) / (2.0 * a * a * a), 1.0 / (a * a * a)
+    return 1.0 / r, 1.0 / (r2 * r)
+
+
+@numba.njit(cache=True, inline="always")
+def near_pairs_fiber(f, n0, nodes, forces, near, tp):  # type: ignore[no-untyped-def]
+    """Close-pair and self Coulomb energy of fiber f: add its forces to forces (n, 3); return (energy, work).
+
+    near = (True, tr_off (F+1,), tr_node (M,), tr_t (M,), tr_q (M,), p_off (M+1,),
+    p_idx (P,), tr_fiber (M,), pos (M, 3), a, k, self): tracer i of fiber f lies at
+    (1 - t_i) x_k + t_i x_(k+1), k = tr_node[i] (global node index, n0 = the fiber's
+    first); its partners on other fibers are p_idx[p_off[i]:p_off[i+1]] (global tracer
+    indices, both directions stored), held at their positions pos. With self, every
+    pair of the fiber's own tracers counts too (all of them, not only close ones).
+    work = -sum_m F_m . (x_m - x_0) of these forces, as
+    `hairfield.scalp.barrier_fiber` returns it. tp (n_tracers_f, 6) receives the
+    fiber's tracer positions (columns 0-2) and the forces on them (3-5).
+    """
+    tr_off, tr_node, tr_t, tr_q, p_off, p_idx, pos, a, kc, with_self = (near[1], near[2], near[3], near[4], near[5],
+                                                                        near[6], near[8], near[9], near[10], near[11])
+    t0 = tr_off[f]
+    t1 = tr_off[f + 1]
+    nt = t1 - t0
+    for i in range(t0, t1):
+        k = tr_node[i] - n0
+        t = tr_t[i]
+        for c in range(3):
+            tp[i - t0, c] = (1.0 - t) * nodes[k, c] + t * nodes[k + 1, c]
+            tp[i - t0, 3 + c] = 0.0
+    energy = 0.0
+    for li in range(nt):
+        i = t0 + li
+        qi = tr_q[i]
+        fx = 0.0
+        fy = 0.0
+        fz = 0.0
+        e_i = 0.0
+        for p in range(p_off[i], p_off[i + 1]):
+            j = p_idx[p]
+            dx = tp[li, 0] - pos[j, 0]
+            dy = tp[li, 1] - pos[j, 1]
+            dz = tp[li, 2] - pos[j, 2]
+            big_g, small_g = _pair(dx, dy, dz, a)
+            qq = kc * tr_q[j]
+            e_i += qq * big_g
+            fx += qq * small_g * dx
+            fy += qq * small_g * dy
+            fz += qq * small_g * dz
+        if with_self:
+            for lj in range(li + 1, nt):
+                dx = tp[li, 0] - tp[lj, 0]
+                dy = tp[li, 1] - tp[lj, 1]
+                dz = tp[li, 2] - tp[lj, 2]
+                big_g, small_g = _pair(dx, dy, dz, a)
+                qq = kc * tr_q[t0 + lj]
+                e_i += qq * big_g
+                fx += qq * small_g * dx
+                fy += qq * small_g * dy
+                fz += qq * small_g * dz
+                w = qi * qq * small_g
+                tp[lj, 3] -= w * dx
+                tp[lj, 4] -= w * dy
+                tp[lj, 5] -= w * dz
+        energy += qi * e_i
+        tp[li, 3] += qi * fx
+        tp[li, 4] += qi * fy
+        tp[li, 5] += qi * fz
+    work = 0.0
+    for li in range(nt):
+        i = t0 + li
+        k = tr_node[i] - n0
+        t = tr_t[i]
+        w0 = 1.0 - t
+        fx = tp[li, 3]
+        fy = tp[li, 4]
+        fz = tp[li, 5]
+        forces[k, 0] += w0 * fx
+        forces[k, 1] += w0 * fy
+        forces[k, 2] += w0 * fz
+        forces[k + 1, 0] += t * fx
+        forces[k + 1, 1] += t * fy
+        forces[k + 1, 2] += t * fz
+        work -= fx * (tp[li, 0] - nodes[0, 0]) + fy * (tp[li, 1] - nodes[0, 1]) + fz * (tp[li, 2] - nodes[0, 2])
+    return energy, work
+
+
+@numba.njit(cache=True, parallel=True)
+def self_forces(tr_off, pos, q, a, kc):  # type: ignore[no-untyped-def]
+    """(M, 3) force on every tracer from the other tracers of its own fiber, N (all pairs)."""
+    m = pos.shape[0]
+    out = np.zeros((m, 3))
+    for f in numba.prange(tr_off.shape[0] - 1):
+        for i in range(tr_off[f], tr_off[f + 1]):
+            fx = 0.0
+            fy = 0.0
+            fz = 0.0
+            for j in range(tr_off[f], tr_off[f + 1]):
+                if j == i:
+                    continue
+                dx = pos[i, 0] - pos[j, 0]
+                dy = pos[i, 1] - pos[j, 1]
+                dz = pos[i, 2] - pos[j, 2]
+                _, small_g = _pair(dx, dy, dz, a)
+                w = q[j] * small_g
+                fx += w * dx
+                fy += w * dy
+                fz += w * dz
+            out[i, 0] = kc * q[i] * fx
+            out[i, 1] = kc * q[i] * fy
+            out[i, 2] = kc * q[i] * fz
+    return out
+
+
+@numba.njit(cache=True)
+def _cross_energy(p_off, p_idx, tr_fiber, pos, q, a, kc):  # type: ignore[no-untyped-def]
+    """k sum over listed pairs on different fibers of q_i q_j G_a(r_ij), each pair once, J."""
+    e = 0.0
+    for i in range(p_off.shape[0] - 1):
+        for p in range(p_off[i], p_off[i + 1]):
+            j = p_idx[p]
+            if j <= i or tr_fiber[j] == tr_fiber[i]:
+                continue
+            big_g, _ = _pair(pos[i, 0] - pos[j, 0], pos[i, 1] - pos[j, 1], pos[i, 2] - pos[j, 2], a)
+            e += q[i] * q[j] * big_g
+    return kc * e
+
+
+def no_near_pairs() -> tuple[Any, ...]:
+    """The `near` argument of `hairfield.statics._lbfgs_fibers` for "no close pairs"."""
+    i1 = np.zeros(1, dtype=np.int64)
+    f1 = np.zeros(1)
+    return (False, i1, i1, f1, f1, i1, i1, i1, np.zeros((1, 3)), 0.0, 0.0, False)
+
+
+def tracer_segments(system: Any, tracers: Any) -> tuple[IntArray, FloatArray]:
+    """Segment of every tracer: its first node (global, (M,) int64) and fraction t ((M,) float64).
+
+    The same arc-length rule as `hairfield.tracers.tracer_map` (x = (1 - t) x_k + t x_(k+1)).
+    """
+    fiber = np.asarray(tracers.fiber)
+    h = system.segment_length[fiber]
+    nseg = (np.diff(system.node_offsets) - 1)[fiber]
+    u = np.asarray(tracers.arc_length) / h
+    k = np.minimum(np.floor(u).astype(np.int64), nseg - 1)
+    return (system.node_offsets[:-1][fiber] + k).astype(np.int64), u - k
+
+
+@numba.njit(cache=True)
+def _greedy_colours(adj_off, adj, order):  # type: ignore[no-untyped-def]
+    n = adj_off.shape[0] - 1
+    colour = np.full(n, -1, dtype=np.int64)
+    mark = np.full(n + 1, -1, dtype=np.int64)
+    for v in order:
+        for p in range(adj_off[v], adj_off[v + 1]):
+            c = colour[adj[p]]
+            if c >= 0:
+                mark[c] = v
+        c = 0
+        while mark[c] == v:
+            c += 1
+        colour[v] = c
+    return colour
+
+
+def fiber_colouring(pairs: IntArray, tracer_fiber: IntArray, n_fibers: int) -> IntArray:
+    """(F,) colour of every fiber such that no close pair joins two fibers of one colour.
+
+    Greedy colouring of the fiber graph (an edge for every pair of fibers that share a
+    close tracer pair), fibers taken by decreasing degree (Welsh-Powell); at most
+    max degree + 1 colours.
+
+    Parameters
+    ----------
+    pairs : (P, 2) int
+        Close tracer pairs (global tracer indices).
+    tracer_fiber : (M,) int
+        Fiber of every tracer.
+    n_fibers : int
+    """
+    fi = np.asarray(tracer_fiber)[pairs[:, 0]]
+    fj = np.asarray(tracer_fiber)[pairs[:, 1]]
+    cross = fi != fj
+    lo = np.minimum(fi[cross], fj[cross])
+    hi = np.maximum(fi[cross], fj[cross])
+    key = np.unique(lo.astype(np.int64) * n_fibers + hi)
+    a, b = key // n_fibers, key % n_fibers
+    src = np.concatenate([a, b])
+    dst = np.concatenate([b, a])
+    o = np.argsort(src, kind="stable")
+    adj = dst[o].astype(np.int64)
+    adj_off = np.concatenate([[0], np.cumsum(np.bincount(src, minlength=n_fibers))]).astype(np.int64)
+    order = np.argsort(-np.diff(adj_off), kind="stable").astype(np.int64)
+    return _greedy_colours(adj_off, adj, order)
+
+
+def partner_lists(pairs: IntArray, n_tracers: int) -> tuple[IntArray, IntArray]:
+    """CSR of every tracer's close partners, both directions: (M+1,) offsets, (2P,) indices."""
+    src = np.concatenate([pairs[:, 0], pairs[:, 1]])
+    dst = np.concatenate([pairs[:, 1], pairs[:, 0]])
+    o = np.argsort(src, kind="stable")
+    p_off = np.concatenate([[0], np.cumsum(np.bincount(src, minlength=n_tracers))]).astype(np.int64)
+    return p_off, np.ascontiguousarray(dst[o], dtype=np.int64)
+
+
+@dataclass
+class SweepResult:
+    """Result of `solve_sweeps`.
+
+    Attributes
+    ----------
+    success : bool
+        Every fiber's residual (all partners at their final positions) <= tolerance.
+    message : str
+    sweeps : int
+        Sweeps made.
+    colours : int
+        Colours of the fiber graph.
+    theta, nodes, frames, fiber_residual, energy
+        As `hairfield.statics.EquilibriumResult` (energy: the inner energy above, J).
+    nit : int
+        Most per-fiber iterations in one sweep.
+    nfev : int
+        Energy evaluations, all fibers.
+    positions : (M, 3) float64
+        Final tracer positions, m.
+    history : list of float
+        The inner energy at the start and after every sweep, J (non-increasing).
+    seconds : float
+    """
+
+    success: bool
+    message: str
+    sweeps: int
+    colours: int
+    theta: FloatArray
+    nodes: FloatArray
+    frames: FloatArray
+    fiber_residual: FloatArray
+    energy: float
+    nit: int
+    nfev: int
+    positions: FloatArray
+    history: list[float]
+    seconds: float
+
+
+def solve_sweeps(
+    system: Any,
+    tracers: Any,
+    theta0: FloatArray,
+    pairs: IntArray,
+    *,
+    dead_loads: FloatArray,
+    barrier: Any,
+    regularisation: float,
+    t_ref: FloatArray,
+    tolerance: float,
+    max_iterations: int,
+    max_sweeps: int = 8,
+    charges: FloatArray | None = None,
+    self_interaction: bool = True,
+    workers: int | None = None,
+) -> SweepResult:
+    """Minimise rods + dead loads + head barrier + exact close-pair Coulomb energy by coloured sweeps.
+
+    Parameters
+    ----------
+    system : RodSystem
+    tracers : hairfield.tracers.TracerMap
+    theta0 : (J, 3) float64
+        Start (joint rotations).
+    pairs : (P, 2) int
+        Close tracer pairs whose energy is exact (each pair once).
+    dead_loads : (N, 3) float64
+        Dead loads at the nodes besides gravity (the frozen far field), N.
+    barrier : hairfield.scalp.BarrierGrid or None
+        The compiled head barrier (`HeadBarrier.grid_kernel`).
+    regularisation : float
+        Radius a of the pair kernel, m.
+    t_ref : (F,) float64
+        Torque reference of every fiber's residual, N m.
+    tolerance : float
+        Relative torque residual every fiber must reach.
+    max_iterations : int
+        L-BFGS iterations per fiber and sweep.
+    max_sweeps : int
+        Sweeps at most.
+    charges : (M,) float64, optional
+        Tracer charges, C (default the map's; a charging step passes its fraction of them).
+    self_interaction : bool
+        Every pair of tracers on one fiber exact too (then `pairs` on one fiber are
+        dropped from the list, they are part of it); the caller's dead loads must not
+        hold that self field then (`self_forces`).
+    workers : int, optional
+        Threads (default numba's thread count).
+    """
+    from .coulomb import K_COULOMB
+    from .statics import _barrier_args, _lbfgs_fibers, _run_packets
+
+    t_start = time.perf_counter()
+    m = tracers.n_tracers
+    nf = system.n_fibers
+    tr_node, tr_t = tracer_segments(system, tracers)
+    pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+    tr_fiber = np.asarray(tracers.fiber, dtype=np.int64)
+    if self_interaction:
+        pairs = pairs[tr_fiber[pairs[:, 0]] != tr_fiber[pairs[:, 1]]]
+    p_off, p_idx = partner_lists(pairs, m)
+    colour = fiber_colouring(pairs, tr_fiber, nf)
+    n_col = int(colour.max()) + 1 if nf else 0
+    theta = np.array(theta0, dtype=np.float64, order="C")
+    nodes, frames = system.positions(theta)
+    nodes = np.ascontiguousarray(nodes)
+    frames = np.ascontiguousarray(frames)
+    pos = np.ascontiguousarray(tracers.positions(nodes))
+    q = np.ascontiguousarray(tracers.charges if charges is None else charges, dtype=np.float64)
+    near = (True, np.asarray(tracers.offsets, dtype=np.int64), tr_node, np.ascontiguousarray(tr_t), q, p_off, p_idx,
+            tr_fiber, pos, float(regularisation), float(K_COULOMB), bool(self_interaction))
+    energy = np.zeros(nf)
+    fres = np.full(nf, np.inf)
+    nit = np.zeros(nf, dtype=np.int64)
+    nfev = np.zeros(nf, dtype=np.int64)
+    status = np.zeros(nf, dtype=np.int64)
+    bar = _barrier_args(barrier)
+    loads = (system.node_mass, system.gravity, np.ascontiguousarray(dead_loads, dtype=np.float64), True)
+    t_ref = np.ascontiguousarray(t_ref, dtype=np.float64)
+
+    def run(fibers: IntArray, max_iter: int) -> None:
+        args = (system.joint_offsets, system.segment_length, system.root_position, system.root_frame,
+                system.stiffness, system.rest_theta, loads, bar, near, t_ref, float(tolerance), int(max_iter),
+                theta, nodes, frames, energy, fres, nit, nfev, status)
+        _run_packets(_lbfgs_fibers, fibers, args, workers)
+
+    by_colour = [np.flatnonzero(colour == c).astype(np.int64) for c in range(n_col)]
+    a, kc = float(regularisation), float(K_COULOMB)
+
+    def total_energy() -> float:
+        # every fiber's energy counts its pairs with other fibers in full: take one copy out
+        return float(energy.sum()) - _cross_energy(p_off, p_idx, tr_fiber, pos, q, a, kc)
+
+    run(np.arange(nf, dtype=np.int64), 0)
+    history = [total_energy()]
+    most = 0
+    evals = 0
+    sweeps = 0
+    todo = np.ones(nf, dtype=bool)
+    for sweeps in range(1, max_sweeps + 1):
+        worst = 0
+        for fibs in by_colour:
+            fibs = fibs[todo[fibs]]
+            if fibs.size:
+                run(fibs, max_iterations)
+                worst = max(worst, int(nit[fibs].max()))
+                evals += int(nfev[fibs].sum())
+        most = max(most, worst)
+        # every fiber's residual with all partners where they now are (no iteration)
+        run(np.arange(nf, dtype=np.int64), 0)
+        history.append(total_energy())
+        todo = fres > tolerance
+        log.debug("sweep %d: %d colours, %d iterations at most, %d fibers above %.1e (largest %.2e)", sweeps, n_col,
+                  worst, int(todo.sum()), tolerance, float(fres.max()))
+        if not todo.any():
+            break
+    ok = not todo.any()
+    residual = float(fres.max()) if nf else 0.0
+    msg = (f"converged: {sweeps} sweeps" if ok else
+           f"not converged: {int(todo.sum())} fibers above {tolerance:.1e} after {sweeps} sweeps (largest {residual:.2e})")
+    return SweepResult(ok, msg, sweeps, n_col, theta, nodes, frames, fres.copy(), history[-1], most, evals, pos,
+                       history, time.perf_counter() - t_start)

@@ -1,0 +1,116 @@
+import numpy as np
+import pytest
+
+from hairfield.charged import NearField, _total_residual
+from hairfield.closepairs import fiber_colouring, partner_lists, self_forces, solve_sweeps
+from hairfield.coulomb import DEFAULT_REGULARISATION, K_COULOMB, evaluate
+from hairfield.layouts import system_for_scene
+from hairfield.material import from_scene
+from hairfield.scene import load_scene
+from hairfield.statics import reference_torque, solve_equilibrium
+from hairfield.tracers import tracer_map_for_system
+
+LAMBDA = -2.568e-11  # the paper's -7.7e-4 statC/cm in C/m
+A = DEFAULT_REGULARISATION
+
+
+def _tress(count, segments=20, curl=True):
+    hair = {"layout": "tress", "count": count, "length": "10 cm", "segments": segments,
+            "cross_section": ["3 mm", "2 mm"]}
+    if curl:
+        hair["curl"] = {"radius": "3 mm", "pitch": "1.5 cm"}
+    sc = load_scene({"hair": hair})
+    return system_for_scene(sc, from_scene(0.65, sc.material))[1]
+
+
+def _all_pairs_of_own_fibers(tm):
+    out = []
+    for f in range(len(tm.offsets) - 1):
+        idx = np.arange(tm.offsets[f], tm.offsets[f + 1])
+        i, j = np.triu_indices(len(idx), 1)
+        out.append(np.stack([idx[i], idx[j]], axis=1))
+    return np.concatenate(out)
+
+
+@pytest.mark.parametrize("curl", [False, True])
+def test_sweeps_reach_the_minimum_of_the_coupled_inner_problem(curl):
+    # 30x the paper's charge on a small tress: close pairs within 3 mm between fibers and every
+    # pair inside a fiber exact, a frozen far field as dead loads. The coloured sweeps must end
+    # where one L-BFGS problem over all fibers (NearField over the same pairs) ends.
+    s = _tress(10, curl=curl)
+    tm = tracer_map_for_system(s, line_density=30 * LAMBDA, tracer_density=330)
+    nodes, _ = s.positions(s.rest_theta)
+    pos = tm.positions(nodes)
+    from scipy.spatial import cKDTree
+
+    close = cKDTree(pos).query_pairs(3e-3, output_type="ndarray")
+    cross = close[tm.fiber[close[:, 0]] != tm.fiber[close[:, 1]]]
+    exact = NearField(tm, np.concatenate([cross, _all_pairs_of_own_fibers(tm)]), tm.charges, A)
+    dead = np.zeros((s.n_nodes, 3))
+    dead[:, 0] = 2e-8  # a sideways frozen far field
+    ref = solve_equilibrium(s, external_forces=dead, tolerance=1e-8, potentials=[exact], chunk=None,
+                            max_iterations=5000)
+    assert ref.success
+    t_ref = reference_torque(s, s.gravity_forces() + dead)
+    sw = solve_sweeps(s, tm, s.rest_theta, close, dead_loads=dead, barrier=None, regularisation=A, t_ref=t_ref,
+                      tolerance=1e-8, max_iterations=3000, max_sweeps=200)
+    assert sw.success, sw.message
+    assert sw.colours >= 2 and sw.sweeps >= 2  # coupled fibers, more than one pass
+    np.testing.assert_allclose(sw.nodes, ref.nodes, atol=2e-7)
+    # its residual, recomputed independently with NearField's forces
+    forces = s.gravity_forces() + dead - exact(sw.nodes)[1]
+    res, _ = _total_residual(s, sw.theta, forces, t_ref)
+    assert res <= 1e-8 * 1.01
+    np.testing.assert_allclose(sw.positions, tm.positions(sw.nodes), atol=1e-15)
+    # one sweep never raises the energy; the final energy is the coupled problem's
+    assert np.all(np.diff(sw.history) <= 1e-12 * abs(sw.history[0]))
+    assert sw.energy == pytest.approx(ref.energy, rel=1e-9, abs=1e-9 * abs(sw.history[0] - sw.energy))
+
+
+def test_sweeps_say_when_they_stop_short():
+    s = _tress(10)
+    tm = tracer_map_for_system(s, line_density=30 * LAMBDA, tracer_density=330)
+    nodes, _ = s.positions(s.rest_theta)
+    from scipy.spatial import cKDTree
+
+    close = cKDTree(tm.positions(nodes)).query_pairs(3e-3, output_type="ndarray")
+    sw = solve_sweeps(s, tm, s.rest_theta, close, dead_loads=np.zeros((s.n_nodes, 3)), barrier=None,
+                      regularisation=A, t_ref=reference_torque(s, s.gravity_forces()), tolerance=1e-10,
+                      max_iterations=3, max_sweeps=2)
+    assert not sw.success and sw.sweeps == 2
+    assert "not converged" in sw.message and "after 2 sweeps" in sw.message
+
+
+def test_colouring_never_joins_a_close_pair_within_one_colour():
+    rng = np.random.default_rng(1)
+    tracer_fiber = np.repeat(np.arange(50), 20)
+    pairs = rng.integers(0, 1000, size=(3000, 2))
+    pairs = pairs[pairs[:, 0] != pairs[:, 1]]
+    colour = fiber_colouring(pairs, tracer_fiber, 50)
+    fi, fj = tracer_fiber[pairs[:, 0]], tracer_fiber[pairs[:, 1]]
+    cross = fi != fj
+    assert np.all(colour[fi[cross]] != colour[fj[cross]])
+    degree = np.array([len(set(fj[cross & (fi == f)]) | set(fi[cross & (fj == f)])) for f in range(50)])
+    assert colour.max() + 1 <= degree.max() + 1
+    # no pairs: one colour
+    assert np.all(fiber_colouring(np.zeros((0, 2), dtype=np.int64), tracer_fiber, 50) == 0)
+
+
+def test_partner_lists_hold_both_directions():
+    pairs = np.array([[0, 3], [1, 3], [2, 0]])
+    off, idx = partner_lists(pairs, 4)
+    got = {t: sorted(idx[off[t]:off[t + 1]].tolist()) for t in range(4)}
+    assert got == {0: [2, 3], 1: [3], 2: [0], 3: [0, 1]}
+
+
+def test_self_forces_are_the_direct_sum_over_each_fiber():
+    s = _tress(4)
+    tm = tracer_map_for_system(s, line_density=LAMBDA, tracer_density=330)
+    rng = np.random.default_rng(0)
+    nodes, _ = s.positions(s.rest_theta + rng.normal(size=s.rest_theta.shape) * 0.3)
+    pos = tm.positions(nodes)
+    got = self_forces(np.asarray(tm.offsets), pos, tm.charges, A, K_COULOMB)
+    for f in range(s.n_fibers):
+        sl = slice(tm.offsets[f], tm.offsets[f + 1])
+        _, e = evaluate(pos[sl], tm.charges[sl], method="direct", regularisation=A)
+        np.testing.assert_allclose(got[sl], tm.charges[sl, None] * e, rtol=1e-10, atol=1e-12 * np.abs(got).max())

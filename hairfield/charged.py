@@ -275,7 +275,8 @@ def solve_charged(
         solved. ``"sweeps"``: fiber by fiber in coloured Gauss-Seidel sweeps with the
         compiled per-fiber L-BFGS (`hairfield.closepairs`); needs the loads it compiles
         (a head barrier, soft separable potentials). ``"coupled"``: one L-BFGS problem
-        (in groups of `group_size` fibers above that). ``"auto"``: sweeps where they apply.
+        (in groups of `group_size` fibers above that). ``"auto"``: sweeps where they
+        apply and the scene has more than `group_size` fibers, else coupled.
     progress : callable, optional
         ``progress(done, total)`` over the charging steps.
     """
@@ -617,13 +618,18 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
 
     from .coulomb import DEFAULT_REGULARISATION
 
-    from .closepairs import self_forces, solve_sweeps
+    from .closepairs import CloseList, near_radius_for, self_forces, solve_sweeps
     from .coulomb import K_COULOMB
 
     tfib = np.asarray(coul.tracers.fiber)
     a = DEFAULT_REGULARISATION if coul.regularisation is None else coul.regularisation
     group_size = GROUP_FIBERS if group_size is None else int(group_size)
-    sweep_loads = _sweep_loads(potentials) if inner in ("auto", "sweeps") else None
+    # sweeps where the coupled inner solve would be cut into groups: on the curly tress (300
+    # intertwined fibers) fiber-by-fiber sweeps stalled the outer iteration (67 s with a
+    # monolithic finish, against 11.5 s coupled, measured); on a 4,096-fiber half scalp they
+    # take 5-10 s per outer iteration against 60-90 s for the grouped coupled solve
+    use_sweeps = inner == "sweeps" or (inner == "auto" and system.n_fibers > group_size)
+    sweep_loads = _sweep_loads(potentials) if use_sweeps else None
     if inner == "sweeps" and sweep_loads is None:
         raise ValueError("inner = 'sweeps' needs separable potentials with at most one compiled HeadBarrier")
     depth = SPLIT_ANDERSON_DEPTH if anderson is None else int(anderson)
@@ -640,6 +646,8 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
     pairs = np.zeros((0, 2), dtype=np.int64)
     beta = np.ones(system.n_fibers)  # per-fiber mixing factor of the far field
     wide = np.zeros(system.n_fibers, dtype=bool)  # fibers with a wider close-pair radius
+    radius: float | None = None
+    close = None
     tips_prev: FloatArray | None = None
     step_prev: FloatArray | None = None
     for outer in range(1, max_outer + 1):
@@ -660,12 +668,13 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
             # the few fibers that hold the residual once the rest has settled get all their
             # pairs within WIDE_FACTOR x near_radius exact (`_wide_pairs`)
             lagging = fres > max(tolerance, WIDE_SHARE * residual)
-            if sweep_loads is not None and lagging.sum() <= max(8, system.n_fibers // 100) and (lagging & ~wide).any():
+            if (sweep_loads is not None and lagging.sum() <= max(8, system.n_fibers // 100)
+                    and (lagging & ~wide).any() and (lagging | wide).sum() <= WIDE_MAX // 2):
                 wide |= lagging
                 listed_at = None  # re-list now
                 mixer.reset(restart=True)  # the far field it mixes loses those pairs: old inputs mislead
                 log.debug("split outer %d: %d fibers get close pairs within %.3g m", outer, int(wide.sum()),
-                          WIDE_FACTOR * near_radius)
+                          WIDE_FACTOR * radius)
             # stalled: the far field is collectively too stiff for the frozen iteration
             slow = slow + 1 if residual > SPLIT_STALL_RATIO * prev_residual else 0
             scale = float(np.abs(f_nodes).max()) or 1.0
@@ -689,21 +698,6 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
         # that swing by more than the skin re-listed at every outer iteration, and the
         # ~150 pairs that fell out of the list at one end of the swing and back in at the
         # other kept them swinging by 1.46 mm (a two-cycle at a residual of 4e-4, measured)
-        if listed_at is None or float(np.abs(pos - listed_at).max()) > NEAR_SKIN * near_radius:
-            pairs = _hysteresis_pairs(pos, pairs, near_radius, (1.0 + 2.0 * NEAR_SKIN) * near_radius)
-            if wide.any():
-                pairs = _wide_pairs(pos, pairs, np.flatnonzero(wide[tfib]), WIDE_FACTOR * near_radius)
-            listed_at = pos
-        if sweep_loads is not None:
-            # the sweeps keep every fiber's own field exact (all its pairs, `closepairs`): frozen,
-            # it anchored a fiber to where it was, and two soft fibers of a 4,096-fiber half scalp
-            # crept 1.45 mm per outer iteration for 16 iterations at a residual of 4e-4 (measured)
-            cross = pairs[tfib[pairs[:, 0]] != tfib[pairs[:, 1]]]
-            _, f_near = NearField(coul.tracers, cross, q, a).tracer_forces(pos)
-            f_near += self_forces(np.asarray(coul.tracers.offsets), pos, q, a, K_COULOMB)
-        else:
-            near = NearField(coul.tracers, pairs, q, a)
-            _, f_near = near.tracer_forces(pos)
         tips = nodes[system.node_offsets[1:] - 1]
         if tips_prev is not None:
             step = tips - tips_prev
@@ -717,8 +711,39 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
                 if flip.any():
                     log.debug("split outer %d: %d fibers oscillate, mixing factor down to %.3g", outer,
                               int(flip.sum()), float(beta.min()))
+                # ... and swinging by more than the list's hysteresis band, it gets its close pairs
+                # within WIDE_FACTOR x the radius (a 4,096-fiber half scalp: one fiber swung 1.1 mm
+                # to and fro, the band is 0.75 mm)
+                swing = np.flatnonzero(flip & (n_now > NEAR_SKIN * (radius or near_radius)) & ~wide)
+                room = WIDE_MAX - int(wide.sum())
+                if sweep_loads is not None and swing.size and room > 0:
+                    wide[swing[np.argsort(-n_now[swing])][:room]] = True
+                    listed_at = None
+                    mixer.reset(restart=True)
+                    log.debug("split outer %d: %d swinging fibers get close pairs within %.3g m", outer,
+                              min(room, swing.size), WIDE_FACTOR * (radius or near_radius))
             step_prev = step
         tips_prev = tips
+        if radius is None:
+            # dense hair: NEAR_PAIRS_MAX close pairs at most (65,000 fibers on a half scalp have
+            # ~1e9 pairs within 2 mm, 2.4e7 within 0.5 mm)
+            radius = near_radius_for(pos, near_radius, 2.0 * NEAR_PAIRS_MAX / len(pos))
+            if radius < near_radius:
+                log.info("close pairs within %.3g m (near_radius %.3g m holds more than %.3g pairs)", radius,
+                         near_radius, NEAR_PAIRS_MAX)
+        if listed_at is None or float(np.abs(pos - listed_at).max()) > NEAR_SKIN * radius:
+            pairs = _hysteresis_pairs(pos, pairs, radius, (1.0 + 2.0 * NEAR_SKIN) * radius)
+            if wide.any():
+                pairs = _wide_pairs(pos, pairs, np.flatnonzero(wide[tfib]), WIDE_FACTOR * radius)
+            listed_at = pos
+            close = CloseList.build(pairs, tfib, system.n_fibers) if sweep_loads is not None else None
+        if close is not None:
+            # each fiber's own field is exact in the sweeps (all its pairs, `closepairs`)
+            f_near = close.tracer_forces(pos, q, a)
+            f_near += self_forces(np.asarray(coul.tracers.offsets), pos, q, a, K_COULOMB)
+        else:
+            near = NearField(coul.tracers, pairs, q, a)
+            _, f_near = near.tracer_forces(pos)
         f_far_nodes = mixer.next_input(np.asarray(coul.tracers.to_nodes(f_full - f_near)),
                                        beta[system.node_fiber][:, None] if (beta < 1).any() else 1.0)
         inner_tol = max(0.5 * tolerance, 0.05 * residual) if np.isfinite(residual) else max(0.5 * tolerance, 1e-4)
@@ -733,7 +758,7 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
             dead = f_far_nodes.copy()
             for p in frozen:
                 dead -= p(nodes)[1]
-            sw = solve_sweeps(system, coul.tracers, theta, cross, dead_loads=dead, barrier=barrier, regularisation=a,
+            sw = solve_sweeps(system, coul.tracers, theta, close, dead_loads=dead, barrier=barrier, regularisation=a,
                               t_ref=t_ref, tolerance=inner_tol_outer, max_iterations=max_iterations,
                               max_sweeps=MAX_SWEEPS, charges=q)
             eq = EquilibriumResult(success=sw.success, message=sw.message, nit=sw.nit, nfev=sw.nfev,
@@ -761,7 +786,7 @@ MAX_SWEEPS = 10
 
 
 def _sweep_loads(potentials):  # type: ignore[no-untyped-def]
-    """(barrier grid or None, potentials frozen as dead loads) for the coloured sweeps, or None.
+    """(head barrier or None, potentials frozen as dead loads) for the coloured sweeps, or None.
 
     The sweeps compile one `HeadBarrier`; the other separable potentials (the scalp
     repulsion, paper eq. 8) are frozen at the outer iteration's nodes like the far field.
@@ -775,7 +800,7 @@ def _sweep_loads(potentials):  # type: ignore[no-untyped-def]
     frozen = []
     for p in potentials:
         if isinstance(p, HeadBarrier) and barrier is None and p.grid_kernel() is not None:
-            barrier = p.grid_kernel()
+            barrier = p
         elif getattr(p, "separable", False) and not isinstance(p, HeadBarrier):
             frozen.append(p)
         else:
@@ -800,6 +825,14 @@ OSCILLATION_RATIO = 0.7
 #: half scalp: ten such fibers held the residual near 5e-5-1e-4 over 12 outer iterations
 WIDE_SHARE = 0.1
 WIDE_FACTOR = 4.0
+WIDE_MAX = 64
+
+
+#: the split coupling lists close pairs within near_radius, or within a smaller radius
+#: where that holds more than this many pairs (`near_radius_for`; memory: ~50 bytes a
+#: pair). A radius smaller than needed costs outer iterations: capped at 10 partners per
+#: tracer, the charged tress needed a monolithic finish (84 s instead of 9 s, measured)
+NEAR_PAIRS_MAX = 50_000_000
 
 
 #: the split coupling re-lists its close pairs when a tracer has moved more than this
@@ -831,14 +864,14 @@ def _hysteresis_pairs(pos: FloatArray, old: NDArray[np.int64], enter: float, lea
     """(P, 2) tracer pairs (i < j) closer than `enter`, plus those of `old` still closer than `leave`."""
     from scipy.spatial import cKDTree
 
-    tree = cKDTree(pos)
+    new = cKDTree(pos).query_pairs(enter, output_type="ndarray").astype(np.int64)
     if len(old) == 0:
-        return tree.query_pairs(enter, output_type="ndarray").astype(np.int64)
-    cand = tree.query_pairs(leave, output_type="ndarray").astype(np.int64)
-    d = np.linalg.norm(pos[cand[:, 0]] - pos[cand[:, 1]], axis=1)
+        return new
+    kept = old[np.linalg.norm(pos[old[:, 0]] - pos[old[:, 1]], axis=1) < leave]
+    both = np.concatenate([new, kept])
     m = len(pos)
-    keep = (d < enter) | np.isin(cand[:, 0] * m + cand[:, 1], old[:, 0] * m + old[:, 1])
-    return cand[keep]
+    _, first = np.unique(both[:, 0] * m + both[:, 1], return_index=True)
+    return both[np.sort(first)]
 
 
 def fiber_groups(system: RodSystem, nodes: FloatArray, size: int) -> list[NDArray[np.int64]]:

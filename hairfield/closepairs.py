@@ -250,6 +250,91 @@ def partner_lists(pairs: IntArray, n_tracers: int) -> tuple[IntArray, IntArray]:
     return p_off, np.ascontiguousarray(dst[o], dtype=np.int64)
 
 
+@numba.njit(cache=True, parallel=True)
+def _partner_forces(p_off, p_idx, pos, q, a, kc):  # type: ignore[no-untyped-def]
+    m = p_off.shape[0] - 1
+    out = np.zeros((m, 3))
+    for i in numba.prange(m):
+        fx = 0.0
+        fy = 0.0
+        fz = 0.0
+        for p in range(p_off[i], p_off[i + 1]):
+            j = p_idx[p]
+            dx = pos[i, 0] - pos[j, 0]
+            dy = pos[i, 1] - pos[j, 1]
+            dz = pos[i, 2] - pos[j, 2]
+            _, small_g = _pair(dx, dy, dz, a)
+            w = q[j] * small_g
+            fx += w * dx
+            fy += w * dy
+            fz += w * dz
+        out[i, 0] = kc * q[i] * fx
+        out[i, 1] = kc * q[i] * fy
+        out[i, 2] = kc * q[i] * fz
+    return out
+
+
+@dataclass(frozen=True)
+class CloseList:
+    """Close tracer pairs between different fibers, ready for the sweeps.
+
+    Attributes
+    ----------
+    pairs : (P, 2) int64
+        The pairs (i < j), none inside one fiber.
+    p_off, p_idx : (M + 1,), (2P,) int64
+        Every tracer's partners (`partner_lists`).
+    colour : (F,) int64
+        `fiber_colouring` of the fibers.
+    """
+
+    pairs: IntArray
+    p_off: IntArray
+    p_idx: IntArray
+    colour: IntArray
+
+    @classmethod
+    def build(cls, pairs: IntArray, tracer_fiber: IntArray, n_fibers: int) -> CloseList:
+        """From any tracer pairs (those inside one fiber are dropped)."""
+        pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+        tracer_fiber = np.asarray(tracer_fiber, dtype=np.int64)
+        pairs = pairs[tracer_fiber[pairs[:, 0]] != tracer_fiber[pairs[:, 1]]]
+        p_off, p_idx = partner_lists(pairs, len(tracer_fiber))
+        return cls(pairs, p_off, p_idx, fiber_colouring(pairs, tracer_fiber, n_fibers))
+
+    @property
+    def n_colours(self) -> int:
+        return int(self.colour.max()) + 1 if len(self.colour) else 0
+
+    def tracer_forces(self, pos: FloatArray, charges: FloatArray, regularisation: float) -> FloatArray:
+        """(M, 3) force on every tracer from its listed partners, N (the regularised kernel)."""
+        from .coulomb import K_COULOMB
+
+        return _partner_forces(self.p_off, self.p_idx, np.ascontiguousarray(pos, dtype=np.float64),
+                               np.ascontiguousarray(charges, dtype=np.float64), float(regularisation),
+                               float(K_COULOMB))
+
+
+def near_radius_for(pos: FloatArray, limit: float, per_tracer: float, sample: int = 20_000, seed: int = 0) -> float:
+    """The largest radius <= `limit` with about `per_tracer` close partners per tracer or fewer.
+
+    Estimated on a random sample of the tracers (KD-tree counts), shrinking the radius as
+    the cube root of the excess (partners grow as r^3 in a dense tress); m.
+    """
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(seed)
+    pts = pos if len(pos) <= sample else pos[rng.choice(len(pos), sample, replace=False)]
+    tree = cKDTree(pos)
+    r = float(limit)
+    for _ in range(6):
+        mean = float(np.mean(tree.query_ball_point(pts, r, return_length=True) - 1))
+        if mean <= per_tracer:
+            break
+        r *= 0.97 * (per_tracer / mean) ** (1.0 / 3.0)
+    return r
+
+
 @dataclass
 class SweepResult:
     """Result of `solve_sweeps`.
@@ -292,11 +377,53 @@ class SweepResult:
     seconds: float
 
 
+#: `solve_sweeps` solves the fibers still above tolerance together (`_clump`) after this
+#: many sweeps when they are at most CLUMP_MAX and CLUMP_SHARE of the fibers
+CLUMP_AFTER = 3
+CLUMP_MAX = 64
+CLUMP_SHARE = 0.05
+
+
+def _clump(system, tracers, fibers, close, theta, nodes, frames, pos, q, a, dead, barrier, t_ref, tolerance,  # type: ignore[no-untyped-def]
+           max_iterations):
+    """Minimise `fibers` as one problem (L-BFGS), everything else held; updates the arrays in place.
+
+    Their mutual close pairs and every pair inside each of them are exact and move; their
+    pairs with other fibers see those at their positions `pos`.
+    """
+    from .charged import _GroupNear
+    from .statics import _minimise, _restricted, _subsystem_of
+
+    sub, js, ns = _subsystem_of(system, fibers)
+    sub_map, tr = tracers.subset(fibers, ns)
+    loc = np.full(len(q), -1, dtype=np.int64)
+    loc[tr] = np.arange(len(tr))
+    i, j = close.pairs[:, 0], close.pairs[:, 1]
+    in_i, in_j = loc[i] >= 0, loc[j] >= 0
+    mutual = np.stack([loc[i[in_i & in_j]], loc[j[in_i & in_j]]], axis=1)
+    own = []
+    for f in range(len(fibers)):
+        idx = np.arange(sub_map.offsets[f], sub_map.offsets[f + 1])
+        u, v = np.triu_indices(len(idx), 1)
+        own.append(np.stack([idx[u], idx[v]], axis=1))
+    intra = np.concatenate([mutual, *own]).astype(np.int64)
+    out_i = np.concatenate([i[in_i & ~in_j], j[in_j & ~in_i]])  # clump side
+    out_j = np.concatenate([j[in_i & ~in_j], i[in_j & ~in_i]])  # fixed side
+    near = _GroupNear(sub_map, intra, q[tr], a, loc[out_i], pos[out_j], q[out_j])
+    pots = [near] if barrier is None else [near, _restricted(barrier, ns, system.n_nodes)]
+    t_sub = t_ref[fibers]
+    r = _minimise(sub, dead[ns], theta[js], tolerance, max_iterations, pots, t_ref=t_sub)
+    theta[js], nodes[ns], frames[js] = r.theta, r.nodes, r.frames
+    pos[tr] = sub_map.positions(r.nodes)
+    log.debug("clump of %d fibers: %d mutual and %d outside pairs, %s", len(fibers), len(mutual), len(out_i),
+              r.message)
+
+
 def solve_sweeps(
     system: Any,
     tracers: Any,
     theta0: FloatArray,
-    pairs: IntArray,
+    pairs: IntArray | CloseList,
     *,
     dead_loads: FloatArray,
     barrier: Any,
@@ -306,7 +433,6 @@ def solve_sweeps(
     max_iterations: int,
     max_sweeps: int = 8,
     charges: FloatArray | None = None,
-    self_interaction: bool = True,
     workers: int | None = None,
 ) -> SweepResult:
     """Minimise rods + dead loads + head barrier + exact close-pair Coulomb energy by coloured sweeps.
@@ -317,12 +443,14 @@ def solve_sweeps(
     tracers : hairfield.tracers.TracerMap
     theta0 : (J, 3) float64
         Start (joint rotations).
-    pairs : (P, 2) int
-        Close tracer pairs whose energy is exact (each pair once).
+    pairs : (P, 2) int or CloseList
+        Close tracer pairs between fibers whose energy is exact (each pair once; pairs
+        inside one fiber are dropped, every pair inside a fiber is exact).
     dead_loads : (N, 3) float64
-        Dead loads at the nodes besides gravity (the frozen far field), N.
-    barrier : hairfield.scalp.BarrierGrid or None
-        The compiled head barrier (`HeadBarrier.grid_kernel`).
+        Dead loads at the nodes besides gravity (the frozen far field, without the
+        listed pairs and without each fiber's own field: `self_forces`), N.
+    barrier : hairfield.scalp.HeadBarrier or None
+        The head barrier (compiled through `HeadBarrier.grid_kernel`).
     regularisation : float
         Radius a of the pair kernel, m.
     t_ref : (F,) float64
@@ -335,10 +463,6 @@ def solve_sweeps(
         Sweeps at most.
     charges : (M,) float64, optional
         Tracer charges, C (default the map's; a charging step passes its fraction of them).
-    self_interaction : bool
-        Every pair of tracers on one fiber exact too (then `pairs` on one fiber are
-        dropped from the list, they are part of it); the caller's dead loads must not
-        hold that self field then (`self_forces`).
     workers : int, optional
         Threads (default numba's thread count).
     """
@@ -346,16 +470,11 @@ def solve_sweeps(
     from .statics import _barrier_args, _lbfgs_fibers, _run_packets
 
     t_start = time.perf_counter()
-    m = tracers.n_tracers
     nf = system.n_fibers
     tr_node, tr_t = tracer_segments(system, tracers)
-    pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
     tr_fiber = np.asarray(tracers.fiber, dtype=np.int64)
-    if self_interaction:
-        pairs = pairs[tr_fiber[pairs[:, 0]] != tr_fiber[pairs[:, 1]]]
-    p_off, p_idx = partner_lists(pairs, m)
-    colour = fiber_colouring(pairs, tr_fiber, nf)
-    n_col = int(colour.max()) + 1 if nf else 0
+    close = pairs if isinstance(pairs, CloseList) else CloseList.build(pairs, tr_fiber, nf)
+    p_off, p_idx, colour, n_col = close.p_off, close.p_idx, close.colour, close.n_colours
     theta = np.array(theta0, dtype=np.float64, order="C")
     nodes, frames = system.positions(theta)
     nodes = np.ascontiguousarray(nodes)
@@ -363,13 +482,13 @@ def solve_sweeps(
     pos = np.ascontiguousarray(tracers.positions(nodes))
     q = np.ascontiguousarray(tracers.charges if charges is None else charges, dtype=np.float64)
     near = (True, np.asarray(tracers.offsets, dtype=np.int64), tr_node, np.ascontiguousarray(tr_t), q, p_off, p_idx,
-            tr_fiber, pos, float(regularisation), float(K_COULOMB), bool(self_interaction))
+            tr_fiber, pos, float(regularisation), float(K_COULOMB), True)
     energy = np.zeros(nf)
     fres = np.full(nf, np.inf)
     nit = np.zeros(nf, dtype=np.int64)
     nfev = np.zeros(nf, dtype=np.int64)
     status = np.zeros(nf, dtype=np.int64)
-    bar = _barrier_args(barrier)
+    bar = _barrier_args(None if barrier is None else barrier.grid_kernel())
     loads = (system.node_mass, system.gravity, np.ascontiguousarray(dead_loads, dtype=np.float64), True)
     t_ref = np.ascontiguousarray(t_ref, dtype=np.float64)
 
@@ -409,6 +528,18 @@ def solve_sweeps(
                   worst, int(todo.sum()), tolerance, float(fres.max()))
         if not todo.any():
             break
+        if sweeps >= CLUMP_AFTER and todo.sum() <= min(CLUMP_MAX, max(2, CLUMP_SHARE * nf)):
+            # the few fibers left are coupled to each other too strongly for fiber-by-fiber
+            # sweeps (two fibers hanging side by side along their length): solve them together
+            _clump(system, tracers, np.flatnonzero(todo), close, theta, nodes, frames, pos, q, a, loads[2], barrier,
+                   t_ref, tolerance, max_iterations)
+            run(np.arange(nf, dtype=np.int64), 0)
+            history.append(total_energy())
+            todo = fres > tolerance
+            log.debug("sweep %d: clump finish, %d fibers above %.1e (largest %.2e)", sweeps, int(todo.sum()),
+                      tolerance, float(fres.max()))
+            if not todo.any():
+                break
     ok = not todo.any()
     residual = float(fres.max()) if nf else 0.0
     msg = (f"converged: {sweeps} sweeps" if ok else

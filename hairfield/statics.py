@@ -405,8 +405,10 @@ def _minimise(  # noqa: C901 - one closure-based objective
     tolerance: float,
     max_iterations: int,
     potentials: Sequence[NodePotential] = (),
+    t_ref: FloatArray | None = None,
 ) -> EquilibriumResult:
-
+    """scipy's L-BFGS-B on `system`; t_ref (F,): torque references of the residual (default
+    from the loads at the start)."""
     forces = system.gravity_forces()
     if ext is not None:
         forces = forces + ext
@@ -433,8 +435,8 @@ def _minimise(  # noqa: C901 - one closure-based objective
         corr = ep - float(np.sum(gp * (nodes - x_root)))
         return forces - gp, corr, gp
 
-    f_init = total_forces(rest if theta0 is None else theta0)[0]
-    t_ref = reference_torque(system, f_init)
+    if t_ref is None:
+        t_ref = reference_torque(system, total_forces(rest if theta0 is None else theta0)[0])
 
     def fun(z: FloatArray) -> tuple[float, FloatArray]:
         th = rest + z.reshape(-1, 3) / scale

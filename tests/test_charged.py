@@ -96,6 +96,20 @@ def test_couplings_agree_with_the_monolithic_minimum(coupling):
     np.testing.assert_allclose(r.equilibrium.nodes, ref.equilibrium.nodes, atol=1e-5)
 
 
+def test_split_with_sweeps_reaches_the_monolithic_minimum(caplog):
+    # the inner problem by coloured fiber-by-fiber sweeps (hairfield.closepairs), each fiber's
+    # own field exact: the outer iteration (fresh forces) must end at the same minimum
+    s, tm, ref = _straight_tress_and_its_minimum(8)
+    with caplog.at_level(logging.DEBUG, logger="hairfield.charged"):
+        r = solve_charged(s, tm, coupling="split", method="direct", tolerance=3e-8, max_outer=200, inner="sweeps")
+    assert r.success and r.criterion == "torque residual"
+    assert re.search(r"split outer \d+: \d+ colours, \d+ sweeps", caplog.text)
+    np.testing.assert_allclose(r.equilibrium.nodes, ref.equilibrium.nodes, atol=1e-5)
+    assert r.energy_monotone  # every sweep lowered its inner energy
+    with pytest.raises(ValueError, match="inner"):
+        solve_charged(s, tm, coupling="split", inner="fast")
+
+
 def test_grouped_split_reaches_the_monolithic_minimum(caplog):
     # 12 straight fibers in groups of 3 spatial neighbours: pairs across groups are lagged
     # by one Gauss-Seidel sweep, yet the outer iteration (fresh forces) must end at the same

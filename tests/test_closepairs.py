@@ -1,3 +1,5 @@
+import logging
+
 import numpy as np
 import pytest
 
@@ -32,11 +34,17 @@ def _all_pairs_of_own_fibers(tm):
     return np.concatenate(out)
 
 
-@pytest.mark.parametrize("curl", [False, True])
-def test_sweeps_reach_the_minimum_of_the_coupled_inner_problem(curl):
+@pytest.mark.parametrize(("curl", "clump"), [(False, False), (True, False), (False, True)])
+def test_sweeps_reach_the_minimum_of_the_coupled_inner_problem(curl, clump, monkeypatch, caplog):
     # 30x the paper's charge on a small tress: close pairs within 3 mm between fibers and every
     # pair inside a fiber exact, a frozen far field as dead loads. The coloured sweeps must end
-    # where one L-BFGS problem over all fibers (NearField over the same pairs) ends.
+    # where one L-BFGS problem over all fibers (NearField over the same pairs) ends; with
+    # clump, the fibers left after CLUMP_AFTER sweeps are finished as one problem.
+    import hairfield.closepairs as cp
+
+    monkeypatch.setattr(cp, "CLUMP_MAX", 64 if clump else 0)
+    monkeypatch.setattr(cp, "CLUMP_AFTER", 1 if clump else 3)
+    monkeypatch.setattr(cp, "CLUMP_SHARE", 1.0)
     s = _tress(10, curl=curl)
     tm = tracer_map_for_system(s, line_density=30 * LAMBDA, tracer_density=330)
     nodes, _ = s.positions(s.rest_theta)
@@ -52,10 +60,12 @@ def test_sweeps_reach_the_minimum_of_the_coupled_inner_problem(curl):
                             max_iterations=5000)
     assert ref.success
     t_ref = reference_torque(s, s.gravity_forces() + dead)
-    sw = solve_sweeps(s, tm, s.rest_theta, close, dead_loads=dead, barrier=None, regularisation=A, t_ref=t_ref,
-                      tolerance=1e-8, max_iterations=3000, max_sweeps=200)
+    with caplog.at_level(logging.DEBUG, logger="hairfield.closepairs"):
+        sw = solve_sweeps(s, tm, s.rest_theta, close, dead_loads=dead, barrier=None, regularisation=A, t_ref=t_ref,
+                          tolerance=1e-8, max_iterations=3000, max_sweeps=200)
     assert sw.success, sw.message
-    assert sw.colours >= 2 and sw.sweeps >= 2  # coupled fibers, more than one pass
+    assert ("clump of" in caplog.text) == clump
+    assert sw.colours >= 2 and sw.sweeps >= (1 if clump else 2)  # coupled fibers, more than one pass
     np.testing.assert_allclose(sw.nodes, ref.nodes, atol=2e-7)
     # its residual, recomputed independently with NearField's forces
     forces = s.gravity_forces() + dead - exact(sw.nodes)[1]

@@ -22,6 +22,9 @@ Couplings (`[solver] coupling`):
 
 - ``split``: the close tracer pairs (within `near_radius`, 2 mm) exact inside the rod
   minimisation, the far field frozen between outer iterations (`_split` says why).
+  Scenes with more than `GROUP_FIBERS` fibers solve that inner problem fiber by fiber
+  in coloured Gauss-Seidel sweeps with every fiber's own field exact
+  (`hairfield.closepairs`); smaller ones as one coupled L-BFGS problem.
 - ``auto`` (default): ``split`` while it contracts, then ``monolithic`` from there if
   the far field is too stiff (strong charge) for the split to converge.
 
@@ -82,6 +85,9 @@ ANDERSON_RESET_GROWTH = 2.0
 #: SPLIT_STALL_RATIO: a 4,096-fiber half scalp with the FMM at 1e-3 levelled off near 4e-4
 #: and would have spent its 50 outer iterations (an hour) there
 SPLIT_STALL_LIMIT_LARGE = 4
+#: the local finish of a stalled split on a large scene takes at most this many fibers
+#: (those above tolerance and their close neighbours; a direct sum over their tracers)
+LOCAL_FINISH_MAX = 256
 #: up to this many tracers `auto` finishes monolithically with the float64 direct sum;
 #: above it, a monolithic minimisation (one full evaluation per line-search step, with
 #: the engine's noise in its energy) is out of reach and `auto` stays with the split
@@ -276,7 +282,8 @@ def solve_charged(
         compiled per-fiber L-BFGS (`hairfield.closepairs`); needs the loads it compiles
         (a head barrier, soft separable potentials). ``"coupled"``: one L-BFGS problem
         (in groups of `group_size` fibers above that). ``"auto"``: sweeps where they
-        apply and the scene has more than `group_size` fibers, else coupled.
+        apply and the scene has more than `group_size` fibers or its fibers touch few
+        others (`SWEEP_COLOURS`), else coupled.
     progress : callable, optional
         ``progress(done, total)`` over the charging steps.
     """
@@ -534,6 +541,11 @@ def _local_finish(system, coul, eq, grav, potentials, tolerance, max_iterations,
     tf = np.asarray(tm.fiber)
     fi, fj = tf[pairs[:, 0]], tf[pairs[:, 1]]
     fibers = np.unique(np.concatenate([np.flatnonzero(bad), fj[bad[fi]], fi[bad[fj]]])).astype(np.int64)
+    if len(fibers) > LOCAL_FINISH_MAX:
+        # not a few fibers: the direct sum over their tracers, every energy evaluation, is out of reach
+        log.info("no local finish: %d fibers above tolerance or next to one (at most %d)", len(fibers),
+                 LOCAL_FINISH_MAX)
+        return eq, math.inf, False, 0
     sub, js, ns = _subsystem_of(system, fibers)
     sub_map, tr = tm.subset(fibers, ns)
     own = CoulombPotential(sub_map, scale=coul.scale, method="direct", regularisation=coul.regularisation)
@@ -614,24 +626,29 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
     field beyond `near_radius` is smooth and soft. Keeping the close pairs exact in the
     rod minimisation (cheap: a KD-tree pair list, O(pairs)) and freezing only the far
     field needs a handful of full Coulomb evaluations.
+
+    It is a fixed-point iteration on the far field, so it converges only while the far
+    field is collectively softer than the fibers: on the 65,000-fiber half scalp (6.4
+    million tracers, a dense charged layer) the residual fell from 6.2e-2 to 2.7e-2 in
+    six outer iterations, 0.9 per iteration at the end (measured).
     """
-
-    from .coulomb import DEFAULT_REGULARISATION
-
     from .closepairs import CloseList, near_radius_for, self_forces, solve_sweeps
-    from .coulomb import K_COULOMB
+    from .coulomb import DEFAULT_REGULARISATION, K_COULOMB
 
     tfib = np.asarray(coul.tracers.fiber)
     a = DEFAULT_REGULARISATION if coul.regularisation is None else coul.regularisation
     group_size = GROUP_FIBERS if group_size is None else int(group_size)
-    # sweeps where the coupled inner solve would be cut into groups: on the curly tress (300
-    # intertwined fibers) fiber-by-fiber sweeps stalled the outer iteration (67 s with a
-    # monolithic finish, against 11.5 s coupled, measured); on a 4,096-fiber half scalp they
-    # take 5-10 s per outer iteration against 60-90 s for the grouped coupled solve
-    use_sweeps = inner == "sweeps" or (inner == "auto" and system.n_fibers > group_size)
-    sweep_loads = _sweep_loads(potentials) if use_sweeps else None
+    # auto: sweeps where the coupled inner solve would be cut into groups, and where the
+    # fibers are coupled to few others (colours of the close-pair graph <= SWEEP_COLOURS of
+    # the fibers, decided at the first listing). Measured: the curly tress (300 intertwined
+    # fibers, 87 colours) stalled with sweeps (67 s with a monolithic finish, 11.5 s
+    # coupled); a 1,024-fiber half scalp (18 colours) converged with sweeps in 10
+    # evaluations, 16 s, and stalled coupled at 8.3e-7 (38 s); on 4,096 fibers an outer
+    # iteration takes 5-10 s with sweeps against 60-90 s for the grouped coupled solve
+    sweep_loads = _sweep_loads(potentials) if inner in ("auto", "sweeps") else None
     if inner == "sweeps" and sweep_loads is None:
         raise ValueError("inner = 'sweeps' needs separable potentials with at most one compiled HeadBarrier")
+    undecided = inner == "auto" and system.n_fibers <= group_size and sweep_loads is not None
     depth = SPLIT_ANDERSON_DEPTH if anderson is None else int(anderson)
     mixer = _Anderson(depth)
     q = coul.charges
@@ -689,15 +706,6 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
             if residual > ANDERSON_RESET_GROWTH * prev_residual:
                 mixer.reset()  # the history no longer describes the map near here
         f_prev = f_nodes
-        # Verlet-style list: rebuilt only when a tracer has moved more than a skin since the
-        # last listing. Re-listing at every outer iteration let pairs near the radius hop
-        # between the exact and the frozen part, which kept a 1,024-fiber half scalp in a
-        # two-cycle at a residual of 1e-5 (measured; with the list kept it converged).
-        # With hysteresis: a pair enters within near_radius and leaves beyond
-        # (1 + 2 NEAR_SKIN) near_radius. Without it, two fibers of a 4,096-fiber half scalp
-        # that swing by more than the skin re-listed at every outer iteration, and the
-        # ~150 pairs that fell out of the list at one end of the swing and back in at the
-        # other kept them swinging by 1.46 mm (a two-cycle at a residual of 4e-4, measured)
         tips = nodes[system.node_offsets[1:] - 1]
         if tips_prev is not None:
             step = tips - tips_prev
@@ -731,12 +739,28 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
             if radius < near_radius:
                 log.info("close pairs within %.3g m (near_radius %.3g m holds more than %.3g pairs)", radius,
                          near_radius, NEAR_PAIRS_MAX)
+        # Verlet-style list: rebuilt only when a tracer has moved more than a skin since the
+        # last listing. Re-listing at every outer iteration let pairs near the radius hop
+        # between the exact and the frozen part, which kept a 1,024-fiber half scalp in a
+        # two-cycle at a residual of 1e-5 (measured; with the list kept it converged).
+        # With hysteresis: a pair enters within near_radius and leaves beyond
+        # (1 + 2 NEAR_SKIN) near_radius. Without it, two fibers of a 4,096-fiber half scalp
+        # that swing by more than the skin re-listed at every outer iteration, and the
+        # ~150 pairs that fell out of the list at one end of the swing and back in at the
+        # other kept them swinging by 1.46 mm (a two-cycle at a residual of 4e-4, measured)
         if listed_at is None or float(np.abs(pos - listed_at).max()) > NEAR_SKIN * radius:
             pairs = _hysteresis_pairs(pos, pairs, radius, (1.0 + 2.0 * NEAR_SKIN) * radius)
             if wide.any():
                 pairs = _wide_pairs(pos, pairs, np.flatnonzero(wide[tfib]), WIDE_FACTOR * radius)
             listed_at = pos
             close = CloseList.build(pairs, tfib, system.n_fibers) if sweep_loads is not None else None
+            if undecided and close is not None:
+                undecided = False
+                swept = close.n_colours <= SWEEP_COLOURS * system.n_fibers
+                log.debug("split: %s inner solve (%d colours for %d fibers)", "swept" if swept else "coupled",
+                          close.n_colours, system.n_fibers)
+                if not swept:
+                    sweep_loads = close = None
         if close is not None:
             # each fiber's own field is exact in the sweeps (all its pairs, `closepairs`)
             f_near = close.tracer_forces(pos, q, a)
@@ -780,6 +804,9 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
     return eq, max_outer, residual, change, "max_iterations", False, hist
 
 
+#: `auto` sweeps the inner problem of a scene with up to `GROUP_FIBERS` fibers when its
+#: close-pair graph needs at most this share of the fibers as colours
+SWEEP_COLOURS = 0.1
 #: sweeps of the split coupling's coloured inner solve per outer iteration at most
 #: (`hairfield.closepairs.solve_sweeps`)
 MAX_SWEEPS = 10

@@ -161,7 +161,7 @@ def self_forces(tr_off, pos, q, a, kc):  # type: ignore[no-untyped-def]
 
 @numba.njit(cache=True)
 def _cross_energy(p_off, p_idx, tr_fiber, pos, q, a, kc):  # type: ignore[no-untyped-def]
-    """k sum over listed pairs on different fibers of q_i q_j G_a(r_ij), each pair once, J."""
+    """Energy k sum q_i q_j G_a(r_ij) of the listed pairs on different fibers, each pair once, J."""
     e = 0.0
     for i in range(p_off.shape[0] - 1):
         for p in range(p_off[i], p_off[i + 1]):
@@ -304,6 +304,7 @@ class CloseList:
 
     @property
     def n_colours(self) -> int:
+        """Number of colours."""
         return int(self.colour.max()) + 1 if len(self.colour) else 0
 
     def tracer_forces(self, pos: FloatArray, charges: FloatArray, regularisation: float) -> FloatArray:

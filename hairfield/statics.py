@@ -39,9 +39,9 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
+from .closepairs import near_pairs_fiber, no_near_pairs
 from .errors import ConvergenceWarning
 from .rod import RodSystem, chain_fiber, grad_fiber
-from .closepairs import near_pairs_fiber, no_near_pairs
 from .scalp import BarrierGrid, barrier_fiber
 
 log = logging.getLogger(__name__)
@@ -407,8 +407,10 @@ def _minimise(  # noqa: C901 - one closure-based objective
     potentials: Sequence[NodePotential] = (),
     t_ref: FloatArray | None = None,
 ) -> EquilibriumResult:
-    """scipy's L-BFGS-B on `system`; t_ref (F,): torque references of the residual (default
-    from the loads at the start)."""
+    """Minimise with scipy's L-BFGS-B, all fibers of `system` as one problem.
+
+    t_ref (F,): torque references of the residual (default: from the loads at the start).
+    """
     forces = system.gravity_forces()
     if ext is not None:
         forces = forces + ext

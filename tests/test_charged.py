@@ -312,3 +312,8 @@ def test_auto_on_a_large_scene_finishes_locally_or_stops_loudly(monkeypatch):
     with pytest.warns(ConvergenceWarning, match="stopped contracting"):
         bad = solve_charged(s, tm, coupling="auto", method="direct", max_outer=50, max_iterations=3)
     assert not bad.success and bad.criterion == "stalled"
+    # more fibers left than a local finish takes: no finish, a loud "stalled"
+    monkeypatch.setattr(ch, "LOCAL_FINISH_MAX", 0)
+    with pytest.warns(ConvergenceWarning, match="stopped contracting"):
+        many = solve_charged(s, tm, coupling="auto", method="direct", max_outer=50)
+    assert not many.success and many.criterion == "stalled"

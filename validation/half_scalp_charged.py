@@ -10,7 +10,8 @@ reports the change: how far the hair stands off the head, the tip spread, the me
 field at the tracers and the electric over gravitational force, with pictures from one
 fixed camera.
 
-Usage: python validation/half_scalp_charged.py [--fibers N] [--segments N]
+Usage: python validation/half_scalp_charged.py [--fibers N] [--segments N] [--scenes charged ...]
+       [--coulomb-tolerance T] [--max-outer N]
 """
 
 from __future__ import annotations
@@ -61,17 +62,29 @@ def _metrics(res: Any, head_center: np.ndarray) -> dict[str, Any]:
             "coulomb_evaluations": s["solver"].get("coulomb_evaluations", 0)}
 
 
-def run(resolution: str = "coarse", fibers: int | None = None, segments: int | None = None) -> dict[str, Any]:
+SCENES = {"uncharged": (False, 0.0), "charged": (True, 1.0), "charged_30x": (True, 30.0)}
+
+
+def run(resolution: str = "coarse", fibers: int | None = None, segments: int | None = None,
+        scenes: tuple[str, ...] = tuple(SCENES), coulomb_tolerance: float | None = None,
+        max_outer: int | None = None) -> dict[str, Any]:
     warnings.simplefilter("ignore")
     nf = fibers or {"coarse": 300, "medium": 2000, "full": 5000}[resolution]
     ns = segments or {"coarse": 30, "medium": 50, "full": 100}[resolution]
-    out: dict[str, Any] = {"fibers": nf, "segments": ns}
+    out: dict[str, Any] = {"fibers": nf, "segments": ns, "scenes": list(scenes)}
     runs = {}
-    for name, charged, mult in (("uncharged", False, 0), ("charged", True, 1), ("charged_30x", True, 30)):
+    for name in scenes:
+        charged, mult = SCENES[name]
+        raw = _scene(nf, ns, charged, mult)
+        if charged and coulomb_tolerance is not None:
+            raw["coulomb"]["tolerance"] = coulomb_tolerance
+        if max_outer is not None:
+            raw["solver"]["max_outer"] = max_outer
         t = time.perf_counter()
-        runs[name] = hairfield.run(_scene(nf, ns, charged, mult))
+        runs[name] = hairfield.run(raw)
         out[name] = {"wall": time.perf_counter() - t}
-    center = np.nanmean(runs["uncharged"].nodes[:, 0], axis=0)
+        out[name]["message"] = runs[name].summary["message"]
+    center = np.nanmean(next(iter(runs.values())).nodes[:, 0], axis=0)  # the roots: the same in every run
     for name, res in runs.items():
         out[name].update(_metrics(res, center))
     out["_runs"] = runs
@@ -82,17 +95,21 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--fibers", type=int, default=2000)
     ap.add_argument("--segments", type=int, default=50)
+    ap.add_argument("--scenes", nargs="+", choices=list(SCENES), default=list(SCENES))
+    ap.add_argument("--coulomb-tolerance", type=float, default=None, help="default the scene's 1e-4")
+    ap.add_argument("--max-outer", type=int, default=None, help="outer iterations of the split coupling")
     a = ap.parse_args(argv)
-    r = run("medium", a.fibers, a.segments)
+    r = run("medium", a.fibers, a.segments, tuple(a.scenes), a.coulomb_tolerance, a.max_outer)
     d = output_dir("half_scalp_charged")
     keys = ["converged", "mean_node_radius_cm", "max_node_radius_cm", "mean_field_kV_m", "electric_to_gravity",
             "coulomb_evaluations", "wall"]
     lines = [f"# Half scalp, uncharged and charged ({r['fibers']:,} fibers, {r['segments']} segments, 30 cm)", "",
              f"Charged: -7.7e-4 statC/cm on the fibers (330 tracers/m), scalp charge Q_S = {SURFACE_CHARGE}. "
              "Radii are distances of the nodes from the centroid of the roots.", "",
-             md_table(["scene", *keys], [[n, *[r[n][k] for k in keys]] for n in ("uncharged", "charged", "charged_30x")]),
+             md_table(["scene", *keys], [[n, *[r[n][k] for k in keys]] for n in r["scenes"]]),
              "", "charged_30x: 30 times the paper's density on the fibers, same Q_S.", "",
-             "![before](uncharged.png) ![after](charged.png) ![30x](charged_30x.png)"]
+             *[f"- {n}: {r[n]['message']}" for n in r["scenes"]], "",
+             " ".join(f"![{n}]({n}.png)" for n in r["scenes"])]
     (d / "report.md").write_text("\n".join(lines) + "\n")
     allnodes = [x.nodes for x in r["_runs"].values()]
     lo = np.min([np.nanmin(n.reshape(-1, 3), axis=0) for n in allnodes], axis=0) - 0.01

@@ -15,13 +15,21 @@ partners on other fibers held at their latest positions:
 
     U_f(x_f) = U_rod,f + U_barrier,f - F_dead . x_f
                + k sum_(i in f, j not in f, (i, j) close) q_i q_j G_a(|p_i - p_j|)
-               + k/2 sum_(i, j in f, (i, j) close) q_i q_j G_a(|p_i - p_j|)
+               + k sum_(i < j, both in f) q_i q_j G_a(|p_i - p_j|)
 
-(`near_pairs_fiber`; G_a the regularised kernel of `hairfield.coulomb`). Fibers of
-one colour do not interact through the listed pairs, so each colour step is an exact
-block minimisation of the inner energy and the sweep cannot raise it (block
-Gauss-Seidel); repeated sweeps reach the inner minimum. A fiber whose residual is
-already below the tolerance is not touched again.
+(`near_pairs_fiber`; G_a the regularised kernel of `hairfield.coulomb`). The last sum
+is the fiber's whole own field, not only its close pairs: it moves with the fiber
+(`self_forces` takes it out of the caller's frozen field). Fibers of one colour do not
+interact through the listed pairs, so each colour step is an exact block minimisation
+of the inner energy and the sweep cannot raise it (block Gauss-Seidel); repeated
+sweeps reach the inner minimum. A fiber whose residual is already below the tolerance
+is not touched again. Fibers coupled to each other along their length (two hanging
+side by side) converge slowly this way; the few left after `CLUMP_AFTER` sweeps are
+minimised together with scipy's L-BFGS (`_clump`).
+
+Why our own kernel: the per-fiber solver of `hairfield.statics` is compiled numba
+code that runs without the GIL in threads; the pair sums have to live inside its
+energy evaluation, which no library offers.
 """
 
 from __future__ import annotations

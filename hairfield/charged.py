@@ -707,7 +707,9 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
                 mixer.reset()  # the history no longer describes the map near here
         f_prev = f_nodes
         tips = nodes[system.node_offsets[1:] - 1]
-        if tips_prev is not None:
+        # (swept inner solves only: on the curly tress, solved coupled, the damping cost two
+        # more Coulomb evaluations, 9 instead of 7, measured)
+        if tips_prev is not None and sweep_loads is not None:
             step = tips - tips_prev
             if step_prev is not None:
                 # a fiber whose tip steps back against its last step by about as much (not a

@@ -632,6 +632,8 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
     million tracers, a dense charged layer) the residual fell from 6.2e-2 to 2.7e-2 in
     six outer iterations, 0.9 per iteration at the end (measured).
     """
+    from scipy.spatial import cKDTree
+
     from .closepairs import CloseList, near_radius_for, self_forces, solve_sweeps
     from .coulomb import DEFAULT_REGULARISATION, K_COULOMB
 
@@ -667,6 +669,14 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
     close = None
     tips_prev: FloatArray | None = None
     step_prev: FloatArray | None = None
+
+    def widen(fibers: NDArray[np.int64], why: str, outer: int) -> None:
+        """Give `fibers` their close pairs within WIDE_FACTOR x the radius (from the next listing)."""
+        wide[fibers] = True
+        mixer.reset(restart=True)  # the far field it mixes loses those pairs: old inputs mislead
+        log.debug("split outer %d: %d %s fibers get close pairs within %.3g m", outer, len(fibers), why,
+                  WIDE_FACTOR * (radius or near_radius))
+
     for outer in range(1, max_outer + 1):
         nodes, _ = system.positions(theta)
         pos, phi, e_full = coul.fields(nodes)
@@ -687,11 +697,8 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
             lagging = fres > max(tolerance, WIDE_SHARE * residual)
             if (sweep_loads is not None and lagging.sum() <= max(8, system.n_fibers // 100)
                     and (lagging & ~wide).any() and (lagging | wide).sum() <= WIDE_MAX // 2):
-                wide |= lagging
+                widen(np.flatnonzero(lagging & ~wide), "lagging", outer)
                 listed_at = None  # re-list now
-                mixer.reset(restart=True)  # the far field it mixes loses those pairs: old inputs mislead
-                log.debug("split outer %d: %d fibers get close pairs within %.3g m", outer, int(wide.sum()),
-                          WIDE_FACTOR * radius)
             # stalled: the far field is collectively too stiff for the frozen iteration
             slow = slow + 1 if residual > SPLIT_STALL_RATIO * prev_residual else 0
             scale = float(np.abs(f_nodes).max()) or 1.0
@@ -726,18 +733,17 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
                 # to and fro, the band is 0.75 mm)
                 swing = np.flatnonzero(flip & (n_now > NEAR_SKIN * (radius or near_radius)) & ~wide)
                 room = WIDE_MAX - int(wide.sum())
-                if sweep_loads is not None and swing.size and room > 0:
-                    wide[swing[np.argsort(-n_now[swing])][:room]] = True
+                if swing.size and room > 0:
+                    widen(swing[np.argsort(-n_now[swing])][:room], "swinging", outer)
                     listed_at = None
-                    mixer.reset(restart=True)
-                    log.debug("split outer %d: %d swinging fibers get close pairs within %.3g m", outer,
-                              min(room, swing.size), WIDE_FACTOR * (radius or near_radius))
             step_prev = step
         tips_prev = tips
+        relist = radius is None or listed_at is None or float(np.abs(pos - listed_at).max()) > NEAR_SKIN * radius
+        tree = cKDTree(pos) if relist else None
         if radius is None:
             # dense hair: NEAR_PAIRS_MAX close pairs at most (65,000 fibers on a half scalp have
             # ~1e9 pairs within 2 mm, 2.4e7 within 0.5 mm)
-            radius = near_radius_for(pos, near_radius, 2.0 * NEAR_PAIRS_MAX / len(pos))
+            radius = near_radius_for(pos, near_radius, 2.0 * NEAR_PAIRS_MAX / len(pos), tree=tree)
             if radius < near_radius:
                 log.info("close pairs within %.3g m (near_radius %.3g m holds more than %.3g pairs)", radius,
                          near_radius, NEAR_PAIRS_MAX)
@@ -750,10 +756,10 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
         # that swing by more than the skin re-listed at every outer iteration, and the
         # ~150 pairs that fell out of the list at one end of the swing and back in at the
         # other kept them swinging by 1.46 mm (a two-cycle at a residual of 4e-4, measured)
-        if listed_at is None or float(np.abs(pos - listed_at).max()) > NEAR_SKIN * radius:
-            pairs = _hysteresis_pairs(pos, pairs, radius, (1.0 + 2.0 * NEAR_SKIN) * radius)
+        if relist:
+            pairs = _hysteresis_pairs(pos, pairs, radius, (1.0 + 2.0 * NEAR_SKIN) * radius, tree=tree)
             if wide.any():
-                pairs = _wide_pairs(pos, pairs, np.flatnonzero(wide[tfib]), WIDE_FACTOR * radius)
+                pairs = _wide_pairs(pos, pairs, np.flatnonzero(wide[tfib]), WIDE_FACTOR * radius, tree=tree)
             listed_at = pos
             close = CloseList.build(pairs, tfib, system.n_fibers) if sweep_loads is not None else None
             if undecided and close is not None:
@@ -874,33 +880,42 @@ INNER_RATIO_FLOOR = 1e-2
 GROUP_FIBERS = 2048
 
 
-def _wide_pairs(pos: FloatArray, pairs: NDArray[np.int64], tracers: NDArray[np.int64], radius: float) -> NDArray[np.int64]:
-    """`pairs` plus every pair of one of `tracers` with any tracer within `radius` ((P', 2), i < j, unique)."""
+def _union_pairs(a: NDArray[np.int64], b: NDArray[np.int64], m: int) -> NDArray[np.int64]:
+    """Pairs (i < j) of a and b, each once, in first-seen order; m: the tracer count."""
+    both = np.concatenate([a, b])
+    _, first = np.unique(both[:, 0] * m + both[:, 1], return_index=True)
+    return both[np.sort(first)]
+
+
+def _wide_pairs(pos: FloatArray, pairs: NDArray[np.int64], tracers: NDArray[np.int64], radius: float,
+                tree: Any = None) -> NDArray[np.int64]:
+    """`pairs` plus every pair of one of `tracers` with any tracer within `radius` ((P', 2), i < j, unique).
+
+    tree: a `scipy.spatial.cKDTree` of pos, if the caller has one.
+    """
     from scipy.spatial import cKDTree
 
-    near = cKDTree(pos).query_ball_point(pos[tracers], radius)
+    near = (cKDTree(pos) if tree is None else tree).query_ball_point(pos[tracers], radius)
     cnt = np.array([len(n) for n in near], dtype=np.int64)
     i = np.repeat(tracers, cnt)
     j = np.concatenate([np.asarray(n, dtype=np.int64) for n in near]) if len(near) else np.zeros(0, np.int64)
     extra = np.stack([np.minimum(i, j), np.maximum(i, j)], axis=1)[i != j]
-    m = len(pos)
-    both = np.concatenate([pairs, extra])
-    _, first = np.unique(both[:, 0] * m + both[:, 1], return_index=True)
-    return both[np.sort(first)]
+    return _union_pairs(pairs, extra, len(pos))
 
 
-def _hysteresis_pairs(pos: FloatArray, old: NDArray[np.int64], enter: float, leave: float) -> NDArray[np.int64]:
-    """(P, 2) tracer pairs (i < j) closer than `enter`, plus those of `old` still closer than `leave`."""
+def _hysteresis_pairs(pos: FloatArray, old: NDArray[np.int64], enter: float, leave: float,
+                      tree: Any = None) -> NDArray[np.int64]:
+    """(P, 2) tracer pairs (i < j) closer than `enter`, plus those of `old` still closer than `leave`.
+
+    tree: a `scipy.spatial.cKDTree` of pos, if the caller has one.
+    """
     from scipy.spatial import cKDTree
 
-    new = cKDTree(pos).query_pairs(enter, output_type="ndarray").astype(np.int64)
+    new = (cKDTree(pos) if tree is None else tree).query_pairs(enter, output_type="ndarray").astype(np.int64)
     if len(old) == 0:
         return new
     kept = old[np.linalg.norm(pos[old[:, 0]] - pos[old[:, 1]], axis=1) < leave]
-    both = np.concatenate([new, kept])
-    m = len(pos)
-    _, first = np.unique(both[:, 0] * m + both[:, 1], return_index=True)
-    return both[np.sort(first)]
+    return _union_pairs(new, kept, len(pos))
 
 
 def fiber_groups(system: RodSystem, nodes: FloatArray, size: int) -> list[NDArray[np.int64]]:

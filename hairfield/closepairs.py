@@ -140,6 +140,17 @@ def near_pairs_fiber(f, n0, nodes, forces, near, tp):  # type: ignore[no-untyped
     return energy, work
 
 
+@numba.njit(cache=True, inline="always")
+def _field_term(pos, i, j, qj, a):  # type: ignore[no-untyped-def]
+    """q_j g_a(r) (p_i - p_j): tracer j's field at tracer i over k, as three floats."""
+    dx = pos[i, 0] - pos[j, 0]
+    dy = pos[i, 1] - pos[j, 1]
+    dz = pos[i, 2] - pos[j, 2]
+    _, small_g = _pair(dx, dy, dz, a)
+    w = qj * small_g
+    return w * dx, w * dy, w * dz
+
+
 @numba.njit(cache=True, parallel=True)
 def self_forces(tr_off, pos, q, a, kc):  # type: ignore[no-untyped-def]
     """(M, 3) force on every tracer from the other tracers of its own fiber, N (all pairs)."""
@@ -153,14 +164,10 @@ def self_forces(tr_off, pos, q, a, kc):  # type: ignore[no-untyped-def]
             for j in range(tr_off[f], tr_off[f + 1]):
                 if j == i:
                     continue
-                dx = pos[i, 0] - pos[j, 0]
-                dy = pos[i, 1] - pos[j, 1]
-                dz = pos[i, 2] - pos[j, 2]
-                _, small_g = _pair(dx, dy, dz, a)
-                w = q[j] * small_g
-                fx += w * dx
-                fy += w * dy
-                fz += w * dz
+                ex, ey, ez = _field_term(pos, i, j, q[j], a)
+                fx += ex
+                fy += ey
+                fz += ez
             out[i, 0] = kc * q[i] * fx
             out[i, 1] = kc * q[i] * fy
             out[i, 2] = kc * q[i] * fz
@@ -268,14 +275,10 @@ def _partner_forces(p_off, p_idx, pos, q, a, kc):  # type: ignore[no-untyped-def
         fz = 0.0
         for p in range(p_off[i], p_off[i + 1]):
             j = p_idx[p]
-            dx = pos[i, 0] - pos[j, 0]
-            dy = pos[i, 1] - pos[j, 1]
-            dz = pos[i, 2] - pos[j, 2]
-            _, small_g = _pair(dx, dy, dz, a)
-            w = q[j] * small_g
-            fx += w * dx
-            fy += w * dy
-            fz += w * dz
+            ex, ey, ez = _field_term(pos, i, j, q[j], a)
+            fx += ex
+            fy += ey
+            fz += ez
         out[i, 0] = kc * q[i] * fx
         out[i, 1] = kc * q[i] * fy
         out[i, 2] = kc * q[i] * fz
@@ -324,17 +327,19 @@ class CloseList:
                                float(K_COULOMB))
 
 
-def near_radius_for(pos: FloatArray, limit: float, per_tracer: float, sample: int = 20_000, seed: int = 0) -> float:
+def near_radius_for(pos: FloatArray, limit: float, per_tracer: float, sample: int = 20_000, seed: int = 0,
+                    tree: Any = None) -> float:
     """The largest radius <= `limit` with about `per_tracer` close partners per tracer or fewer.
 
     Estimated on a random sample of the tracers (KD-tree counts), shrinking the radius as
-    the cube root of the excess (partners grow as r^3 in a dense tress); m.
+    the cube root of the excess (partners grow as r^3 in a dense tress); m. tree: a
+    `scipy.spatial.cKDTree` of pos, if the caller has one.
     """
     from scipy.spatial import cKDTree
 
     rng = np.random.default_rng(seed)
     pts = pos if len(pos) <= sample else pos[rng.choice(len(pos), sample, replace=False)]
-    tree = cKDTree(pos)
+    tree = cKDTree(pos) if tree is None else tree
     r = float(limit)
     for _ in range(6):
         mean = float(np.mean(tree.query_ball_point(pts, r, return_length=True) - 1))

@@ -235,6 +235,11 @@ class RunResult:
         Node positions, m, node 0 at the root.
     out : Path or None
         Output folder, when files were written.
+    timings : dict
+        Seconds per stage.
+    theta : (J, 3) float64 or None
+        The equilibrium's joint rotation vectors (exponential map), the state a solver
+        can restart from (for example a polish with exact forces).
     """
 
     converged: bool
@@ -244,6 +249,7 @@ class RunResult:
     nodes: FloatArray
     out: Path | None = None
     timings: dict[str, float] = field(default_factory=dict)
+    theta: FloatArray | None = None
 
     def __getitem__(self, key: str) -> Any:
         return self.summary[key]
@@ -521,7 +527,7 @@ def run(
         timings["total"] = time.perf_counter() - t0
     if not converged:
         warnings.warn(f"equilibrium {status}: {eq.message}", ConvergenceWarning, stacklevel=2)
-    return RunResult(converged, status, eq.message, summary, nodes, out_path, timings)
+    return RunResult(converged, status, eq.message, summary, nodes, out_path, timings, theta=eq.theta)
 
 
 __all__ = ["Plan", "RunResult", "SceneError", "Stage", "plan", "resolve_scene", "run"]

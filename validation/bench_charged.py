@@ -10,6 +10,16 @@ which measures the paper's remark that more than two expansion terms make no vis
 difference. Goal: the 300-fiber tress converged in under 30 s with the tips within
 0.1 mm of the tight reference.
 
+The curly tress has more than one equilibrium: fibers wound around each other can settle
+on either side of a neighbour. A run with a fast engine can therefore land in another
+local minimum than the reference, and its distance from the reference then measures
+which minimum it found, not how accurate it is. So every engine's result is also
+*polished*: minimised further from its own end state with the exact forces (direct sum,
+solver tolerance 1e-9). Its distance from that polished state is the accuracy of the
+shape it found. Where the polished state is not the reference's, the energy along the
+straight path between the two (in joint rotations) shows whether they are separate
+minima: an interior maximum above both ends is a barrier between them.
+
 Usage: python validation/bench_charged.py [--resolution coarse|medium|full]
 """
 
@@ -49,6 +59,46 @@ def _tips(r: Any) -> np.ndarray:
     return r.nodes[:, -1]
 
 
+class _Exact:
+    """The scene's rods with the exact (direct-sum) Coulomb energy, for polishing results."""
+
+    def __init__(self, n: int) -> None:
+        from hairfield.charged import CoulombPotential
+        from hairfield.layouts import system_for_scene
+        from hairfield.pipeline import plan
+        from hairfield.tracers import tracer_map_for_system
+
+        sc = _scene(n)
+        p = plan(sc)
+        _, self.system = system_for_scene(p.scene, p.material)
+        tm = tracer_map_for_system(self.system, line_density=sc.charge.line_density,
+                                   tracer_density=sc.charge.tracer_density)
+        self.coul = CoulombPotential(tm, method="direct", tolerance=1e-6, regularisation=sc.coulomb.regularisation)
+        self.grav = self.system.gravity_forces()
+        self.x_root = self.system.root_position[self.system.node_fiber]
+
+    def polish(self, theta: np.ndarray) -> Any:
+        from hairfield.statics import solve_equilibrium
+
+        return solve_equilibrium(self.system, theta0=theta, tolerance=1e-9, max_iterations=2000,
+                                 potentials=[self.coul], chunk=None)
+
+    def tips(self, theta: np.ndarray) -> np.ndarray:
+        return self.system.nodes_by_fiber(self.system.positions(theta)[0])[:, -1]
+
+    def energy(self, theta: np.ndarray) -> float:
+        """Total energy (J): elastic + gravity + Coulomb, as the solvers minimise it."""
+        nodes, frames = self.system.positions(theta)
+        e_c, g_c = self.coul(nodes)
+        e, _ = self.system.energy_gradient_at(theta, nodes, frames, self.grav - g_c)
+        return float(e.sum()) + float(e_c) - float(np.sum(g_c * (nodes - self.x_root)))
+
+    def barrier(self, th_a: np.ndarray, th_b: np.ndarray, points: int = 17) -> float:
+        """Highest energy on the straight path a -> b above the higher end (J); <= 0: no barrier seen."""
+        e = [self.energy(th_a + t * (th_b - th_a)) for t in np.linspace(0.0, 1.0, points)]
+        return float(max(e[1:-1]) - max(e[0], e[-1]))
+
+
 def run(resolution: str = "coarse") -> dict[str, Any]:
     warnings.simplefilter("ignore")
     n = COUNTS[resolution]
@@ -63,6 +113,21 @@ def run(resolution: str = "coarse") -> dict[str, Any]:
     t = time.perf_counter()
     ref = hairfield.run(_scene(n, method="direct", solver_tolerance=1e-9))
     out["reference"] = {"seconds": time.perf_counter() - t, "converged": ref.converged}
+    exact = _Exact(n)
+    ref_min = exact.polish(ref.theta)
+    ref_tips = exact.tips(ref_min.theta)
+    out["reference"]["polish_moved_mm"] = float(np.abs(ref_tips - _tips(ref)).max() * 1e3)
+
+    def basin(r: Any) -> dict[str, Any]:
+        """Deviation of r from its own exact minimum, and whether that is the reference's."""
+        own = exact.polish(r.theta)
+        own_tips = exact.tips(own.theta)
+        apart = float(np.abs(own_tips - ref_tips).max() * 1e3)
+        return {"own_minimum_deviation_mm": float(np.abs(_tips(r) - own_tips).max() * 1e3),
+                "minima_apart_mm": apart,
+                "barrier_J": exact.barrier(ref_min.theta, own.theta) if apart > 1e-3 else None,
+                "energy_above_reference_J": exact.energy(own.theta) - exact.energy(ref_min.theta)}
+
     rows = []
     engines = [("mixed", 1e-6), ("fmm", 1e-2), ("fmm", 1e-3), ("fmm", 1e-6)]
     for method, tol in engines:
@@ -70,9 +135,10 @@ def run(resolution: str = "coarse") -> dict[str, Any]:
         r = hairfield.run(_scene(n, method=method, tolerance=tol))
         rows.append({"method": method, "tolerance": tol, "seconds": time.perf_counter() - t, "converged": r.converged,
                      "tip_deviation_mm": float(np.abs(_tips(r) - _tips(ref)).max() * 1e3),
-                     "evaluations": r.summary["solver"]["coulomb_evaluations"]})
+                     "evaluations": r.summary["solver"]["coulomb_evaluations"], **basin(r)})
     out["engines"] = rows
     out["default"]["tip_deviation_mm"] = float(np.abs(_tips(default) - _tips(ref)).max() * 1e3)
+    out["default"].update(basin(default))
     segs = [50, 100, 200] if resolution != "coarse" else [50, 100]
     runs = {s: hairfield.run(_scene(n, segments=s)) for s in segs}
     out["segments"] = [{"segments": s, "converged": r.converged,
@@ -99,10 +165,24 @@ def main(argv: list[str] | None = None) -> int:
              f"({df['coupling_criterion']}); tips within {df['tip_deviation_mm']:.3g} mm of the tight reference "
              f"(direct sum, solver tolerance 1e-9, {r['reference']['seconds']:.1f} s). Mean |E| at the tracers "
              f"{(df['mean_field'] or 0) / 1e3:.2f} kV/m; electric / gravitational force {df['electric_to_gravity']:.4f}.",
+             "", f"Polished with the exact forces (direct sum, solver tolerance 1e-9) from its own end state, the "
+             f"default result's tips move by {df['own_minimum_deviation_mm']:.3g} mm: that is its accuracy. Its "
+             f"minimum lies {df['minima_apart_mm']:.3g} mm from the reference's"
+             + (f", {df['energy_above_reference_J']:.2e} J above it, behind a barrier of {df['barrier_J']:.2e} J on "
+                f"the straight path between them (separate local minima)" if (df["barrier_J"] or 0) > 0 else
+                (" (the same minimum)" if df["barrier_J"] is None else
+                 ", with no barrier on the straight path between them")) + ". The reference itself moves by "
+             f"{r['reference']['polish_moved_mm']:.3g} mm when polished.",
              "", "## Coulomb engine and tolerance", "",
-             md_table(["method", "tolerance", "time (s)", "Coulomb evals", "max tip deviation (mm)", "converged"],
+             "Deviation from the reference (from scratch), from the engine's own exact minimum (polished), and "
+             "the distance between the two minima; barrier: highest energy on the straight path between them "
+             "above the higher end.", "",
+             md_table(["method", "tolerance", "time (s)", "Coulomb evals", "tip deviation (mm)",
+                       "from own minimum (mm)", "minima apart (mm)", "barrier (J)", "converged"],
                       [[x["method"], x["tolerance"], x["seconds"], x["evaluations"], x["tip_deviation_mm"],
-                        x["converged"]] for x in r["engines"]]),
+                        x["own_minimum_deviation_mm"], x["minima_apart_mm"],
+                        "-" if x["barrier_J"] is None else f"{x['barrier_J']:.2e}", x["converged"]]
+                       for x in r["engines"]]),
              "", "## Segment count (against the finest)", "",
              md_table(["segments", "max tip deviation (mm)", "converged"],
                       [[x["segments"], x["tip_deviation_mm"], x["converged"]] for x in r["segments"]]),
@@ -117,8 +197,12 @@ def main(argv: list[str] | None = None) -> int:
 
     fig, ax = plt.subplots(figsize=(5, 3.5), constrained_layout=True)
     for x in r["engines"]:
-        ax.loglog(x["seconds"], max(x["tip_deviation_mm"], 1e-6), "o")
+        ax.loglog(x["seconds"], max(x["tip_deviation_mm"], 1e-6), "o", color="C0")
+        ax.loglog(x["seconds"], max(x["own_minimum_deviation_mm"], 1e-6), "s", color="C1")
         ax.annotate(f"{x['method']} {x['tolerance']:g}", (x["seconds"], max(x["tip_deviation_mm"], 1e-6)), fontsize=7)
+    ax.plot([], [], "o", color="C0", label="from the reference")
+    ax.plot([], [], "s", color="C1", label="from its own exact minimum")
+    ax.legend(fontsize=7)
     ax.axhline(0.1, color="k", ls=":")
     ax.set_xlabel("time (s)")
     ax.set_ylabel("max tip deviation (mm)")

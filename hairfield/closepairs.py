@@ -43,8 +43,6 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
-from .pmesh import CoarseField, mesh_at
-
 log = logging.getLogger(__name__)
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -65,21 +63,17 @@ def near_pairs_fiber(f, n0, nodes, forces, near, tp):  # type: ignore[no-untyped
     """Close-pair and self Coulomb energy of fiber f: add its forces to forces (n, 3); return (energy, work).
 
     near = (True, tr_off (F+1,), tr_node (M,), tr_t (M,), tr_q (M,), p_off (M+1,),
-    p_idx (P,), tr_fiber (M,), pos (M, 3), a, k, self, mesh, origin (3,), inv_h,
-    phi (nx, ny, nz)): tracer i of fiber f lies at
+    p_idx (P,), tr_fiber (M,), pos (M, 3), a, k, self): tracer i of fiber f lies at
     (1 - t_i) x_k + t_i x_(k+1), k = tr_node[i] (global node index, n0 = the fiber's
     first); its partners on other fibers are p_idx[p_off[i]:p_off[i+1]] (global tracer
     indices, both directions stored), held at their positions pos. With self, every
     pair of the fiber's own tracers counts too (all of them, not only close ones).
-    With mesh, every tracer also feels the coarse potential phi (`hairfield.pmesh`,
-    trilinear on the grid at origin with spacing 1 / inv_h): energy q_i phi(p_i).
     work = -sum_m F_m . (x_m - x_0) of these forces, as
     `hairfield.scalp.barrier_fiber` returns it. tp (n_tracers_f, 6) receives the
     fiber's tracer positions (columns 0-2) and the forces on them (3-5).
     """
     tr_off, tr_node, tr_t, tr_q, p_off, p_idx, pos, a, kc, with_self = (near[1], near[2], near[3], near[4], near[5],
                                                                         near[6], near[8], near[9], near[10], near[11])
-    with_mesh, origin, inv_h, phi = near[12], near[13], near[14], near[15]
     t0 = tr_off[f]
     t1 = tr_off[f + 1]
     nt = t1 - t0
@@ -127,14 +121,6 @@ def near_pairs_fiber(f, n0, nodes, forces, near, tp):  # type: ignore[no-untyped
         tp[li, 3] += qi * fx
         tp[li, 4] += qi * fy
         tp[li, 5] += qi * fz
-    if with_mesh:
-        for li in range(nt):
-            qi = tr_q[t0 + li]
-            v, gx, gy, gz = mesh_at(phi, origin, inv_h, tp[li, 0], tp[li, 1], tp[li, 2])
-            energy += qi * v
-            tp[li, 3] -= qi * gx
-            tp[li, 4] -= qi * gy
-            tp[li, 5] -= qi * gz
     work = 0.0
     for li in range(nt):
         i = t0 + li
@@ -206,8 +192,7 @@ def no_near_pairs() -> tuple[Any, ...]:
     """The `near` argument of `hairfield.statics._lbfgs_fibers` for "no close pairs"."""
     i1 = np.zeros(1, dtype=np.int64)
     f1 = np.zeros(1)
-    return (False, i1, i1, f1, f1, i1, i1, i1, np.zeros((1, 3)), 0.0, 0.0, False, False, np.zeros(3), 0.0,
-            np.zeros((1, 1, 1)))
+    return (False, i1, i1, f1, f1, i1, i1, i1, np.zeros((1, 3)), 0.0, 0.0, False)
 
 
 def tracer_segments(system: Any, tracers: Any) -> tuple[IntArray, FloatArray]:
@@ -448,13 +433,6 @@ def _clump(system, tracers, fibers, close, theta, nodes, frames, pos, q, a, dead
               r.message)
 
 
-def _tracers_of(fibers: IntArray, offsets: IntArray) -> IntArray:
-    """Global indices of the tracers of `fibers`, fiber by fiber."""
-    start, count = offsets[fibers], offsets[fibers + 1] - offsets[fibers]
-    first = np.cumsum(count) - count
-    return (np.repeat(start - first, count) + np.arange(int(count.sum()))).astype(np.int64)
-
-
 def solve_sweeps(
     system: Any,
     tracers: Any,
@@ -470,7 +448,6 @@ def solve_sweeps(
     max_sweeps: int = 8,
     charges: FloatArray | None = None,
     workers: int | None = None,
-    mesh: int = 0,
 ) -> SweepResult:
     """Minimise rods + dead loads + head barrier + exact close-pair Coulomb energy by coloured sweeps.
 
@@ -502,14 +479,6 @@ def solve_sweeps(
         Tracer charges, C (default the map's; a charging step passes its fraction of them).
     workers : int, optional
         Threads (default numba's thread count).
-    mesh : int
-        Cells of a coarse particle-mesh grid along the longest side (0: none). With it,
-        the energy gains 1/2 rho'.G.rho', the coarse Coulomb energy of the tracers'
-        displacement from where they started (`hairfield.pmesh`), updated after every
-        colour: the collective part of the far field the caller froze. It vanishes where
-        nothing moves, so it leaves the caller's fixed point alone. A colour's step is
-        then exact only up to that colour's own mesh term, which it holds at the step's
-        start, so `history` may rise by that much.
     """
     from .coulomb import K_COULOMB
     from .statics import _barrier_args, _lbfgs_fibers, _run_packets
@@ -526,13 +495,8 @@ def solve_sweeps(
     frames = np.ascontiguousarray(frames)
     pos = np.ascontiguousarray(tracers.positions(nodes))
     q = np.ascontiguousarray(tracers.charges if charges is None else charges, dtype=np.float64)
-    tr_off = np.asarray(tracers.offsets, dtype=np.int64)
-    field = CoarseField(pos, cells=int(mesh), k=K_COULOMB) if mesh else None
-    pos0 = pos.copy() if field is not None else pos
-    mesh_args = ((True, field.origin, field.inv_h, field.phi) if field is not None else
-                 (False, np.zeros(3), 0.0, np.zeros((1, 1, 1))))
-    near = (True, tr_off, tr_node, np.ascontiguousarray(tr_t), q, p_off, p_idx,
-            tr_fiber, pos, float(regularisation), float(K_COULOMB), True, *mesh_args)
+    near = (True, np.asarray(tracers.offsets, dtype=np.int64), tr_node, np.ascontiguousarray(tr_t), q, p_off, p_idx,
+            tr_fiber, pos, float(regularisation), float(K_COULOMB), True)
     energy = np.zeros(nf)
     fres = np.full(nf, np.inf)
     nit = np.zeros(nf, dtype=np.int64)
@@ -553,22 +517,7 @@ def solve_sweeps(
 
     def total_energy() -> float:
         # every fiber's energy counts its pairs with other fibers in full: take one copy out
-        e = float(energy.sum()) - _cross_energy(p_off, p_idx, tr_fiber, pos, q, a, kc)
-        if field is not None:
-            # the fibers count sum q_i phi'(p_i); the mesh energy is 1/2 rho'.G.rho'
-            e += field.energy() - float(q @ field.at(pos)[0])
-        return e
-
-    def moved(fibs: IntArray, old: FloatArray) -> None:
-        """Update the mesh for the tracers of fibs, which were at old."""
-        if field is not None:
-            ti = _tracers_of(fibs, tr_off)
-            field.deposit(pos[ti], q[ti])
-            field.deposit(old, q[ti], -1.0)
-            field.solve()
-
-    def where(fibs: IntArray) -> FloatArray:
-        return pos[_tracers_of(fibs, tr_off)] if field is not None else pos[:0]
+        return float(energy.sum()) - _cross_energy(p_off, p_idx, tr_fiber, pos, q, a, kc)
 
     run(np.arange(nf, dtype=np.int64), 0)
     history = [total_energy()]
@@ -581,9 +530,7 @@ def solve_sweeps(
         for fibs in by_colour:
             fibs = fibs[todo[fibs]]
             if fibs.size:
-                old = where(fibs)
                 run(fibs, max_iterations)
-                moved(fibs, old)
                 worst = max(worst, int(nit[fibs].max()))
                 evals += int(nfev[fibs].sum())
         most = max(most, worst)
@@ -598,14 +545,8 @@ def solve_sweeps(
         if sweeps >= CLUMP_AFTER and todo.sum() <= min(CLUMP_MAX, max(2, CLUMP_SHARE * nf)):
             # the few fibers left are coupled to each other too strongly for fiber-by-fiber
             # sweeps (two fibers hanging side by side along their length): solve them together
-            fibs = np.flatnonzero(todo)
-            dead = loads[2]
-            if field is not None:  # the mesh force where the clump starts, held
-                dead = dead - np.asarray(tracers.to_nodes(q[:, None] * field.at(pos)[1]))
-            old = where(fibs)
-            _clump(system, tracers, fibs, close, theta, nodes, frames, pos, q, a, dead, barrier,
+            _clump(system, tracers, np.flatnonzero(todo), close, theta, nodes, frames, pos, q, a, loads[2], barrier,
                    t_ref, tolerance, max_iterations)
-            moved(fibs, old)
             run(np.arange(nf, dtype=np.int64), 0)
             history.append(total_energy())
             todo = fres > tolerance

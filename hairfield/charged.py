@@ -349,12 +349,13 @@ def solve_charged(
                 theta = eq.theta
                 nit += outer
                 energies.extend(hist)
-                if coupling == "auto" and not ok and not small and crit == "stalled" and "t_ref" in split_state:
+                if (coupling == "auto" and not ok and not small and crit in ("stalled", "max_iterations")
+                        and "t_ref" in split_state):
                     eq2, residual2, ok2, n_local = _local_finish(system, coul, eq, grav, potentials, tolerance,
                                                                  max_iterations, split_state)
                     if residual2 < residual:
                         eq, residual, ok, theta = eq2, residual2, ok2, eq2.theta
-                        crit = "torque residual (split, then local finish)" if ok else "stalled"
+                        crit = "torque residual (split, then local finish)" if ok else crit
                     log.info("local finish of %d fibers: residual %.2e", n_local, residual2)
                 if coupling == "auto" and not ok and small and np.all(np.isfinite(theta)):
                     # strong charge: the far field is collectively stiff, finish monolithically. The
@@ -616,6 +617,22 @@ class NearField:
         return e, -np.asarray(self.tracers.to_nodes(f))
 
 
+def _full_forces(system, coul, theta, grav, potentials):  # type: ignore[no-untyped-def]
+    """One full Coulomb evaluation at theta, and the node forces it gives.
+
+    Returns nodes (N, 3), tracer positions (M, 3), tracer forces (M, 3), their node forces
+    (N, 3) and the total node forces with gravity and the potentials (N, 3).
+    """
+    nodes, _ = system.positions(theta)
+    pos, _, e_full = coul.fields(nodes)
+    f_full = coul.charges[:, None] * e_full
+    f_nodes = np.asarray(coul.tracers.to_nodes(f_full))
+    forces = grav + f_nodes
+    for p in potentials:
+        forces = forces - p(nodes)[1]
+    return nodes, pos, f_full, f_nodes, forces
+
+
 def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near_radius, potentials,  # type: ignore[no-untyped-def]
            histories, stall_exit=False, group_size=None, anderson=None, stall_limit=2, state=None, inner="auto"):
     """Exact near field inside the minimisation, frozen far field between outer iterations.
@@ -669,6 +686,7 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
     close = None
     tips_prev: FloatArray | None = None
     step_prev: FloatArray | None = None
+    best: tuple[Any, ...] = (math.inf,)  # (residual, eq, fiber residuals, fields, pairs) of the best state
 
     def widen(fibers: NDArray[np.int64], why: str, outer: int) -> None:
         """Give `fibers` their close pairs within WIDE_FACTOR x the radius (from the next listing)."""
@@ -678,13 +696,7 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
                   WIDE_FACTOR * (radius or near_radius))
 
     for outer in range(1, max_outer + 1):
-        nodes, _ = system.positions(theta)
-        pos, phi, e_full = coul.fields(nodes)
-        f_full = q[:, None] * e_full
-        f_nodes = np.asarray(coul.tracers.to_nodes(f_full))
-        forces = grav + f_nodes
-        for p in potentials:
-            forces = forces - p(nodes)[1]
+        nodes, pos, f_full, f_nodes, forces = _full_forces(system, coul, theta, grav, potentials)
         if t_ref is None:
             t_ref = reference_torque(system, forces)
         if outer > 1:
@@ -692,6 +704,8 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
             residual, fres = _total_residual(system, theta, forces, t_ref)
             if state is not None:
                 state.update(t_ref=t_ref, fiber_residual=fres, pairs=pairs)
+            if residual < best[0]:
+                best = (residual, eq, fres, dict(coul.last), pairs)
             # the few fibers that hold the residual once the rest has settled get all their
             # pairs within WIDE_FACTOR x near_radius exact (`_wide_pairs`)
             lagging = fres > max(tolerance, WIDE_SHARE * residual)
@@ -778,6 +792,10 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
             _, f_near = near.tracer_forces(pos)
         f_far_nodes = mixer.next_input(np.asarray(coul.tracers.to_nodes(f_full - f_near)),
                                        beta[system.node_fiber][:, None] if (beta < 1).any() else 1.0)
+        # (measured on 4,096 x 100 fibers, 30 outer iterations: tying the swept inner tolerance
+        # to the bulk instead, 0.05 x the median residual or 0.05 x each fiber's own, the bulk
+        # converged to a median of 4e-8 but three fibers then swung in a two-cycle at 1e-4;
+        # with 0.05 x the largest residual the lazy inner solve damps the bulk: 1.3e-6)
         inner_tol = max(0.5 * tolerance, 0.05 * residual) if np.isfinite(residual) else max(0.5 * tolerance, 1e-4)
         inner_tol_outer = inner_tol  # the sweeps measure against t_ref itself
         # the inner solve measures its residual against the torque of the forces it starts
@@ -808,8 +826,21 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
         theta = eq.theta
         log.debug("split outer %d: %d near pairs, inner %d iterations, residual %.2e (inner tolerance %.1e)", outer,
                   len(pairs), eq.nit, residual, inner_tol)
-    assert eq is not None
-    return eq, max_outer, residual, change, "max_iterations", False, hist
+    assert eq is not None and t_ref is not None
+    # out of outer iterations: judge the state returned (one more full evaluation), so that
+    # the residual reported is its own and a local finish starts from its fields
+    forces = _full_forces(system, coul, theta, grav, potentials)[4]
+    residual, fres = _total_residual(system, theta, forces, t_ref)
+    if residual > best[0]:
+        # the last step made it worse (a 4,096-fiber half scalp: 1.3e-6 before its 30th and
+        # last inner solve, 2.1e-5 after): return the best state seen, with its fields
+        residual, eq, fres, coul.last, pairs = best
+        log.info("split: out of outer iterations; the best state had residual %.2e", residual)
+    if state is not None:
+        state.update(t_ref=t_ref, fiber_residual=fres, pairs=pairs)
+    hist.append(float(eq.energy))
+    ok = bool(residual <= tolerance)
+    return eq, max_outer, residual, change, "torque residual" if ok else "max_iterations", ok, hist
 
 
 #: `auto` sweeps the inner problem of a scene with up to `GROUP_FIBERS` fibers when its

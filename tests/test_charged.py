@@ -187,6 +187,21 @@ def test_non_convergence_is_reported():
     assert "not converged" in r.message
 
 
+def test_out_of_outer_iterations_returns_the_state_its_figures_describe():
+    # the split judges every state with a fresh full evaluation; the state it returns when
+    # max_outer runs out is judged too, and its fields are that state's (before, they were
+    # those of the state before the last inner solve)
+    sc = load_scene({"hair": {"layout": "tress", "count": 6, "length": "12 cm", "segments": 30,
+                              "cross_section": ["4 mm", "3 mm"]}})
+    s = system_for_scene(sc, from_scene(0.65, sc.material))[1]
+    tm = tracer_map_for_system(s, line_density=LAMBDA * 30, tracer_density=330)
+    with pytest.warns(ConvergenceWarning, match="max_iterations"):
+        r = solve_charged(s, tm, coupling="split", method="direct", tolerance=1e-13, max_outer=3)
+    assert not r.success and r.criterion == "max_iterations"
+    np.testing.assert_array_equal(r.fields["positions"], tm.positions(r.equilibrium.nodes))
+    assert r.coulomb_evaluations == 4  # three outer iterations and the final judgement
+
+
 def test_bad_coupling_and_relaxation_are_named():
     s = _tress(2, 10)
     tm = tracer_map_for_system(s, line_density=LAMBDA, tracer_density=330)

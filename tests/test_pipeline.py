@@ -64,3 +64,17 @@ def test_probe_needs_exactly_one_placement():
         hairfield.load_scene({"probe": [{"name": "p", "position": [0, 0, 0], "from_surface": "1 cm"}]})
     with pytest.raises(hairfield.SceneError, match="exactly one"):
         hairfield.load_scene({"probe": [{"name": "p"}]})
+
+
+def test_result_theta_reproduces_the_nodes_and_restarts_at_equilibrium():
+    from hairfield.layouts import system_for_scene
+    from hairfield.statics import solve_equilibrium
+
+    raw = {"hair": {"layout": "tress", "count": 4, "length": "15 cm", "segments": 30, "direction": [1, 0, 0]}}
+    r = hairfield.run(raw)
+    p = plan(raw)
+    _, system = system_for_scene(p.scene, p.material)
+    assert r.theta is not None and r.theta.shape == (system.n_joints, 3)
+    np.testing.assert_allclose(system.nodes_by_fiber(system.positions(r.theta)[0]), r.nodes, atol=1e-12)
+    again = solve_equilibrium(system, theta0=r.theta, tolerance=p.scene.solver.tolerance)
+    assert again.success and again.nit == 0

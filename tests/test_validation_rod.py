@@ -56,3 +56,18 @@ def test_fig4_tress_coarse_charge_spreads_the_tress():
     ratios = np.array([c["electric_to_gravity"] for c in curve])
     assert np.all(np.diff(ratios) > 0)
     assert r["charged, 65 % RH"]["mean_field_kV_m"] > 0
+
+
+def test_bench_charged_coarse_polish_confirms_the_fast_engines():
+    import bench_charged
+
+    r = bench_charged.run("coarse")
+    assert r["default"]["converged"] and r["default"]["evaluations"] <= 10
+    for x in [r["default"], *r["engines"]]:
+        # polished with the exact forces, the converged shape moves by far less than the
+        # 0.1 mm goal (measured 2-3e-5 mm on 30 fibers, which have one minimum: every engine
+        # ends in the reference's, so there is no barrier to look for)
+        assert x["converged"] and x["own_minimum_deviation_mm"] < 1e-3
+        assert x["minima_apart_mm"] < 1e-3 and x["barrier_J"] is None
+        assert x["tip_deviation_mm"] < 1e-3
+    assert r["reference"]["polish_moved_mm"] < 1e-3

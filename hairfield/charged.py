@@ -808,10 +808,9 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
             dead = f_far_nodes.copy()
             for p in frozen:
                 dead -= p(nodes)[1]
-            hess = _far_hessian(pos, q, close, coul) if FAR_HESSIAN else None
             sw = solve_sweeps(system, coul.tracers, theta, close, dead_loads=dead, barrier=barrier, regularisation=a,
                               t_ref=t_ref, tolerance=inner_tol_outer, max_iterations=max_iterations,
-                              max_sweeps=MAX_SWEEPS, charges=q, hessian=hess)
+                              max_sweeps=MAX_SWEEPS, charges=q)
             eq = EquilibriumResult(success=sw.success, message=sw.message, nit=sw.nit, nfev=sw.nfev,
                                    residual=float(sw.fiber_residual.max()), energy=sw.energy, theta=sw.theta,
                                    nodes=sw.nodes, frames=sw.frames, fiber_residual=sw.fiber_residual,
@@ -850,34 +849,6 @@ SWEEP_COLOURS = 0.1
 #: sweeps of the split coupling's coloured inner solve per outer iteration at most
 #: (`hairfield.closepairs.solve_sweeps`)
 MAX_SWEEPS = 10
-FAR_HESSIAN = False
-HESSIAN_PSD = False
-
-
-def _far_hessian(pos, q, close, coul):  # type: ignore[no-untyped-def]
-    """Potential Hessian (M, 6: xx yy zz xy xz yz) of the far field at the tracers, V/m^2."""
-    import fmm3dpy
-
-    from .closepairs import remove_exact_hessian
-    from .coulomb import K_COULOMB
-
-    t = time.perf_counter()
-    out = fmm3dpy.lfmm3d(eps=max(coul.tolerance, 1e-6), sources=np.ascontiguousarray(pos.T), charges=q, pg=3)
-    h = np.ascontiguousarray(np.asarray(out.hess).T) * (4.0 * math.pi * K_COULOMB)
-    remove_exact_hessian(h, np.asarray(coul.tracers.offsets, dtype=np.int64), close.p_off, close.p_idx, pos, q,
-                         K_COULOMB)
-    if HESSIAN_PSD:
-        m = np.empty((len(h), 3, 3))
-        m[:, 0, 0], m[:, 1, 1], m[:, 2, 2] = h[:, 0], h[:, 1], h[:, 2]
-        m[:, 0, 1] = m[:, 1, 0] = h[:, 3]
-        m[:, 0, 2] = m[:, 2, 0] = h[:, 4]
-        m[:, 1, 2] = m[:, 2, 1] = h[:, 5]
-        m *= q[:, None, None]  # the energy's curvature q H
-        w, v = np.linalg.eigh(m)
-        m = np.einsum("nij,nj,nkj->nik", v, np.maximum(w, 0.0), v) / q[:, None, None]
-        h = np.stack([m[:, 0, 0], m[:, 1, 1], m[:, 2, 2], m[:, 0, 1], m[:, 0, 2], m[:, 1, 2]], axis=1)
-    log.debug("far-field Hessian at %d tracers: %.1f s", len(pos), time.perf_counter() - t)
-    return h
 
 
 def _sweep_loads(potentials):  # type: ignore[no-untyped-def]

@@ -74,7 +74,6 @@ def near_pairs_fiber(f, n0, nodes, forces, near, tp):  # type: ignore[no-untyped
     """
     tr_off, tr_node, tr_t, tr_q, p_off, p_idx, pos, a, kc, with_self = (near[1], near[2], near[3], near[4], near[5],
                                                                         near[6], near[8], near[9], near[10], near[11])
-    with_hess, hess, x0 = near[12], near[13], near[14]
     t0 = tr_off[f]
     t1 = tr_off[f + 1]
     nt = t1 - t0
@@ -122,20 +121,6 @@ def near_pairs_fiber(f, n0, nodes, forces, near, tp):  # type: ignore[no-untyped
         tp[li, 3] += qi * fx
         tp[li, 4] += qi * fy
         tp[li, 5] += qi * fz
-    if with_hess:
-        for li in range(nt):
-            i = t0 + li
-            dx = tp[li, 0] - x0[i, 0]
-            dy = tp[li, 1] - x0[i, 1]
-            dz = tp[li, 2] - x0[i, 2]
-            gx = hess[i, 0] * dx + hess[i, 3] * dy + hess[i, 4] * dz
-            gy = hess[i, 3] * dx + hess[i, 1] * dy + hess[i, 5] * dz
-            gz = hess[i, 4] * dx + hess[i, 5] * dy + hess[i, 2] * dz
-            qi = tr_q[i]
-            energy += 0.5 * qi * (dx * gx + dy * gy + dz * gz)
-            tp[li, 3] -= qi * gx
-            tp[li, 4] -= qi * gy
-            tp[li, 5] -= qi * gz
     work = 0.0
     for li in range(nt):
         i = t0 + li
@@ -203,39 +188,11 @@ def _cross_energy(p_off, p_idx, tr_fiber, pos, q, a, kc):  # type: ignore[no-unt
     return kc * e
 
 
-@numba.njit(cache=True, inline="always")
-def _hess_term(h, i, dx, dy, dz, w):  # type: ignore[no-untyped-def]
-    """h[i] -= w grad grad (1 / r) at separation (dx, dy, dz): (3 d d^T - r^2 I) / r^5."""
-    r2 = dx * dx + dy * dy + dz * dz
-    r5 = r2 * r2 * np.sqrt(r2)
-    h[i, 0] -= w * (3.0 * dx * dx - r2) / r5
-    h[i, 1] -= w * (3.0 * dy * dy - r2) / r5
-    h[i, 2] -= w * (3.0 * dz * dz - r2) / r5
-    h[i, 3] -= w * 3.0 * dx * dy / r5
-    h[i, 4] -= w * 3.0 * dx * dz / r5
-    h[i, 5] -= w * 3.0 * dy * dz / r5
-
-
-@numba.njit(cache=True, parallel=True)
-def remove_exact_hessian(h, tr_off, p_off, p_idx, pos, q, kc):  # type: ignore[no-untyped-def]
-    """Take the close pairs' and every fiber's own pairs' 1/r potential Hessians out of h (M, 6)."""
-    nf = tr_off.shape[0] - 1
-    for f in numba.prange(nf):
-        for i in range(tr_off[f], tr_off[f + 1]):
-            for p in range(p_off[i], p_off[i + 1]):
-                j = p_idx[p]
-                _hess_term(h, i, pos[i, 0] - pos[j, 0], pos[i, 1] - pos[j, 1], pos[i, 2] - pos[j, 2], kc * q[j])
-            for j in range(tr_off[f], tr_off[f + 1]):
-                if j != i:
-                    _hess_term(h, i, pos[i, 0] - pos[j, 0], pos[i, 1] - pos[j, 1], pos[i, 2] - pos[j, 2], kc * q[j])
-
-
 def no_near_pairs() -> tuple[Any, ...]:
     """The `near` argument of `hairfield.statics._lbfgs_fibers` for "no close pairs"."""
     i1 = np.zeros(1, dtype=np.int64)
     f1 = np.zeros(1)
-    return (False, i1, i1, f1, f1, i1, i1, i1, np.zeros((1, 3)), 0.0, 0.0, False, False, np.zeros((1, 6)),
-            np.zeros((1, 3)))
+    return (False, i1, i1, f1, f1, i1, i1, i1, np.zeros((1, 3)), 0.0, 0.0, False)
 
 
 def tracer_segments(system: Any, tracers: Any) -> tuple[IntArray, FloatArray]:
@@ -491,7 +448,6 @@ def solve_sweeps(
     max_sweeps: int = 8,
     charges: FloatArray | None = None,
     workers: int | None = None,
-    hessian: FloatArray | None = None,
 ) -> SweepResult:
     """Minimise rods + dead loads + head barrier + exact close-pair Coulomb energy by coloured sweeps.
 
@@ -539,10 +495,8 @@ def solve_sweeps(
     frames = np.ascontiguousarray(frames)
     pos = np.ascontiguousarray(tracers.positions(nodes))
     q = np.ascontiguousarray(tracers.charges if charges is None else charges, dtype=np.float64)
-    hess_args = ((True, np.ascontiguousarray(hessian, dtype=np.float64), pos.copy()) if hessian is not None else
-                 (False, np.zeros((1, 6)), np.zeros((1, 3))))
     near = (True, np.asarray(tracers.offsets, dtype=np.int64), tr_node, np.ascontiguousarray(tr_t), q, p_off, p_idx,
-            tr_fiber, pos, float(regularisation), float(K_COULOMB), True, *hess_args)
+            tr_fiber, pos, float(regularisation), float(K_COULOMB), True)
     energy = np.zeros(nf)
     fres = np.full(nf, np.inf)
     nit = np.zeros(nf, dtype=np.int64)

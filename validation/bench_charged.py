@@ -117,6 +117,7 @@ def run(resolution: str = "coarse") -> dict[str, Any]:
     ref_min = exact.polish(ref.theta)
     ref_tips = exact.tips(ref_min.theta)
     out["reference"]["polish_moved_mm"] = float(np.abs(ref_tips - _tips(ref)).max() * 1e3)
+    ref_energy = exact.energy(ref_min.theta)
 
     def basin(r: Any) -> dict[str, Any]:
         """Deviation of r from its own exact minimum, and whether that is the reference's."""
@@ -126,7 +127,7 @@ def run(resolution: str = "coarse") -> dict[str, Any]:
         return {"own_minimum_deviation_mm": float(np.abs(_tips(r) - own_tips).max() * 1e3),
                 "minima_apart_mm": apart,
                 "barrier_J": exact.barrier(ref_min.theta, own.theta) if apart > 1e-3 else None,
-                "energy_above_reference_J": exact.energy(own.theta) - exact.energy(ref_min.theta)}
+                "energy_above_reference_J": exact.energy(own.theta) - ref_energy}
 
     rows = []
     engines = [("mixed", 1e-6), ("fmm", 1e-2), ("fmm", 1e-3), ("fmm", 1e-6)]

@@ -398,6 +398,44 @@ def _restricted(pot: NodePotential, ns: slice | NDArray[np.int64], n_total: int)
     return _Sub()
 
 
+def _potential_terms(potentials: Sequence[NodePotential], nodes: FloatArray,
+                     x_root: FloatArray) -> tuple[float, FloatArray]:
+    """Energy correction and gradient (N, 3) of the potentials at nodes (N, 3).
+
+    The rod energy counts -sum F . (x - x_root) for the total node forces F = dead - gp;
+    the correction E_pot + sum gp . (x - x_root) turns that into E_pot.
+    """
+    ep = 0.0
+    gp = np.zeros_like(nodes)
+    for pot in potentials:
+        e_i, g_i = pot(nodes)
+        ep += float(e_i)
+        gp += g_i
+    return ep - float(np.sum(gp * (nodes - x_root))), gp
+
+
+def total_energy(
+    system: RodSystem,
+    theta: FloatArray,
+    *,
+    external_forces: FloatArray | None = None,
+    potentials: Sequence[NodePotential] = (),
+) -> float:
+    """The energy `solve_equilibrium` minimises, at joint rotations theta (J, 3), J.
+
+    Elastic energy, minus the work of gravity and of the dead loads external_forces
+    (N, 3), plus the potentials (Coulomb, scalp), relative to the straight rest chain.
+    For comparing states (two equilibria, a path between them).
+    """
+    forces = system.gravity_forces()
+    if external_forces is not None:
+        forces = forces + external_forces
+    nodes, frames = system.positions(theta)
+    corr, gp = _potential_terms(potentials, nodes, system.root_position[system.node_fiber])
+    e, _ = system.energy_gradient_at(theta, nodes, frames, forces - gp)
+    return float(e.sum()) + corr
+
+
 def _minimise(  # noqa: C901 - one closure-based objective
     system: RodSystem,
     ext: FloatArray | None,
@@ -427,14 +465,7 @@ def _minimise(  # noqa: C901 - one closure-based objective
             return forces, 0.0, np.zeros(0)
         nodes, frames = system.positions(th)
         state["chain"] = (th, nodes, frames)
-        ep = 0.0
-        gp = np.zeros_like(nodes)
-        for pot in potentials:
-            e_i, g_i = pot(nodes)
-            ep += float(e_i)
-            gp += g_i
-        # energy_gradient counts -sum F.(x - x_root) with F = dead - gp; undo the gp part
-        corr = ep - float(np.sum(gp * (nodes - x_root)))
+        corr, gp = _potential_terms(potentials, nodes, x_root)
         return forces - gp, corr, gp
 
     if t_ref is None:

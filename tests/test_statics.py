@@ -7,7 +7,7 @@ from hairfield.elastica import cantilever_bvp, follower_half_turn_load, follower
 from hairfield.errors import ConvergenceWarning
 from hairfield.material import at_humidity
 from hairfield.rod import make_system
-from hairfield.statics import solve_equilibrium, solve_follower
+from hairfield.statics import solve_equilibrium, solve_follower, total_energy
 
 from .conftest import horizontal_frame, vertical_frame
 
@@ -127,6 +127,13 @@ def test_energy_of_node_potential_is_consistent_with_its_forces():
     assert a.success and b.success
     assert np.allclose(a.nodes, b.nodes, atol=1e-9)
     assert a.energy == pytest.approx(b.energy, rel=1e-9)
+    # total_energy: the minimised energy at any state
+    assert total_energy(s, a.theta, external_forces=ext) == pytest.approx(a.energy, rel=1e-12)
+    assert total_energy(s, b.theta, potentials=[Linear()]) == pytest.approx(b.energy, rel=1e-12)
+    rest_nodes, _ = s.positions(s.rest_theta)  # straight at rest: no elastic energy, only the loads' work
+    work = float(np.sum(ext * (rest_nodes - s.root_position[s.node_fiber])))
+    assert total_energy(s, s.rest_theta, external_forces=ext) == pytest.approx(-work, rel=1e-12)
+    assert total_energy(s, s.rest_theta, potentials=[Linear()]) == pytest.approx(-work, rel=1e-12)
 
 
 def _tip_turn(nodes):

@@ -74,8 +74,6 @@ class _Exact:
         tm = tracer_map_for_system(self.system, line_density=sc.charge.line_density,
                                    tracer_density=sc.charge.tracer_density)
         self.coul = CoulombPotential(tm, method="direct", tolerance=1e-6, regularisation=sc.coulomb.regularisation)
-        self.grav = self.system.gravity_forces()
-        self.x_root = self.system.root_position[self.system.node_fiber]
 
     def polish(self, theta: np.ndarray) -> Any:
         from hairfield.statics import solve_equilibrium
@@ -88,10 +86,9 @@ class _Exact:
 
     def energy(self, theta: np.ndarray) -> float:
         """Total energy (J): elastic + gravity + Coulomb, as the solvers minimise it."""
-        nodes, frames = self.system.positions(theta)
-        e_c, g_c = self.coul(nodes)
-        e, _ = self.system.energy_gradient_at(theta, nodes, frames, self.grav - g_c)
-        return float(e.sum()) + float(e_c) - float(np.sum(g_c * (nodes - self.x_root)))
+        from hairfield.statics import total_energy
+
+        return total_energy(self.system, theta, potentials=[self.coul])
 
     def barrier(self, th_a: np.ndarray, th_b: np.ndarray, points: int = 17) -> float:
         """Highest energy on the straight path a -> b above the higher end (J); <= 0: no barrier seen."""

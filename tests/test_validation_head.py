@@ -23,3 +23,21 @@ def test_bench_head_coarse():
     assert hs["method"] == "fibers" and hs["iterations"] < 0.6 * hs["chunks"]["iterations"]
     assert hs["chunks"]["converged"] and hs["chunks"]["tip_max_mm"] < 0.01
     assert hs["one_thread"]["same"]
+
+
+@pytest.mark.slow
+def test_half_scalp_charged_small_run_and_the_charge_lifts_the_hair():
+    # the half-scalp script end to end on 64 fibers x 20 segments (the 128^3 distance field
+    # of the head is computed once and cached)
+    r = _load("half_scalp_charged").run("coarse", fibers=64, segments=20,
+                                        scenes=("uncharged", "charged", "charged_30x"))
+    assert all(r[n]["converged"] for n in ("uncharged", "charged", "charged_30x"))
+    assert r["uncharged"]["coulomb_evaluations"] == 0 and r["charged"]["coulomb_evaluations"] > 0
+    assert r["charged"]["mean_field_kV_m"] > 0
+    # 30x the paper's charge: electric over gravitational force about 0.1 (measured 0.101);
+    # the hair stands off the head (mean node radius 16.84 cm against 16.59 cm) and its tips
+    # spread (3.7 cm against 2.6 cm)
+    hi, lo = r["charged_30x"], r["uncharged"]
+    assert 0.03 < hi["electric_to_gravity"] < 0.3
+    assert hi["mean_node_radius_cm"] > lo["mean_node_radius_cm"] + 0.1
+    assert hi["tip_spread_cm"][0] > 1.2 * lo["tip_spread_cm"][0]

@@ -151,26 +151,37 @@ def _field_term(pos, i, j, qj, a):  # type: ignore[no-untyped-def]
     return w * dx, w * dy, w * dz
 
 
+@numba.njit(cache=True, inline="always")
+def _store_field_sum(out, pos, q, a, kc, i, idx, lo, hi, listed):  # type: ignore[no-untyped-def]
+    """out[i] = k q_i sum_j q_j g_a(r_ij) (p_i - p_j), the force on tracer i, N.
+
+    j runs over idx[lo:hi] when listed, else over range(lo, hi) without i.
+    """
+    fx = 0.0
+    fy = 0.0
+    fz = 0.0
+    for k in range(lo, hi):
+        j = idx[k] if listed else k
+        if j == i:
+            continue
+        ex, ey, ez = _field_term(pos, i, j, q[j], a)
+        fx += ex
+        fy += ey
+        fz += ez
+    out[i, 0] = kc * q[i] * fx
+    out[i, 1] = kc * q[i] * fy
+    out[i, 2] = kc * q[i] * fz
+
+
 @numba.njit(cache=True, parallel=True)
 def self_forces(tr_off, pos, q, a, kc):  # type: ignore[no-untyped-def]
     """(M, 3) force on every tracer from the other tracers of its own fiber, N (all pairs)."""
     m = pos.shape[0]
     out = np.zeros((m, 3))
+    none = np.zeros(0, dtype=np.int64)
     for f in numba.prange(tr_off.shape[0] - 1):
         for i in range(tr_off[f], tr_off[f + 1]):
-            fx = 0.0
-            fy = 0.0
-            fz = 0.0
-            for j in range(tr_off[f], tr_off[f + 1]):
-                if j == i:
-                    continue
-                ex, ey, ez = _field_term(pos, i, j, q[j], a)
-                fx += ex
-                fy += ey
-                fz += ez
-            out[i, 0] = kc * q[i] * fx
-            out[i, 1] = kc * q[i] * fy
-            out[i, 2] = kc * q[i] * fz
+            _store_field_sum(out, pos, q, a, kc, i, none, tr_off[f], tr_off[f + 1], False)
     return out
 
 
@@ -267,21 +278,11 @@ def partner_lists(pairs: IntArray, n_tracers: int) -> tuple[IntArray, IntArray]:
 
 @numba.njit(cache=True, parallel=True)
 def _partner_forces(p_off, p_idx, pos, q, a, kc):  # type: ignore[no-untyped-def]
+    """(M, 3) force on every tracer from its listed partners p_idx[p_off[i]:p_off[i+1]], N."""
     m = p_off.shape[0] - 1
     out = np.zeros((m, 3))
     for i in numba.prange(m):
-        fx = 0.0
-        fy = 0.0
-        fz = 0.0
-        for p in range(p_off[i], p_off[i + 1]):
-            j = p_idx[p]
-            ex, ey, ez = _field_term(pos, i, j, q[j], a)
-            fx += ex
-            fy += ey
-            fz += ez
-        out[i, 0] = kc * q[i] * fx
-        out[i, 1] = kc * q[i] * fy
-        out[i, 2] = kc * q[i] * fz
+        _store_field_sum(out, pos, q, a, kc, i, p_idx, p_off[i], p_off[i + 1], True)
     return out
 
 

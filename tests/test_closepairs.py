@@ -124,3 +124,28 @@ def test_self_forces_are_the_direct_sum_over_each_fiber():
         sl = slice(tm.offsets[f], tm.offsets[f + 1])
         _, e = evaluate(pos[sl], tm.charges[sl], method="direct", regularisation=A)
         np.testing.assert_allclose(got[sl], tm.charges[sl, None] * e, rtol=1e-10, atol=1e-12 * np.abs(got).max())
+
+
+def test_close_list_forces_are_the_direct_sum_over_the_listed_partners():
+    from scipy.spatial import cKDTree
+
+    from hairfield.closepairs import CloseList
+    from hairfield.coulomb import regularised_kernel
+
+    s = _tress(4)
+    tm = tracer_map_for_system(s, line_density=LAMBDA, tracer_density=330)
+    rng = np.random.default_rng(1)
+    nodes, _ = s.positions(s.rest_theta + rng.normal(size=s.rest_theta.shape) * 0.3)
+    pos = tm.positions(nodes)
+    pairs = cKDTree(pos).query_pairs(3e-3, output_type="ndarray")
+    close = CloseList.build(pairs, tm.fiber, s.n_fibers)  # drops the pairs inside one fiber
+    assert 0 < len(close.pairs) < len(pairs)
+    got = close.tracer_forces(pos, tm.charges, A)
+    want = np.zeros_like(pos)
+    i, j = close.pairs[:, 0], close.pairs[:, 1]
+    d = pos[i] - pos[j]
+    _, g = regularised_kernel(np.linalg.norm(d, axis=1), A)
+    f = K_COULOMB * (tm.charges[i] * tm.charges[j] * g)[:, None] * d
+    np.add.at(want, i, f)
+    np.add.at(want, j, -f)
+    np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-12 * np.abs(want).max())

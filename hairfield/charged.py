@@ -482,6 +482,14 @@ class _Anderson:
         if restart:
             self.last_input = None
 
+    def shift(self, c: FloatArray) -> FloatArray:
+        """Add c to the last input and to every input of the history (a change of variables that
+        leaves the differences, and so the secant model, as they are); returns the last input."""
+        assert self.last_input is not None
+        self.inputs = [u + c for u in self.inputs]
+        self.last_input = self.last_input + c
+        return self.last_input
+
     def next_input(self, g: FloatArray, beta: FloatArray | float = 1.0) -> FloatArray:
         """The next input, given the map's output g for the last input.
 
@@ -617,6 +625,18 @@ class NearField:
         return e, -np.asarray(self.tracers.to_nodes(f))
 
 
+def _near_tracer_forces(tracers, pairs, close, pos, q, a):  # type: ignore[no-untyped-def]
+    """Forces (M, 3) on the tracers at pos from the split's exact part: the listed pairs, and
+    with a swept inner solve (close, a `CloseList`) also every fiber's own field."""
+    from .closepairs import self_forces
+    from .coulomb import K_COULOMB
+
+    if close is None:
+        return NearField(tracers, pairs, q, a).tracer_forces(pos)[1]
+    # each fiber's own field is exact in the sweeps (all its pairs, `closepairs`)
+    return close.tracer_forces(pos, q, a) + self_forces(np.asarray(tracers.offsets), pos, q, a, K_COULOMB)
+
+
 def _full_forces(system, coul, theta, grav, potentials):  # type: ignore[no-untyped-def]
     """One full Coulomb evaluation at theta, and the node forces it gives.
 
@@ -651,8 +671,8 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
     """
     from scipy.spatial import cKDTree
 
-    from .closepairs import CloseList, near_radius_for, self_forces, solve_sweeps
-    from .coulomb import DEFAULT_REGULARISATION, K_COULOMB
+    from .closepairs import CloseList, near_radius_for, solve_sweeps
+    from .coulomb import DEFAULT_REGULARISATION
 
     tfib = np.asarray(coul.tracers.fiber)
     a = DEFAULT_REGULARISATION if coul.regularisation is None else coul.regularisation
@@ -754,6 +774,11 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
         tips_prev = tips
         relist = radius is None or listed_at is None or float(np.abs(pos - listed_at).max()) > NEAR_SKIN * radius
         tree = cKDTree(pos) if relist else None
+        # the mixer's last input split the field with the old list: its output for this
+        # configuration is taken with the same split, and only then are the pairs that enter
+        # or leave the list moved between the frozen field and the exact part (below)
+        f_near_old = _near_tracer_forces(coul.tracers, pairs, close, pos, q, a) \
+            if relist and mixer.last_input is not None and (close is not None or len(pairs)) else None
         if radius is None:
             # dense hair: NEAR_PAIRS_MAX close pairs at most (65,000 fibers on a half scalp have
             # ~1e9 pairs within 2 mm, 2.4e7 within 0.5 mm)
@@ -783,15 +808,21 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
                           close.n_colours, system.n_fibers)
                 if not swept:
                     sweep_loads = close = None
-        if close is not None:
-            # each fiber's own field is exact in the sweeps (all its pairs, `closepairs`)
-            f_near = close.tracer_forces(pos, q, a)
-            f_near += self_forces(np.asarray(coul.tracers.offsets), pos, q, a, K_COULOMB)
-        else:
-            near = NearField(coul.tracers, pairs, q, a)
-            _, f_near = near.tracer_forces(pos)
-        f_far_nodes = mixer.next_input(np.asarray(coul.tracers.to_nodes(f_full - f_near)),
-                                       beta[system.node_fiber][:, None] if (beta < 1).any() else 1.0)
+        near = None if close is not None else NearField(coul.tracers, pairs, q, a)
+        f_near = _near_tracer_forces(coul.tracers, pairs, close, pos, q, a)
+        f_far_nodes = mixer.next_input(
+            np.asarray(coul.tracers.to_nodes(f_full - (f_near if f_near_old is None else f_near_old))),
+            beta[system.node_fiber][:, None] if (beta < 1).any() else 1.0)
+        if f_near_old is not None:
+            # Why: a mixed input that keeps (1 - beta) of the last far field holds the force of
+            # each pair that entered the list since, which the inner solve also counts exactly,
+            # and only beta of each pair that left it. Measured on a 4,096 x 100 half scalp at
+            # 4x the charge (re-listed at every outer iteration, 12 outer iterations): before,
+            # 11 fibers swung 4-14 mm to and fro through the last 4 iterations, now none by
+            # more than 1 mm (the largest residual stays near 1e-2 either way); at the
+            # paper's charge, 30 outer iterations: best residual 6.1e-7 (317 s) against
+            # 1.3e-6 (336 s); 8 fibers at 100x: converges in 36 evaluations, before not in 51
+            f_far_nodes = mixer.shift(np.asarray(coul.tracers.to_nodes(f_near_old - f_near)))
         # (measured on 4,096 x 100 fibers, 30 outer iterations: tying the swept inner tolerance
         # to the bulk instead, 0.05 x the median residual or 0.05 x each fiber's own, the bulk
         # converged to a median of 4e-8 but three fibers then swung in a two-cycle at 1e-4;

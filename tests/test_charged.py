@@ -282,6 +282,35 @@ def test_damped_mixing_settles_a_map_that_plain_iteration_swings_in():
     assert np.abs(u - fixed).max() > 1e3
 
 
+def test_anderson_shift_is_a_change_of_variables():
+    # the split moves re-listed pairs between the frozen field and the exact part by adding
+    # c to the mixer's inputs; fed g + c from then on, every output is the unshifted one + c
+    rng = np.random.default_rng(1)
+    q, _ = np.linalg.qr(rng.normal(size=(4, 4)))
+    a = q @ np.diag([0.9, -0.8, 0.4, 0.1]) @ q.T
+    b, c = rng.normal(size=4), rng.normal(size=4)
+    for depth in (0, 3):
+        plain, shifted = _Anderson(depth), _Anderson(depth)
+        u = v = np.zeros(4)
+        for k in range(12):
+            u = plain.next_input(a @ u + b, beta=0.7)
+            v = shifted.next_input(a @ (v - (c if k > 4 else 0)) + b + (c if k > 4 else 0), beta=0.7)
+            if k == 4:
+                v = shifted.shift(c)
+            np.testing.assert_allclose(v, u + (c if k >= 4 else 0), rtol=1e-12, atol=1e-12)
+
+
+def test_split_mixing_moves_relisted_pairs_out_of_the_frozen_field():
+    # 100x the paper's charge on 8 fibers: the close-pair list changes between outer
+    # iterations. A mixed far field that kept (1 - beta) of the old split's field counted
+    # every newly listed pair twice; the split then ended at 5.5e-7 after 50 outer
+    # iterations (measured before the fix), it now converges
+    s = _tress(8, 30)
+    tm = tracer_map_for_system(s, line_density=LAMBDA * 100, tracer_density=330)
+    r = solve_charged(s, tm, coupling="split", method="direct", max_outer=50)
+    assert r.success and r.criterion == "torque residual" and r.residual <= 1e-7
+
+
 def test_close_pair_list_has_hysteresis_and_wide_fibers_get_all_partners():
     from hairfield.charged import _hysteresis_pairs, _wide_pairs
 
@@ -325,7 +354,9 @@ def test_auto_on_a_large_scene_finishes_locally_or_stops_loudly(monkeypatch):
     res, _ = _total_residual(s, r.equilibrium.theta, forces, reference_torque(s, forces))
     assert res < 1e-6
     with pytest.warns(ConvergenceWarning, match="stopped contracting"):
-        bad = solve_charged(s, tm, coupling="auto", method="direct", max_outer=50, max_iterations=3)
+        # inner solves cut to 2 iterations: the outer iteration stops contracting (with 3 it
+        # converges since the mixer's bookkeeping of re-listed pairs, 33 evaluations)
+        bad = solve_charged(s, tm, coupling="auto", method="direct", max_outer=50, max_iterations=2)
     assert not bad.success and bad.criterion == "stalled"
     # more fibers left than a local finish takes: no finish, a loud "stalled"
     monkeypatch.setattr(ch, "LOCAL_FINISH_MAX", 0)

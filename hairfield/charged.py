@@ -823,12 +823,15 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
             # paper's charge, 30 outer iterations: best residual 6.1e-7 (317 s) against
             # 1.3e-6 (336 s); 8 fibers at 100x: converges in 36 evaluations, before not in 51
             f_far_nodes = mixer.shift(np.asarray(coul.tracers.to_nodes(f_near_old - f_near)))
-        # (measured on 4,096 x 100 fibers, 30 outer iterations: tying the swept inner tolerance
-        # to the bulk instead, 0.05 x the median residual or 0.05 x each fiber's own, the bulk
-        # converged to a median of 4e-8 but three fibers then swung in a two-cycle at 1e-4;
-        # with 0.05 x the largest residual the lazy inner solve damps the bulk: 1.3e-6)
         inner_tol = max(0.5 * tolerance, 0.05 * residual) if np.isfinite(residual) else max(0.5 * tolerance, 1e-4)
-        inner_tol_outer = inner_tol  # the sweeps measure against t_ref itself
+        # the sweeps solve fiber by fiber: their tolerance follows the bulk (0.05 x the median
+        # fiber residual), not the few fibers that hold the largest. Measured on 4,096 x 100
+        # at the paper's charge, FMM 1e-3: converged (9.8e-8) after 24 outer iterations,
+        # 316 s; with 0.05 x the largest residual, not after 30 (best 6.1e-7, 317 s), the
+        # sweeps skipping most fibers in most iterations. (Before the re-listing bookkeeping
+        # above, the median rule was worse: three fibers swung in a two-cycle at 1e-4.)
+        inner_tol_outer = (max(0.5 * tolerance, 0.05 * float(np.median(fres))) if np.isfinite(residual)
+                           else inner_tol)  # the sweeps measure against t_ref itself
         # the inner solve measures its residual against the torque of the forces it starts
         # from, the outer one against those of the first configuration: convert, so that an
         # inner "converged" means converged here too (else it stops at once, above tolerance)

@@ -625,18 +625,6 @@ class NearField:
         return e, -np.asarray(self.tracers.to_nodes(f))
 
 
-def _near_tracer_forces(tracers, pairs, close, pos, q, a):  # type: ignore[no-untyped-def]
-    """Forces (M, 3) on the tracers at pos from the split's exact part: the listed pairs, and
-    with a swept inner solve (close, a `CloseList`) also every fiber's own field."""
-    from .closepairs import self_forces
-    from .coulomb import K_COULOMB
-
-    if close is None:
-        return NearField(tracers, pairs, q, a).tracer_forces(pos)[1]
-    # each fiber's own field is exact in the sweeps (all its pairs, `closepairs`)
-    return close.tracer_forces(pos, q, a) + self_forces(np.asarray(tracers.offsets), pos, q, a, K_COULOMB)
-
-
 def _full_forces(system, coul, theta, grav, potentials):  # type: ignore[no-untyped-def]
     """One full Coulomb evaluation at theta, and the node forces it gives.
 
@@ -671,8 +659,8 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
     """
     from scipy.spatial import cKDTree
 
-    from .closepairs import CloseList, near_radius_for, solve_sweeps
-    from .coulomb import DEFAULT_REGULARISATION
+    from .closepairs import CloseList, near_radius_for, self_forces, solve_sweeps
+    from .coulomb import DEFAULT_REGULARISATION, K_COULOMB
 
     tfib = np.asarray(coul.tracers.fiber)
     a = DEFAULT_REGULARISATION if coul.regularisation is None else coul.regularisation
@@ -704,9 +692,14 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
     wide = np.zeros(system.n_fibers, dtype=bool)  # fibers with a wider close-pair radius
     radius: float | None = None
     close = None
+    near = None  # the listed pairs as a potential, for the coupled inner solves (close is None)
     tips_prev: FloatArray | None = None
     step_prev: FloatArray | None = None
     best: tuple[Any, ...] = (math.inf,)  # (residual, eq, fiber residuals, fields, pairs) of the best state
+
+    def listed_forces(pos: FloatArray) -> FloatArray:
+        """(M, 3) forces on the tracers at pos from the listed pairs (as listed now)."""
+        return close.tracer_forces(pos, q, a) if close is not None else near.tracer_forces(pos)[1]
 
     def widen(fibers: NDArray[np.int64], why: str, outer: int) -> None:
         """Give `fibers` their close pairs within WIDE_FACTOR x the radius (from the next listing)."""
@@ -776,9 +769,9 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
         tree = cKDTree(pos) if relist else None
         # the mixer's last input split the field with the old list: its output for this
         # configuration is taken with the same split, and only then are the pairs that enter
-        # or leave the list moved between the frozen field and the exact part (below)
-        f_near_old = _near_tracer_forces(coul.tracers, pairs, close, pos, q, a) \
-            if relist and mixer.last_input is not None and (close is not None or len(pairs)) else None
+        # or leave the list moved between the frozen field and the exact part (below; each
+        # fiber's own field is on the exact side either way)
+        f_listed_old = listed_forces(pos) if relist and mixer.last_input is not None else None
         if radius is None:
             # dense hair: NEAR_PAIRS_MAX close pairs at most (65,000 fibers on a half scalp have
             # ~1e9 pairs within 2 mm, 2.4e7 within 0.5 mm)
@@ -808,12 +801,14 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
                           close.n_colours, system.n_fibers)
                 if not swept:
                     sweep_loads = close = None
-        near = None if close is not None else NearField(coul.tracers, pairs, q, a)
-        f_near = _near_tracer_forces(coul.tracers, pairs, close, pos, q, a)
+            near = None if close is not None else NearField(coul.tracers, pairs, q, a)
+        f_listed = listed_forces(pos)
+        # each fiber's own field is exact in the sweeps (all its pairs, `closepairs`)
+        f_own = self_forces(np.asarray(coul.tracers.offsets), pos, q, a, K_COULOMB) if close is not None else 0.0
         f_far_nodes = mixer.next_input(
-            np.asarray(coul.tracers.to_nodes(f_full - (f_near if f_near_old is None else f_near_old))),
+            np.asarray(coul.tracers.to_nodes(f_full - f_own - (f_listed if f_listed_old is None else f_listed_old))),
             beta[system.node_fiber][:, None] if (beta < 1).any() else 1.0)
-        if f_near_old is not None:
+        if f_listed_old is not None:
             # Why: a mixed input that keeps (1 - beta) of the last far field holds the force of
             # each pair that entered the list since, which the inner solve also counts exactly,
             # and only beta of each pair that left it. Measured on a 4,096 x 100 half scalp at
@@ -822,7 +817,7 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
             # more than 1 mm (the largest residual stays near 1e-2 either way); at the
             # paper's charge, 30 outer iterations: best residual 6.1e-7 (317 s) against
             # 1.3e-6 (336 s); 8 fibers at 100x: converges in 36 evaluations, before not in 51
-            f_far_nodes = mixer.shift(np.asarray(coul.tracers.to_nodes(f_near_old - f_near)))
+            f_far_nodes = mixer.shift(np.asarray(coul.tracers.to_nodes(f_listed_old - f_listed)))
         inner_tol = max(0.5 * tolerance, 0.05 * residual) if np.isfinite(residual) else max(0.5 * tolerance, 1e-4)
         # the sweeps solve fiber by fiber: their tolerance follows the bulk (0.05 x the median
         # fiber residual), not the few fibers that hold the largest. Measured on 4,096 x 100

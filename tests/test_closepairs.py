@@ -113,12 +113,17 @@ def test_partner_lists_hold_both_directions():
     assert got == {0: [2, 3], 1: [3], 2: [0], 3: [0, 1]}
 
 
-def test_self_forces_are_the_direct_sum_over_each_fiber():
+def _bent_tracers(seed):
+    """Four fibers bent at random and their tracers: (system, tracer map, positions (M, 3))."""
     s = _tress(4)
     tm = tracer_map_for_system(s, line_density=LAMBDA, tracer_density=330)
-    rng = np.random.default_rng(0)
+    rng = np.random.default_rng(seed)
     nodes, _ = s.positions(s.rest_theta + rng.normal(size=s.rest_theta.shape) * 0.3)
-    pos = tm.positions(nodes)
+    return s, tm, tm.positions(nodes)
+
+
+def test_self_forces_are_the_direct_sum_over_each_fiber():
+    s, tm, pos = _bent_tracers(0)
     got = self_forces(np.asarray(tm.offsets), pos, tm.charges, A, K_COULOMB)
     for f in range(s.n_fibers):
         sl = slice(tm.offsets[f], tm.offsets[f + 1])
@@ -132,11 +137,7 @@ def test_close_list_forces_are_the_direct_sum_over_the_listed_partners():
     from hairfield.closepairs import CloseList
     from hairfield.coulomb import regularised_kernel
 
-    s = _tress(4)
-    tm = tracer_map_for_system(s, line_density=LAMBDA, tracer_density=330)
-    rng = np.random.default_rng(1)
-    nodes, _ = s.positions(s.rest_theta + rng.normal(size=s.rest_theta.shape) * 0.3)
-    pos = tm.positions(nodes)
+    s, tm, pos = _bent_tracers(1)
     pairs = cKDTree(pos).query_pairs(3e-3, output_type="ndarray")
     close = CloseList.build(pairs, tm.fiber, s.n_fibers)  # drops the pairs inside one fiber
     assert 0 < len(close.pairs) < len(pairs)

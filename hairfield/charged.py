@@ -169,7 +169,9 @@ class ChargedResult:
     message : str
     criterion : str
         What stopped it: ``"torque residual"``, ``"force change"``, ``"max_iterations"``,
-        ``"diverged"``.
+        ``"no descent"`` (a monolithic L-BFGS-B stopped before its iteration limit
+        because no step lowered the energy: a tolerance below what the engine's float
+        precision resolves), ``"stalled"``, ``"diverged"``.
     nit : int
         Outer iterations (staggered) or L-BFGS iterations (monolithic), summed over steps.
     coulomb_evaluations : int
@@ -336,7 +338,7 @@ def solve_charged(
                 residual = eq.residual
                 energies.append(eq.energy)
                 ok = eq.success
-                crit = "torque residual" if ok else "max_iterations"
+                crit = "torque residual" if ok else _lbfgs_stop(eq, max_iterations)
                 outer = eq.nit
             elif coupling in ("split", "auto"):
                 small = len(coul.charges) <= AUTO_DIRECT_FINISH_MAX
@@ -376,7 +378,7 @@ def solve_charged(
                     residual = eq.residual
                     energies.append(eq.energy)
                     ok = eq.success
-                    crit = "torque residual (split, then monolithic)" if ok else "max_iterations"
+                    crit = "torque residual (split, then monolithic)" if ok else _lbfgs_stop(eq, max_iterations)
             else:
                 eq, outer, residual, force_change, crit, ok, hist = _staggered(
                     system, coul, theta, grav, tolerance, max_iterations, max_outer, relaxation, force_tolerance,
@@ -639,6 +641,16 @@ def _full_forces(system, coul, theta, grav, potentials):  # type: ignore[no-unty
     for p in potentials:
         forces = forces - p(nodes)[1]
     return nodes, pos, f_full, f_nodes, forces
+
+
+def _lbfgs_stop(eq: EquilibriumResult, max_iterations: int) -> str:
+    """Why a monolithic minimisation that missed its tolerance stopped.
+
+    Before, every such stop was reported as ``"max_iterations"``; the tress reference at
+    solver tolerance 1e-9 (direct sum) stopped after 18 iterations of 2,000, at a residual
+    of 1.2e-8, because L-BFGS-B found no step that lowered the energy (measured).
+    """
+    return "max_iterations" if eq.nit >= max_iterations else "no descent"
 
 
 def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near_radius, potentials,  # type: ignore[no-untyped-def]

@@ -187,6 +187,20 @@ def test_non_convergence_is_reported():
     assert "not converged" in r.message
 
 
+def test_a_monolithic_stop_before_the_limit_is_not_called_max_iterations():
+    # a tolerance far below float precision: L-BFGS-B stops when no step lowers the energy,
+    # long before its iteration limit; the status says so instead of "max_iterations"
+    s = _tress(4, 20)
+    tm = tracer_map_for_system(s, line_density=LAMBDA * 30, tracer_density=330)
+    with pytest.warns(ConvergenceWarning, match=r"not converged \(no descent\)"):
+        r = solve_charged(s, tm, coupling="monolithic", method="direct", tolerance=1e-15, max_iterations=500)
+    assert not r.success and r.criterion == "no descent"
+    assert r.equilibrium.nit < 500 and re.search("ABNORMAL|REDUCTION OF F", r.equilibrium.message.upper())
+    with pytest.warns(ConvergenceWarning, match=r"not converged \(max_iterations\)"):
+        r = solve_charged(s, tm, coupling="monolithic", method="direct", tolerance=1e-15, max_iterations=3)
+    assert r.criterion == "max_iterations" and r.equilibrium.nit == 3
+
+
 def test_out_of_outer_iterations_returns_the_state_its_figures_describe():
     # the split judges every state with a fresh full evaluation; the state it returns when
     # max_outer runs out is judged too, and its fields are that state's (before, they were

@@ -109,7 +109,8 @@ def run(resolution: str = "coarse") -> dict[str, Any]:
                       "electric_to_gravity": default.summary.get("electric_to_gravity")}
     t = time.perf_counter()
     ref = hairfield.run(_scene(n, method="direct", solver_tolerance=1e-9))
-    out["reference"] = {"seconds": time.perf_counter() - t, "converged": ref.converged}
+    out["reference"] = {"seconds": time.perf_counter() - t, "converged": ref.converged,
+                        "criterion": ref.summary["solver"]["criterion"], "residual": ref.summary["solver"]["residual"]}
     exact = _Exact(n)
     ref_min = exact.polish(ref.theta)
     ref_tips = exact.tips(ref_min.theta)
@@ -161,7 +162,10 @@ def main(argv: list[str] | None = None) -> int:
              f"Default scene (`hairfield/scenes/tress_charged.toml`, coupling auto, engine auto): "
              f"{df['seconds']:.1f} s end to end, converged {df['converged']}, {df['evaluations']} Coulomb evaluations "
              f"({df['coupling_criterion']}); tips within {df['tip_deviation_mm']:.3g} mm of the tight reference "
-             f"(direct sum, solver tolerance 1e-9, {r['reference']['seconds']:.1f} s). Mean |E| at the tracers "
+             f"(direct sum, solver tolerance 1e-9, {r['reference']['seconds']:.1f} s, "
+             + ("converged" if r["reference"]["converged"] else
+                f"stopped by {r['reference']['criterion']} at residual {r['reference']['residual']:.2g}")
+             + "). Mean |E| at the tracers "
              f"{(df['mean_field'] or 0) / 1e3:.2f} kV/m; electric / gravitational force {df['electric_to_gravity']:.4f}.",
              "", f"Polished with the exact forces (direct sum, solver tolerance 1e-9) from its own end state, the "
              f"default result's tips move by {df['own_minimum_deviation_mm']:.3g} mm: that is its accuracy. Its "

@@ -71,3 +71,7 @@ def test_bench_charged_coarse_polish_confirms_the_fast_engines():
         assert x["minima_apart_mm"] < 1e-3 and x["barrier_J"] is None
         assert x["tip_deviation_mm"] < 1e-3
     assert r["reference"]["polish_moved_mm"] < 1e-3
+    # one minimum: the reference hardly moves when the charge changes by 1e-9 or 1e-6
+    # relative (on the full 300-fiber tress it jumps by 0.2-0.3 mm, measured)
+    assert len(r["conditioning"]) == 4
+    assert all(0.0 <= x["tip_deviation_mm"] < 1e-3 for x in r["conditioning"])

@@ -41,6 +41,8 @@ import hairfield  # noqa: E402
 from hairfield.scene import builtin_scene_path, load_scene  # noqa: E402
 
 COUNTS = {"coarse": 30, "medium": 100, "full": 300}
+#: relative changes of the charge for the reference's conditioning
+PERTURBATIONS = (1e-9, -1e-9, 1e-6, -1e-6)
 
 
 def _scene(count: int, **over: Any) -> Any:
@@ -48,7 +50,8 @@ def _scene(count: int, **over: Any) -> Any:
     hair = sc.hair.__class__(**{**sc.hair.__dict__, "count": count, "segments": over.pop("segments", 100)})
     coul = sc.coulomb.__class__(**{**sc.coulomb.__dict__, **{k: over.pop(k) for k in ("method", "tolerance") if k in over}})
     charge = sc.charge.__class__(**{**sc.charge.__dict__, **({"tracer_density": over.pop("tracer_density")}
-                                                             if "tracer_density" in over else {})})
+                                                             if "tracer_density" in over else {}),
+                                    "line_density": sc.charge.line_density * over.pop("charge_factor", 1.0)})
     solver = sc.solver.__class__(**{**sc.solver.__dict__, **({"tolerance": over.pop("solver_tolerance")}
                                                              if "solver_tolerance" in over else {})})
     assert not over, over
@@ -116,6 +119,16 @@ def run(resolution: str = "coarse") -> dict[str, Any]:
     ref_tips = exact.tips(ref_min.theta)
     out["reference"]["polish_moved_mm"] = float(np.abs(ref_tips - _tips(ref)).max() * 1e3)
     ref_energy = exact.energy(ref_min.theta)
+    # conditioning: the same reference with the charge changed by a relative 1e-9 or 1e-6,
+    # far below any physical or numerical precision. How far its tips move bounds how
+    # closely any run can be expected to match the reference.
+    out["conditioning"] = []
+    for rel in PERTURBATIONS:
+        t = time.perf_counter()
+        rp = hairfield.run(_scene(n, method="direct", solver_tolerance=1e-9, charge_factor=1.0 + rel))
+        out["conditioning"].append({"relative_charge_change": rel, "seconds": time.perf_counter() - t,
+                                    "tip_deviation_mm": float(np.abs(_tips(rp) - _tips(ref)).max() * 1e3),
+                                    "tips_beyond_0.1mm": int((np.abs(_tips(rp) - _tips(ref)).max(axis=1) > 1e-4).sum())})
 
     def basin(r: Any) -> dict[str, Any]:
         """Deviation of r from its own exact minimum, and whether that is the reference's."""
@@ -175,6 +188,15 @@ def main(argv: list[str] | None = None) -> int:
                 (" (the same minimum)" if df["barrier_J"] is None else
                  ", with no barrier on the straight path between them")) + ". The reference itself moves by "
              f"{r['reference']['polish_moved_mm']:.3g} mm when polished.",
+             "", "## Conditioning of the reference", "",
+             "The reference run again with the line charge changed by a relative 1e-9 or 1e-6 (far below any "
+             "physical or numerical precision). The largest tip shift bounds how closely any other run can be "
+             "expected to match the reference: the wound fibers pick a side of a neighbour on differences that "
+             "small.", "",
+             md_table(["relative charge change", "time (s)", "max tip shift from the reference (mm)",
+                       "tips beyond 0.1 mm"],
+                      [[f"{x['relative_charge_change']:+.0e}", x["seconds"], x["tip_deviation_mm"],
+                        x["tips_beyond_0.1mm"]] for x in r["conditioning"]]),
              "", "## Coulomb engine and tolerance", "",
              "Deviation from the reference (from scratch), from the engine's own exact minimum (polished), and "
              "the distance between the two minima; barrier: highest energy on the straight path between them "
@@ -206,6 +228,10 @@ def main(argv: list[str] | None = None) -> int:
     ax.plot([], [], "s", color="C1", label="from its own exact minimum")
     ax.legend(fontsize=7)
     ax.axhline(0.1, color="k", ls=":")
+    spread = max(x["tip_deviation_mm"] for x in r["conditioning"])
+    ax.axhline(spread, color="C3", ls="--", lw=0.8)
+    ax.annotate("reference under a 1e-9..1e-6 charge change", (ax.get_xlim()[0], spread), fontsize=6, color="C3",
+                va="bottom")
     ax.set_xlabel("time (s)")
     ax.set_ylabel("max tip deviation (mm)")
     fig.savefig(d / "bench_charged.png", dpi=110)

@@ -152,6 +152,7 @@ class CoulombPotential:
         return np.asarray(self.tracers.to_nodes(self.charges[:, None] * e))
 
     def __call__(self, nodes: FloatArray) -> tuple[float, FloatArray]:
+        """Coulomb energy 1/2 q . phi (J) and its gradient with respect to the nodes (N, 3)."""
         _, phi, e = self.fields(nodes)
         q = self.charges
         energy = 0.5 * float(q @ phi)
@@ -217,7 +218,9 @@ class ChargedResult:
         return True
 
 
-def _total_residual(system: RodSystem, theta: FloatArray, forces: FloatArray, t_ref: FloatArray) -> tuple[float, FloatArray]:
+def _total_residual(
+    system: RodSystem, theta: FloatArray, forces: FloatArray, t_ref: FloatArray
+) -> tuple[float, FloatArray]:
     _, g, _, _ = system.energy_gradient(theta, forces)
     fr = fiber_residual(system, g, t_ref)
     return float(fr.max()), fr
@@ -438,7 +441,8 @@ def _staggered(system, coul, theta, grav, tolerance, max_iterations, max_outer, 
         residual, _ = _total_residual(system, theta, forces, t_ref)
         scale = float(np.abs(f_new).max()) or 1.0
         change = float(np.abs(f_new - f_c).max()) / scale
-        hist.append(eq.energy + 0.5 * float(coul.charges @ coul.last["potential"]) + float(np.sum(f_c * (eq.nodes - system.root_position[system.node_fiber]))))
+        hist.append(eq.energy + 0.5 * float(coul.charges @ coul.last["potential"])
+                    + float(np.sum(f_c * (eq.nodes - system.root_position[system.node_fiber]))))
         if not np.isfinite(residual):
             return eq, outer, residual, change, "diverged", False, hist
         if residual <= tolerance:
@@ -485,8 +489,10 @@ class _Anderson:
             self.last_input = None
 
     def shift(self, c: FloatArray) -> FloatArray:
-        """Add c to the last input and to every input of the history (a change of variables that
-        leaves the differences, and so the secant model, as they are); returns the last input."""
+        """Add c to the last input and to every input of the history; returns the last input.
+
+        A change of variables that leaves the differences, and so the secant model, as they are.
+        """
         assert self.last_input is not None
         self.inputs = [u + c for u in self.inputs]
         self.last_input = self.last_input + c
@@ -583,9 +589,11 @@ def _local_finish(system, coul, eq, grav, potentials, tolerance, max_iterations,
 
 
 def _pair_terms(d: FloatArray, qq: FloatArray, a: float) -> tuple[float, FloatArray]:
-    """Energy (J) of pairs at separations d (P, 3) with charge products qq (P,), and the
-    force on the first of each pair from the second (P, 3), N: the regularised kernel of
-    `hairfield.coulomb.regularised_kernel` (repulsive for like charges)."""
+    """Energy (J) of pairs, and the force on the first of each pair from the second (P, 3), N.
+
+    Pairs at separations d (P, 3) with charge products qq (P,), under the regularised kernel of
+    `hairfield.coulomb.regularised_kernel` (repulsive for like charges).
+    """
     from .coulomb import K_COULOMB, regularised_kernel
 
     if len(d) == 0:
@@ -623,6 +631,7 @@ class NearField:
         return energy, _gather(self.i, fij, self.m) - _gather(self.j, fij, self.m)
 
     def __call__(self, nodes: FloatArray) -> tuple[float, FloatArray]:
+        """Energy (J) of the listed pairs and its gradient with respect to the nodes (N, 3)."""
         e, f = self.tracer_forces(self.tracers.positions(nodes))
         return e, -np.asarray(self.tracers.to_nodes(f))
 

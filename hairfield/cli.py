@@ -117,7 +117,8 @@ def _cmd_fem(args: argparse.Namespace) -> int:
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line; returns the exit status (never calls sys.exit)."""
     args = _parser().parse_args(argv)
-    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
+                        format="%(levelname)s %(name)s: %(message)s")
     handlers = {"run": _cmd_run, "check": _cmd_check, "keys": _cmd_keys, "fem": _cmd_fem}
     try:
         return handlers[args.command](args)

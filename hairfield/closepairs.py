@@ -558,6 +558,7 @@ def solve_sweeps(
     ok = not todo.any()
     residual = float(fres.max()) if nf else 0.0
     msg = (f"converged: {sweeps} sweeps" if ok else
-           f"not converged: {int(todo.sum())} fibers above {tolerance:.1e} after {sweeps} sweeps (largest {residual:.2e})")
+           f"not converged: {int(todo.sum())} fibers above {tolerance:.1e} after {sweeps} sweeps "
+           f"(largest {residual:.2e})")
     return SweepResult(ok, msg, sweeps, n_col, theta, nodes, frames, fres.copy(), history[-1], most, evals, pos,
                        history, time.perf_counter() - t_start)

@@ -136,7 +136,8 @@ def write_points_vtp(path: Path, points: FloatArray, point_data: Mapping[str, Fl
         ncomp = 1 if a.ndim == 1 else a.shape[1]
         da = ET.SubElement(pd, "DataArray", type="Float64", Name=name, NumberOfComponents=str(ncomp), format="ascii")
         da.text = _fmt(a.ravel())
-    da = ET.SubElement(ET.SubElement(piece, "Points"), "DataArray", type="Float64", NumberOfComponents="3", format="ascii")
+    da = ET.SubElement(ET.SubElement(piece, "Points"), "DataArray", type="Float64", NumberOfComponents="3",
+                       format="ascii")
     da.text = _fmt(pts.ravel())
     verts = ET.SubElement(piece, "Verts")
     c = ET.SubElement(verts, "DataArray", type="Int64", Name="connectivity", format="ascii")

@@ -137,7 +137,9 @@ def plan(scene: Any = None) -> Plan:
         )
     stages = [
         Stage("material", True, f"humidity model at {sc.environment.humidity * 100:.0f} % RH"
-              + (" with [material] overrides" if any(getattr(sc.material, k) for k in ("youngs_modulus", "shear_modulus", "density", "diameter")) else "")),
+              + (" with [material] overrides"
+                 if any(getattr(sc.material, k) for k in ("youngs_modulus", "shear_modulus", "density", "diameter"))
+                 else "")),
         Stage("layout", True, f"layout = {hair.layout!r}: {fibers} fiber(s), {segs} segments, "
               f"{'helical' if hair.curl else 'straight'} rest shape"),
     ]
@@ -214,7 +216,8 @@ def _field_stages(sc: Scene, sizes: dict[str, int]) -> list[Stage]:
         sizes["grid points"] = npts
         how = choose_method(ntr, npts, cl.tolerance, targets=True) if cl.method == "auto" else cl.method
         out.append(Stage("field map", True, f"{grid.resolution}^3 = {npts:,} grid points by {how!r}: "
-                         "field.vti, field_slice.png", estimate_seconds(ntr, npts, cl.method, cl.tolerance, targets=True)))
+                         "field.vti, field_slice.png",
+                         estimate_seconds(ntr, npts, cl.method, cl.tolerance, targets=True)))
     return out
 
 
@@ -372,7 +375,8 @@ def run(
             else:
                 charged_result = _solve_charged([])
             eq = charged_result.equilibrium
-            eq.success, eq.message, eq.residual = charged_result.success, charged_result.message, charged_result.residual
+            eq.success, eq.message, eq.residual = (charged_result.success, charged_result.message,
+                                                   charged_result.residual)
         else:
             eq = solve_equilibrium(
                 system,

@@ -178,7 +178,8 @@ def gravity_parser() -> Parser:
             return (g[0], g[1], g[2])
         mag = parse_quantity(value, "acceleration", key=key)
         if mag < 0:
-            raise SceneError(key, value, "a magnitude must be >= 0 (it acts along -z); give a vector for other directions")
+            raise SceneError(key, value,
+                             "a magnitude must be >= 0 (it acts along -z); give a vector for other directions")
         return (0.0, 0.0, -mag)
 
     return parse
@@ -219,7 +220,9 @@ class Curl:
     """Helical rest shape of every fiber (paper Sec. 4: the curly tress)."""
 
     radius: float = field(default=5e-3, metadata=spec(quantity("length", gt=0), "helix radius"))
-    pitch: float = field(default=2e-2, metadata=spec(quantity("length", gt=0), "rise per turn along the fiber direction"))
+    pitch: float = field(
+        default=2e-2, metadata=spec(quantity("length", gt=0), "rise per turn along the fiber direction")
+    )
     handedness: str = field(default="right", metadata=spec(choice("right", "left"), "right- or left-handed helix"))
 
 
@@ -237,7 +240,9 @@ class Hair:
     node_spacing: float | None = field(
         default=None, metadata=spec(quantity("length", gt=0), "node spacing (alternative to segments)")
     )
-    root: tuple[float, float, float] = field(default=(0.0, 0.0, 0.0), metadata=spec(vector("length"), "root point (single) or tress centre"))
+    root: tuple[float, float, float] = field(
+        default=(0.0, 0.0, 0.0), metadata=spec(vector("length"), "root point (single) or tress centre")
+    )
     direction: tuple[float, float, float] = field(
         default=(0.0, 0.0, -1.0), metadata=spec(vector("dimensionless", nonzero=True), "root direction (normalised)")
     )
@@ -247,15 +252,23 @@ class Hair:
     curl: Curl | None = field(default=None, metadata=spec(table(Curl), "helical rest shape; absent = straight"))
     seed: int = field(default=0, metadata=spec(integer(ge=0), "seed of the root layout and curl phases"))
     region: str = field(
-        default="half", metadata=spec(choice("half", "full"), "scalp region (layout = \"scalp\"): the paper's half scalp or a full hairline")
+        default="half",
+        metadata=spec(choice("half", "full"),
+                      "scalp region (layout = \"scalp\"): the paper's half scalp or a full hairline"),
     )
     comb_direction: tuple[float, float, float] | None = field(
-        default=None, metadata=spec(vector("dimensionless", nonzero=True), "scalp roots tilt towards this direction; absent = along the normal")
+        default=None,
+        metadata=spec(vector("dimensionless", nonzero=True),
+                      "scalp roots tilt towards this direction; absent = along the normal"),
     )
     comb_angle: float = field(
-        default=math.radians(60.0), metadata=spec(quantity("dimensionless", ge=0, le=math.pi / 2), "tilt of scalp roots from the normal, e.g. \"60 deg\"")
+        default=math.radians(60.0),
+        metadata=spec(quantity("dimensionless", ge=0, le=math.pi / 2),
+                      "tilt of scalp roots from the normal, e.g. \"60 deg\""),
     )
-    path: Path | None = field(default=None, metadata=spec(existing_path(), "strand file (layout = \"file\"): .hair, .data or .ply"))
+    path: Path | None = field(
+        default=None, metadata=spec(existing_path(), "strand file (layout = \"file\"): .hair, .data or .ply")
+    )
     units: str = field(default="m", metadata=spec(choice("m", "cm", "mm", "um"), "units of the strand file"))
 
     @property
@@ -271,9 +284,13 @@ class Hair:
 class Environment:
     """``[environment]``: relative humidity, temperature and gravity."""
 
-    humidity: float = field(default=0.65, metadata=spec(quantity("dimensionless", ge=0, le=1), "relative humidity, 0..1 or \"65 %\""))
+    humidity: float = field(
+        default=0.65, metadata=spec(quantity("dimensionless", ge=0, le=1), "relative humidity, 0..1 or \"65 %\"")
+    )
     temperature: float = field(
-        default=298.15, metadata=spec(quantity("temperature", ge=273.15, le=323.15), "temperature (the material model is the 25 degC isotherm)")
+        default=298.15,
+        metadata=spec(quantity("temperature", ge=273.15, le=323.15),
+                      "temperature (the material model is the 25 degC isotherm)"),
     )
     gravity: tuple[float, float, float] = field(
         default=(0.0, 0.0, -9.81), metadata=spec(gravity_parser(), "vector in m/s^2, or a magnitude along -z; 0 = off")
@@ -284,11 +301,22 @@ class Environment:
 class Material:
     """``[material]``: overrides of the humidity model (absent keys follow the humidity)."""
 
-    youngs_modulus: float | None = field(default=None, metadata=spec(quantity("pressure", gt=0, le=1e12), "Young's modulus E"))
-    shear_modulus: float | None = field(default=None, metadata=spec(quantity("pressure", gt=0, le=1e12), "torsion (shear) modulus G"))
-    density: float | None = field(default=None, metadata=spec(quantity("density", gt=0, le=1e5), "mass density (with absorbed water)"))
-    diameter: float | None = field(default=None, metadata=spec(quantity("length", gt=0, le=1e-2), "mean fiber diameter"))
-    ellipticity: float = field(default=1.0, metadata=spec(quantity("dimensionless", ge=1, le=5), "major/minor axis ratio of the fiber cross-section"))
+    youngs_modulus: float | None = field(
+        default=None, metadata=spec(quantity("pressure", gt=0, le=1e12), "Young's modulus E")
+    )
+    shear_modulus: float | None = field(
+        default=None, metadata=spec(quantity("pressure", gt=0, le=1e12), "torsion (shear) modulus G")
+    )
+    density: float | None = field(
+        default=None, metadata=spec(quantity("density", gt=0, le=1e5), "mass density (with absorbed water)")
+    )
+    diameter: float | None = field(
+        default=None, metadata=spec(quantity("length", gt=0, le=1e-2), "mean fiber diameter")
+    )
+    ellipticity: float = field(
+        default=1.0,
+        metadata=spec(quantity("dimensionless", ge=1, le=5), "major/minor axis ratio of the fiber cross-section"),
+    )
 
 
 @dataclass(frozen=True)
@@ -296,7 +324,9 @@ class Charge:
     """``[charge]``: tracer charges along every fiber (paper Sec. 2.2)."""
 
     line_density: float = field(default=0.0, metadata=spec(quantity("line_charge"), "charge per length of fiber"))
-    tracer_density: float = field(default=330.0, metadata=spec(quantity("inverse_length", gt=0, le=1e6), "tracers per metre of fiber"))
+    tracer_density: float = field(
+        default=330.0, metadata=spec(quantity("inverse_length", gt=0, le=1e6), "tracers per metre of fiber")
+    )
     steps: int = field(default=1, metadata=spec(integer(ge=1, le=1000), "charging steps"))
 
 
@@ -313,12 +343,16 @@ class Head:
     units: str = field(default="m", metadata=spec(choice("m", "cm", "mm", "um"), "units of the mesh file"))
     surface_charge: float = field(default=0.0, metadata=spec(quantity("charge"), "scalp charge Q_S of eq. (8)"))
     sdf_resolution: int = field(default=128, metadata=spec(integer(ge=8, le=1024), "distance grid points per axis"))
-    min_distance: float = field(default=1e-3, metadata=spec(quantity("length", gt=0), "eq. (8) is capped below this distance"))
+    min_distance: float = field(
+        default=1e-3, metadata=spec(quantity("length", gt=0), "eq. (8) is capped below this distance")
+    )
     contact_layer: float = field(
-        default=5e-3, metadata=spec(quantity("length", gt=0, le=0.05), "thickness of the contact barrier above the surface")
+        default=5e-3,
+        metadata=spec(quantity("length", gt=0, le=0.05), "thickness of the contact barrier above the surface"),
     )
     contact_stiffness: float | None = field(
-        default=None, metadata=spec(quantity("stiffness", gt=0), "barrier stiffness per node, N/m; absent = from the hair's weight")
+        default=None,
+        metadata=spec(quantity("stiffness", gt=0), "barrier stiffness per node, N/m; absent = from the hair's weight"),
     )
 
 
@@ -326,11 +360,14 @@ class Head:
 class Coulomb:
     """``[coulomb]``: which engine evaluates the Coulomb field, and how accurately."""
 
-    method: str = field(default="auto", metadata=spec(choice("auto", "direct", "mixed", "tree", "fmm"), "Coulomb engine"))
+    method: str = field(
+        default="auto", metadata=spec(choice("auto", "direct", "mixed", "tree", "fmm"), "Coulomb engine")
+    )
     tolerance: float = field(default=1e-6, metadata=spec(quantity("dimensionless", gt=0, lt=1), "relative field error"))
     regularisation: float = field(
         default=5e-5,
-        metadata=spec(quantity("length", ge=0, le=1e-2), "radius of the charged ball each tracer stands for (0 = bare 1/r)"),
+        metadata=spec(quantity("length", ge=0, le=1e-2),
+                      "radius of the charged ball each tracer stands for (0 = bare 1/r)"),
     )
 
 
@@ -347,11 +384,13 @@ class Solver:
         default="auto", metadata=spec(choice("auto", "monolithic", "staggered", "split"), "Coulomb-rod coupling")
     )
     near_radius: float = field(
-        default=2e-3, metadata=spec(quantity("length", gt=0, le=0.1), "split coupling: close pairs kept exact within this")
+        default=2e-3,
+        metadata=spec(quantity("length", gt=0, le=0.1), "split coupling: close pairs kept exact within this"),
     )
     max_outer: int = field(default=50, metadata=spec(integer(ge=1, le=10_000), "outer iterations (staggered, split)"))
     relaxation: float = field(
-        default=1.0, metadata=spec(quantity("dimensionless", gt=0, le=1), "staggered: under-relaxation of the force update")
+        default=1.0,
+        metadata=spec(quantity("dimensionless", gt=0, le=1), "staggered: under-relaxation of the force update"),
     )
 
 
@@ -360,12 +399,16 @@ class Probe:
     """``[[probe]]``: a point where potential and field are reported."""
 
     name: str = field(default="", metadata=spec(string(), "probe name"))
-    position: tuple[float, float, float] = field(default=(0.0, 0.0, 0.0), metadata=spec(vector("length"), "probe position"))
+    position: tuple[float, float, float] = field(
+        default=(0.0, 0.0, 0.0), metadata=spec(vector("length"), "probe position")
+    )
     from_surface: float | None = field(
-        default=None, metadata=spec(quantity("length", ge=0), "instead of position: this far beyond the fibers along `along`")
+        default=None,
+        metadata=spec(quantity("length", ge=0), "instead of position: this far beyond the fibers along `along`"),
     )
     along: tuple[float, float, float] = field(
-        default=(0.0, 1.0, 0.0), metadata=spec(vector("dimensionless", nonzero=True), "direction of a from_surface probe")
+        default=(0.0, 1.0, 0.0),
+        metadata=spec(vector("dimensionless", nonzero=True), "direction of a from_surface probe"),
     )
 
     @property
@@ -391,21 +434,34 @@ class Fem:
     """``[fem]``: the finite-element field solve (an empty section = on with defaults)."""
 
     degree: int = field(default=2, metadata=spec(integer(ge=1, le=3), "Lagrange degree"))
-    outer_radius: float | None = field(default=None, metadata=spec(quantity("length", gt=0), "radius of the air sphere"))
-    head: str = field(
-        default="transparent", metadata=spec(choice("transparent", "grounded", "potential", "floating"), "head condition")
+    outer_radius: float | None = field(
+        default=None, metadata=spec(quantity("length", gt=0), "radius of the air sphere")
     )
-    head_potential: float = field(default=0.0, metadata=spec(quantity("potential"), "head potential (head = potential)"))
+    head: str = field(
+        default="transparent",
+        metadata=spec(choice("transparent", "grounded", "potential", "floating"), "head condition"),
+    )
+    head_potential: float = field(
+        default=0.0, metadata=spec(quantity("potential"), "head potential (head = potential)")
+    )
     head_charge: float = field(default=0.0, metadata=spec(quantity("charge"), "head total charge (head = floating)"))
-    mesh_size: float | None = field(default=None, metadata=spec(quantity("length", gt=0), "mesh size near the charges (default 1 cm)"))
+    mesh_size: float | None = field(
+        default=None, metadata=spec(quantity("length", gt=0), "mesh size near the charges (default 1 cm)")
+    )
     probe_mesh_size: float | None = field(
-        default=None, metadata=spec(quantity("length", gt=0), "mesh size at the probes and over the plane (default 2.5 mm)")
+        default=None,
+        metadata=spec(quantity("length", gt=0), "mesh size at the probes and over the plane (default 2.5 mm)"),
     )
     grading: float | None = field(
-        default=None, metadata=spec(quantity("dimensionless", gt=0, le=2), "growth of the mesh size per metre from the fine regions (0.25)")
+        default=None,
+        metadata=spec(quantity("dimensionless", gt=0, le=2),
+                      "growth of the mesh size per metre from the fine regions (0.25)"),
     )
     boundary: str = field(
-        default="robin", metadata=spec(choice("robin", "coulomb", "dirichlet"), "outer boundary: robin (exact for a monopole), coulomb (Robin with the charges' free-space data) or phi = 0")
+        default="robin",
+        metadata=spec(choice("robin", "coulomb", "dirichlet"),
+                      "outer boundary: robin (exact for a monopole), coulomb (Robin with the charges' free-space data) "
+                      "or phi = 0"),
     )
     solver: str = field(default="cg", metadata=spec(choice("cg", "direct"), "linear solver: CG + GAMG, or LU"))
     field_space: str = field(default="P1", metadata=spec(choice("P1", "DG0"), "space of E in field.xdmf"))
@@ -413,7 +469,9 @@ class Fem:
         default=False,
         metadata=spec(boolean(), "add the conductor head's image forces (FEM correction) to the charged equilibrium"),
     )
-    plane: FemPlane | None = field(default=None, metadata=spec(table(FemPlane), "a square field-map patch, meshed fine as a whole"))
+    plane: FemPlane | None = field(
+        default=None, metadata=spec(table(FemPlane), "a square field-map patch, meshed fine as a whole")
+    )
 
 
 @dataclass(frozen=True)
@@ -524,7 +582,9 @@ def _from_mapping(raw: Mapping[str, Any], ctx: _Context, source: str) -> Scene:
     values: dict[str, Any] = {}
     for name, body in raw.items():
         if name not in allowed:
-            raise SceneError(name, body if not isinstance(body, Mapping) else "[...]", f"unknown section; allowed: {', '.join('[[probe]]' if a == 'probe' else f'[{a}]' for a in allowed)}")
+            raise SceneError(name, body if not isinstance(body, Mapping) else "[...]",
+                             "unknown section; allowed: "
+                             f"{', '.join('[[probe]]' if a == 'probe' else f'[{a}]' for a in allowed)}")
         if name in NOT_IMPLEMENTED_SECTIONS:
             raise NotImplementedYetError(f"[{name}]", "section", "remove the section to run without it")
         if name == "probe":
@@ -559,22 +619,27 @@ def _cross_checks(scene: Scene, raw: Mapping[str, Any]) -> None:
     hair = scene.hair
     raw_hair = raw.get("hair", {})
     if "segments" in raw_hair and "node_spacing" in raw_hair:
-        raise SceneError("hair.node_spacing", raw_hair["node_spacing"], "give either segments or node_spacing, not both")
+        raise SceneError("hair.node_spacing", raw_hair["node_spacing"],
+                         "give either segments or node_spacing, not both")
     if hair.layout == "single" and "count" in raw_hair and hair.count != 1:
         raise SceneError("hair.count", hair.count, "layout = \"single\" has exactly one fiber (use layout = \"tress\")")
     if hair.node_spacing is not None and hair.node_spacing > hair.length / 2:
-        raise SceneError("hair.node_spacing", hair.node_spacing, f"must be at most half the fiber length ({hair.length / 2:g} m)")
+        raise SceneError("hair.node_spacing", hair.node_spacing,
+                         f"must be at most half the fiber length ({hair.length / 2:g} m)")
     if hair.curl is not None:
         c = hair.curl
         if c.radius > hair.length:
             raise SceneError("hair.curl.radius", c.radius, f"must not exceed the fiber length ({hair.length:g} m)")
     if hair.layout == "scalp" and (scene.head is None or (scene.head.shape == "none" and scene.head.mesh is None)):
-        raise SceneError("hair.layout", "scalp", "grows hair on the head: add a [head] section (an empty one gives the parametric head)")
+        raise SceneError("hair.layout", "scalp",
+                         "grows hair on the head: add a [head] section (an empty one gives the parametric head)")
     if hair.layout == "file" and hair.path is None:
-        raise SceneError("hair.path", None, "required with layout = \"file\": a .hair, .data or .ply strand file")
+        raise SceneError("hair.path", None,
+                         "required with layout = \"file\": a .hair, .data or .ply strand file")
     if scene.charge is not None and scene.charge.tracer_density * hair.length < 1:
         raise SceneError(
-            "charge.tracer_density", scene.charge.tracer_density, f"gives less than one tracer per fiber of {hair.length:g} m"
+            "charge.tracer_density", scene.charge.tracer_density,
+            f"gives less than one tracer per fiber of {hair.length:g} m",
         )
     if scene.output.grid is not None and "output.grid" in NOT_IMPLEMENTED_SECTIONS:
         raise NotImplementedYetError("output.grid", "{...}", "field maps come with the Coulomb stage")

@@ -189,7 +189,8 @@ def test_charged_run_reuses_the_equilibrium_field_only_where_it_is_exact(tmp_pat
     ref_pot, ref_e = evaluate(x, q, method="direct")
     np.testing.assert_allclose(fresh.field, ref_e, rtol=1e-9)
     # exact positions and charges: the given evaluation is taken as it is (marked here by a scaled field)
-    marked = {"positions": x.copy(), "charges": q.copy(), "potential": 2 * ref_pot, "field": 2 * ref_e, "method": "mixed"}
+    marked = {"positions": x.copy(), "charges": q.copy(), "potential": 2 * ref_pot, "field": 2 * ref_e,
+              "method": "mixed"}
     with caplog.at_level(logging.DEBUG, logger="hairfield.fieldmap"):
         st = coulomb_stage(sc, system, nodes, reuse=marked)
     np.testing.assert_array_equal(st.field, 2 * ref_e)

@@ -25,7 +25,8 @@ def test_npz_and_summary_round_trip(tmp_path):
     nodes = np.random.default_rng(1).normal(size=(4, 11, 3))
     write_fibers_npz(tmp_path / "fibers.npz", nodes)
     np.testing.assert_array_equal(np.load(tmp_path / "fibers.npz")["nodes"], nodes)
-    write_summary(tmp_path / "summary.json", {"converged": True, "x": np.float64(2.5), "bad": float("nan"), "a": np.arange(3)})
+    write_summary(tmp_path / "summary.json",
+                  {"converged": True, "x": np.float64(2.5), "bad": float("nan"), "a": np.arange(3)})
     s = json.loads((tmp_path / "summary.json").read_text())
     assert s == {"converged": True, "x": 2.5, "bad": None, "a": [0, 1, 2]}
     with pytest.raises(ValueError, match="nodes"):

@@ -49,9 +49,9 @@ def _rest_helix_nodes(segments):
     hair = Hair(layout="single", length=0.2, segments=segments, direction=(0.0, 0.0, -1.0), curl=Curl(0.005, 0.02))
     lay = generate(hair)
     m = at_humidity(0.65)
-    s = make_system(segments=lay.segments, segment_length=lay.lengths / lay.segments, root_position=lay.root_position,
-                    root_frame=lay.root_frame, stiffness=m.stiffness[None], linear_mass=[m.linear_mass], gravity=[0, 0, 0],
-                    rest_u=lay.rest_u)
+    s = make_system(segments=lay.segments, segment_length=lay.lengths / lay.segments,
+                    root_position=lay.root_position, root_frame=lay.root_frame, stiffness=m.stiffness[None],
+                    linear_mass=[m.linear_mass], gravity=[0, 0, 0], rest_u=lay.rest_u)
     return s.positions(s.rest_theta)[0]
 
 
@@ -74,9 +74,9 @@ def test_right_and_left_handed_helices_mirror_each_other():
     def tip(hand):
         lay = generate(Hair(layout="single", length=0.05, segments=100, curl=Curl(0.005, 0.02, hand)))
         m = at_humidity(0.65)
-        s = make_system(segments=lay.segments, segment_length=lay.lengths / lay.segments, root_position=lay.root_position,
-                        root_frame=lay.root_frame, stiffness=m.stiffness[None], linear_mass=[m.linear_mass],
-                        gravity=[0, 0, 0], rest_u=lay.rest_u)
+        s = make_system(segments=lay.segments, segment_length=lay.lengths / lay.segments,
+                        root_position=lay.root_position, root_frame=lay.root_frame, stiffness=m.stiffness[None],
+                        linear_mass=[m.linear_mass], gravity=[0, 0, 0], rest_u=lay.rest_u)
         return s.positions(s.rest_theta)[0][-1]
 
     r, left = tip("right"), tip("left")

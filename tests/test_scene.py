@@ -20,7 +20,8 @@ def test_builtin_default_is_the_papers_tress():
 
 
 def test_units_converted_at_load_time():
-    sc = load_scene({"hair": {"layout": "single", "length": "12 cm", "root": ["1 cm", 0, "2 mm"], "node_spacing": "3 mm"},
+    sc = load_scene({"hair": {"layout": "single", "length": "12 cm", "root": ["1 cm", 0, "2 mm"],
+                              "node_spacing": "3 mm"},
                      "environment": {"humidity": "40 %", "gravity": [0, "-9.81 m/s^2", 0]},
                      "material": {"youngs_modulus": "4 GPa", "diameter": "80 um"}})
     assert sc.hair.length == pytest.approx(0.12)

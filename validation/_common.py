@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-from pathlib import Path
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 ROOT = Path(__file__).resolve().parent

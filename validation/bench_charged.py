@@ -48,7 +48,8 @@ PERTURBATIONS = (1e-9, -1e-9, 1e-6, -1e-6)
 def _scene(count: int, **over: Any) -> Any:
     sc = load_scene(builtin_scene_path("tress_charged"))
     hair = sc.hair.__class__(**{**sc.hair.__dict__, "count": count, "segments": over.pop("segments", 100)})
-    coul = sc.coulomb.__class__(**{**sc.coulomb.__dict__, **{k: over.pop(k) for k in ("method", "tolerance") if k in over}})
+    coul = sc.coulomb.__class__(**{**sc.coulomb.__dict__,
+                                   **{k: over.pop(k) for k in ("method", "tolerance") if k in over}})
     charge = sc.charge.__class__(**{**sc.charge.__dict__, **({"tracer_density": over.pop("tracer_density")}
                                                              if "tracer_density" in over else {}),
                                     "line_density": sc.charge.line_density * over.pop("charge_factor", 1.0)})
@@ -128,7 +129,8 @@ def run(resolution: str = "coarse") -> dict[str, Any]:
         rp = hairfield.run(_scene(n, method="direct", solver_tolerance=1e-9, charge_factor=1.0 + rel))
         out["conditioning"].append({"relative_charge_change": rel, "seconds": time.perf_counter() - t,
                                     "tip_deviation_mm": float(np.abs(_tips(rp) - _tips(ref)).max() * 1e3),
-                                    "tips_beyond_0.1mm": int((np.abs(_tips(rp) - _tips(ref)).max(axis=1) > 1e-4).sum())})
+                                    "tips_beyond_0.1mm": int((np.abs(_tips(rp) - _tips(ref)).max(axis=1)
+                                                              > 1e-4).sum())})
 
     def basin(r: Any) -> dict[str, Any]:
         """Deviation of r from its own exact minimum, and whether that is the reference's."""
@@ -179,7 +181,8 @@ def main(argv: list[str] | None = None) -> int:
              + ("converged" if r["reference"]["converged"] else
                 f"stopped by {r['reference']['criterion']} at residual {r['reference']['residual']:.2g}")
              + "). Mean |E| at the tracers "
-             f"{(df['mean_field'] or 0) / 1e3:.2f} kV/m; electric / gravitational force {df['electric_to_gravity']:.4f}.",
+             f"{(df['mean_field'] or 0) / 1e3:.2f} kV/m; "
+             f"electric / gravitational force {df['electric_to_gravity']:.4f}.",
              "", f"Polished with the exact forces (direct sum, solver tolerance 1e-9) from its own end state, the "
              f"default result's tips move by {df['own_minimum_deviation_mm']:.3g} mm: that is its accuracy. Its "
              f"minimum lies {df['minima_apart_mm']:.3g} mm from the reference's"

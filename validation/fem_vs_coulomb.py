@@ -206,7 +206,8 @@ def main(resolution: str = "full") -> int:
     rep = [
         "# FEM vs Coulomb: the paper's tress, a 4 x 4 cm patch 12 cm from its surface",
         "",
-        f"{r['tracers']:,} tracers, total charge {r['total_charge']:.3e} C; patch centre {np.round(r['probe'], 4).tolist()} m, "
+        f"{r['tracers']:,} tracers, total charge {r['total_charge']:.3e} C; "
+        f"patch centre {np.round(r['probe'], 4).tolist()} m, "
         f"|E| there {r['E_probe_coulomb']:.1f} V/m (Coulomb direct sum). Errors: worst over a {NGRID} x {NGRID} grid, "
         "relative to the largest |E| (|phi|) on the patch. Times in s on this machine (2 cores), meshing included "
         f"(`total_s`: mesh + solve + evaluation, no cache; `resolve_s`: the same with the cached mesh). "

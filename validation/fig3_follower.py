@@ -60,7 +60,8 @@ def main() -> int:
     rows = [[k, r["loads"][i] * L**2 / EI, r["turns"][i]] for k, i in r["picks"].items()]
     rep = ["# Follower tip load: quarter turn, U, S (paper Fig. 3 left)", "",
            f"{r['segments']} segments, L = {L} m, EI = {EI:.3g} N m^2; Newton with continuation, "
-           f"{r['newton_iterations']} Newton iterations in {r['seconds']:.2f} s, all steps converged: {r['success']}.", "",
+           f"{r['newton_iterations']} Newton iterations in {r['seconds']:.2f} s, "
+           f"all steps converged: {r['success']}.", "",
            md_table(["shape", "P L^2 / EI", "tip turn (deg)"], rows), "",
            f"Closed form: 90 deg at K(1/2)^2 = {follower_quarter_turn_load(1, 1):.4f}, "
            f"180 deg at 4 K(1/2)^2 = {follower_half_turn_load(1, 1):.4f}. Measured: {r['turn_at_p90']:.3f} and "

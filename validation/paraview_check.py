@@ -177,7 +177,8 @@ def main(resolution: str = "coarse") -> int:
         "",
         f"pvbatch (under xvfb-run) opened `field.xdmf` and `potential.xdmf` with the Xdmf3 reader (absolute paths): "
         f"arrays {r['field_arrays']} and {r['potential_arrays']}, {r['points']:,} points, {r['cells']:,} cells "
-        f"(written: {r['cells_written']:,}). Slice |E| range {r['slice_absE_range'][0]:.3g}-{r['slice_absE_range'][1]:.3g} V/m. "
+        f"(written: {r['cells_written']:,}). "
+        f"Slice |E| range {r['slice_absE_range'][0]:.3g}-{r['slice_absE_range'][1]:.3g} V/m. "
         f"Rendered in {r['pvbatch_seconds']:.1f} s: {r['shape'][1]} x {r['shape'][0]} px, "
         f"{100 * r['nonwhite_fraction']:.0f} % non-white, {r['colours']} colours.",
         "",

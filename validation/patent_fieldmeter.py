@@ -126,7 +126,8 @@ def main(resolution: str = "full") -> int:
     rep = [
         "# The patent's fieldmeter and the paper's tress",
         "",
-        f"The paper's tress, {r['tracers']:,} tracers, {PAPER_DENSITY:g} statC/cm = {r['line_density_C_per_m']:.3e} C/m "
+        f"The paper's tress, {r['tracers']:,} tracers, "
+        f"{PAPER_DENSITY:g} statC/cm = {r['line_density_C_per_m']:.3e} C/m "
         f"per fiber, hanging under gravity. FEM P2 ({free['cells']:,} / {gh['cells']:,} cells); {r['seconds']:.0f} s.",
         "",
         md_table(["quantity", "value"], side),

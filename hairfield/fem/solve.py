@@ -570,7 +570,8 @@ def solve(
             head_q = head_q_of() - wsrc
     solve_seconds = time.perf_counter() - t0
     ok = all(r > 0 for r in reasons)
-    msg = f"{solver}: {'converged' if ok else 'did not converge'} (reason {reasons[-1]}), {iterations} iterations, residual {residual:.2e}"
+    msg = (f"{solver}: {'converged' if ok else 'did not converge'} (reason {reasons[-1]}), "
+           f"{iterations} iterations, residual {residual:.2e}")
     result = SolverResult(ok, int(iterations), float(residual), int(reasons[-1]), msg)
     if not ok:
         warnings.warn(f"FEM linear solve {msg}", ConvergenceWarning, stacklevel=2)

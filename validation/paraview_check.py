@@ -14,6 +14,7 @@ pvbatch), ``xvfb``.
 from __future__ import annotations
 
 import json
+import logging
 import shutil
 import subprocess
 import sys
@@ -25,6 +26,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import output_dir  # noqa: E402
+
+log = logging.getLogger("paraview_check")
+#: tries of pvbatch when its X window cannot be made
+X_ATTEMPTS = 3
 
 PVSCRIPT = r"""
 import json, sys
@@ -142,15 +147,22 @@ def run(resolution: str = "coarse") -> dict:
     )
     (work / "render.py").write_text(PVSCRIPT)
     t = time.perf_counter()
-    cmd = [xvfb, "-a", "-s", "-screen 0 1280x1024x24", pvbatch, str((work / "render.py").resolve()), json.dumps(args)]
-    p = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd="/")
-    if p.returncode != 0 and "vtkXOpenGLRenderWindow::CreateAWindow" in p.stderr:
-        # seen once in a fresh clone's `make test` (7 runs passed): the X window could not be
-        # made (SIGABRT in CreateAWindow) before anything was read; rerunning passed twice
+    xlog = work / "xvfb.log"  # the X server's own messages, for the error below
+    cmd = [xvfb, "-a", "-e", str(xlog), "-s", "-screen 0 1280x1024x24", pvbatch, str((work / "render.py").resolve()),
+           json.dumps(args)]
+    for attempt in range(X_ATTEMPTS):
         p = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd="/")
+        if p.returncode == 0 or "vtkXOpenGLRenderWindow::CreateAWindow" not in p.stderr:
+            break
+        # the X window could not be made (SIGABRT in CreateAWindow) before anything was
+        # read: seen in 2 of about 10 fresh clones' `make test`, once in both of two
+        # tries; every rerun alone passed (6 of 6 in the sixth session)
+        log.warning("pvbatch could not open an X window (try %d of %d)", attempt + 1, X_ATTEMPTS)
+        time.sleep(2.0)
     seconds = time.perf_counter() - t
     if p.returncode != 0 or not png.is_file():
-        raise RuntimeError(f"pvbatch failed ({p.returncode}): {p.stderr[-2000:]}")
+        xmsg = xlog.read_text(errors="replace")[-1000:] if xlog.is_file() else ""
+        raise RuntimeError(f"pvbatch failed ({p.returncode}): {p.stderr[-2000:]}\nXvfb: {xmsg}")
     info = json.loads((work / "info.json").read_text())
     import matplotlib.image as mpimg
 

@@ -656,8 +656,9 @@ def _lbfgs_stop(eq: EquilibriumResult, max_iterations: int) -> str:
     """Why a monolithic minimisation that missed its tolerance stopped.
 
     Before, every such stop was reported as ``"max_iterations"``; the tress reference at
-    solver tolerance 1e-9 (direct sum) stopped after 18 iterations of 2,000, at a residual
-    of 1.2e-8, because L-BFGS-B found no step that lowered the energy (measured).
+    solver tolerance 1e-9 (direct sum) stopped in its monolithic finish long before the
+    limit of 2,000 (18 iterations in all, the split's included), at a residual of 1.2e-8,
+    because L-BFGS-B found no step that lowered the energy (measured).
     """
     return "max_iterations" if eq.nit >= max_iterations else "no descent"
 

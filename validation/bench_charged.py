@@ -63,6 +63,11 @@ def _tips(r: Any) -> np.ndarray:
     return r.nodes[:, -1]
 
 
+def _deviation_mm(a: np.ndarray, b: np.ndarray) -> float:
+    """Largest coordinate difference between two sets of tips (F, 3), in mm."""
+    return float(np.abs(a - b).max() * 1e3)
+
+
 class _Exact:
     """The scene's rods with the exact (direct-sum) Coulomb energy, for polishing results."""
 
@@ -118,7 +123,7 @@ def run(resolution: str = "coarse") -> dict[str, Any]:
     exact = _Exact(n)
     ref_min = exact.polish(ref.theta)
     ref_tips = exact.tips(ref_min.theta)
-    out["reference"]["polish_moved_mm"] = float(np.abs(ref_tips - _tips(ref)).max() * 1e3)
+    out["reference"]["polish_moved_mm"] = _deviation_mm(ref_tips, _tips(ref))
     ref_energy = exact.energy(ref_min.theta)
     # conditioning: the same reference with the charge changed by a relative 1e-9 or 1e-6,
     # far below any physical or numerical precision. How far its tips move bounds how
@@ -127,17 +132,17 @@ def run(resolution: str = "coarse") -> dict[str, Any]:
     for rel in PERTURBATIONS:
         t = time.perf_counter()
         rp = hairfield.run(_scene(n, method="direct", solver_tolerance=1e-9, charge_factor=1.0 + rel))
+        shift = np.abs(_tips(rp) - _tips(ref)).max(axis=1)  # (F,) m
         out["conditioning"].append({"relative_charge_change": rel, "seconds": time.perf_counter() - t,
-                                    "tip_deviation_mm": float(np.abs(_tips(rp) - _tips(ref)).max() * 1e3),
-                                    "tips_beyond_0.1mm": int((np.abs(_tips(rp) - _tips(ref)).max(axis=1)
-                                                              > 1e-4).sum())})
+                                    "tip_deviation_mm": float(shift.max() * 1e3),
+                                    "tips_beyond_0.1mm": int((shift > 1e-4).sum())})
 
     def basin(r: Any) -> dict[str, Any]:
         """Deviation of r from its own exact minimum, and whether that is the reference's."""
         own = exact.polish(r.theta)
         own_tips = exact.tips(own.theta)
-        apart = float(np.abs(own_tips - ref_tips).max() * 1e3)
-        return {"own_minimum_deviation_mm": float(np.abs(_tips(r) - own_tips).max() * 1e3),
+        apart = _deviation_mm(own_tips, ref_tips)
+        return {"own_minimum_deviation_mm": _deviation_mm(_tips(r), own_tips),
                 "minima_apart_mm": apart,
                 "barrier_J": exact.barrier(ref_min.theta, own.theta) if apart > 1e-3 else None,
                 "energy_above_reference_J": exact.energy(own.theta) - ref_energy}
@@ -148,20 +153,20 @@ def run(resolution: str = "coarse") -> dict[str, Any]:
         t = time.perf_counter()
         r = hairfield.run(_scene(n, method=method, tolerance=tol))
         rows.append({"method": method, "tolerance": tol, "seconds": time.perf_counter() - t, "converged": r.converged,
-                     "tip_deviation_mm": float(np.abs(_tips(r) - _tips(ref)).max() * 1e3),
+                     "tip_deviation_mm": _deviation_mm(_tips(r), _tips(ref)),
                      "evaluations": r.summary["solver"]["coulomb_evaluations"], **basin(r)})
     out["engines"] = rows
-    out["default"]["tip_deviation_mm"] = float(np.abs(_tips(default) - _tips(ref)).max() * 1e3)
+    out["default"]["tip_deviation_mm"] = _deviation_mm(_tips(default), _tips(ref))
     out["default"].update(basin(default))
     segs = [50, 100, 200] if resolution != "coarse" else [50, 100]
     runs = {s: hairfield.run(_scene(n, segments=s)) for s in segs}
     out["segments"] = [{"segments": s, "converged": r.converged,
-                        "tip_deviation_mm": float(np.abs(_tips(r) - _tips(runs[segs[-1]])).max() * 1e3)}
+                        "tip_deviation_mm": _deviation_mm(_tips(r), _tips(runs[segs[-1]]))}
                        for s, r in runs.items()]
     dens = [100, 330, 1000] if resolution != "coarse" else [100, 330]
     druns = {d: hairfield.run(_scene(n, tracer_density=d)) for d in dens}
     out["tracer_density"] = [{"tracer_density": d, "converged": r.converged,
-                              "tip_deviation_mm": float(np.abs(_tips(r) - _tips(druns[dens[-1]])).max() * 1e3)}
+                              "tip_deviation_mm": _deviation_mm(_tips(r), _tips(druns[dens[-1]]))}
                              for d, r in druns.items()]
     return out
 

@@ -146,13 +146,14 @@ def run(resolution: str = "coarse") -> dict:
         }
     )
     (work / "render.py").write_text(PVSCRIPT)
-    t = time.perf_counter()
     xlog = work / "xvfb.log"  # the X server's own messages, for the error below
     cmd = [xvfb, "-a", "-e", str(xlog), "-s", "-screen 0 1280x1024x24", pvbatch, str((work / "render.py").resolve()),
            json.dumps(args)]
     for attempt in range(X_ATTEMPTS):
+        t = time.perf_counter()  # the render time reported is that of the last try
         p = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd="/")
-        if p.returncode == 0 or "vtkXOpenGLRenderWindow::CreateAWindow" not in p.stderr:
+        if (p.returncode == 0 or "vtkXOpenGLRenderWindow::CreateAWindow" not in p.stderr
+                or attempt + 1 == X_ATTEMPTS):
             break
         # the X window could not be made (SIGABRT in CreateAWindow) before anything was
         # read: seen in 2 of about 10 fresh clones' `make test`, once in both of two

@@ -75,3 +75,6 @@ def test_bench_charged_coarse_polish_confirms_the_fast_engines():
     # relative (on the full 300-fiber tress it jumps by 0.2-0.3 mm, measured)
     assert len(r["conditioning"]) == 4
     assert all(0.0 <= x["tip_deviation_mm"] < 1e-3 for x in r["conditioning"])
+    # ... and those reruns did change the charge
+    base = bench_charged._scene(30).charge.line_density
+    assert bench_charged._scene(30, charge_factor=1 + 1e-6).charge.line_density == base * (1 + 1e-6) != base

@@ -710,7 +710,7 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
     slow = 0
     listed_at: FloatArray | None = None
     pairs = np.zeros((0, 2), dtype=np.int64)
-    beta = np.ones(system.n_fibers)  # per-fiber mixing factor of the far field
+    spring = np.zeros(system.n_fibers)  # per-fiber proximal spring, in multiples of the plasma stiffness
     wide = np.zeros(system.n_fibers, dtype=bool)  # fibers with a wider close-pair radius
     radius: float | None = None
     close = None
@@ -769,14 +769,15 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
             step = tips - tips_prev
             if step_prev is not None:
                 # a fiber whose tip steps back against its last step by about as much (not a
-                # decaying overshoot) oscillates in the frozen far field: halve its mixing factor
-                dot = np.einsum("ij,ij->i", step, step_prev)
-                n_now, n_prev = np.linalg.norm(step, axis=1), np.linalg.norm(step_prev, axis=1)
-                flip = (dot < -0.5 * n_now * n_prev) & (n_now > OSCILLATION_RATIO * n_prev) & (n_now > 1e-5)
-                beta[flip] = np.maximum(0.5 * beta[flip], BETA_MIN)
+                # decaying overshoot) oscillates in the frozen far field: it gets a proximal
+                # spring (SPRING_START times the plasma stiffness, doubled at every further swing,
+                # up to SPRING_MAX; see there)
+                flip = _swinging(step, step_prev)
+                n_now = np.linalg.norm(step, axis=1)
+                spring[flip] = np.clip(2.0 * spring[flip], SPRING_START, SPRING_MAX)
                 if flip.any():
-                    log.debug("split outer %d: %d fibers oscillate, mixing factor down to %.3g", outer,
-                              int(flip.sum()), float(beta.min()))
+                    log.debug("split outer %d: %d fibers oscillate; springs on %d fibers, up to %.3g x the plasma "
+                              "stiffness", outer, int(flip.sum()), int((spring > 0).sum()), float(spring.max()))
                 # ... and swinging by more than the list's hysteresis band, it gets its close pairs
                 # within WIDE_FACTOR x the radius (a 4,096-fiber half scalp: one fiber swung 1.1 mm
                 # to and fro, the band is 0.75 mm)
@@ -828,8 +829,7 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
         # each fiber's own field is exact in the sweeps (all its pairs, `closepairs`)
         f_own = self_forces(np.asarray(coul.tracers.offsets), pos, q, a, K_COULOMB) if close is not None else 0.0
         f_far_nodes = mixer.next_input(
-            np.asarray(coul.tracers.to_nodes(f_full - f_own - (f_listed if f_listed_old is None else f_listed_old))),
-            beta[system.node_fiber][:, None] if (beta < 1).any() else 1.0)
+            np.asarray(coul.tracers.to_nodes(f_full - f_own - (f_listed if f_listed_old is None else f_listed_old))))
         if f_listed_old is not None:
             # Why: a mixed input that keeps (1 - beta) of the last far field holds the force of
             # each pair that entered the list since, which the inner solve also counts exactly,
@@ -859,9 +859,12 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
             dead = f_far_nodes.copy()
             for p in frozen:
                 dead -= p(nodes)[1]
+            springs = None
+            if spring.any():  # anchored where the far field was frozen
+                springs = (spring[system.node_fiber] * plasma_stiffness(coul.tracers, pos, q), nodes)
             sw = solve_sweeps(system, coul.tracers, theta, close, dead_loads=dead, barrier=barrier, regularisation=a,
                               t_ref=t_ref, tolerance=inner_tol_outer, max_iterations=max_iterations,
-                              max_sweeps=MAX_SWEEPS, charges=q)
+                              max_sweeps=MAX_SWEEPS, charges=q, spring=springs)
             eq = EquilibriumResult(success=sw.success, message=sw.message, nit=sw.nit, nfev=sw.nfev,
                                    residual=float(sw.fiber_residual.max()), energy=sw.energy, theta=sw.theta,
                                    nodes=sw.nodes, frames=sw.frames, fiber_residual=sw.fiber_residual,
@@ -894,12 +897,68 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
     return eq, max_outer, residual, change, "torque residual" if ok else "max_iterations", ok, hist
 
 
+#: A fiber whose tip swings to and fro between outer iterations of the split coupling
+#: (swept inner solve) gets a proximal spring 1/2 k |x - x_frozen|^2 on its nodes in the
+#: next inner solves, towards where the far field was frozen: k = SPRING_START times the
+#: plasma stiffness of its tracers (`plasma_stiffness`), doubled at every further swing
+#: up to SPRING_MAX times it. Why a spring: the frozen far field misses the restoring
+#: force of the charged hair around a fiber (about the plasma stiffness), so soft fibers
+#: overshoot and swing. Until the seventh session such a fiber had its mixing factor of
+#: the far field halved (down to 1/16), which slows all of its modes alike, the stiff
+#: ones that converged too; a spring slows only the modes softer than itself. At the
+#: fixed point x = x_frozen, so the springs leave the equilibrium as it is. Measured
+#: (4,096 x 100 half scalp, FMM 1e-3, a driver calling `solve_charged(coupling="split")`):
+#: at 4x the paper's charge after 20 outer iterations the largest fiber residual was
+#: 1.5e-3 and the median 3.2e-5, against 1.5e-2 and 1.6e-4 with the halved mixing factor;
+#: at the paper's charge it converged in 19 outer iterations against 27 (same machine,
+#: same day). Starting the spring at 1/16 gave 1.3e-3 and 3.4e-5 at 4x but 8e-6 after 14
+#: at 1x (as slow as before); the plasma stiffness on every fiber from the start, 2.8e-2
+#: and 5.8e-4 after 12 at 4x (1.6e-2 and 2.4e-4 without).
+SPRING_START = 0.25
+SPRING_MAX = 4.0
+#: cell of the charge-density grid of `plasma_stiffness`, m
+PLASMA_CELL = 5e-3
+
+
+def plasma_stiffness(tracers: Any, pos: FloatArray, charges: FloatArray, cell: float | None = None) -> FloatArray:
+    """(N,) node stiffness k = sum_i w_i |q_i| |rho(p_i)| / eps0 of the tracers' compressional modes, N/m.
+
+    A tracer of charge q in a medium of charge density rho, displaced against it in a
+    long-wavelength compression, feels the restoring force q rho / eps0 per metre
+    (Gauss's law: the displaced charge -rho div xi gives E = -rho xi / eps0). The frozen
+    far field of the split coupling misses it, so those modes overshoot by k / K_fiber
+    between outer iterations. rho is the tracers' charge binned on a grid of `cell`
+    (default `PLASMA_CELL`); w_i the tracer map's weights onto the nodes.
+    """
+    from .coulomb import EPSILON_0
+
+    h = PLASMA_CELL if cell is None else float(cell)
+    lo = pos.min(axis=0)
+    idx = np.floor((pos - lo) / h).astype(np.int64)
+    dims = idx.max(axis=0) + 1
+    flat = (idx[:, 0] * dims[1] + idx[:, 1]) * dims[2] + idx[:, 2]
+    rho = np.bincount(flat, weights=charges, minlength=int(np.prod(dims)))[flat] / h**3
+    k = np.abs(charges * rho) / EPSILON_0
+    return np.asarray(tracers.to_nodes(np.stack([k, np.zeros_like(k), np.zeros_like(k)], axis=1)))[:, 0]
+
+
 #: `auto` sweeps the inner problem of a scene with up to `GROUP_FIBERS` fibers when its
 #: close-pair graph needs at most this share of the fibers as colours
 SWEEP_COLOURS = 0.1
 #: sweeps of the split coupling's coloured inner solve per outer iteration at most
 #: (`hairfield.closepairs.solve_sweeps`)
 MAX_SWEEPS = 10
+
+
+def _swinging(step: FloatArray, step_prev: FloatArray) -> NDArray[np.bool_]:
+    """(F,) fibers whose tip step (F, 3) goes back against the last one by about as much.
+
+    Back: an angle above 120 degrees; about as much: more than `OSCILLATION_RATIO` of the
+    last step, and more than 10 um (not a decaying overshoot).
+    """
+    dot = np.einsum("ij,ij->i", step, step_prev)
+    n_now, n_prev = np.linalg.norm(step, axis=1), np.linalg.norm(step_prev, axis=1)
+    return (dot < -0.5 * n_now * n_prev) & (n_now > OSCILLATION_RATIO * n_prev) & (n_now > 1e-5)
 
 
 def _sweep_loads(potentials):  # type: ignore[no-untyped-def]
@@ -925,13 +984,10 @@ def _sweep_loads(potentials):  # type: ignore[no-untyped-def]
     return barrier, frozen
 
 
-#: smallest per-fiber mixing factor of the split coupling's far field. A fiber whose tip
-#: steps back and forth between outer iterations gets its factor halved (down to this):
-#: on a 4,096-fiber half scalp two soft fibers swung 1.46 mm to and fro for 14 outer
-#: iterations and held the residual at 4e-4 (measured; the frozen field of neighbours
-#: beyond `near_radius` is stiffer than those fibers)
-BETA_MIN = 1.0 / 16.0
-#: ... when its tip steps back by more than this fraction of its last step (and 10 um)
+#: a fiber oscillates (`SPRING_START`) when its tip steps back by more than this fraction
+#: of its last step (and 10 um). Why damp at all: on a 4,096-fiber half scalp two soft
+#: fibers swung 1.46 mm to and fro for 14 outer iterations and held the residual at 4e-4
+#: (measured; the frozen field of neighbours beyond `near_radius` is stiffer than them)
 OSCILLATION_RATIO = 0.7
 
 

@@ -399,8 +399,30 @@ CLUMP_MAX = 64
 CLUMP_SHARE = 0.05
 
 
+class Springs:
+    """Proximal springs 1/2 sum_m k_m |x_m - a_m|^2 on the nodes (a separable potential).
+
+    k (N,) N/m, anchors a (N, 3) m: the same term the compiled sweeps add (`solve_sweeps`).
+    """
+
+    separable = True
+
+    def __init__(self, stiffness: FloatArray, anchor: FloatArray) -> None:
+        self.k = np.asarray(stiffness, dtype=np.float64)
+        self.anchor = np.asarray(anchor, dtype=np.float64)
+
+    def __call__(self, nodes: FloatArray) -> tuple[float, FloatArray]:
+        """Energy (J) and its gradient with respect to the nodes (N, 3)."""
+        d = nodes - self.anchor
+        return 0.5 * float(self.k @ np.einsum("ij,ij->i", d, d)), self.k[:, None] * d
+
+    def restrict(self, ns: slice | IntArray) -> Springs:
+        """The springs of the nodes ns."""
+        return Springs(self.k[ns], self.anchor[ns])
+
+
 def _clump(system, tracers, fibers, close, theta, nodes, frames, pos, q, a, dead, barrier, t_ref, tolerance,  # type: ignore[no-untyped-def]
-           max_iterations):
+           max_iterations, spring=None):
     """Minimise `fibers` as one problem (L-BFGS), everything else held; updates the arrays in place.
 
     Their mutual close pairs and every pair inside each of them are exact and move; their
@@ -426,6 +448,8 @@ def _clump(system, tracers, fibers, close, theta, nodes, frames, pos, q, a, dead
     out_j = np.concatenate([j[in_i & ~in_j], i[in_j & ~in_i]])  # fixed side
     near = _GroupNear(sub_map, intra, q[tr], a, loc[out_i], pos[out_j], q[out_j])
     pots = [near] if barrier is None else [near, _restricted(barrier, ns, system.n_nodes)]
+    if spring is not None and spring[0].shape[0]:
+        pots.append(Springs(spring[0][ns], spring[1][ns]))
     t_sub = t_ref[fibers]
     r = _minimise(sub, dead[ns], theta[js], tolerance, max_iterations, pots, t_ref=t_sub)
     theta[js], nodes[ns], frames[js] = r.theta, r.nodes, r.frames
@@ -449,6 +473,7 @@ def solve_sweeps(
     max_sweeps: int = 8,
     charges: FloatArray | None = None,
     workers: int | None = None,
+    spring: tuple[FloatArray, FloatArray] | None = None,
 ) -> SweepResult:
     """Minimise rods + dead loads + head barrier + exact close-pair Coulomb energy by coloured sweeps.
 
@@ -480,9 +505,12 @@ def solve_sweeps(
         Tracer charges, C (default the map's; a charging step passes its fraction of them).
     workers : int, optional
         Threads (default numba's thread count).
+    spring : ((N,), (N, 3)) float64, optional
+        Proximal springs: stiffness k_m (N/m) and anchor a_m (m) of every node, which adds
+        1/2 k_m |x_m - a_m|^2 to the energy minimised.
     """
     from .coulomb import K_COULOMB
-    from .statics import _barrier_args, _lbfgs_fibers, _run_packets
+    from .statics import NO_SPRINGS, _barrier_args, _lbfgs_fibers, _run_packets
 
     t_start = time.perf_counter()
     nf = system.n_fibers
@@ -504,7 +532,9 @@ def solve_sweeps(
     nfev = np.zeros(nf, dtype=np.int64)
     status = np.zeros(nf, dtype=np.int64)
     bar = _barrier_args(None if barrier is None else barrier.grid_kernel())
-    loads = (system.node_mass, system.gravity, np.ascontiguousarray(dead_loads, dtype=np.float64), True)
+    springs = NO_SPRINGS if spring is None else (np.ascontiguousarray(spring[0], dtype=np.float64),
+                                                 np.ascontiguousarray(spring[1], dtype=np.float64))
+    loads = (system.node_mass, system.gravity, np.ascontiguousarray(dead_loads, dtype=np.float64), True, *springs)
     t_ref = np.ascontiguousarray(t_ref, dtype=np.float64)
 
     def run(fibers: IntArray, max_iter: int) -> None:
@@ -547,7 +577,7 @@ def solve_sweeps(
             # the few fibers left are coupled to each other too strongly for fiber-by-fiber
             # sweeps (two fibers hanging side by side along their length): solve them together
             _clump(system, tracers, np.flatnonzero(todo), close, theta, nodes, frames, pos, q, a, loads[2], barrier,
-                   t_ref, tolerance, max_iterations)
+                   t_ref, tolerance, max_iterations, None if spring is None else springs)
             run(np.arange(nf, dtype=np.int64), 0)
             history.append(total_energy())
             todo = fres > tolerance

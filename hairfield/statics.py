@@ -555,13 +555,13 @@ def _fiber_eval(x, f, n0, rest, scale, stiff_over_l, u, h, root_pos, root_frame,
                 grad, g, work, tp):  # type: ignore[no-untyped-def]
     """Scaled energy U / u and gradient g = dU/dz / u of one fiber at z = x; returns (U / u, max |dU/dtheta|).
 
-    loads = (node_mass, gravity, ext, has_ext), bar = (k, delta, k_in, origin,
+    loads = (node_mass, gravity, ext, has_ext, spring, anchor), bar = (k, delta, k_in, origin,
     spacing, values, cells) and near (`near_pairs_fiber`) as passed to `_lbfgs_fibers`;
     f is the fiber, n0 its first node. Writes the fiber's theta, nodes and frames (th,
     nd, fr: views into the outputs), its tracer positions into tp (with near pairs) and
     its total dead loads plus barrier and near-pair forces into forces (n + 1, 3).
     """
-    node_mass, gravity, ext, has_ext = loads
+    node_mass, gravity, ext, has_ext, spring, anchor = loads
     bar_k, bar_delta, bar_in, origin, spacing, values, cells = bar
     e33, loc, g3 = work
     nj = th.shape[0]
@@ -580,6 +580,16 @@ def _fiber_eval(x, f, n0, rest, scale, stiff_over_l, u, h, root_pos, root_frame,
         e_near, w_near = near_pairs_fiber(f, n0, nd, forces, near, tp)
         e_bar += e_near
         w_bar += w_near
+    if spring.shape[0] > 0:
+        # proximal springs 1/2 k_m |x_m - a_m|^2 (the split coupling's damping, `hairfield.charged`)
+        for m in range(nj + 1):
+            km = spring[n0 + m]
+            if km != 0.0:
+                for i in range(3):
+                    d = nd[m, i] - anchor[n0 + m, i]
+                    e_bar += 0.5 * km * d * d
+                    forces[m, i] -= km * d
+                    w_bar += km * d * (nd[m, i] - nd[0, i])
     # grad_fiber counts -sum F.(x - x0) with F = dead - dU_pot/dx: undo the potentials' part, add U_pot
     e = grad_fiber(th, rest, stiff_over_l, forces, nd, fr, grad, loc, g3) - w_bar + e_bar
     gmax = 0.0
@@ -606,7 +616,9 @@ def _lbfgs_fibers(fibers, joint_off, h, root_pos, root_frame, stiffness, rest_th
                   max_iter, theta, nodes, frames, energy, fres, nit, nfev, status):  # type: ignore[no-untyped-def]
     """Minimise every fiber in `fibers` on its own: L-BFGS with its own memory and line search.
 
-    loads = (node_mass (N,), gravity (3,), ext (N, 3) dead loads or a dummy, has_ext);
+    loads = (node_mass (N,), gravity (3,), ext (N, 3) dead loads or a dummy, has_ext,
+    spring (N,) or empty, anchor (N, 3) or empty): with a spring, node m also feels
+    1/2 spring_m |x_m - anchor_m|^2;
     bar = (k, delta, k_in, origin, spacing, values, cells) of a `BarrierGrid` (k = 0: none);
     near = the close tracer pairs of `near_pairs_fiber` (near[0] False: none); t_ref_in
     (F,) torque references to use instead of the start's (empty: the start's). With near
@@ -809,11 +821,16 @@ def _solve_per_fiber(
     has_ext = ext is not None
     ext_ = np.ascontiguousarray(ext, dtype=np.float64) if ext is not None else np.zeros((1, 3))
     args = (system.joint_offsets, system.segment_length, system.root_position, system.root_frame, system.stiffness,
-            system.rest_theta, (system.node_mass, system.gravity, ext_, has_ext), _barrier_args(barrier),
+            system.rest_theta, (system.node_mass, system.gravity, ext_, has_ext, *NO_SPRINGS),
+            _barrier_args(barrier),
             no_near_pairs(), np.zeros(0),
             float(tolerance), int(max_iterations), theta, nodes, frames, energy, fres, nit, nfev, status)
     _run_packets(_lbfgs_fibers, np.arange(nf, dtype=np.int64), args, workers, progress)
     return theta, nodes, frames, energy, fres, nit, nfev, status
+
+
+#: the (spring, anchor) entries of `_lbfgs_fibers`'s loads for no proximal springs
+NO_SPRINGS = (np.zeros(0), np.zeros((0, 3)))
 
 
 def _barrier_args(barrier: BarrierGrid | None) -> tuple:  # type: ignore[type-arg]

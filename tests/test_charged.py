@@ -110,6 +110,22 @@ def test_split_with_sweeps_reaches_the_monolithic_minimum(caplog):
         solve_charged(s, tm, coupling="split", inner="fast")
 
 
+def test_split_with_springs_on_every_fiber_reaches_the_monolithic_minimum(caplog, monkeypatch):
+    # every fiber taken for a swinging one from the third outer iteration on: all get proximal
+    # springs (SPRING_START x the plasma stiffness) towards where the far field was frozen.
+    # They vanish at the fixed point, so the split must still end at the same minimum
+    import hairfield.charged as ch
+
+    monkeypatch.setattr(ch, "_swinging", lambda step, prev: np.ones(len(step), dtype=bool))
+    monkeypatch.setattr(ch, "SPRING_MAX", ch.SPRING_START)
+    s, tm, ref = _straight_tress_and_its_minimum(8)
+    with caplog.at_level(logging.DEBUG, logger="hairfield.charged"):
+        r = solve_charged(s, tm, coupling="split", method="direct", tolerance=3e-8, max_outer=200, inner="sweeps")
+    assert r.success and r.criterion == "torque residual"
+    assert "springs on 8 fibers, up to 0.25 x the plasma stiffness" in caplog.text
+    np.testing.assert_allclose(r.equilibrium.nodes, ref.equilibrium.nodes, atol=1e-5)
+
+
 def test_grouped_split_reaches_the_monolithic_minimum(caplog):
     # 12 straight fibers in groups of 3 spatial neighbours: pairs across groups are lagged
     # by one Gauss-Seidel sweep, yet the outer iteration (fresh forces) must end at the same
@@ -377,3 +393,26 @@ def test_auto_on_a_large_scene_finishes_locally_or_stops_loudly(monkeypatch):
     with pytest.warns(ConvergenceWarning, match="stopped contracting"):
         many = solve_charged(s, tm, coupling="auto", method="direct", max_outer=50)
     assert not many.success and many.criterion == "stalled"
+
+
+def test_plasma_stiffness_is_q_rho_over_eps0_of_the_binned_charge():
+    # a 1 mm lattice of tracers filling a 2 cm cube, charged only where x < 1 cm: every 5 mm
+    # cell on that side holds 125 charges q, rho = q / (1 mm)^3, so k = q^2 1e9 / eps0 there
+    # and 0 on the uncharged side (the stand-in map puts each tracer on its own node)
+    from hairfield.charged import plasma_stiffness
+    from hairfield.coulomb import EPSILON_0
+
+    g = (np.arange(20) + 0.5) * 1e-3  # points off the cell boundaries
+    pos = np.stack(np.meshgrid(g, g, g, indexing="ij"), axis=-1).reshape(-1, 3)
+    pos = np.vstack([pos, np.zeros(3)])  # an uncharged tracer at the corner: the grid starts at 0
+    q = np.where(pos[:, 0] < 1e-2, -8.6e-14, 0.0)
+    q[-1] = 0.0
+
+    class OnePerNode:
+        def to_nodes(self, f):
+            return f
+
+    k = plasma_stiffness(OnePerNode(), pos, q, cell=5e-3)
+    charged = q != 0
+    np.testing.assert_allclose(k[charged], (8.6e-14) ** 2 * 1e9 / EPSILON_0, rtol=1e-9)
+    assert np.all(k[~charged] == 0)

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from hairfield.charged import NearField, _total_residual
-from hairfield.closepairs import fiber_colouring, partner_lists, self_forces, solve_sweeps
+from hairfield.closepairs import Springs, fiber_colouring, partner_lists, self_forces, solve_sweeps
 from hairfield.coulomb import DEFAULT_REGULARISATION, K_COULOMB, evaluate
 from hairfield.layouts import system_for_scene
 from hairfield.material import from_scene
@@ -34,12 +34,17 @@ def _all_pairs_of_own_fibers(tm):
     return np.concatenate(out)
 
 
-@pytest.mark.parametrize(("curl", "clump"), [(False, False), (True, False), (False, True)])
-def test_sweeps_reach_the_minimum_of_the_coupled_inner_problem(curl, clump, monkeypatch, caplog):
+@pytest.mark.parametrize(("curl", "clump", "spring"),
+                         [(False, False, False), (True, False, False), (False, True, False), (False, False, True),
+                          (False, True, True)])
+def test_sweeps_reach_the_minimum_of_the_coupled_inner_problem(curl, clump, spring, monkeypatch, caplog):
     # 30x the paper's charge on a small tress: close pairs within 3 mm between fibers and every
     # pair inside a fiber exact, a frozen far field as dead loads. The coloured sweeps must end
     # where one L-BFGS problem over all fibers (NearField over the same pairs) ends; with
-    # clump, the fibers left after CLUMP_AFTER sweeps are finished as one problem.
+    # clump, the fibers left after CLUMP_AFTER sweeps are finished as one problem; with
+    # spring, proximal springs on the nodes (compiled in the sweeps, `Springs` in the clump
+    # and in the reference) pull towards anchors 1 mm aside (straight fibers: curled, the
+    # springs give this tress two minima 1.8 mm apart, and the sweeps found the other one).
     import hairfield.closepairs as cp
 
     monkeypatch.setattr(cp, "CLUMP_MAX", 64 if clump else 0)
@@ -56,19 +61,29 @@ def test_sweeps_reach_the_minimum_of_the_coupled_inner_problem(curl, clump, monk
     exact = NearField(tm, np.concatenate([cross, _all_pairs_of_own_fibers(tm)]), tm.charges, A)
     dead = np.zeros((s.n_nodes, 3))
     dead[:, 0] = 2e-8  # a sideways frozen far field
-    ref = solve_equilibrium(s, external_forces=dead, tolerance=1e-8, potentials=[exact], chunk=None,
+    springs = None
+    pots = [exact]
+    if spring:
+        k = np.linspace(2e-6, 2e-5, s.n_nodes)
+        springs = (k, nodes + np.array([0.0, 1e-3, 0.0]))
+        pots.append(Springs(*springs))
+    ref = solve_equilibrium(s, external_forces=dead, tolerance=1e-8, potentials=pots, chunk=None,
                             max_iterations=5000)
     assert ref.success
     t_ref = reference_torque(s, s.gravity_forces() + dead)
     with caplog.at_level(logging.DEBUG, logger="hairfield.closepairs"):
         sw = solve_sweeps(s, tm, s.rest_theta, close, dead_loads=dead, barrier=None, regularisation=A, t_ref=t_ref,
-                          tolerance=1e-8, max_iterations=3000, max_sweeps=200)
+                          tolerance=1e-8, max_iterations=3000, max_sweeps=200, spring=springs)
     assert sw.success, sw.message
+    if spring:  # the springs matter: without them the minimum lies elsewhere
+        free = solve_equilibrium(s, external_forces=dead, tolerance=1e-8, potentials=[exact], chunk=None,
+                                 max_iterations=5000)
+        assert np.abs(free.nodes - ref.nodes).max() > 1e-4
     assert ("clump of" in caplog.text) == clump
     assert sw.colours >= 2 and sw.sweeps >= (1 if clump else 2)  # coupled fibers, more than one pass
     np.testing.assert_allclose(sw.nodes, ref.nodes, atol=2e-7)
     # its residual, recomputed independently with NearField's forces
-    forces = s.gravity_forces() + dead - exact(sw.nodes)[1]
+    forces = s.gravity_forces() + dead - sum(p(sw.nodes)[1] for p in pots)
     res, _ = _total_residual(s, sw.theta, forces, t_ref)
     assert res <= 1e-8 * 1.01
     np.testing.assert_allclose(sw.positions, tm.positions(sw.nodes), atol=1e-15)

@@ -831,7 +831,8 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
         f_far_nodes = mixer.next_input(
             np.asarray(coul.tracers.to_nodes(f_full - f_own - (f_listed if f_listed_old is None else f_listed_old))))
         if f_listed_old is not None:
-            # Why: a mixed input that keeps (1 - beta) of the last far field holds the force of
+            # Why: a mixed input that keeps part of earlier far fields (Anderson's combination;
+            # until the seventh session also 1 - beta of the last one) holds the force of
             # each pair that entered the list since, which the inner solve also counts exactly,
             # and only beta of each pair that left it. Measured on a 4,096 x 100 half scalp at
             # 4x the charge (re-listed at every outer iteration, 12 outer iterations): before,
@@ -909,11 +910,15 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
 #: fixed point x = x_frozen, so the springs leave the equilibrium as it is. Measured
 #: (4,096 x 100 half scalp, FMM 1e-3, a driver calling `solve_charged(coupling="split")`):
 #: at 4x the paper's charge after 20 outer iterations the largest fiber residual was
-#: 1.5e-3 and the median 3.2e-5, against 1.5e-2 and 1.6e-4 with the halved mixing factor;
-#: at the paper's charge it converged in 19 outer iterations against 27 (same machine,
-#: same day). Starting the spring at 1/16 gave 1.3e-3 and 3.4e-5 at 4x but 8e-6 after 14
+#: 1.5e-3 and the median 3.2e-5, against 1.5e-2 and 1.6e-4 with the halved mixing factor
+#: (sixth session's run); at the paper's charge it converged in 19 outer iterations
+#: against 27 (same day). The 65,000-fiber half scalp: median halved after 10 outer
+#: iterations (1.3e-4 against 2.8e-4), the largest residual not lower (README).
+#: Starting the spring at 1/16 gave 1.3e-3 and 3.4e-5 at 4x but 8e-6 after 14
 #: at 1x (as slow as before); the plasma stiffness on every fiber from the start, 2.8e-2
-#: and 5.8e-4 after 12 at 4x (1.6e-2 and 2.4e-4 without).
+#: and 5.8e-4 after 12 at 4x (1.6e-2 and 2.4e-4 without). Worse: small tresses forced to
+#: inner = "sweeps" at 30-100x, where the plasma stiffness holds the fibers back (`auto`
+#: solves those coupled, without this damping; README).
 SPRING_START = 0.25
 SPRING_MAX = 4.0
 #: cell of the charge-density grid of `plasma_stiffness`, m
@@ -936,8 +941,9 @@ def plasma_stiffness(tracers: Any, pos: FloatArray, charges: FloatArray, cell: f
     lo = pos.min(axis=0)
     idx = np.floor((pos - lo) / h).astype(np.int64)
     dims = idx.max(axis=0) + 1
-    flat = (idx[:, 0] * dims[1] + idx[:, 1]) * dims[2] + idx[:, 2]
-    rho = np.bincount(flat, weights=charges, minlength=int(np.prod(dims)))[flat] / h**3
+    # occupied cells only: one stray tracer far out must not allocate the whole box
+    _, cell_of = np.unique((idx[:, 0] * dims[1] + idx[:, 1]) * dims[2] + idx[:, 2], return_inverse=True)
+    rho = np.bincount(cell_of, weights=charges)[cell_of] / h**3
     k = np.abs(charges * rho) / EPSILON_0
     return np.asarray(tracers.to_nodes(np.stack([k, np.zeros_like(k), np.zeros_like(k)], axis=1)))[:, 0]
 

@@ -681,7 +681,7 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
     """
     from scipy.spatial import cKDTree
 
-    from .closepairs import CloseList, near_radius_for, self_forces, solve_sweeps
+    from .closepairs import CloseList, Springs, near_radius_for, self_forces, solve_sweeps
     from .coulomb import DEFAULT_REGULARISATION, K_COULOMB
 
     tfib = np.asarray(coul.tracers.fiber)
@@ -834,7 +834,7 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
             # Why: a mixed input that keeps part of earlier far fields (Anderson's combination;
             # until the seventh session also 1 - beta of the last one) holds the force of
             # each pair that entered the list since, which the inner solve also counts exactly,
-            # and only beta of each pair that left it. Measured on a 4,096 x 100 half scalp at
+            # and only part of each pair that left it. Measured on a 4,096 x 100 half scalp at
             # 4x the charge (re-listed at every outer iteration, 12 outer iterations): before,
             # 11 fibers swung 4-14 mm to and fro through the last 4 iterations, now none by
             # more than 1 mm (the largest residual stays near 1e-2 either way); at the
@@ -862,7 +862,7 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
                 dead -= p(nodes)[1]
             springs = None
             if spring.any():  # anchored where the far field was frozen
-                springs = (spring[system.node_fiber] * plasma_stiffness(coul.tracers, pos, q), nodes)
+                springs = Springs(spring[system.node_fiber] * plasma_stiffness(coul.tracers, pos, q), nodes)
             sw = solve_sweeps(system, coul.tracers, theta, close, dead_loads=dead, barrier=barrier, regularisation=a,
                               t_ref=t_ref, tolerance=inner_tol_outer, max_iterations=max_iterations,
                               max_sweeps=MAX_SWEEPS, charges=q, spring=springs)

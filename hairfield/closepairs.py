@@ -448,8 +448,8 @@ def _clump(system, tracers, fibers, close, theta, nodes, frames, pos, q, a, dead
     out_j = np.concatenate([j[in_i & ~in_j], i[in_j & ~in_i]])  # fixed side
     near = _GroupNear(sub_map, intra, q[tr], a, loc[out_i], pos[out_j], q[out_j])
     pots = [near] if barrier is None else [near, _restricted(barrier, ns, system.n_nodes)]
-    if spring is not None and spring[0].shape[0]:
-        pots.append(Springs(spring[0][ns], spring[1][ns]))
+    if spring is not None:
+        pots.append(spring.restrict(ns))
     t_sub = t_ref[fibers]
     r = _minimise(sub, dead[ns], theta[js], tolerance, max_iterations, pots, t_ref=t_sub)
     theta[js], nodes[ns], frames[js] = r.theta, r.nodes, r.frames
@@ -473,7 +473,7 @@ def solve_sweeps(
     max_sweeps: int = 8,
     charges: FloatArray | None = None,
     workers: int | None = None,
-    spring: tuple[FloatArray, FloatArray] | None = None,
+    spring: Springs | None = None,
 ) -> SweepResult:
     """Minimise rods + dead loads + head barrier + exact close-pair Coulomb energy by coloured sweeps.
 
@@ -505,9 +505,9 @@ def solve_sweeps(
         Tracer charges, C (default the map's; a charging step passes its fraction of them).
     workers : int, optional
         Threads (default numba's thread count).
-    spring : ((N,), (N, 3)) float64, optional
-        Proximal springs: stiffness k_m (N/m) and anchor a_m (m) of every node, which adds
-        1/2 k_m |x_m - a_m|^2 to the energy minimised.
+    spring : Springs, optional
+        Proximal springs on all N nodes, added to the energy minimised (compiled here, as
+        the potential itself in the clump finish).
     """
     from .coulomb import K_COULOMB
     from .statics import NO_SPRINGS, _barrier_args, _lbfgs_fibers, _run_packets
@@ -532,8 +532,7 @@ def solve_sweeps(
     nfev = np.zeros(nf, dtype=np.int64)
     status = np.zeros(nf, dtype=np.int64)
     bar = _barrier_args(None if barrier is None else barrier.grid_kernel())
-    springs = NO_SPRINGS if spring is None else (np.ascontiguousarray(spring[0], dtype=np.float64),
-                                                 np.ascontiguousarray(spring[1], dtype=np.float64))
+    springs = NO_SPRINGS if spring is None else (np.ascontiguousarray(spring.k), np.ascontiguousarray(spring.anchor))
     loads = (system.node_mass, system.gravity, np.ascontiguousarray(dead_loads, dtype=np.float64), True, *springs)
     t_ref = np.ascontiguousarray(t_ref, dtype=np.float64)
 
@@ -577,7 +576,7 @@ def solve_sweeps(
             # the few fibers left are coupled to each other too strongly for fiber-by-fiber
             # sweeps (two fibers hanging side by side along their length): solve them together
             _clump(system, tracers, np.flatnonzero(todo), close, theta, nodes, frames, pos, q, a, loads[2], barrier,
-                   t_ref, tolerance, max_iterations, None if spring is None else springs)
+                   t_ref, tolerance, max_iterations, spring)
             run(np.arange(nf, dtype=np.int64), 0)
             history.append(total_energy())
             todo = fres > tolerance

@@ -65,8 +65,8 @@ def test_sweeps_reach_the_minimum_of_the_coupled_inner_problem(curl, clump, spri
     pots = [exact]
     if spring:
         k = np.linspace(2e-6, 2e-5, s.n_nodes)
-        springs = (k, nodes + np.array([0.0, 1e-3, 0.0]))
-        pots.append(Springs(*springs))
+        springs = Springs(k, nodes + np.array([0.0, 1e-3, 0.0]))
+        pots.append(springs)
     ref = solve_equilibrium(s, external_forces=dead, tolerance=1e-8, potentials=pots, chunk=None,
                             max_iterations=5000)
     assert ref.success

@@ -172,7 +172,8 @@ class ChargedResult:
         What stopped it: ``"torque residual"``, ``"force change"``, ``"max_iterations"``,
         ``"no descent"`` (a monolithic L-BFGS-B stopped before its iteration limit
         because no step lowered the energy: a tolerance below what the engine's float
-        precision resolves), ``"stalled"``, ``"diverged"``.
+        precision resolves), ``"max_evaluations"`` (its limit of energy evaluations),
+        ``"not finite"``, ``"stalled"``, ``"diverged"``.
     nit : int
         Outer iterations (staggered) or L-BFGS iterations (monolithic), summed over steps.
     coulomb_evaluations : int
@@ -658,8 +659,12 @@ def _lbfgs_stop(eq: EquilibriumResult, max_iterations: int) -> str:
     Before, every such stop was reported as ``"max_iterations"``; the tress reference at
     solver tolerance 1e-9 (direct sum) stopped in its monolithic finish long before the
     limit of 2,000 (18 iterations in all, the split's included), at a residual of 1.2e-8,
-    because L-BFGS-B found no step that lowered the energy (measured).
+    because L-BFGS-B found no step that lowered the energy (measured). Taken from the
+    minimiser's own status (`EquilibriumResult.stop`) since the eighth session: before,
+    a stop on scipy's evaluation limit was called "no descent".
     """
+    if eq.stop in ("max_iterations", "max_evaluations", "not finite"):
+        return eq.stop
     return "max_iterations" if eq.nit >= max_iterations else "no descent"
 
 

@@ -86,6 +86,12 @@ class EquilibriumResult:
         compiled L-BFGS per fiber).
     fiber_iterations : (F,) int64
         Iterations per fiber (``"fibers"`` only; empty otherwise).
+    stop : str
+        Why the minimiser stopped: ``"converged"``, ``"max_iterations"``,
+        ``"max_evaluations"`` (scipy's limit of 4 max_iterations + 20 energy evaluations),
+        ``"no descent"`` (the line search found no lower energy), ``"not finite"`` or
+        ``"tolerance"`` (the minimiser ended but a fiber's residual is above the
+        tolerance). Over chunks or fibers: the first in `STOPS` that one of them reported.
     """
 
     success: bool
@@ -102,6 +108,17 @@ class EquilibriumResult:
     history: list[float] = field(default_factory=list)
     method: str = "chunks"
     fiber_iterations: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    stop: str = "converged"
+
+
+#: the values of `EquilibriumResult.stop`, the first failing one taken for a result over chunks
+STOPS = ("converged", "not finite", "max_iterations", "max_evaluations", "no descent", "tolerance")
+
+
+def _first_stop(stops: Sequence[str]) -> str:
+    """The stop of a result over chunks: the first of `STOPS` (after "converged") among the failing ones."""
+    failing = [s for s in stops if s != "converged"]
+    return min(failing, key=STOPS.index) if failing else "tolerance"
 
 
 class NodePotential(Protocol):
@@ -273,6 +290,7 @@ def solve_equilibrium(
     energy = 0.0
     nit = nfev = 0
     messages = []
+    stops: list[str] = []
     history: list[float] = []
     for f0 in range(0, nf, step):
         f1 = min(nf, f0 + step)
@@ -293,6 +311,7 @@ def solve_equilibrium(
         nfev += r.nfev
         if not r.success:
             messages.append(f"fibers {f0}-{f1 - 1}: {r.message}")
+            stops.append(r.stop)
         if progress is not None:
             progress(f1, nf)
     # Retry the fibers that missed the tolerance on their own: in a chunk of thousands, the
@@ -307,10 +326,14 @@ def solve_equilibrium(
         theta[js], nodes[ns], frames[js], fres[failed] = r.theta, r.nodes, r.frames, r.fiber_residual
         nfev += r.nfev
         log.info("retried %d fibers alone: %s", failed.size, r.message)
+        stops = [r.stop]
         if r.success:
             messages = []
     residual = float(fres.max()) if nf else 0.0
-    return _finish(residual, tolerance, messages, nit, nfev, energy, theta, nodes, frames, fres, t_start, history, 3)
+    out = _finish(residual, tolerance, messages, nit, nfev, energy, theta, nodes, frames, fres, t_start, history, 3)
+    if not out.success:
+        out.stop = _first_stop(stops)
+    return out
 
 
 def _equilibrium_per_fiber(
@@ -335,10 +358,12 @@ def _equilibrium_per_fiber(
     log.info("per-fiber L-BFGS: %d fibers, iterations mean %.1f, max %d; %d missed the tolerance",
              nf, float(nits.mean()) if nf else 0.0, int(nits.max()) if nf else 0, failed.size)
     messages = []
+    stops: list[str] = []
     if failed.size:
         why = ", ".join(f"{_STATUS_TEXT.get(int(c), 'residual above tolerance')} {int(n)}"
                         for c, n in zip(*np.unique(status[failed], return_counts=True), strict=True))
         messages.append(f"{failed.size} of {nf} fibers missed the tolerance ({why})")
+        stops = [_STATUS_STOP.get(int(c), "tolerance") for c in np.unique(status[failed])]
         # a second chance with scipy's L-BFGS-B on those fibers alone
         sub, js, ns = _subsystem_of(system, failed)
         ext = None if external_forces is None else external_forces[ns]
@@ -347,6 +372,7 @@ def _equilibrium_per_fiber(
         theta[js], nodes[ns], frames[js], fres[failed] = r.theta, r.nodes, r.frames, r.fiber_residual
         nfev += r.nfev
         log.info("retried %d fibers with L-BFGS-B: %s", failed.size, r.message)
+        stops = [r.stop]
         kept = np.ones(nf, dtype=bool)
         kept[failed] = False
         energy = float(energies[kept].sum()) + r.energy
@@ -358,6 +384,8 @@ def _equilibrium_per_fiber(
     nit = int(nits.max()) if nf else 0
     out = _finish(residual, tolerance, messages, nit, nfev, energy, theta, nodes, frames, fres, t_start, [], 4)
     out.method, out.fiber_iterations = "fibers", nits
+    if not out.success:
+        out.stop = _first_stop(stops)
     return out
 
 
@@ -510,6 +538,7 @@ def _minimise(  # noqa: C901 - one closure-based objective
 def _run_lbfgs(fun, converged_at, callback, z0, rest, scale, system, t_ref, state, max_iterations, tolerance):  # type: ignore[no-untyped-def]
     from scipy.optimize import minimize
 
+    status = 0
     if converged_at(z0):
         res_x, nit, msg = z0, 0, "initial guess is an equilibrium"
     else:
@@ -520,16 +549,29 @@ def _run_lbfgs(fun, converged_at, callback, z0, rest, scale, system, t_ref, stat
                 options={"maxiter": max_iterations, "maxfun": 4 * max_iterations + 20, "maxcor": 20,
                          "ftol": 0.0, "gtol": 0.0},
             )
-        res_x, nit, msg = res.x, int(res.nit), str(res.message)
+        res_x, nit, msg, status = res.x, int(res.nit), str(res.message), int(res.status)
     z = np.asarray(res_x)
     converged_at(z)
     _, g, e, nodes, frames, etot = state["last"]  # type: ignore[misc]
     fres = fiber_residual(system, g, t_ref)
     ok = bool(fres.max() <= tolerance) if fres.size else True
+    # scipy's status 1: a limit (iterations or evaluations); else (2 = abnormal line search,
+    # or 0 = "relative reduction of F" with ftol = 0) no step lowered the energy
+    if ok:
+        stop = "converged"
+    elif nit >= max_iterations:
+        stop = "max_iterations"
+    elif status == 1:
+        stop = "max_evaluations"
+    elif not np.isfinite(fres).all():
+        stop = "not finite"
+    else:
+        stop = "no descent"
     return EquilibriumResult(
         success=ok, message="converged" if ok else f"stopped after {nit} iterations ({msg})",
         nit=nit, nfev=int(state["nfev"]), residual=float(fres.max()) if fres.size else 0.0,  # type: ignore[call-overload]
         energy=float(etot), theta=rest + z.reshape(-1, 3) / scale, nodes=nodes, frames=frames, fiber_residual=fres,
+        stop=stop,
     )
 
 
@@ -546,6 +588,7 @@ _MAX_TRIALS = 40
 PACKET = 64
 #: per-fiber status codes
 _CONVERGED, _MAX_ITER, _LINE_SEARCH, _NOT_FINITE = 0, 1, 2, 3
+_STATUS_STOP = {_MAX_ITER: "max_iterations", _LINE_SEARCH: "no descent", _NOT_FINITE: "not finite"}
 _STATUS_TEXT = {_MAX_ITER: "iteration limit", _LINE_SEARCH: "line search found no decrease",
                 _NOT_FINITE: "non-finite energy"}
 

@@ -96,6 +96,16 @@ def test_non_convergence_is_reported_not_silent():
     assert not r.success
     assert "not converged" in r.message
     assert r.residual > 1e-12
+    assert r.stop == "max_iterations"
+
+
+def test_the_result_says_why_the_minimiser_stopped():
+    # scipy's own status, not guessed from the iteration count: a tolerance below float
+    # precision ends in "no descent" long before the iteration limit
+    assert solve_equilibrium(cantilever(50)).stop == "converged"
+    with pytest.warns(ConvergenceWarning, match="not converged"):
+        r = solve_equilibrium(cantilever(50), tolerance=1e-16, max_iterations=2000)
+    assert r.stop == "no descent" and r.nit < 2000
 
 
 @pytest.mark.parametrize(
@@ -255,6 +265,7 @@ def test_per_fiber_non_convergence_is_reported_not_silent(draped):
     with pytest.warns(ConvergenceWarning, match="fibers missed the tolerance"):
         r = solve_equilibrium(system, potentials=pots, max_iterations=3)
     assert not r.success and r.residual > 1e-7 and "iteration limit" in r.message
+    assert r.stop == "max_iterations"
     assert np.all(np.isfinite(r.nodes))
 
 

@@ -746,6 +746,8 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
                 state.update(t_ref=t_ref, fiber_residual=fres, pairs=pairs)
             if residual < best[0]:
                 best = (residual, eq, fres, dict(coul.last), pairs)
+            log.debug("split outer %d: fresh residual %.3e, median fiber %.3e, fibers above 1e-4 %d, above 1e-3 %d",
+                      outer - 1, residual, float(np.median(fres)), int((fres > 1e-4).sum()), int((fres > 1e-3).sum()))
             # the few fibers that hold the residual once the rest has settled get all their
             # pairs within WIDE_FACTOR x near_radius exact (`_wide_pairs`)
             lagging = fres > max(tolerance, WIDE_SHARE * residual)

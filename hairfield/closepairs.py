@@ -186,17 +186,37 @@ def self_forces(tr_off, pos, q, a, kc):  # type: ignore[no-untyped-def]
 
 
 @numba.njit(cache=True)
-def _cross_energy(p_off, p_idx, tr_fiber, pos, q, a, kc):  # type: ignore[no-untyped-def]
-    """Energy k sum q_i q_j G_a(r_ij) of the listed pairs on different fibers, each pair once, J."""
-    e = 0.0
-    for i in range(p_off.shape[0] - 1):
-        for p in range(p_off[i], p_off[i + 1]):
-            j = p_idx[p]
-            if j <= i or tr_fiber[j] == tr_fiber[i]:
-                continue
-            big_g, _ = _pair(pos[i, 0] - pos[j, 0], pos[i, 1] - pos[j, 1], pos[i, 2] - pos[j, 2], a)
-            e += q[i] * q[j] * big_g
-    return kc * e
+def _neighbours(adj_off, adj, fibers):  # type: ignore[no-untyped-def]
+    """All partner fibers of `fibers` (with repeats), int64."""
+    n = 0
+    for f in fibers:
+        n += adj_off[f + 1] - adj_off[f]
+    out = np.empty(n, dtype=np.int64)
+    k = 0
+    for f in fibers:
+        for p in range(adj_off[f], adj_off[f + 1]):
+            out[k] = adj[p]
+            k += 1
+    return out
+
+
+@numba.njit(cache=True, parallel=True)
+def _fiber_cross_energy(fibers, tr_off, p_off, p_idx, tr_fiber, pos, q, a, kc, out):  # type: ignore[no-untyped-def]
+    """out[f] = k sum q_i q_j G_a(r_ij) over the listed pairs of fiber f with other fibers, for f in `fibers`, J.
+
+    Each pair counts in both of its fibers: half the sum over all fibers is the energy of all pairs.
+    """
+    for n in numba.prange(fibers.shape[0]):
+        f = fibers[n]
+        e = 0.0
+        for i in range(tr_off[f], tr_off[f + 1]):
+            for p in range(p_off[i], p_off[i + 1]):
+                j = p_idx[p]
+                if tr_fiber[j] == f:
+                    continue
+                big_g, _ = _pair(pos[i, 0] - pos[j, 0], pos[i, 1] - pos[j, 1], pos[i, 2] - pos[j, 2], a)
+                e += q[i] * q[j] * big_g
+        out[f] = kc * e
 
 
 def no_near_pairs() -> tuple[Any, ...]:
@@ -236,7 +256,25 @@ def _greedy_colours(adj_off, adj, order):  # type: ignore[no-untyped-def]
     return colour
 
 
-def fiber_colouring(pairs: IntArray, tracer_fiber: IntArray, n_fibers: int) -> IntArray:
+def fiber_adjacency(pairs: IntArray, tracer_fiber: IntArray, n_fibers: int) -> tuple[IntArray, IntArray]:
+    """CSR of the fiber graph (an edge for every two fibers that share a close pair): (F+1,), (2E,) int64."""
+    fi = np.asarray(tracer_fiber)[pairs[:, 0]]
+    fj = np.asarray(tracer_fiber)[pairs[:, 1]]
+    cross = fi != fj
+    lo = np.minimum(fi[cross], fj[cross])
+    hi = np.maximum(fi[cross], fj[cross])
+    key = np.unique(lo.astype(np.int64) * n_fibers + hi)
+    a, b = key // n_fibers, key % n_fibers
+    src = np.concatenate([a, b])
+    dst = np.concatenate([b, a])
+    o = np.argsort(src, kind="stable")
+    adj = dst[o].astype(np.int64)
+    adj_off = np.concatenate([[0], np.cumsum(np.bincount(src, minlength=n_fibers))]).astype(np.int64)
+    return adj_off, adj
+
+
+def fiber_colouring(pairs: IntArray, tracer_fiber: IntArray, n_fibers: int,
+                    adjacency: tuple[IntArray, IntArray] | None = None) -> IntArray:
     """(F,) colour of every fiber such that no close pair joins two fibers of one colour.
 
     Greedy colouring of the fiber graph (an edge for every pair of fibers that share a
@@ -250,19 +288,10 @@ def fiber_colouring(pairs: IntArray, tracer_fiber: IntArray, n_fibers: int) -> I
     tracer_fiber : (M,) int
         Fiber of every tracer.
     n_fibers : int
+    adjacency : optional
+        The graph's `fiber_adjacency`, if the caller has it.
     """
-    fi = np.asarray(tracer_fiber)[pairs[:, 0]]
-    fj = np.asarray(tracer_fiber)[pairs[:, 1]]
-    cross = fi != fj
-    lo = np.minimum(fi[cross], fj[cross])
-    hi = np.maximum(fi[cross], fj[cross])
-    key = np.unique(lo.astype(np.int64) * n_fibers + hi)
-    a, b = key // n_fibers, key % n_fibers
-    src = np.concatenate([a, b])
-    dst = np.concatenate([b, a])
-    o = np.argsort(src, kind="stable")
-    adj = dst[o].astype(np.int64)
-    adj_off = np.concatenate([[0], np.cumsum(np.bincount(src, minlength=n_fibers))]).astype(np.int64)
+    adj_off, adj = fiber_adjacency(pairs, tracer_fiber, n_fibers) if adjacency is None else adjacency
     order = np.argsort(-np.diff(adj_off), kind="stable").astype(np.int64)
     return _greedy_colours(adj_off, adj, order)
 
@@ -298,12 +327,16 @@ class CloseList:
         Every tracer's partners (`partner_lists`).
     colour : (F,) int64
         `fiber_colouring` of the fibers.
+    adj_off, adj : (F + 1,), (2E,) int64
+        Every fiber's partner fibers (`fiber_adjacency`).
     """
 
     pairs: IntArray
     p_off: IntArray
     p_idx: IntArray
     colour: IntArray
+    adj_off: IntArray
+    adj: IntArray
 
     @classmethod
     def build(cls, pairs: IntArray, tracer_fiber: IntArray, n_fibers: int) -> CloseList:
@@ -312,7 +345,16 @@ class CloseList:
         tracer_fiber = np.asarray(tracer_fiber, dtype=np.int64)
         pairs = pairs[tracer_fiber[pairs[:, 0]] != tracer_fiber[pairs[:, 1]]]
         p_off, p_idx = partner_lists(pairs, len(tracer_fiber))
-        return cls(pairs, p_off, p_idx, fiber_colouring(pairs, tracer_fiber, n_fibers))
+        adjacency = fiber_adjacency(pairs, tracer_fiber, n_fibers)
+        return cls(pairs, p_off, p_idx, fiber_colouring(pairs, tracer_fiber, n_fibers, adjacency), *adjacency)
+
+    def touched(self, fibers: IntArray) -> IntArray:
+        """The fibers `fibers` and their partner fibers, sorted (int64)."""
+        fibers = np.asarray(fibers, dtype=np.int64)
+        mark = np.zeros(len(self.adj_off) - 1, dtype=bool)
+        mark[fibers] = True
+        mark[_neighbours(self.adj_off, self.adj, fibers)] = True
+        return np.flatnonzero(mark).astype(np.int64)
 
     @property
     def n_colours(self) -> int:
@@ -545,11 +587,19 @@ def solve_sweeps(
     by_colour = [np.flatnonzero(colour == c).astype(np.int64) for c in range(n_col)]
     a, kc = float(regularisation), float(K_COULOMB)
 
+    tr_off = np.asarray(tracers.offsets, dtype=np.int64)
+    cross = np.zeros(nf)  # every fiber's energy with its partners (each pair in both fibers)
+
+    def refresh(fibers: IntArray) -> None:
+        """Energies and residuals of `fibers` with all partners where they now are (no iteration)."""
+        run(fibers, 0)
+        _fiber_cross_energy(fibers, tr_off, p_off, p_idx, tr_fiber, pos, q, a, kc, cross)
+
     def total_energy() -> float:
         # every fiber's energy counts its pairs with other fibers in full: take one copy out
-        return float(energy.sum()) - _cross_energy(p_off, p_idx, tr_fiber, pos, q, a, kc)
+        return float(energy.sum()) - 0.5 * float(cross.sum())
 
-    run(np.arange(nf, dtype=np.int64), 0)
+    refresh(np.arange(nf, dtype=np.int64))
     history = [total_energy()]
     most = 0
     evals = 0
@@ -557,6 +607,7 @@ def solve_sweeps(
     todo = np.ones(nf, dtype=bool)
     for sweeps in range(1, max_sweeps + 1):
         worst = 0
+        solved = np.flatnonzero(todo).astype(np.int64)
         for fibs in by_colour:
             fibs = fibs[todo[fibs]]
             if fibs.size:
@@ -564,8 +615,11 @@ def solve_sweeps(
                 worst = max(worst, int(nit[fibs].max()))
                 evals += int(nfev[fibs].sum())
         most = max(most, worst)
-        # every fiber's residual with all partners where they now are (no iteration)
-        run(np.arange(nf, dtype=np.int64), 0)
+        # the residuals with all partners where they now are (no iteration): only the
+        # fibers solved and their partners can have changed. Why not all: on 65,000 fibers
+        # (4.6e7 pairs) the pass over all of them took most of a late sweep's time, when
+        # a few hundred fibers were left to solve (measured, README)
+        refresh(solved if solved.size == nf else close.touched(solved))
         history.append(total_energy())
         todo = fres > tolerance
         log.debug("sweep %d: %d colours, %d iterations at most, %d fibers above %.1e (largest %.2e)", sweeps, n_col,
@@ -575,9 +629,10 @@ def solve_sweeps(
         if sweeps >= CLUMP_AFTER and todo.sum() <= min(CLUMP_MAX, max(2, CLUMP_SHARE * nf)):
             # the few fibers left are coupled to each other too strongly for fiber-by-fiber
             # sweeps (two fibers hanging side by side along their length): solve them together
-            _clump(system, tracers, np.flatnonzero(todo), close, theta, nodes, frames, pos, q, a, loads[2], barrier,
+            clumped = np.flatnonzero(todo).astype(np.int64)
+            _clump(system, tracers, clumped, close, theta, nodes, frames, pos, q, a, loads[2], barrier,
                    t_ref, tolerance, max_iterations, spring)
-            run(np.arange(nf, dtype=np.int64), 0)
+            refresh(close.touched(clumped))
             history.append(total_energy())
             todo = fres > tolerance
             log.debug("sweep %d: clump finish, %d fibers above %.1e (largest %.2e)", sweeps, int(todo.sum()),

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from hairfield.charged import NearField, _total_residual
-from hairfield.closepairs import Springs, fiber_colouring, partner_lists, self_forces, solve_sweeps
+from hairfield.closepairs import CloseList, Springs, fiber_colouring, partner_lists, self_forces, solve_sweeps
 from hairfield.coulomb import DEFAULT_REGULARISATION, K_COULOMB, evaluate
 from hairfield.layouts import system_for_scene
 from hairfield.material import from_scene
@@ -84,8 +84,10 @@ def test_sweeps_reach_the_minimum_of_the_coupled_inner_problem(curl, clump, spri
     np.testing.assert_allclose(sw.nodes, ref.nodes, atol=2e-7)
     # its residual, recomputed independently with NearField's forces
     forces = s.gravity_forces() + dead - sum(p(sw.nodes)[1] for p in pots)
-    res, _ = _total_residual(s, sw.theta, forces, t_ref)
+    res, fres = _total_residual(s, sw.theta, forces, t_ref)
     assert res <= 1e-8 * 1.01
+    # every fiber's residual, though later sweeps refresh only the fibers solved and their partners
+    np.testing.assert_allclose(sw.fiber_residual, fres, rtol=1e-6, atol=1e-6 * res)
     np.testing.assert_allclose(sw.positions, tm.positions(sw.nodes), atol=1e-15)
     # one sweep never raises the energy; the final energy is the coupled problem's
     assert np.all(np.diff(sw.history) <= 1e-12 * abs(sw.history[0]))
@@ -119,6 +121,17 @@ def test_colouring_never_joins_a_close_pair_within_one_colour():
     assert colour.max() + 1 <= degree.max() + 1
     # no pairs: one colour
     assert np.all(fiber_colouring(np.zeros((0, 2), dtype=np.int64), tracer_fiber, 50) == 0)
+
+
+def test_close_list_touches_the_fibers_and_their_partners():
+    # fibers 0-1 and 1-2 share close pairs, 3 is alone: touching 0 reaches 1, not 2 or 3
+    tracer_fiber = np.repeat(np.arange(4), 3)
+    pairs = np.array([[0, 3], [1, 4], [5, 6]])
+    close = CloseList.build(pairs, tracer_fiber, 4)
+    assert close.touched(np.array([0])).tolist() == [0, 1]
+    assert close.touched(np.array([1])).tolist() == [0, 1, 2]
+    assert close.touched(np.array([3])).tolist() == [3]
+    assert close.touched(np.array([0, 3])).tolist() == [0, 1, 3]
 
 
 def test_partner_lists_hold_both_directions():

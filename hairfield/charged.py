@@ -1062,11 +1062,26 @@ def _hysteresis_pairs(pos: FloatArray, old: NDArray[np.int64], enter: float, lea
     """
     from scipy.spatial import cKDTree
 
-    new = (cKDTree(pos) if tree is None else tree).query_pairs(enter, output_type="ndarray").astype(np.int64)
+    # The old pairs kept are those in the band [enter, leave): the rest of the old pairs
+    # are in `new` already. Both sides are cut with one distance function, so they are
+    # disjoint and a concatenation is their union, in the same order as `_union_pairs`
+    # gives; its unique over one key per pair took about 30 s per listing of 4.6e7 pairs on
+    # 65,000 fibers (measured, README). The tree's query is taken a hair wider than
+    # `enter` so that its rounding cannot drop a pair that the cut below keeps.
+    cand = (cKDTree(pos) if tree is None else tree).query_pairs(enter * (1.0 + 1e-9), output_type="ndarray")
+    cand = cand.astype(np.int64)
+    new = cand[_pair_distance(pos, cand) < enter]
     if len(old) == 0:
         return new
-    kept = old[np.linalg.norm(pos[old[:, 0]] - pos[old[:, 1]], axis=1) < leave]
-    return _union_pairs(new, kept, len(pos))
+    d = _pair_distance(pos, old)
+    return np.concatenate([new, old[(d >= enter) & (d < leave)]])
+
+
+def _pair_distance(pos: FloatArray, pairs: NDArray[np.int64]) -> FloatArray:
+    """(P,) distances of the tracer pairs (P, 2), m (compiled: no (P, 3) temporaries)."""
+    from .closepairs import pair_distance
+
+    return pair_distance(np.ascontiguousarray(pos, dtype=np.float64), np.ascontiguousarray(pairs, dtype=np.int64))
 
 
 def fiber_groups(system: RodSystem, nodes: FloatArray, size: int) -> list[NDArray[np.int64]]:

@@ -256,21 +256,96 @@ def _greedy_colours(adj_off, adj, order):  # type: ignore[no-untyped-def]
     return colour
 
 
-def fiber_adjacency(pairs: IntArray, tracer_fiber: IntArray, n_fibers: int) -> tuple[IntArray, IntArray]:
-    """CSR of the fiber graph (an edge for every two fibers that share a close pair): (F+1,), (2E,) int64."""
-    fi = np.asarray(tracer_fiber)[pairs[:, 0]]
-    fj = np.asarray(tracer_fiber)[pairs[:, 1]]
-    cross = fi != fj
-    lo = np.minimum(fi[cross], fj[cross])
-    hi = np.maximum(fi[cross], fj[cross])
-    key = np.unique(lo.astype(np.int64) * n_fibers + hi)
-    a, b = key // n_fibers, key % n_fibers
-    src = np.concatenate([a, b])
-    dst = np.concatenate([b, a])
-    o = np.argsort(src, kind="stable")
-    adj = dst[o].astype(np.int64)
-    adj_off = np.concatenate([[0], np.cumsum(np.bincount(src, minlength=n_fibers))]).astype(np.int64)
-    return adj_off, adj
+@numba.njit(cache=True, parallel=True)
+def pair_distance(pos, pairs):  # type: ignore[no-untyped-def]
+    """(P,) distances |pos[i] - pos[j]| of the pairs (P, 2) int64, pos (M, 3) float64, m."""
+    out = np.empty(pairs.shape[0])
+    for p in numba.prange(pairs.shape[0]):
+        i, j = pairs[p, 0], pairs[p, 1]
+        out[p] = np.sqrt((pos[i, 0] - pos[j, 0]) ** 2 + (pos[i, 1] - pos[j, 1]) ** 2 + (pos[i, 2] - pos[j, 2]) ** 2)
+    return out
+
+
+@numba.njit(cache=True)
+def _counting_sort(key, n):  # type: ignore[no-untyped-def]
+    """(n+1,) offsets and the stable order of `key` (values 0..n-1), in O(len + n)."""
+    off = np.zeros(n + 1, dtype=np.int64)
+    for k in key:
+        off[k + 1] += 1
+    for i in range(n):
+        off[i + 1] += off[i]
+    nxt = off[:-1].copy()
+    order = np.empty(key.shape[0], dtype=np.int64)
+    for p in range(key.shape[0]):
+        order[nxt[key[p]]] = p
+        nxt[key[p]] += 1
+    return off, order
+
+
+@numba.njit(cache=True)
+def _partners_csr(i, j, n):  # type: ignore[no-untyped-def]
+    """`partner_lists` of the pairs (i[p], j[p]): every i's j in pair order, then every j's i."""
+    off = np.zeros(n + 1, dtype=np.int64)
+    for p in range(i.shape[0]):
+        off[i[p] + 1] += 1
+        off[j[p] + 1] += 1
+    for k in range(n):
+        off[k + 1] += off[k]
+    nxt = off[:-1].copy()
+    idx = np.empty(2 * i.shape[0], dtype=np.int64)
+    for p in range(i.shape[0]):
+        idx[nxt[i[p]]] = j[p]
+        nxt[i[p]] += 1
+    for p in range(i.shape[0]):
+        idx[nxt[j[p]]] = i[p]
+        nxt[j[p]] += 1
+    return off, idx
+
+
+@numba.njit(cache=True)
+def _fiber_graph(p_off, p_idx, tracer_fiber, n_fibers):  # type: ignore[no-untyped-def]
+    """CSR of every fiber's partner fibers (sorted, each once) from the tracers' partner lists."""
+    t_off, t_order = _counting_sort(tracer_fiber, n_fibers)
+    mark = np.full(n_fibers, -1, dtype=np.int64)
+    deg = np.zeros(n_fibers + 1, dtype=np.int64)
+    for f in range(n_fibers):  # first pass: count
+        for t in range(t_off[f], t_off[f + 1]):
+            i = t_order[t]
+            for p in range(p_off[i], p_off[i + 1]):
+                g = tracer_fiber[p_idx[p]]
+                if g != f and mark[g] != f:
+                    mark[g] = f
+                    deg[f + 1] += 1
+    for f in range(n_fibers):
+        deg[f + 1] += deg[f]
+    adj = np.empty(deg[n_fibers], dtype=np.int64)
+    mark[:] = -1
+    for f in range(n_fibers):  # second pass: fill, then sort the fiber's few partners
+        k = deg[f]
+        for t in range(t_off[f], t_off[f + 1]):
+            i = t_order[t]
+            for p in range(p_off[i], p_off[i + 1]):
+                g = tracer_fiber[p_idx[p]]
+                if g != f and mark[g] != f:
+                    mark[g] = f
+                    adj[k] = g
+                    k += 1
+        adj[deg[f]:k].sort()
+    return deg, adj
+
+
+def fiber_adjacency(pairs: IntArray, tracer_fiber: IntArray, n_fibers: int,
+                    partners: tuple[IntArray, IntArray] | None = None) -> tuple[IntArray, IntArray]:
+    """CSR of the fiber graph (an edge for every two fibers that share a close pair): (F+1,), (2E,) int64.
+
+    Every fiber's partner fibers are sorted. partners: the pairs' `partner_lists`, if the
+    caller has them. Compiled passes over the partner lists rather than numpy's unique
+    over one key per pair: on 65,000 fibers (4.6e7 pairs) that sort took 17 s per listing
+    (measured, README).
+    """
+    tracer_fiber = np.ascontiguousarray(tracer_fiber, dtype=np.int64)
+    p_off, p_idx = partner_lists(pairs, len(tracer_fiber)) if partners is None else partners
+    return _fiber_graph(p_off, p_idx, tracer_fiber, int(n_fibers))
 
 
 def fiber_colouring(pairs: IntArray, tracer_fiber: IntArray, n_fibers: int,
@@ -298,11 +373,10 @@ def fiber_colouring(pairs: IntArray, tracer_fiber: IntArray, n_fibers: int,
 
 def partner_lists(pairs: IntArray, n_tracers: int) -> tuple[IntArray, IntArray]:
     """CSR of every tracer's close partners, both directions: (M+1,) offsets, (2P,) indices."""
-    src = np.concatenate([pairs[:, 0], pairs[:, 1]])
-    dst = np.concatenate([pairs[:, 1], pairs[:, 0]])
-    o = np.argsort(src, kind="stable")
-    p_off = np.concatenate([[0], np.cumsum(np.bincount(src, minlength=n_tracers))]).astype(np.int64)
-    return p_off, np.ascontiguousarray(dst[o], dtype=np.int64)
+    # a counting sort (compiled) in place of numpy's stable argsort of 2P keys, which took
+    # 19 s per listing of 4.6e7 pairs on 65,000 fibers (measured, README); same order
+    pairs = np.asarray(pairs, dtype=np.int64)
+    return _partners_csr(np.ascontiguousarray(pairs[:, 0]), np.ascontiguousarray(pairs[:, 1]), int(n_tracers))
 
 
 @numba.njit(cache=True, parallel=True)
@@ -345,7 +419,7 @@ class CloseList:
         tracer_fiber = np.asarray(tracer_fiber, dtype=np.int64)
         pairs = pairs[tracer_fiber[pairs[:, 0]] != tracer_fiber[pairs[:, 1]]]
         p_off, p_idx = partner_lists(pairs, len(tracer_fiber))
-        adjacency = fiber_adjacency(pairs, tracer_fiber, n_fibers)
+        adjacency = fiber_adjacency(pairs, tracer_fiber, n_fibers, partners=(p_off, p_idx))
         return cls(pairs, p_off, p_idx, fiber_colouring(pairs, tracer_fiber, n_fibers, adjacency), *adjacency)
 
     def touched(self, fibers: IntArray) -> IntArray:

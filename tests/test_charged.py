@@ -353,6 +353,21 @@ def test_close_pair_list_has_hysteresis_and_wide_fibers_get_all_partners():
     assert _hysteresis_pairs(moved, first, 2e-3, 3e-3).tolist() == [[0, 1]]
     moved[1, 0] = 3.1e-3
     assert _hysteresis_pairs(moved, first, 2e-3, 3e-3).tolist() == []
+    # on a random cloud: the same pairs in the same order as the union of numpy's unique
+    # (the construction the band cut replaces), each pair once
+    from scipy.spatial import cKDTree
+
+    from hairfield.charged import _union_pairs
+
+    rng = np.random.default_rng(1)
+    cloud = rng.random((400, 3)) * 1e-2
+    old = cKDTree(cloud).query_pairs(1.5e-3, output_type="ndarray").astype(np.int64)
+    shifted = cloud + rng.normal(scale=2e-4, size=cloud.shape)
+    new = cKDTree(shifted).query_pairs(1e-3, output_type="ndarray").astype(np.int64)
+    kept = old[np.linalg.norm(shifted[old[:, 0]] - shifted[old[:, 1]], axis=1) < 1.6e-3]
+    got = _hysteresis_pairs(shifted, old, 1e-3, 1.6e-3)
+    want = _union_pairs(new, kept, len(cloud))
+    assert len(got) > len(new) > 100 and got.tolist() == want.tolist()
     # a wide tracer (3) gets every partner within 1 cm, the list stays unique and ordered i < j
     got = _wide_pairs(pos, first, np.array([3]), 1e-2)
     assert sorted(map(tuple, got.tolist())) == [(0, 1), (0, 3), (1, 3), (2, 3)]

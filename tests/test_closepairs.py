@@ -4,7 +4,16 @@ import numpy as np
 import pytest
 
 from hairfield.charged import NearField, _total_residual
-from hairfield.closepairs import CloseList, Springs, fiber_colouring, partner_lists, self_forces, solve_sweeps
+from hairfield.closepairs import (
+    CloseList,
+    Springs,
+    fiber_adjacency,
+    fiber_colouring,
+    pair_distance,
+    partner_lists,
+    self_forces,
+    solve_sweeps,
+)
 from hairfield.coulomb import DEFAULT_REGULARISATION, K_COULOMB, evaluate
 from hairfield.layouts import system_for_scene
 from hairfield.material import from_scene
@@ -139,6 +148,36 @@ def test_partner_lists_hold_both_directions():
     off, idx = partner_lists(pairs, 4)
     got = {t: sorted(idx[off[t]:off[t + 1]].tolist()) for t in range(4)}
     assert got == {0: [2, 3], 1: [3], 2: [0], 3: [0, 1]}
+
+
+def test_compiled_lists_match_numpys_sort_of_the_pairs():
+    # independent method: the numpy construction (stable argsort, unique of one key per
+    # pair) that the compiled counting passes replace, on random pairs of 6 fibers
+    rng = np.random.default_rng(3)
+    m, nf = 60, 6
+    tracer_fiber = np.sort(rng.integers(0, nf, m))
+    i, j = rng.integers(0, m, (2, 200))
+    keep = i < j
+    pairs = np.unique(np.stack([i[keep], j[keep]], axis=1), axis=0)
+    pairs = pairs[rng.permutation(len(pairs))[:80]]  # unsorted, as the tree gives them
+    src, dst = np.concatenate([pairs[:, 0], pairs[:, 1]]), np.concatenate([pairs[:, 1], pairs[:, 0]])
+    off, idx = partner_lists(pairs, m)
+    assert off.tolist() == [0, *np.cumsum(np.bincount(src, minlength=m)).tolist()]
+    assert idx.tolist() == dst[np.argsort(src, kind="stable")].tolist()  # the same order, not just the same sets
+    adj_off, adj = fiber_adjacency(pairs, tracer_fiber, nf)
+    fi, fj = tracer_fiber[pairs[:, 0]], tracer_fiber[pairs[:, 1]]
+    edges = {(int(a), int(b)) for a, b in zip(fi, fj, strict=True) if a != b}
+    for f in range(nf):
+        want = sorted({b for a, b in edges if a == f} | {a for a, b in edges if b == f})
+        assert adj[adj_off[f]:adj_off[f + 1]].tolist() == want
+
+
+def test_pair_distance_is_the_norm():
+    rng = np.random.default_rng(0)
+    pos = rng.normal(size=(50, 3))
+    pairs = rng.integers(0, 50, (30, 2))
+    np.testing.assert_allclose(pair_distance(pos, pairs), np.linalg.norm(pos[pairs[:, 0]] - pos[pairs[:, 1]], axis=1),
+                               rtol=1e-15)
 
 
 def _bent_tracers(seed):

@@ -559,12 +559,12 @@ def _run_lbfgs(fun, converged_at, callback, z0, rest, scale, system, t_ref, stat
     # or 0 = "relative reduction of F" with ftol = 0) no step lowered the energy
     if ok:
         stop = "converged"
+    elif not np.isfinite(fres).all():  # first, as in `STOPS`: whatever else stopped it
+        stop = "not finite"
     elif nit >= max_iterations:
         stop = "max_iterations"
     elif status == 1:
         stop = "max_evaluations"
-    elif not np.isfinite(fres).all():
-        stop = "not finite"
     else:
         stop = "no descent"
     return EquilibriumResult(

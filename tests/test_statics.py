@@ -108,6 +108,19 @@ def test_the_result_says_why_the_minimiser_stopped():
     assert r.stop == "no descent" and r.nit < 2000
 
 
+@pytest.mark.filterwarnings("ignore:invalid value:RuntimeWarning")
+def test_a_non_finite_potential_is_reported_as_such():
+    class Nan:  # a broken external potential: NaN energy and forces everywhere
+        separable = True
+
+        def __call__(self, nodes):
+            return float("nan"), np.full_like(nodes, np.nan)
+
+    with pytest.warns(ConvergenceWarning, match="not converged"):
+        r = solve_equilibrium(cantilever(50), potentials=[Nan()])
+    assert not r.success and r.stop == "not finite"
+
+
 @pytest.mark.parametrize(
     ("kwargs", "fragment"),
     [({"tolerance": 0.0}, "tolerance"), ({"max_iterations": 0}, "max_iterations"),

@@ -303,34 +303,33 @@ def _partners_csr(i, j, n):  # type: ignore[no-untyped-def]
 
 
 @numba.njit(cache=True)
+def _partner_fibers(f, t_off, t_order, p_off, p_idx, tracer_fiber, mark, out, k, write):  # type: ignore[no-untyped-def]
+    """Fiber f's partner fibers not yet marked with f: marked, written to out[k:] if `write`; the new k."""
+    for t in range(t_off[f], t_off[f + 1]):
+        i = t_order[t]
+        for p in range(p_off[i], p_off[i + 1]):
+            g = tracer_fiber[p_idx[p]]
+            if g != f and mark[g] != f:
+                mark[g] = f
+                if write:
+                    out[k] = g
+                k += 1
+    return k
+
+
+@numba.njit(cache=True)
 def _fiber_graph(p_off, p_idx, tracer_fiber, n_fibers):  # type: ignore[no-untyped-def]
     """CSR of every fiber's partner fibers (sorted, each once) from the tracers' partner lists."""
     t_off, t_order = _counting_sort(tracer_fiber, n_fibers)
     mark = np.full(n_fibers, -1, dtype=np.int64)
     deg = np.zeros(n_fibers + 1, dtype=np.int64)
     for f in range(n_fibers):  # first pass: count
-        for t in range(t_off[f], t_off[f + 1]):
-            i = t_order[t]
-            for p in range(p_off[i], p_off[i + 1]):
-                g = tracer_fiber[p_idx[p]]
-                if g != f and mark[g] != f:
-                    mark[g] = f
-                    deg[f + 1] += 1
-    for f in range(n_fibers):
-        deg[f + 1] += deg[f]
+        deg[f + 1] = deg[f] + _partner_fibers(f, t_off, t_order, p_off, p_idx, tracer_fiber, mark, deg, 0, False)
     adj = np.empty(deg[n_fibers], dtype=np.int64)
     mark[:] = -1
     for f in range(n_fibers):  # second pass: fill, then sort the fiber's few partners
-        k = deg[f]
-        for t in range(t_off[f], t_off[f + 1]):
-            i = t_order[t]
-            for p in range(p_off[i], p_off[i + 1]):
-                g = tracer_fiber[p_idx[p]]
-                if g != f and mark[g] != f:
-                    mark[g] = f
-                    adj[k] = g
-                    k += 1
-        adj[deg[f]:k].sort()
+        _partner_fibers(f, t_off, t_order, p_off, p_idx, tracer_fiber, mark, adj, deg[f], True)
+        adj[deg[f]:deg[f + 1]].sort()
     return deg, adj
 
 

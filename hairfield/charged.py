@@ -291,7 +291,8 @@ def solve_charged(
         apply and the scene has more than `group_size` fibers or its fibers touch few
         others (`SWEEP_COLOURS`), else coupled.
     progress : callable, optional
-        ``progress(done, total)`` over the charging steps.
+        ``progress(done, total)`` over the charging steps and, within each, the outer
+        iterations (split, staggered): total = steps x max_outer (steps for monolithic).
     """
     if inner not in INNER_SOLVES:
         raise ValueError(f"inner = {inner!r}: must be one of {', '.join(INNER_SOLVES)}")
@@ -330,8 +331,13 @@ def solve_charged(
     residual = math.inf
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ConvergenceWarning)
+        # progress over the charging steps and, within each, the outer iterations (at most
+        # max_outer of them; a step that converges sooner jumps to the next step's start)
+        per_step = 1 if coupling == "monolithic" else max_outer
         for si, frac in enumerate(schedule):
             t0 = time.perf_counter()
+            tick = None if progress is None else (
+                lambda k, si=si: progress(si * per_step + min(k, per_step), len(schedule) * per_step))
             coul.scale = float(frac)
             if coupling == "monolithic":
                 eq = solve_equilibrium(system, theta0=theta, tolerance=tolerance, max_iterations=max_iterations,
@@ -351,7 +357,7 @@ def solve_charged(
                     system, coul, theta, grav, tolerance, max_iterations, max_outer, near_radius, potentials,
                     histories, stall_exit=coupling == "auto",
                     stall_limit=2 if small else SPLIT_STALL_LIMIT_LARGE, group_size=group_size,
-                    anderson=anderson, state=split_state, inner=inner)
+                    anderson=anderson, state=split_state, inner=inner, on_outer=tick)
                 theta = eq.theta
                 nit += outer
                 energies.extend(hist)
@@ -386,7 +392,7 @@ def solve_charged(
             else:
                 eq, outer, residual, force_change, crit, ok, hist = _staggered(
                     system, coul, theta, grav, tolerance, max_iterations, max_outer, relaxation, force_tolerance,
-                    potentials, histories,
+                    potentials, histories, on_outer=tick,
                 )
                 theta = eq.theta
                 nit += outer
@@ -396,7 +402,7 @@ def solve_charged(
             log.info("charging step %d/%d (fraction %.3f): %s after %d iterations, residual %.2e",
                      si + 1, len(schedule), frac, crit, outer, residual)
             if progress is not None:
-                progress(si + 1, len(schedule))
+                progress((si + 1) * per_step, len(schedule) * per_step)
             if not ok:
                 success = False
                 criterion = crit
@@ -419,8 +425,8 @@ def solve_charged(
 
 
 def _staggered(system, coul, theta, grav, tolerance, max_iterations, max_outer, relaxation,  # type: ignore[no-untyped-def]
-               force_tolerance, potentials, histories):
-    """Outer loop of the staggered scheme at one charging fraction."""
+               force_tolerance, potentials, histories, on_outer=None):
+    """Outer loop of the staggered scheme at one charging fraction; on_outer(k) after the k-th."""
     omega = relaxation
     nodes, _ = system.positions(theta)
     f_c = coul.node_forces(nodes)
@@ -442,6 +448,8 @@ def _staggered(system, coul, theta, grav, tolerance, max_iterations, max_outer, 
         residual, _ = _total_residual(system, theta, forces, t_ref)
         scale = float(np.abs(f_new).max()) or 1.0
         change = float(np.abs(f_new - f_c).max()) / scale
+        if on_outer is not None:
+            on_outer(outer)
         hist.append(eq.energy + 0.5 * float(coul.charges @ coul.last["potential"])
                     + float(np.sum(f_c * (eq.nodes - system.root_position[system.node_fiber]))))
         if not np.isfinite(residual):
@@ -669,7 +677,8 @@ def _lbfgs_stop(eq: EquilibriumResult, max_iterations: int) -> str:
 
 
 def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near_radius, potentials,  # type: ignore[no-untyped-def]
-           histories, stall_exit=False, group_size=None, anderson=None, stall_limit=2, state=None, inner="auto"):
+           histories, stall_exit=False, group_size=None, anderson=None, stall_limit=2, state=None, inner="auto",
+           on_outer=None):
     """Exact near field inside the minimisation, frozen far field between outer iterations.
 
     Why: the stiff part of the Coulomb coupling is the few close pairs between
@@ -746,8 +755,11 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
                 state.update(t_ref=t_ref, fiber_residual=fres, pairs=pairs)
             if residual < best[0]:
                 best = (residual, eq, fres, dict(coul.last), pairs)
-            log.debug("split outer %d: fresh residual %.3e, median fiber %.3e, fibers above 1e-4 %d, above 1e-3 %d",
-                      outer - 1, residual, float(np.median(fres)), int((fres > 1e-4).sum()), int((fres > 1e-3).sum()))
+            log.info("split outer %d/%d: fresh residual %.3e, median fiber %.3e, fibers above 1e-4 %d, above 1e-3 %d",
+                     outer - 1, max_outer, residual, float(np.median(fres)), int((fres > 1e-4).sum()),
+                     int((fres > 1e-3).sum()))
+            if on_outer is not None:
+                on_outer(outer - 1)
             # the few fibers that hold the residual once the rest has settled get all their
             # pairs within WIDE_FACTOR x near_radius exact (`_wide_pairs`)
             lagging = fres > max(tolerance, WIDE_SHARE * residual)

@@ -341,6 +341,24 @@ def test_split_mixing_moves_relisted_pairs_out_of_the_frozen_field():
     assert r.success and r.criterion == "torque residual" and r.residual <= 1e-7
 
 
+@pytest.mark.parametrize("coupling", ["split", "staggered"])
+def test_progress_counts_the_outer_iterations_of_every_charging_step(coupling):
+    # a long charged run shows where it is: a tick per outer iteration, out of a total
+    # that stays fixed (steps x max_outer), ending at the total
+    s = _tress(4, 20)
+    tm = tracer_map_for_system(s, line_density=LAMBDA * 10, tracer_density=330)
+    calls = []
+    r = solve_charged(s, tm, coupling=coupling, method="direct", steps=2, max_outer=30, relaxation=0.5,
+                      progress=lambda d, n: calls.append((d, n)))
+    assert r.success
+    done, total = zip(*calls, strict=True)
+    assert set(total) == {60} and done[-1] == 60 and list(done) == sorted(done)
+    per_step = [st["iterations"] for st in r.steps]
+    # every outer iteration of the first step ticked before the step's end did
+    assert len([d for d in done if 0 < d < 30]) >= per_step[0] - 1 > 0
+    assert 30 in done
+
+
 def test_close_pair_list_has_hysteresis_and_wide_fibers_get_all_partners():
     from hairfield.charged import _hysteresis_pairs, _wide_pairs
 

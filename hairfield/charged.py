@@ -1077,7 +1077,7 @@ def _hysteresis_pairs(pos: FloatArray, old: NDArray[np.int64], enter: float, lea
     # The old pairs kept are those in the band [enter, leave): the rest of the old pairs
     # are in `new` already. Both sides are cut with one distance function, so they are
     # disjoint and a concatenation is their union, in the same order as `_union_pairs`
-    # gives; its unique over one key per pair took about 30 s per listing of 4.6e7 pairs on
+    # gives; its unique over one key per pair took about 35 s per listing of 4.6e7 pairs on
     # 65,000 fibers (measured, README). The tree's query is taken a hair wider than
     # `enter` so that its rounding cannot drop a pair that the cut below keeps.
     cand = (cKDTree(pos) if tree is None else tree).query_pairs(enter * (1.0 + 1e-9), output_type="ndarray")

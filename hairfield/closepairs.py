@@ -284,7 +284,12 @@ def _counting_sort(key, n):  # type: ignore[no-untyped-def]
 
 @numba.njit(cache=True)
 def _partners_csr(i, j, n):  # type: ignore[no-untyped-def]
-    """`partner_lists` of the pairs (i[p], j[p]): every i's j in pair order, then every j's i."""
+    """`partner_lists` of the pairs (i[p], j[p]): every i's j in pair order, then every j's i.
+
+    The counting sort of `_counting_sort`, written out to scatter the partners directly:
+    through `_counting_sort` of the 2P keys and a gather it took 10.0 s for 4.6e7 random
+    pairs on 6.4e6 tracers, against 4.9 s (measured).
+    """
     off = np.zeros(n + 1, dtype=np.int64)
     for p in range(i.shape[0]):
         off[i[p] + 1] += 1
@@ -692,7 +697,7 @@ def solve_sweeps(
         # fibers solved and their partners can have changed. Why not all: on 65,000 fibers
         # (4.6e7 pairs) the pass over all of them took most of a late sweep's time, when
         # a few hundred fibers were left to solve (measured, README)
-        refresh(solved if solved.size == nf else close.touched(solved))
+        refresh(close.touched(solved))
         history.append(total_energy())
         todo = fres > tolerance
         log.debug("sweep %d: %d colours, %d iterations at most, %d fibers above %.1e (largest %.2e)", sweeps, n_col,

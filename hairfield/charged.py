@@ -24,7 +24,10 @@ Couplings (`[solver] coupling`):
   minimisation, the far field frozen between outer iterations (`_split` says why).
   Scenes with more than `GROUP_FIBERS` fibers solve that inner problem fiber by fiber
   in coloured Gauss-Seidel sweeps with every fiber's own field exact
-  (`hairfield.closepairs`); smaller ones as one coupled L-BFGS problem.
+  (`hairfield.closepairs`); smaller ones as one coupled L-BFGS problem. Between the
+  first sweeps the frozen far field follows the hair through the change of a coarse
+  particle-mesh field when `FAR_MESH_CELL` is set (`_far_correction`,
+  `hairfield.particlemesh`; off by default, measured there).
 - ``auto`` (default): ``split`` while it contracts, then ``monolithic`` from there if
   the far field is too stiff (strong charge) for the split to converge.
 
@@ -884,19 +887,23 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
                 springs = Springs(spring[system.node_fiber] * plasma_stiffness(coul.tracers, pos, q), nodes)
             sw = solve_sweeps(system, coul.tracers, theta, close, dead_loads=dead, barrier=barrier, regularisation=a,
                               t_ref=t_ref, tolerance=inner_tol_outer, max_iterations=max_iterations,
-                              max_sweeps=MAX_SWEEPS, charges=q, spring=springs)
+                              max_sweeps=MAX_SWEEPS, charges=q, spring=springs,
+                              far_update=(_far_correction(coul.tracers, pos, q, FAR_MESH_CELL)
+                                          if FAR_MESH_CELL > 0 and not residual <= FAR_MESH_ABOVE else None),
+                              max_far_updates=int(FAR_MESH_UPDATES) if FAR_MESH_UPDATES else None)
             eq = EquilibriumResult(success=sw.success, message=sw.message, nit=sw.nit, nfev=sw.nfev,
                                    residual=float(sw.fiber_residual.max()), energy=sw.energy, theta=sw.theta,
                                    nodes=sw.nodes, frames=sw.frames, fiber_residual=sw.fiber_residual,
                                    seconds=sw.seconds, history=sw.history)
-            log.debug("split outer %d: %d colours, %d sweeps: %s", outer, sw.colours, sw.sweeps, sw.message)
+            log.debug("split outer %d: %d colours, %d sweeps, %d far-field updates: %s", outer, sw.colours, sw.sweeps,
+                      sw.far_updates, sw.message)
         elif system.n_fibers > group_size:
             eq = _grouped_inner(system, coul.tracers, theta, nodes, f_far_nodes, pos, q, a, pairs,
                                 potentials, inner_tol, max_iterations, group_size)
         else:
             eq = solve_equilibrium(system, external_forces=f_far_nodes, theta0=theta, tolerance=inner_tol,
                                    max_iterations=max_iterations, potentials=[near, *potentials], chunk=None)
-        histories.append(eq.history)
+        histories.extend(sw.histories if sweep_loads is not None else [eq.history])
         theta = eq.theta
         log.debug("split outer %d: %d near pairs, inner %d iterations, residual %.2e (inner tolerance %.1e)", outer,
                   len(pairs), eq.nit, residual, inner_tol)
@@ -973,6 +980,44 @@ SWEEP_COLOURS = 0.1
 #: sweeps of the split coupling's coloured inner solve per outer iteration at most
 #: (`hairfield.closepairs.solve_sweeps`)
 MAX_SWEEPS = 10
+
+
+#: cell of the split coupling's particle-mesh correction of the frozen far field between
+#: sweeps (`_far_correction`), m; 0 (the default) switches it off. Measured (tenth
+#: session, README): on a 4,096 x 100 half scalp at 4x the paper's charge, 5 mm cells
+#: and 3 updates per inner solve, the median fiber residual after 11 outer iterations
+#: was 1.7e-5 against 7.0e-5 (284 s against 241 s); at the paper's charge it did not
+#: converge in 30 outer iterations (1.2e-7) where the code without converged in 19; on
+#: 65,000 x 100 each outer iteration took 1.55 times as long (two more near-full sweeps)
+#: for the same median after 5 (7.2e-4 against 6.6e-4). So it is not on by default.
+FAR_MESH_CELL = 0.0
+#: far-field updates per inner solve at most (0: after every sweep but the last)
+FAR_MESH_UPDATES = 3
+#: the correction is used while the fresh residual is above this
+FAR_MESH_ABOVE = 1e-4
+#: margin of its grid around the tracers, m
+FAR_MESH_MARGIN = 0.03
+
+
+def _far_correction(tracers: Any, pos0: FloatArray, q: FloatArray, cell: float) -> Callable[[FloatArray], FloatArray]:
+    """far_update(pos) -> (N, 3) node forces q (E_pm(pos) at pos - E_pm(pos0) at pos0) for `solve_sweeps`.
+
+    The frozen far field is a dead load: between full evaluations it misses how the
+    field changes as the hair moves (the charged layer's restoring force, a fiber
+    sliding off it). The change of the coarse particle-mesh field (`ParticleMesh`) from
+    the frozen configuration pos0 (M, 3), on a grid of `cell` (m) around it, adds it
+    between sweeps. It vanishes where pos = pos0, so the fixed point (the equilibrium)
+    is the same.
+    """
+    from .particlemesh import ParticleMesh
+
+    pm = ParticleMesh(pos0.min(axis=0) - FAR_MESH_MARGIN, pos0.max(axis=0) + FAR_MESH_MARGIN, cell)
+    e0 = pm.field(pos0, q)
+
+    def update(pos: FloatArray) -> FloatArray:
+        return np.asarray(tracers.to_nodes(q[:, None] * (pm.field(pos, q) - e0)))
+
+    return update
 
 
 def _swinging(step: FloatArray, step_prev: FloatArray) -> NDArray[np.bool_]:

@@ -492,8 +492,14 @@ class SweepResult:
     positions : (M, 3) float64
         Final tracer positions, m.
     history : list of float
-        The inner energy at the start and after every sweep, J (non-increasing).
+        The inner energy at the start and after every sweep, J (non-increasing), since
+        the last far-field update.
     seconds : float
+    histories : list of list of float
+        The energy histories of every stretch between far-field updates (`far_update`
+        changes the energy minimised), each non-increasing.
+    far_updates : int
+        Far-field updates made.
     """
 
     success: bool
@@ -510,6 +516,12 @@ class SweepResult:
     positions: FloatArray
     history: list[float]
     seconds: float
+    histories: list[list[float]] = None  # type: ignore[assignment]
+    far_updates: int = 0
+
+    def __post_init__(self) -> None:
+        if self.histories is None:
+            self.histories = [self.history]
 
 
 #: `solve_sweeps` solves the fibers still above tolerance together (`_clump`) after this
@@ -594,6 +606,8 @@ def solve_sweeps(
     charges: FloatArray | None = None,
     workers: int | None = None,
     spring: Springs | None = None,
+    far_update: Any = None,
+    max_far_updates: int | None = None,
 ) -> SweepResult:
     """Minimise rods + dead loads + head barrier + exact close-pair Coulomb energy by coloured sweeps.
 
@@ -628,6 +642,13 @@ def solve_sweeps(
     spring : Springs, optional
         Proximal springs on all N nodes, added to the energy minimised (compiled here, as
         the potential itself in the clump finish).
+    far_update : callable, optional
+        far_update(pos) -> (N, 3) node forces added to `dead_loads` after every sweep but
+        the last, from the tracer positions (M, 3) then (the split coupling's
+        particle-mesh correction of its frozen far field, `hairfield.charged`). Every
+        fiber is then measured again with its new loads.
+    max_far_updates : int, optional
+        At most this many far-field updates (default: after every sweep but the last).
     """
     from .coulomb import K_COULOMB
     from .statics import NO_SPRINGS, _barrier_args, _lbfgs_fibers, _run_packets
@@ -653,7 +674,8 @@ def solve_sweeps(
     status = np.zeros(nf, dtype=np.int64)
     bar = _barrier_args(None if barrier is None else barrier.grid_kernel())
     springs = NO_SPRINGS if spring is None else (np.ascontiguousarray(spring.k), np.ascontiguousarray(spring.anchor))
-    loads = (system.node_mass, system.gravity, np.ascontiguousarray(dead_loads, dtype=np.float64), True, *springs)
+    dead0 = np.ascontiguousarray(dead_loads, dtype=np.float64)
+    loads = (system.node_mass, system.gravity, dead0.copy() if far_update is not None else dead0, True, *springs)
     t_ref = np.ascontiguousarray(t_ref, dtype=np.float64)
 
     def run(fibers: IntArray, max_iter: int) -> None:
@@ -677,8 +699,11 @@ def solve_sweeps(
         # every fiber's energy counts its pairs with other fibers in full: take one copy out
         return float(energy.sum()) - 0.5 * float(cross.sum())
 
-    refresh(np.arange(nf, dtype=np.int64))
+    every = np.arange(nf, dtype=np.int64)
+    refresh(every)
     history = [total_energy()]
+    histories = [history]
+    updates = 0
     most = 0
     evals = 0
     sweeps = 0
@@ -699,6 +724,13 @@ def solve_sweeps(
         # a few hundred fibers were left to solve (measured, README)
         refresh(close.touched(solved))
         history.append(total_energy())
+        if far_update is not None and sweeps < max_sweeps and (max_far_updates is None or updates < max_far_updates):
+            # new loads for all fibers: a new energy (and history); the pair energies stay
+            loads[2][:] = dead0 + far_update(pos)
+            run(every, 0)
+            updates += 1
+            history = [total_energy()]
+            histories.append(history)
         todo = fres > tolerance
         log.debug("sweep %d: %d colours, %d iterations at most, %d fibers above %.1e (largest %.2e)", sweeps, n_col,
                   worst, int(todo.sum()), tolerance, float(fres.max()))
@@ -723,4 +755,4 @@ def solve_sweeps(
            f"not converged: {int(todo.sum())} fibers above {tolerance:.1e} after {sweeps} sweeps "
            f"(largest {residual:.2e})")
     return SweepResult(ok, msg, sweeps, n_col, theta, nodes, frames, fres.copy(), history[-1], most, evals, pos,
-                       history, time.perf_counter() - t_start)
+                       history, time.perf_counter() - t_start, histories, updates)

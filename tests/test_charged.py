@@ -449,3 +449,55 @@ def test_plasma_stiffness_is_q_rho_over_eps0_of_the_binned_charge():
     charged = q != 0
     np.testing.assert_allclose(k[charged], (8.6e-14) ** 2 * 1e9 / EPSILON_0, rtol=1e-9)
     assert np.all(k[~charged] == 0)
+
+
+def test_split_with_far_field_updates_between_sweeps_reaches_the_monolithic_minimum(caplog, monkeypatch):
+    # the particle-mesh correction of the frozen far field (off by default), used at every
+    # outer iteration (not only above FAR_MESH_ABOVE): it vanishes at the fixed point, so
+    # the same minimum
+    import hairfield.charged as ch
+
+    monkeypatch.setattr(ch, "FAR_MESH_ABOVE", 0.0)
+    monkeypatch.setattr(ch, "FAR_MESH_CELL", 5e-3)
+    s, tm, ref = _straight_tress_and_its_minimum(8)
+    with caplog.at_level(logging.DEBUG, logger="hairfield.charged"):
+        r = solve_charged(s, tm, coupling="split", method="direct", tolerance=3e-8, max_outer=200, inner="sweeps")
+    assert r.success and r.criterion == "torque residual"
+    updates = [int(n) for n in re.findall(r"sweeps, (\d+) far-field updates", caplog.text)]
+    assert updates and max(updates) >= 1 and max(updates) <= ch.FAR_MESH_UPDATES
+    np.testing.assert_allclose(r.equilibrium.nodes, ref.equilibrium.nodes, atol=1e-5)
+    assert r.energy_monotone  # each stretch between updates lowered its energy
+
+
+def test_far_correction_is_zero_where_frozen_and_follows_the_coulomb_change():
+    # q (E_pm(pos) - E_pm(pos0)) at the tracers of a tress 10 cm from a charged cluster
+    # that moves 1 cm closer: the change of the Coulomb field there, to the grid's accuracy
+    from hairfield.charged import _far_correction
+
+    s = _tress(4, segments=10, length="5 cm")
+    tm = tracer_map_for_system(s, line_density=LAMBDA, tracer_density=330)
+    nodes, _ = s.positions(s.rest_theta)
+    rng = np.random.default_rng(3)
+    cluster = rng.normal(size=(300, 3)) * 3e-3 + nodes.mean(axis=0) + np.array([0.1, 0.0, 0.0])
+    pos0 = np.vstack([tm.positions(nodes), cluster])
+    q = np.concatenate([tm.charges, np.full(len(cluster), 50 * tm.charges[0])])
+
+    class Map:  # the tress's tracer map, the cluster's charges on no node
+        def to_nodes(self, f):
+            return tm.to_nodes(f[: len(tm.charges)])
+
+    update = _far_correction(Map(), pos0, q, 5e-3)
+    np.testing.assert_array_equal(update(pos0.copy()), 0.0)
+    pos = pos0.copy()
+    pos[len(tm.charges):, 0] -= 0.01
+    m = len(tm.charges)
+    change = q[:m, None] * (_direct(pos[m:], q[m:], pos[:m]) - _direct(pos0[m:], q[m:], pos0[:m]))
+    np.testing.assert_allclose(update(pos), tm.to_nodes(change), rtol=0.05, atol=0.05 * np.abs(change).max())
+
+
+def _direct(src, q, at):
+    from hairfield.coulomb import K_COULOMB
+
+    d = at[:, None] - src[None]
+    r = np.linalg.norm(d, axis=2)
+    return K_COULOMB * np.einsum("ijk,j->ik", d / r[..., None] ** 3, q)

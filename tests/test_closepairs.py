@@ -217,3 +217,61 @@ def test_close_list_forces_are_the_direct_sum_over_the_listed_partners():
     np.add.at(want, i, f)
     np.add.at(want, j, -f)
     np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-12 * np.abs(want).max())
+
+
+class _Restoring:
+    """Energy 1/2 c sum_i |q_i| |p_i - p0_i|^2 of the tracers (a restoring field), as a node potential."""
+
+    separable = True
+
+    def __init__(self, tm, q, anchor, c):
+        self.tm, self.w, self.anchor = tm, c * np.abs(q), anchor
+
+    def tracer_forces(self, pos):
+        return -self.w[:, None] * (pos - self.anchor)
+
+    def __call__(self, nodes):
+        d = self.tm.positions(nodes) - self.anchor
+        return 0.5 * float(self.w @ np.einsum("ij,ij->i", d, d)), -self.tm.to_nodes(self.tracer_forces(
+            self.tm.positions(nodes)))
+
+
+@pytest.mark.parametrize("limit", [None, 2])
+def test_far_updates_between_sweeps_reach_the_equilibrium_of_the_field_they_follow(limit):
+    # far_update hands the sweeps a position-dependent field (here a restoring one, anchored
+    # 2 mm aside) as dead loads refreshed after every sweep: with no limit the sweeps must end
+    # where one L-BFGS problem with that field as a potential ends; each stretch between
+    # updates is a minimisation of its own (non-increasing); with a limit, it stops updating
+    s = _tress(6, curl=False)
+    tm = tracer_map_for_system(s, line_density=LAMBDA, tracer_density=330)
+    nodes, _ = s.positions(s.rest_theta)
+    pos0 = tm.positions(nodes)
+    from scipy.spatial import cKDTree
+
+    close = cKDTree(pos0).query_pairs(3e-3, output_type="ndarray")
+    cross = close[tm.fiber[close[:, 0]] != tm.fiber[close[:, 1]]]
+    exact = NearField(tm, np.concatenate([cross, _all_pairs_of_own_fibers(tm)]), tm.charges, A)
+    field = _Restoring(tm, tm.charges, pos0 + np.array([2e-3, 0.0, 0.0]), 1e7)
+    calls = []
+
+    def update(pos):
+        calls.append(pos.copy())
+        return tm.to_nodes(field.tracer_forces(pos))
+
+    t_ref = reference_torque(s, s.gravity_forces())
+    sw = solve_sweeps(s, tm, s.rest_theta, close, dead_loads=np.zeros((s.n_nodes, 3)), barrier=None,
+                      regularisation=A, t_ref=t_ref, tolerance=1e-8, max_iterations=3000, max_sweeps=300,
+                      far_update=update, max_far_updates=limit)
+    assert sw.far_updates == len(calls) == len(sw.histories) - 1
+    for h in sw.histories:
+        assert np.all(np.diff(h) <= 1e-12 * abs(h[0]))
+    ref = solve_equilibrium(s, tolerance=1e-9, potentials=[exact, field], chunk=None, max_iterations=5000)
+    assert ref.success
+    moved = np.abs(ref.nodes - nodes).max()
+    assert moved > 3e-4  # the field matters
+    if limit is None:
+        assert sw.success, sw.message
+        np.testing.assert_allclose(sw.nodes, ref.nodes, atol=1e-3 * moved)
+    else:
+        assert sw.far_updates == limit
+        assert np.abs(sw.nodes - ref.nodes).max() > 1e-2 * moved

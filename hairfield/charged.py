@@ -1074,8 +1074,13 @@ WIDE_MAX = 64
 #: the split coupling lists close pairs within near_radius, or within a smaller radius
 #: where that holds more than this many pairs (`near_radius_for`; memory: ~50 bytes a
 #: pair). A radius smaller than needed costs outer iterations: capped at 10 partners per
-#: tracer, the charged tress needed a monolithic finish (84 s instead of 9 s, measured)
-NEAR_PAIRS_MAX = 50_000_000
+#: tracer, the charged tress needed a monolithic finish (84 s instead of 9 s, measured).
+#: Larger than needed costs time: on the 65,000-fiber half scalp (tenth session, one
+#: run each, README) a radius of 0.40 mm (1.28e7 pairs) against 0.62 mm (4.6e7, the
+#: cap of 5e7 before) gave about the same residuals per outer iteration and outer
+#: iterations 1.3 times as fast: median fiber residual 1.08e-4 after 12 against 1.53e-4
+#: after 9, both about 24 min after the warm start; peak memory 9.8 GB against 11.1 GB
+NEAR_PAIRS_MAX = 12_500_000
 
 
 #: the split coupling re-lists its close pairs when a tracer has moved more than this

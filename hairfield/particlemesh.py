@@ -39,17 +39,23 @@ CUBE_SELF = 2.3800774
 MAX_CELLS = 128
 
 
+@numba.njit(cache=True, inline="always")
+def _cell(pos, m, lo, h, dims, i0, f):  # type: ignore[no-untyped-def]
+    """Lower grid node i0 (3,) and fractions f (3,) of point m (clamped into the grid)."""
+    for d in range(3):
+        s = (pos[m, d] - lo[d]) / h
+        s = min(max(s, 0.0), dims[d] - 1.000001)
+        i0[d] = int(s)
+        f[d] = s - i0[d]
+
+
 @numba.njit(cache=True)
 def _deposit(pos, q, lo, h, dims, out):  # type: ignore[no-untyped-def]
     """Cloud-in-cell: out[i, j, k] += q w (trilinear weights); positions clamped into the grid."""
     for m in range(pos.shape[0]):
         i0 = np.empty(3, np.int64)
         f = np.empty(3)
-        for d in range(3):
-            s = (pos[m, d] - lo[d]) / h
-            s = min(max(s, 0.0), dims[d] - 1.000001)
-            i0[d] = int(s)
-            f[d] = s - i0[d]
+        _cell(pos, m, lo, h, dims, i0, f)
         for a in range(2):
             wa = f[0] if a else 1.0 - f[0]
             for b in range(2):
@@ -65,11 +71,7 @@ def _interpolate(pos, lo, h, dims, ex, ey, ez, out):  # type: ignore[no-untyped-
     for m in numba.prange(pos.shape[0]):
         i0 = np.empty(3, np.int64)
         f = np.empty(3)
-        for d in range(3):
-            s = (pos[m, d] - lo[d]) / h
-            s = min(max(s, 0.0), dims[d] - 1.000001)
-            i0[d] = int(s)
-            f[d] = s - i0[d]
+        _cell(pos, m, lo, h, dims, i0, f)
         vx = vy = vz = 0.0
         for a in range(2):
             wa = f[0] if a else 1.0 - f[0]

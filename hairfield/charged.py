@@ -986,7 +986,7 @@ MAX_SWEEPS = 10
 #: sweeps (`_far_correction`), m; 0 (the default) switches it off. Measured (tenth
 #: session, README): on a 4,096 x 100 half scalp at 4x the paper's charge, 5 mm cells
 #: and 3 updates per inner solve, the median fiber residual after 11 outer iterations
-#: was 1.7e-5 against 7.0e-5 (284 s against 241 s); at the paper's charge it did not
+#: was 1.7e-5 against 8.3e-5 (284 s against 197 s); at the paper's charge it did not
 #: converge in 30 outer iterations (1.2e-7) where the code without converged in 19; on
 #: 65,000 x 100 each outer iteration took 1.55 times as long (two more near-full sweeps)
 #: for the same median after 5 (7.2e-4 against 6.6e-4). So it is not on by default.

@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -606,7 +607,7 @@ def solve_sweeps(
     charges: FloatArray | None = None,
     workers: int | None = None,
     spring: Springs | None = None,
-    far_update: Any = None,
+    far_update: Callable[[FloatArray], FloatArray] | None = None,
     max_far_updates: int | None = None,
 ) -> SweepResult:
     """Minimise rods + dead loads + head barrier + exact close-pair Coulomb energy by coloured sweeps.

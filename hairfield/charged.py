@@ -890,7 +890,7 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
                               max_sweeps=MAX_SWEEPS, charges=q, spring=springs,
                               far_update=(_far_correction(coul.tracers, pos, q, FAR_MESH_CELL)
                                           if FAR_MESH_CELL > 0 and not residual <= FAR_MESH_ABOVE else None),
-                              max_far_updates=int(FAR_MESH_UPDATES) if FAR_MESH_UPDATES else None)
+                              max_far_updates=FAR_MESH_UPDATES or None)
             eq = EquilibriumResult(success=sw.success, message=sw.message, nit=sw.nit, nfev=sw.nfev,
                                    residual=float(sw.fiber_residual.max()), energy=sw.energy, theta=sw.theta,
                                    nodes=sw.nodes, frames=sw.frames, fiber_residual=sw.fiber_residual,
@@ -1124,6 +1124,8 @@ def _hysteresis_pairs(pos: FloatArray, old: NDArray[np.int64], enter: float, lea
     """
     from scipy.spatial import cKDTree
 
+    from .closepairs import pair_distance
+
     # The old pairs kept are those in the band [enter, leave): the rest of the old pairs
     # are in `new` already. Both sides are cut with one distance function, so they are
     # disjoint and a concatenation is their union, in the same order as `_union_pairs`
@@ -1132,18 +1134,11 @@ def _hysteresis_pairs(pos: FloatArray, old: NDArray[np.int64], enter: float, lea
     # `enter` so that its rounding cannot drop a pair that the cut below keeps.
     cand = (cKDTree(pos) if tree is None else tree).query_pairs(enter * (1.0 + 1e-9), output_type="ndarray")
     cand = cand.astype(np.int64)
-    new = cand[_pair_distance(pos, cand) < enter]
+    new = cand[pair_distance(pos, cand) < enter]
     if len(old) == 0:
         return new
-    d = _pair_distance(pos, old)
+    d = pair_distance(pos, old)
     return np.concatenate([new, old[(d >= enter) & (d < leave)]])
-
-
-def _pair_distance(pos: FloatArray, pairs: NDArray[np.int64]) -> FloatArray:
-    """(P,) distances of the tracer pairs (P, 2), m (compiled: no (P, 3) temporaries)."""
-    from .closepairs import pair_distance
-
-    return pair_distance(np.ascontiguousarray(pos, dtype=np.float64), np.ascontiguousarray(pairs, dtype=np.int64))
 
 
 def fiber_groups(system: RodSystem, nodes: FloatArray, size: int) -> list[NDArray[np.int64]]:

@@ -257,9 +257,13 @@ def _greedy_colours(adj_off, adj, order):  # type: ignore[no-untyped-def]
     return colour
 
 
+def pair_distance(pos: FloatArray, pairs: IntArray) -> FloatArray:
+    """(P,) distances |pos[i] - pos[j]| of the pairs (P, 2), pos (M, 3), m (compiled: no (P, 3) temporaries)."""
+    return _pair_distance(np.ascontiguousarray(pos, dtype=np.float64), np.ascontiguousarray(pairs, dtype=np.int64))
+
+
 @numba.njit(cache=True, parallel=True)
-def pair_distance(pos, pairs):  # type: ignore[no-untyped-def]
-    """(P,) distances |pos[i] - pos[j]| of the pairs (P, 2) int64, pos (M, 3) float64, m."""
+def _pair_distance(pos, pairs):  # type: ignore[no-untyped-def]
     out = np.empty(pairs.shape[0])
     for p in numba.prange(pairs.shape[0]):
         i, j = pairs[p, 0], pairs[p, 1]
@@ -492,15 +496,15 @@ class SweepResult:
         Energy evaluations, all fibers.
     positions : (M, 3) float64
         Final tracer positions, m.
-    history : list of float
-        The inner energy at the start and after every sweep, J (non-increasing), since
-        the last far-field update.
     seconds : float
     histories : list of list of float
-        The energy histories of every stretch between far-field updates (`far_update`
-        changes the energy minimised), each non-increasing.
+        The inner energy at the start and after every sweep, J, one list for every
+        stretch between far-field updates (`far_update` changes the energy minimised),
+        each non-increasing.
     far_updates : int
         Far-field updates made.
+    history : list of float
+        The last stretch's (property).
     """
 
     success: bool
@@ -515,14 +519,14 @@ class SweepResult:
     nit: int
     nfev: int
     positions: FloatArray
-    history: list[float]
     seconds: float
-    histories: list[list[float]] = None  # type: ignore[assignment]
-    far_updates: int = 0
+    histories: list[list[float]]
+    far_updates: int
 
-    def __post_init__(self) -> None:
-        if self.histories is None:
-            self.histories = [self.history]
+    @property
+    def history(self) -> list[float]:
+        """The energy history of the last stretch between far-field updates, J."""
+        return self.histories[-1]
 
 
 #: `solve_sweeps` solves the fibers still above tolerance together (`_clump`) after this
@@ -756,4 +760,4 @@ def solve_sweeps(
            f"not converged: {int(todo.sum())} fibers above {tolerance:.1e} after {sweeps} sweeps "
            f"(largest {residual:.2e})")
     return SweepResult(ok, msg, sweeps, n_col, theta, nodes, frames, fres.copy(), history[-1], most, evals, pos,
-                       history, time.perf_counter() - t_start, histories, updates)
+                       time.perf_counter() - t_start, histories, updates)

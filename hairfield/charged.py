@@ -25,9 +25,9 @@ Couplings (`[solver] coupling`):
   Scenes with more than `GROUP_FIBERS` fibers solve that inner problem fiber by fiber
   in coloured Gauss-Seidel sweeps with every fiber's own field exact
   (`hairfield.closepairs`); smaller ones as one coupled L-BFGS problem. Between the
-  first sweeps the frozen far field follows the hair through the change of a coarse
-  particle-mesh field when `FAR_MESH_CELL` is set (`_far_correction`,
-  `hairfield.particlemesh`; off by default, measured there).
+  first sweeps the frozen far field of the lagging fibers follows the hair through the
+  change of a coarse particle-mesh field (`_far_correction`, `hairfield.particlemesh`;
+  measured at `FAR_MESH_CELL`).
 - ``auto`` (default): ``split`` while it contracts, then ``monolithic`` from there if
   the far field is too stiff (strong charge) for the split to converge.
 
@@ -888,8 +888,8 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
             sw = solve_sweeps(system, coul.tracers, theta, close, dead_loads=dead, barrier=barrier, regularisation=a,
                               t_ref=t_ref, tolerance=inner_tol_outer, max_iterations=max_iterations,
                               max_sweeps=MAX_SWEEPS, charges=q, spring=springs,
-                              far_update=(_far_correction(coul.tracers, pos, q, FAR_MESH_CELL)
-                                          if FAR_MESH_CELL > 0 and not residual <= FAR_MESH_ABOVE else None),
+                              far_update=_far_update_for(system, coul.tracers, pos, q, residual,
+                                                          fres if outer > 1 else None),
                               max_far_updates=FAR_MESH_UPDATES or None)
             eq = EquilibriumResult(success=sw.success, message=sw.message, nit=sw.nit, nfev=sw.nfev,
                                    residual=float(sw.fiber_residual.max()), energy=sw.energy, theta=sw.theta,
@@ -983,23 +983,38 @@ MAX_SWEEPS = 10
 
 
 #: cell of the split coupling's particle-mesh correction of the frozen far field between
-#: sweeps (`_far_correction`), m; 0 (the default) switches it off. Measured (tenth
-#: session, README): on a 4,096 x 100 half scalp at 4x the paper's charge, 5 mm cells
-#: and 3 updates per inner solve, the median fiber residual after 11 outer iterations
-#: was 1.7e-5 against 8.3e-5 (284 s against 197 s); at the paper's charge it did not
-#: converge in 30 outer iterations (1.2e-7) where the code without converged in 19; on
-#: 65,000 x 100 each outer iteration took 1.55 times as long (two more near-full sweeps)
-#: for the same median after 5 (7.2e-4 against 6.6e-4). So it is not on by default.
-FAR_MESH_CELL = 0.0
+#: sweeps (`_far_correction`), m; 0 switches it off. It is given only to the fibers that
+#: lag (`FAR_MESH_LAGGING`), from the second outer iteration on. Measured (README;
+#: 4,096 x 100 half scalp, FMM 1e-3, one run each, eleventh session):
+#: - 4x the paper's charge, after 11 outer iterations (largest residual, median,
+#:   fibers above 1e-3, time): off 1.65e-2, 8.25e-5, 113, 177.6 s; on the lagging
+#:   fibers 3.0e-3, 7.8e-5, 61, 192.1 s; on all fibers (tenth session) 8.8e-4,
+#:   1.7e-5, 0 but 1.4-1.5 times the time, and on 65,000 fibers no better per outer
+#:   iteration while each took 1.55 times as long (nearly all fibers re-swept after
+#:   every update);
+#: - at the paper's charge: converged after 19 outer iterations either way (180.5 s
+#:   against 178.9 s);
+#: - 65,000 x 100, 16 outer iterations: about the same residuals per outer iteration
+#:   (after the 15th median 7.6e-5 either way), 4 % more time, the best state 1.10e-2
+#:   against 1.54e-2 (tenth session, close pairs within 0.40 mm instead of 0.386 mm).
+FAR_MESH_CELL = 5e-3
 #: far-field updates per inner solve at most (0: after every sweep but the last)
 FAR_MESH_UPDATES = 3
 #: the correction is used while the fresh residual is above this
 FAR_MESH_ABOVE = 1e-4
+#: only fibers whose last fresh residual is above this multiple of the median get it
+#: (0: all). Why: every fiber that gets it is swept again after each update
+FAR_MESH_LAGGING = 10.0
+#: ... and at the first outer iteration (no fresh residuals yet) all fibers get it when
+#: true. Off: on the stand-in at 4x it cost 19 s (211.0 s against 192.1 s) for a
+#: largest residual of 2.5e-3 against 3.0e-3 after 11
+FAR_MESH_FIRST = False
 #: margin of its grid around the tracers, m
 FAR_MESH_MARGIN = 0.03
 
 
-def _far_correction(tracers: Any, pos0: FloatArray, q: FloatArray, cell: float) -> Callable[[FloatArray], FloatArray]:
+def _far_correction(tracers: Any, pos0: FloatArray, q: FloatArray, cell: float,
+                    node_mask: NDArray[np.bool_] | None = None) -> Callable[[FloatArray], FloatArray]:
     """far_update(pos) -> (N, 3) node forces q (E_pm(pos) at pos - E_pm(pos0) at pos0) for `solve_sweeps`.
 
     The frozen far field is a dead load: between full evaluations it misses how the
@@ -1007,7 +1022,7 @@ def _far_correction(tracers: Any, pos0: FloatArray, q: FloatArray, cell: float) 
     sliding off it). The change of the coarse particle-mesh field (`ParticleMesh`) from
     the frozen configuration pos0 (M, 3), on a grid of `cell` (m) around it, adds it
     between sweeps. It vanishes where pos = pos0, so the fixed point (the equilibrium)
-    is the same.
+    is the same. node_mask (N,): only these nodes get it (the others: zero).
     """
     from .particlemesh import ParticleMesh
 
@@ -1015,9 +1030,38 @@ def _far_correction(tracers: Any, pos0: FloatArray, q: FloatArray, cell: float) 
     e0 = pm.field(pos0, q)
 
     def update(pos: FloatArray) -> FloatArray:
-        return np.asarray(tracers.to_nodes(q[:, None] * (pm.field(pos, q) - e0)))
+        f = np.asarray(tracers.to_nodes(q[:, None] * (pm.field(pos, q) - e0)))
+        if node_mask is not None:
+            f[~node_mask] = 0.0
+        return f
 
     return update
+
+
+def _far_update_for(system: RodSystem, tracers: Any, pos: FloatArray, q: FloatArray, residual: float,
+                    fres: FloatArray | None) -> Callable[[FloatArray], FloatArray] | None:
+    """The sweeps' far_update for this outer iteration (`_far_correction`), or None.
+
+    pos: (M, 3) tracers where the far field was frozen; residual and fres (F,): the
+    largest and the fiber residuals of the last fresh evaluation (fres None at the first
+    outer iteration). Off while FAR_MESH_CELL is 0 or the residual is at most
+    FAR_MESH_ABOVE; with FAR_MESH_LAGGING > 0 only the fibers above FAR_MESH_LAGGING x
+    the median residual get it (at the first outer iteration all, when FAR_MESH_FIRST).
+    """
+    if FAR_MESH_CELL <= 0 or residual <= FAR_MESH_ABOVE:
+        return None
+    mask = None
+    if FAR_MESH_LAGGING > 0:
+        if fres is None:
+            if not FAR_MESH_FIRST:
+                return None
+        else:
+            chosen = fres > FAR_MESH_LAGGING * float(np.median(fres))
+            log.debug("split: particle-mesh correction on %d fibers", int(chosen.sum()))
+            if not chosen.any():
+                return None
+            mask = chosen[system.node_fiber]
+    return _far_correction(tracers, pos, q, FAR_MESH_CELL, mask)
 
 
 def _swinging(step: FloatArray, step_prev: FloatArray) -> NDArray[np.bool_]:

@@ -1,4 +1,5 @@
 import logging
+import math
 import re
 
 import numpy as np
@@ -452,13 +453,14 @@ def test_plasma_stiffness_is_q_rho_over_eps0_of_the_binned_charge():
 
 
 def test_split_with_far_field_updates_between_sweeps_reaches_the_monolithic_minimum(caplog, monkeypatch):
-    # the particle-mesh correction of the frozen far field (off by default), used at every
+    # the particle-mesh correction of the frozen far field, given to all fibers at every
     # outer iteration (not only above FAR_MESH_ABOVE): it vanishes at the fixed point, so
     # the same minimum
     import hairfield.charged as ch
 
     monkeypatch.setattr(ch, "FAR_MESH_ABOVE", 0.0)
     monkeypatch.setattr(ch, "FAR_MESH_CELL", 5e-3)
+    monkeypatch.setattr(ch, "FAR_MESH_LAGGING", 0.0)  # all fibers
     s, tm, ref = _straight_tress_and_its_minimum(8)
     with caplog.at_level(logging.DEBUG, logger="hairfield.charged"):
         r = solve_charged(s, tm, coupling="split", method="direct", tolerance=3e-8, max_outer=200, inner="sweeps")
@@ -493,6 +495,39 @@ def test_far_correction_is_zero_where_frozen_and_follows_the_coulomb_change():
     m = len(tm.charges)
     change = q[:m, None] * (_direct(pos[m:], q[m:], pos[:m]) - _direct(pos0[m:], q[m:], pos0[:m]))
     np.testing.assert_allclose(update(pos), tm.to_nodes(change), rtol=0.05, atol=0.05 * np.abs(change).max())
+
+
+def test_far_correction_only_on_the_lagging_fibers(monkeypatch):
+    # FAR_MESH_LAGGING: the correction on the fibers above that multiple of the median
+    # residual only, the others keep their frozen far field (zero correction)
+    import hairfield.charged as ch
+
+    s = _tress(4, segments=10, length="5 cm")
+    tm = tracer_map_for_system(s, line_density=LAMBDA, tracer_density=330)
+    nodes, _ = s.positions(s.rest_theta)
+    pos0 = tm.positions(nodes)
+    q = tm.charges
+    pos = pos0 + np.array([2e-3, 0.0, 0.0]) * (np.asarray(tm.fiber) == 0)[:, None]  # fiber 0 moves
+    full = ch._far_correction(tm, pos0, q, 5e-3)(pos)
+    assert np.abs(full).max() > 0
+    fres = np.array([1e-3, 1e-5, 2e-5, 1e-5])
+    monkeypatch.setattr(ch, "FAR_MESH_CELL", 5e-3)
+    monkeypatch.setattr(ch, "FAR_MESH_ABOVE", 1e-4)
+    monkeypatch.setattr(ch, "FAR_MESH_LAGGING", 10.0)
+    part = ch._far_update_for(s, tm, pos0, q, 1e-3, fres)(pos)
+    on = s.node_fiber == 0
+    assert np.abs(full[~on]).max() > 0  # fiber 0's move changes the field on the others too
+    np.testing.assert_array_equal(part[on], full[on])
+    np.testing.assert_array_equal(part[~on], 0.0)
+    # none lagging, converged far enough, or the first outer iteration without FAR_MESH_FIRST
+    assert ch._far_update_for(s, tm, pos0, q, 1e-3, np.full(4, 1e-5)) is None
+    assert ch._far_update_for(s, tm, pos0, q, 1e-5, fres) is None
+    monkeypatch.setattr(ch, "FAR_MESH_FIRST", False)
+    assert ch._far_update_for(s, tm, pos0, q, math.inf, None) is None
+    monkeypatch.setattr(ch, "FAR_MESH_FIRST", True)
+    np.testing.assert_array_equal(ch._far_update_for(s, tm, pos0, q, math.inf, None)(pos), full)
+    monkeypatch.setattr(ch, "FAR_MESH_CELL", 0.0)
+    assert ch._far_update_for(s, tm, pos0, q, 1e-3, fres) is None
 
 
 def _direct(src, q, at):

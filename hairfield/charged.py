@@ -888,8 +888,7 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
             sw = solve_sweeps(system, coul.tracers, theta, close, dead_loads=dead, barrier=barrier, regularisation=a,
                               t_ref=t_ref, tolerance=inner_tol_outer, max_iterations=max_iterations,
                               max_sweeps=MAX_SWEEPS, charges=q, spring=springs,
-                              far_update=_far_update_for(system, coul.tracers, pos, q, residual,
-                                                          fres if outer > 1 else None),
+                              far_update=_far_update_for(coul.tracers, pos, q, residual, fres if outer > 1 else None),
                               max_far_updates=FAR_MESH_UPDATES or None)
             eq = EquilibriumResult(success=sw.success, message=sw.message, nit=sw.nit, nfev=sw.nfev,
                                    residual=float(sw.fiber_residual.max()), energy=sw.energy, theta=sw.theta,
@@ -1014,7 +1013,7 @@ FAR_MESH_MARGIN = 0.03
 
 
 def _far_correction(tracers: Any, pos0: FloatArray, q: FloatArray, cell: float,
-                    node_mask: NDArray[np.bool_] | None = None) -> Callable[[FloatArray], FloatArray]:
+                    fibers: NDArray[np.bool_] | None = None) -> Callable[[FloatArray], FloatArray]:
     """far_update(pos) -> (N, 3) node forces q (E_pm(pos) at pos - E_pm(pos0) at pos0) for `solve_sweeps`.
 
     The frozen far field is a dead load: between full evaluations it misses how the
@@ -1022,23 +1021,24 @@ def _far_correction(tracers: Any, pos0: FloatArray, q: FloatArray, cell: float,
     sliding off it). The change of the coarse particle-mesh field (`ParticleMesh`) from
     the frozen configuration pos0 (M, 3), on a grid of `cell` (m) around it, adds it
     between sweeps. It vanishes where pos = pos0, so the fixed point (the equilibrium)
-    is the same. node_mask (N,): only these nodes get it (the others: zero).
+    is the same. fibers (F,): only these fibers get it (it is interpolated at their
+    tracers only; the other nodes get zero).
     """
     from .particlemesh import ParticleMesh
 
     pm = ParticleMesh(pos0.min(axis=0) - FAR_MESH_MARGIN, pos0.max(axis=0) + FAR_MESH_MARGIN, cell)
-    e0 = pm.field(pos0, q)
+    at = slice(None) if fibers is None else np.flatnonzero(fibers[np.asarray(tracers.fiber)])
+    e0 = pm.field(pos0, q, at=pos0[at])
 
     def update(pos: FloatArray) -> FloatArray:
-        f = np.asarray(tracers.to_nodes(q[:, None] * (pm.field(pos, q) - e0)))
-        if node_mask is not None:
-            f[~node_mask] = 0.0
-        return f
+        f = np.zeros_like(pos)
+        f[at] = q[at, None] * (pm.field(pos, q, at=pos[at]) - e0)
+        return np.asarray(tracers.to_nodes(f))
 
     return update
 
 
-def _far_update_for(system: RodSystem, tracers: Any, pos: FloatArray, q: FloatArray, residual: float,
+def _far_update_for(tracers: Any, pos: FloatArray, q: FloatArray, residual: float,
                     fres: FloatArray | None) -> Callable[[FloatArray], FloatArray] | None:
     """The sweeps' far_update for this outer iteration (`_far_correction`), or None.
 
@@ -1050,18 +1050,13 @@ def _far_update_for(system: RodSystem, tracers: Any, pos: FloatArray, q: FloatAr
     """
     if FAR_MESH_CELL <= 0 or residual <= FAR_MESH_ABOVE:
         return None
-    mask = None
-    if FAR_MESH_LAGGING > 0:
-        if fres is None:
-            if not FAR_MESH_FIRST:
-                return None
-        else:
-            chosen = fres > FAR_MESH_LAGGING * float(np.median(fres))
-            log.debug("split: particle-mesh correction on %d fibers", int(chosen.sum()))
-            if not chosen.any():
-                return None
-            mask = chosen[system.node_fiber]
-    return _far_correction(tracers, pos, q, FAR_MESH_CELL, mask)
+    if FAR_MESH_LAGGING <= 0 or (fres is None and FAR_MESH_FIRST):
+        return _far_correction(tracers, pos, q, FAR_MESH_CELL)
+    if fres is None:
+        return None
+    chosen = fres > FAR_MESH_LAGGING * float(np.median(fres))
+    log.debug("split: particle-mesh correction on %d fibers", int(chosen.sum()))
+    return _far_correction(tracers, pos, q, FAR_MESH_CELL, chosen) if chosen.any() else None
 
 
 def _swinging(step: FloatArray, step_prev: FloatArray) -> NDArray[np.bool_]:

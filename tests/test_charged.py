@@ -514,25 +514,24 @@ def test_far_correction_only_on_the_lagging_fibers(monkeypatch):
     monkeypatch.setattr(ch, "FAR_MESH_CELL", 5e-3)
     monkeypatch.setattr(ch, "FAR_MESH_ABOVE", 1e-4)
     monkeypatch.setattr(ch, "FAR_MESH_LAGGING", 10.0)
-    part = ch._far_update_for(s, tm, pos0, q, 1e-3, fres)(pos)
+    part = ch._far_update_for(tm, pos0, q, 1e-3, fres)(pos)
     on = s.node_fiber == 0
     assert np.abs(full[~on]).max() > 0  # fiber 0's move changes the field on the others too
     np.testing.assert_array_equal(part[on], full[on])
     np.testing.assert_array_equal(part[~on], 0.0)
     # none lagging, converged far enough, or the first outer iteration without FAR_MESH_FIRST
-    assert ch._far_update_for(s, tm, pos0, q, 1e-3, np.full(4, 1e-5)) is None
-    assert ch._far_update_for(s, tm, pos0, q, 1e-5, fres) is None
+    assert ch._far_update_for(tm, pos0, q, 1e-3, np.full(4, 1e-5)) is None
+    assert ch._far_update_for(tm, pos0, q, 1e-5, fres) is None
     monkeypatch.setattr(ch, "FAR_MESH_FIRST", False)
-    assert ch._far_update_for(s, tm, pos0, q, math.inf, None) is None
+    assert ch._far_update_for(tm, pos0, q, math.inf, None) is None
     monkeypatch.setattr(ch, "FAR_MESH_FIRST", True)
-    np.testing.assert_array_equal(ch._far_update_for(s, tm, pos0, q, math.inf, None)(pos), full)
+    np.testing.assert_array_equal(ch._far_update_for(tm, pos0, q, math.inf, None)(pos), full)
     monkeypatch.setattr(ch, "FAR_MESH_CELL", 0.0)
-    assert ch._far_update_for(s, tm, pos0, q, 1e-3, fres) is None
+    assert ch._far_update_for(tm, pos0, q, 1e-3, fres) is None
 
 
 def _direct(src, q, at):
-    from hairfield.coulomb import K_COULOMB
+    """(K, 3) bare Coulomb field of charges q at src, at the points `at` (direct sum)."""
+    from hairfield.coulomb import evaluate
 
-    d = at[:, None] - src[None]
-    r = np.linalg.norm(d, axis=2)
-    return K_COULOMB * np.einsum("ijk,j->ik", d / r[..., None] ** 3, q)
+    return evaluate(src, q, at, method="direct", regularisation=0.0)[1]

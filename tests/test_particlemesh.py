@@ -1,14 +1,13 @@
 import numpy as np
 import pytest
 
-from hairfield.coulomb import K_COULOMB
+from hairfield.coulomb import K_COULOMB, evaluate
 from hairfield.particlemesh import ParticleMesh
 
 
 def _direct_field(src, q, at):
-    d = at[:, None] - src[None]
-    r = np.linalg.norm(d, axis=2)
-    return K_COULOMB * np.einsum("ijk,j->ik", d / r[..., None] ** 3, q)
+    """(K, 3) bare Coulomb field at `at` by the direct sum (`hairfield.coulomb`, tested there)."""
+    return evaluate(src, q, at, method="direct", regularisation=0.0)[1]
 
 
 def _cloud():

@@ -888,8 +888,10 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
             sw = solve_sweeps(system, coul.tracers, theta, close, dead_loads=dead, barrier=barrier, regularisation=a,
                               t_ref=t_ref, tolerance=inner_tol_outer, max_iterations=max_iterations,
                               max_sweeps=MAX_SWEEPS, charges=q, spring=springs,
-                              far_update=_far_update_for(coul.tracers, pos, q, residual, fres if outer > 1 else None),
-                              max_far_updates=FAR_MESH_UPDATES or None)
+                              max_far_updates=FAR_MESH_UPDATES or None,
+                              **{"far_grid" if FAR_MESH_IN_SOLVE else "far_update":
+                                 (_far_grid_for if FAR_MESH_IN_SOLVE else _far_update_for)(
+                                     coul.tracers, pos, q, residual, fres if outer > 1 else None)})
             eq = EquilibriumResult(success=sw.success, message=sw.message, nit=sw.nit, nfev=sw.nfev,
                                    residual=float(sw.fiber_residual.max()), energy=sw.energy, theta=sw.theta,
                                    nodes=sw.nodes, frames=sw.frames, fiber_residual=sw.fiber_residual,
@@ -1010,6 +1012,9 @@ FAR_MESH_LAGGING = 10.0
 FAR_MESH_FIRST = False
 #: margin of its grid around the tracers, m
 FAR_MESH_MARGIN = 0.03
+#: the correction as a potential inside the chosen fibers' minimisation
+#: (`hairfield.closepairs.FarGrid`) instead of a dead load refreshed between sweeps
+FAR_MESH_IN_SOLVE = True
 
 
 def _far_correction(tracers: Any, pos0: FloatArray, q: FloatArray, cell: float,
@@ -1038,25 +1043,49 @@ def _far_correction(tracers: Any, pos0: FloatArray, q: FloatArray, cell: float,
     return update
 
 
-def _far_update_for(tracers: Any, pos: FloatArray, q: FloatArray, residual: float,
-                    fres: FloatArray | None) -> Callable[[FloatArray], FloatArray] | None:
-    """The sweeps' far_update for this outer iteration (`_far_correction`), or None.
+def _far_fibers(residual: float, fres: FloatArray | None, n_fibers: int) -> NDArray[np.bool_] | None:
+    """(F,) the fibers that get the particle-mesh correction this outer iteration, or None.
 
-    pos: (M, 3) tracers where the far field was frozen; residual and fres (F,): the
-    largest and the fiber residuals of the last fresh evaluation (fres None at the first
-    outer iteration). Off while FAR_MESH_CELL is 0 or the residual is at most
-    FAR_MESH_ABOVE; with FAR_MESH_LAGGING > 0 only the fibers above FAR_MESH_LAGGING x
-    the median residual get it (at the first outer iteration all, when FAR_MESH_FIRST).
+    residual and fres (F,): the largest and the fiber residuals of the last fresh
+    evaluation (fres None at the first outer iteration). None while FAR_MESH_CELL is 0
+    or the residual is at most FAR_MESH_ABOVE; with FAR_MESH_LAGGING > 0 the fibers
+    above FAR_MESH_LAGGING x the median residual (at the first outer iteration all,
+    when FAR_MESH_FIRST; else none).
     """
     if FAR_MESH_CELL <= 0 or residual <= FAR_MESH_ABOVE:
         return None
     if FAR_MESH_LAGGING <= 0 or (fres is None and FAR_MESH_FIRST):
-        return _far_correction(tracers, pos, q, FAR_MESH_CELL)
+        return np.ones(n_fibers, dtype=bool)
     if fres is None:
         return None
     chosen = fres > FAR_MESH_LAGGING * float(np.median(fres))
     log.debug("split: particle-mesh correction on %d fibers", int(chosen.sum()))
-    return _far_correction(tracers, pos, q, FAR_MESH_CELL, chosen) if chosen.any() else None
+    return chosen if chosen.any() else None
+
+
+def _far_update_for(tracers: Any, pos: FloatArray, q: FloatArray, residual: float,
+                    fres: FloatArray | None) -> Callable[[FloatArray], FloatArray] | None:
+    """The sweeps' far_update for this outer iteration (`_far_correction` on `_far_fibers`), or None.
+
+    pos: (M, 3) tracers where the far field was frozen; residual, fres as `_far_fibers`.
+    """
+    chosen = _far_fibers(residual, fres, len(tracers.offsets) - 1)
+    if chosen is None:
+        return None
+    return _far_correction(tracers, pos, q, FAR_MESH_CELL, None if chosen.all() else chosen)
+
+
+def _far_grid_for(tracers: Any, pos: FloatArray, q: FloatArray, residual: float,
+                  fres: FloatArray | None) -> Any:
+    """The sweeps' far_grid for this outer iteration (`hairfield.closepairs.FarGrid` on `_far_fibers`), or None."""
+    from .closepairs import FarGrid
+    from .particlemesh import ParticleMesh
+
+    chosen = _far_fibers(residual, fres, len(tracers.offsets) - 1)
+    if chosen is None:
+        return None
+    pm = ParticleMesh(pos.min(axis=0) - FAR_MESH_MARGIN, pos.max(axis=0) + FAR_MESH_MARGIN, FAR_MESH_CELL)
+    return FarGrid(pm, pos, q, chosen, np.asarray(tracers.fiber))
 
 
 def _swinging(step: FloatArray, step_prev: FloatArray) -> NDArray[np.bool_]:

@@ -539,17 +539,29 @@ def _run_lbfgs(fun, converged_at, callback, z0, rest, scale, system, t_ref, stat
     from scipy.optimize import minimize
 
     status = 0
-    if converged_at(z0):
-        res_x, nit, msg = z0, 0, "initial guess is an equilibrium"
-    else:
+    nit = 0
+    res_x, msg = z0, "initial guess is an equilibrium"
+    for restart in range(LBFGS_RESTARTS + 1):
+        if converged_at(res_x) or nit >= max_iterations:
+            break
+        if restart:
+            log.debug("L-BFGS-B stopped (%s) at residual %.2e: restart %d with fresh memory", msg,
+                      float(fiber_residual(system, state["last"][1], t_ref).max()), restart)  # type: ignore[index]
+        g_before = np.asarray(state["last"][1])  # type: ignore[index]
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
             res = minimize(
-                fun, z0, jac=True, method="L-BFGS-B", callback=callback,
-                options={"maxiter": max_iterations, "maxfun": 4 * max_iterations + 20, "maxcor": 20,
+                fun, res_x, jac=True, method="L-BFGS-B", callback=callback,
+                options={"maxiter": max_iterations - nit, "maxfun": 4 * (max_iterations - nit) + 20, "maxcor": 20,
                          "ftol": 0.0, "gtol": 0.0},
             )
-        res_x, nit, msg, status = res.x, int(res.nit), str(res.message), int(res.status)
+        res_x, msg, status = np.asarray(res.x), str(res.message), int(res.status)
+        nit += int(res.nit)
+        converged_at(res_x)
+        if status == 1 or not np.isfinite(res.fun) or res.nit == 0:
+            break  # a limit, or no step at all: a restart would not help
+        if np.abs(state["last"][1]).max() >= np.abs(g_before).max():  # type: ignore[index]
+            break
     z = np.asarray(res_x)
     converged_at(z)
     _, g, e, nodes, frames, etot = state["last"]  # type: ignore[misc]
@@ -573,6 +585,14 @@ def _run_lbfgs(fun, converged_at, callback, z0, rest, scale, system, t_ref, stat
         energy=float(etot), theta=rest + z.reshape(-1, 3) / scale, nodes=nodes, frames=frames, fiber_residual=fres,
         stop=stop,
     )
+
+
+#: scipy's L-BFGS-B is restarted with fresh memory at most this many times when it stops
+#: short of the tolerance without hitting a limit. Why: with ftol = 0 the C version
+#: (scipy >= 1.15) stops at the first iteration that does not lower the energy
+#: (scipy issue #23161); scipy 1.18.1 stopped the 10-fiber sprung tress of
+#: test_closepairs at a residual of 1.88e-8 against the tolerance 1e-8
+LBFGS_RESTARTS = 3
 
 
 # ----------------------------------------------------------------------------- per-fiber L-BFGS

@@ -6,7 +6,10 @@ import pytest
 from hairfield.charged import NearField, _total_residual
 from hairfield.closepairs import (
     CloseList,
+    FarGrid,
     Springs,
+    _grid_terms,
+    _GridPotential,
     fiber_adjacency,
     fiber_colouring,
     pair_distance,
@@ -14,7 +17,6 @@ from hairfield.closepairs import (
     self_forces,
     solve_sweeps,
 )
-from hairfield.closepairs import FarGrid, _grid_terms, _GridPotential
 from hairfield.coulomb import DEFAULT_REGULARISATION, K_COULOMB, evaluate
 from hairfield.layouts import system_for_scene
 from hairfield.material import from_scene

@@ -1013,8 +1013,16 @@ FAR_MESH_FIRST = False
 #: margin of its grid around the tracers, m
 FAR_MESH_MARGIN = 0.03
 #: the correction as a potential inside the chosen fibers' minimisation
-#: (`hairfield.closepairs.FarGrid`) instead of a dead load refreshed between sweeps
-FAR_MESH_IN_SOLVE = True
+#: (`hairfield.closepairs.FarGrid`: the grid field of the other fibers, followed as the
+#: fiber moves) instead of a dead load refreshed between sweeps. Off: on the 4,096 x 100
+#: stand-in at 4x the paper's charge (FMM 1e-3, twelfth session, one run each, after 11
+#: outer iterations: largest residual, median, fibers above 1e-3) it gave 1.38e-2,
+#: 1.9e-4, 269 against 2.6e-3, 7.8e-5, 69 with the dead load (roots seed 0) and 8.4e-3,
+#: 1.6e-4, 198 against 5.2e-3, 8.3e-5, 89 (seed 1). Likely why: a fiber alone among
+#: frozen neighbours of like charge is pushed out harder the further out it goes (a
+#: negative stiffness), which the collective response of the hair, absent from a frozen
+#: grid, would balance
+FAR_MESH_IN_SOLVE = False
 
 
 def _far_correction(tracers: Any, pos0: FloatArray, q: FloatArray, cell: float,

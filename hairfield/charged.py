@@ -879,6 +879,8 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
         inner_tol *= min(1.0, max(ratio, INNER_RATIO_FLOOR))
         if sweep_loads is not None:
             barrier, frozen = sweep_loads
+            far = (_far_grid_for if FAR_MESH_IN_SOLVE else _far_update_for)(coul.tracers, pos, q, residual,
+                                                                            fres if outer > 1 else None)
             dead = f_far_nodes.copy()
             for p in frozen:
                 dead -= p(nodes)[1]
@@ -888,10 +890,8 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
             sw = solve_sweeps(system, coul.tracers, theta, close, dead_loads=dead, barrier=barrier, regularisation=a,
                               t_ref=t_ref, tolerance=inner_tol_outer, max_iterations=max_iterations,
                               max_sweeps=MAX_SWEEPS, charges=q, spring=springs,
-                              max_far_updates=FAR_MESH_UPDATES or None,
-                              **{"far_grid" if FAR_MESH_IN_SOLVE else "far_update":
-                                 (_far_grid_for if FAR_MESH_IN_SOLVE else _far_update_for)(
-                                     coul.tracers, pos, q, residual, fres if outer > 1 else None)})
+                              far_update=None if FAR_MESH_IN_SOLVE else far,
+                              far_grid=far if FAR_MESH_IN_SOLVE else None, max_far_updates=FAR_MESH_UPDATES or None)
             eq = EquilibriumResult(success=sw.success, message=sw.message, nit=sw.nit, nfev=sw.nfev,
                                    residual=float(sw.fiber_residual.max()), energy=sw.energy, theta=sw.theta,
                                    nodes=sw.nodes, frames=sw.frames, fiber_residual=sw.fiber_residual,

@@ -540,7 +540,7 @@ def _run_lbfgs(fun, converged_at, callback, z0, rest, scale, system, t_ref, stat
 
     status = 0
     nit = 0
-    res_x, msg = z0, "initial guess is an equilibrium"
+    res_x, msg = z0, "initial guess is an equilibrium" if converged_at(z0) else "no iterations allowed"
     for restart in range(LBFGS_RESTARTS + 1):
         if converged_at(res_x) or nit >= max_iterations:
             break
@@ -588,10 +588,11 @@ def _run_lbfgs(fun, converged_at, callback, z0, rest, scale, system, t_ref, stat
 
 
 #: scipy's L-BFGS-B is restarted with fresh memory at most this many times when it stops
-#: short of the tolerance without hitting a limit. Why: with ftol = 0 the C version
-#: (scipy >= 1.15) stops at the first iteration that does not lower the energy
-#: (scipy issue #23161); scipy 1.18.1 stopped the 10-fiber sprung tress of
-#: test_closepairs at a residual of 1.88e-8 against the tolerance 1e-8
+#: short of the tolerance without hitting a limit, while the gradient falls. Why: with
+#: ftol = 0 the C version (scipy >= 1.15) stops at the first iteration that does not
+#: lower the energy (scipy issue #23161); with scipy 1.18.1 the staggered coupling of
+#: test_charged's small tress stopped at a residual of 1.05e-8 against its tolerance
+#: of 1e-8, and converges with the restarts (measured, twelfth session)
 LBFGS_RESTARTS = 3
 
 

@@ -299,3 +299,35 @@ def test_per_fiber_method_is_refused_for_loads_it_cannot_compile(draped):
         solve_equilibrium(system, method="newton")
     with pytest.raises(ValueError, match="workers"):
         solve_equilibrium(system, potentials=pots, workers=0)
+
+
+def test_lbfgsb_that_stops_short_is_restarted_with_fresh_memory(monkeypatch):
+    # scipy's L-BFGS-B stopping short of the tolerance without reaching a limit (its C
+    # version does so with ftol = 0 at an iteration that lowers the energy by nothing,
+    # scipy issue #23161) is restarted from where it stopped while the gradient falls
+    # (`LBFGS_RESTARTS`). Here every call is cut to 2 iterations and reported as such a stop
+    import scipy.optimize
+
+    import hairfield.statics as st
+
+    real = scipy.optimize.minimize
+    calls = []
+
+    def short(*args, **kwargs):
+        kwargs["options"] = dict(kwargs["options"], maxiter=2)
+        r = real(*args, **kwargs)
+        r.status = 0
+        calls.append(int(r.nit))
+        return r
+
+    monkeypatch.setattr(scipy.optimize, "minimize", short)
+    monkeypatch.setattr(st, "LBFGS_RESTARTS", 200)
+    r = solve_equilibrium(cantilever(50), tolerance=1e-8, method="chunks")
+    assert r.success and len(calls) > 2 and r.nit == sum(calls)
+    ref = solve_equilibrium(cantilever(50), tolerance=1e-10, method="fibers")
+    np.testing.assert_allclose(r.nodes, ref.nodes, atol=1e-6 * np.abs(ref.nodes).max())
+    calls.clear()
+    monkeypatch.setattr(st, "LBFGS_RESTARTS", 0)
+    with pytest.warns(ConvergenceWarning, match="not converged"):
+        r = solve_equilibrium(cantilever(50), tolerance=1e-8, method="chunks")
+    assert calls == [2] and r.stop == "no descent"

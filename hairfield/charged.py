@@ -879,8 +879,7 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
         inner_tol *= min(1.0, max(ratio, INNER_RATIO_FLOOR))
         if sweep_loads is not None:
             barrier, frozen = sweep_loads
-            far = (_far_grid_for if FAR_MESH_IN_SOLVE else _far_update_for)(coul.tracers, pos, q, residual,
-                                                                            fres if outer > 1 else None)
+
             dead = f_far_nodes.copy()
             for p in frozen:
                 dead -= p(nodes)[1]
@@ -890,8 +889,8 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
             sw = solve_sweeps(system, coul.tracers, theta, close, dead_loads=dead, barrier=barrier, regularisation=a,
                               t_ref=t_ref, tolerance=inner_tol_outer, max_iterations=max_iterations,
                               max_sweeps=MAX_SWEEPS, charges=q, spring=springs,
-                              far_update=None if FAR_MESH_IN_SOLVE else far,
-                              far_grid=far if FAR_MESH_IN_SOLVE else None, max_far_updates=FAR_MESH_UPDATES or None)
+                              far_update=_far_update_for(coul.tracers, pos, q, residual, fres if outer > 1 else None),
+                              max_far_updates=FAR_MESH_UPDATES or None)
             eq = EquilibriumResult(success=sw.success, message=sw.message, nit=sw.nit, nfev=sw.nfev,
                                    residual=float(sw.fiber_residual.max()), energy=sw.energy, theta=sw.theta,
                                    nodes=sw.nodes, frames=sw.frames, fiber_residual=sw.fiber_residual,
@@ -1012,17 +1011,6 @@ FAR_MESH_LAGGING = 10.0
 FAR_MESH_FIRST = False
 #: margin of its grid around the tracers, m
 FAR_MESH_MARGIN = 0.03
-#: the correction as a potential inside the chosen fibers' minimisation
-#: (`hairfield.closepairs.FarGrid`: the grid field of the other fibers, followed as the
-#: fiber moves) instead of a dead load refreshed between sweeps. Off: on the 4,096 x 100
-#: stand-in at 4x the paper's charge (FMM 1e-3, twelfth session, one run each, after 11
-#: outer iterations: largest residual, median, fibers above 1e-3) it gave 1.38e-2,
-#: 1.9e-4, 269 against 2.6e-3, 7.8e-5, 69 with the dead load (roots seed 0) and 8.4e-3,
-#: 1.6e-4, 198 against 5.2e-3, 8.3e-5, 89 (seed 1). Likely why: a fiber alone among
-#: frozen neighbours of like charge is pushed out harder the further out it goes (a
-#: negative stiffness), which the collective response of the hair, absent from a frozen
-#: grid, would balance
-FAR_MESH_IN_SOLVE = False
 
 
 def _far_correction(tracers: Any, pos0: FloatArray, q: FloatArray, cell: float,
@@ -1081,19 +1069,6 @@ def _far_update_for(tracers: Any, pos: FloatArray, q: FloatArray, residual: floa
     if chosen is None:
         return None
     return _far_correction(tracers, pos, q, FAR_MESH_CELL, None if chosen.all() else chosen)
-
-
-def _far_grid_for(tracers: Any, pos: FloatArray, q: FloatArray, residual: float,
-                  fres: FloatArray | None) -> Any:
-    """The sweeps' far_grid for this outer iteration (`hairfield.closepairs.FarGrid` on `_far_fibers`), or None."""
-    from .closepairs import FarGrid
-    from .particlemesh import ParticleMesh
-
-    chosen = _far_fibers(residual, fres, len(tracers.offsets) - 1)
-    if chosen is None:
-        return None
-    pm = ParticleMesh(pos.min(axis=0) - FAR_MESH_MARGIN, pos.max(axis=0) + FAR_MESH_MARGIN, FAR_MESH_CELL)
-    return FarGrid(pm, pos, q, chosen, np.asarray(tracers.fiber))
 
 
 def _swinging(step: FloatArray, step_prev: FloatArray) -> NDArray[np.bool_]:

@@ -44,8 +44,6 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
-from .head import tricubic_at
-
 log = logging.getLogger(__name__)
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -66,13 +64,11 @@ def near_pairs_fiber(f, n0, nodes, forces, near, tp):  # type: ignore[no-untyped
     """Close-pair and self Coulomb energy of fiber f: add its forces to forces (n, 3); return (energy, work).
 
     near = (True, tr_off (F+1,), tr_node (M,), tr_t (M,), tr_q (M,), p_off (M+1,),
-    p_idx (P,), tr_fiber (M,), pos (M, 3), a, k, self, *far grid): tracer i of fiber f lies at
+    p_idx (P,), tr_fiber (M,), pos (M, 3), a, k, self): tracer i of fiber f lies at
     (1 - t_i) x_k + t_i x_(k+1), k = tr_node[i] (global node index, n0 = the fiber's
     first); its partners on other fibers are p_idx[p_off[i]:p_off[i+1]] (global tracer
     indices, both directions stored), held at their positions pos. With self, every
     pair of the fiber's own tracers counts too (all of them, not only close ones).
-    far grid = (fibers (F,) bool, origin, spacing, phi, lin) of a `FarGrid` (fibers
-    empty: none): the fibers it marks add its energy (`_grid_terms`).
     work = -sum_m F_m . (x_m - x_0) of these forces, as
     `hairfield.scalp.barrier_fiber` returns it. tp (n_tracers_f, 6) receives the
     fiber's tracer positions (columns 0-2) and the forces on them (3-5).
@@ -126,9 +122,6 @@ def near_pairs_fiber(f, n0, nodes, forces, near, tp):  # type: ignore[no-untyped
         tp[li, 3] += qi * fx
         tp[li, 4] += qi * fy
         tp[li, 5] += qi * fz
-    grid_on = near[12]
-    if grid_on.shape[0] > 0 and grid_on[f]:
-        energy += _grid_terms(t0, nt, tp, tr_q, near[13], near[14], near[15], near[16])
     work = 0.0
     for li in range(nt):
         i = t0 + li
@@ -146,32 +139,6 @@ def near_pairs_fiber(f, n0, nodes, forces, near, tp):  # type: ignore[no-untyped
         forces[k + 1, 2] += t * fz
         work -= fx * (tp[li, 0] - nodes[0, 0]) + fy * (tp[li, 1] - nodes[0, 1]) + fz * (tp[li, 2] - nodes[0, 2])
     return energy, work
-
-
-@numba.njit(cache=True, inline="always")
-def _grid_terms(t0, nt, tp, q, origin, spacing, phi, lin):  # type: ignore[no-untyped-def]
-    """Energy sum_i q_i (phi(p_i) - lin_i[:3] . p_i - lin_i[3]) of a fiber's tracers; forces added to tp.
-
-    phi: the tricubic (C^1) interpolant of a potential grid (`hairfield.head.tricubic_at`)
-    with corner origin (3,) and spacing (3,); tracers t0 .. t0 + nt at tp[:, :3]
-    (`FarGrid`).
-    """
-    c = np.empty(3)
-    idx = np.empty(3, dtype=np.int64)
-    t = np.empty(3)
-    inside = np.empty(3, dtype=np.bool_)
-    w = np.empty((3, 4))
-    dw = np.empty((3, 4))
-    energy = 0.0
-    for li in range(nt):
-        i = t0 + li
-        d, gx, gy, gz = tricubic_at(tp[li, :3], origin, spacing, phi, c, idx, t, inside, w, dw)
-        qi = q[i]
-        energy += qi * (d - lin[i, 0] * tp[li, 0] - lin[i, 1] * tp[li, 1] - lin[i, 2] * tp[li, 2] - lin[i, 3])
-        tp[li, 3] -= qi * (gx - lin[i, 0])
-        tp[li, 4] -= qi * (gy - lin[i, 1])
-        tp[li, 5] -= qi * (gz - lin[i, 2])
-    return energy
 
 
 @numba.njit(cache=True, inline="always")
@@ -257,92 +224,7 @@ def no_near_pairs() -> tuple[Any, ...]:
     """The `near` argument of `hairfield.statics._lbfgs_fibers` for "no close pairs"."""
     i1 = np.zeros(1, dtype=np.int64)
     f1 = np.zeros(1)
-    return (False, i1, i1, f1, f1, i1, i1, i1, np.zeros((1, 3)), 0.0, 0.0, False, *NO_GRID)
-
-
-#: the far-grid entries of the `near` argument (`near_pairs_fiber`) for "no far grid"
-NO_GRID = (np.zeros(0, dtype=np.bool_), np.zeros(3), np.ones(3), np.zeros((2, 2, 2)), np.zeros((1, 4)))
-
-
-class FarGrid:
-    """The change of a frozen far field as a potential on the tracers of some fibers.
-
-    U = sum_i q_i (phi(p_i) - g_i . p_i - c_i) over the tracers i of the chosen fibers,
-    with phi the tricubic interpolant of the potential grid (V; `ParticleMesh`) of the
-    charges of the other fibers, and g_i = grad phi_0(p0_i), c_i = phi_0(p0_i) - g_i . p0_i
-    taken from that grid in the frozen configuration p0 (M, 3). Its force
-    q_i (E(p_i) - E_0(p0_i)) vanishes at the frozen configuration, so added to the frozen
-    far field (a dead load) it leaves the fixed point as it is, and inside a fiber's
-    minimisation it gives the change of the field of the hair around it as the fiber
-    moves through it (the dead load alone does not). The chosen fibers' own charges are
-    left out of the grid: frozen, a fiber's own smoothed charge would push it away from
-    where it was (on an 8-fiber tress with every fiber chosen, the split coupling did not
-    converge in 200 outer iterations; measured). `refresh` deposits the charges where
-    they are now and recomputes phi; g and c stay.
-
-    Parameters
-    ----------
-    mesh : hairfield.particlemesh.ParticleMesh
-    pos0 : (M, 3) float64
-        Frozen tracer positions, m.
-    charges : (M,) float64
-        Tracer charges, C.
-    fibers : (F,) bool
-        The fibers that feel it (and whose charges are not on the grid).
-    tracer_fiber : (M,) int64
-        Fiber of every tracer.
-    """
-
-    def __init__(self, mesh: Any, pos0: FloatArray, charges: FloatArray, fibers: NDArray[np.bool_],
-                 tracer_fiber: IntArray) -> None:
-        from .head import _tricubic
-
-        self.mesh = mesh
-        self.charges = np.ascontiguousarray(charges, dtype=np.float64)
-        self.fibers = np.ascontiguousarray(fibers, dtype=np.bool_)
-        self.origin = np.ascontiguousarray(mesh.lower, dtype=np.float64)
-        self.spacing = np.full(3, float(mesh.h))
-        chosen = self.fibers[np.asarray(tracer_fiber)]
-        self.sources = np.where(chosen, 0.0, self.charges)
-        self.phi = mesh.potential_grid(pos0, self.sources)
-        self.lin = np.zeros((len(pos0), 4))
-        at = np.flatnonzero(chosen)
-        d, g = np.empty(len(at)), np.empty((len(at), 3))
-        _tricubic(np.ascontiguousarray(pos0[at]), self.origin, self.spacing, self.phi, d, g)
-        self.lin[at, :3] = g
-        self.lin[at, 3] = d - np.einsum("ij,ij->i", g, pos0[at])
-
-    def refresh(self, pos: FloatArray) -> None:
-        """Recompute phi from the charges at pos (M, 3), in place."""
-        self.phi[...] = self.mesh.potential_grid(pos, self.sources)
-
-    def near_args(self) -> tuple[Any, ...]:
-        """Its entries of the `near` argument of `near_pairs_fiber`."""
-        return (self.fibers, self.origin, self.spacing, self.phi, self.lin)
-
-    def tracer_terms(self, pos: FloatArray, tracers: IntArray) -> tuple[float, FloatArray]:
-        """Energy (J) and gradient (K, 3) of the tracers `tracers` (K,) at pos (K, 3); every one counts."""
-        from .head import _tricubic
-
-        d, g = np.empty(len(pos)), np.empty((len(pos), 3))
-        _tricubic(np.ascontiguousarray(pos, dtype=np.float64), self.origin, self.spacing, self.phi, d, g)
-        q, lin = self.charges[tracers], self.lin[tracers]
-        energy = float(q @ (d - np.einsum("ij,ij->i", lin[:, :3], pos) - lin[:, 3]))
-        return energy, q[:, None] * (g - lin[:, :3])
-
-
-class _GridPotential:
-    """A `FarGrid` on the nodes of some fibers (the clump finish): (nodes) -> (energy, gradient)."""
-
-    def __init__(self, grid: FarGrid, sub_map: Any, tracers: IntArray, mine: NDArray[np.bool_]) -> None:
-        # tracers (K,): the global indices of sub_map's tracers; mine (K,): those of marked fibers
-        self.grid, self.map, self.tracers, self.mine = grid, sub_map, tracers, mine
-
-    def __call__(self, nodes: FloatArray) -> tuple[float, FloatArray]:
-        pos = self.map.positions(nodes)
-        g = np.zeros_like(pos)
-        energy, g[self.mine] = self.grid.tracer_terms(pos[self.mine], self.tracers[self.mine])
-        return energy, np.asarray(self.map.to_nodes(g))
+    return (False, i1, i1, f1, f1, i1, i1, i1, np.zeros((1, 3)), 0.0, 0.0, False)
 
 
 def tracer_segments(system: Any, tracers: Any) -> tuple[IntArray, FloatArray]:
@@ -677,7 +559,7 @@ class Springs:
 
 
 def _clump(system, tracers, fibers, close, theta, nodes, frames, pos, q, a, dead, barrier, t_ref, tolerance,  # type: ignore[no-untyped-def]
-           max_iterations, spring=None, far_grid=None):
+           max_iterations, spring=None):
     """Minimise `fibers` as one problem (L-BFGS), everything else held; updates the arrays in place.
 
     Their mutual close pairs and every pair inside each of them are exact and move; their
@@ -705,9 +587,6 @@ def _clump(system, tracers, fibers, close, theta, nodes, frames, pos, q, a, dead
     pots = [near] if barrier is None else [near, _restricted(barrier, ns, system.n_nodes)]
     if spring is not None:
         pots.append(spring.restrict(ns))
-    if far_grid is not None and far_grid.fibers[fibers].any():
-        mine = far_grid.fibers[np.asarray(tracers.fiber)[tr]]
-        pots.append(_GridPotential(far_grid, sub_map, tr, mine))
     t_sub = t_ref[fibers]
     r = _minimise(sub, dead[ns], theta[js], tolerance, max_iterations, pots, t_ref=t_sub)
     theta[js], nodes[ns], frames[js] = r.theta, r.nodes, r.frames
@@ -734,7 +613,6 @@ def solve_sweeps(
     spring: Springs | None = None,
     far_update: Callable[[FloatArray], FloatArray] | None = None,
     max_far_updates: int | None = None,
-    far_grid: FarGrid | None = None,
 ) -> SweepResult:
     """Minimise rods + dead loads + head barrier + exact close-pair Coulomb energy by coloured sweeps.
 
@@ -776,9 +654,6 @@ def solve_sweeps(
         fiber is then measured again with its new loads.
     max_far_updates : int, optional
         At most this many far-field updates (default: after every sweep but the last).
-    far_grid : FarGrid, optional
-        The far field's change as a potential in the energy of the fibers it marks
-        (`FarGrid`); refreshed (`FarGrid.refresh`) where `far_update` would be called.
     """
     from .coulomb import K_COULOMB
     from .statics import NO_SPRINGS, _barrier_args, _lbfgs_fibers, _run_packets
@@ -796,8 +671,7 @@ def solve_sweeps(
     pos = np.ascontiguousarray(tracers.positions(nodes))
     q = np.ascontiguousarray(tracers.charges if charges is None else charges, dtype=np.float64)
     near = (True, np.asarray(tracers.offsets, dtype=np.int64), tr_node, np.ascontiguousarray(tr_t), q, p_off, p_idx,
-            tr_fiber, pos, float(regularisation), float(K_COULOMB), True,
-            *(NO_GRID if far_grid is None else far_grid.near_args()))
+            tr_fiber, pos, float(regularisation), float(K_COULOMB), True)
     energy = np.zeros(nf)
     fres = np.full(nf, np.inf)
     nit = np.zeros(nf, dtype=np.int64)
@@ -855,13 +729,9 @@ def solve_sweeps(
         # a few hundred fibers were left to solve (measured, README)
         refresh(close.touched(solved))
         history.append(total_energy())
-        if ((far_update is not None or far_grid is not None) and sweeps < max_sweeps
-                and (max_far_updates is None or updates < max_far_updates)):
+        if far_update is not None and sweeps < max_sweeps and (max_far_updates is None or updates < max_far_updates):
             # new loads for all fibers: a new energy (and history); the pair energies stay
-            if far_update is not None:
-                loads[2][:] = dead0 + far_update(pos)
-            if far_grid is not None:
-                far_grid.refresh(pos)
+            loads[2][:] = dead0 + far_update(pos)
             run(every, 0)
             updates += 1
             history = [total_energy()]
@@ -876,7 +746,7 @@ def solve_sweeps(
             # sweeps (two fibers hanging side by side along their length): solve them together
             clumped = np.flatnonzero(todo).astype(np.int64)
             _clump(system, tracers, clumped, close, theta, nodes, frames, pos, q, a, loads[2], barrier,
-                   t_ref, tolerance, max_iterations, spring, far_grid)
+                   t_ref, tolerance, max_iterations, spring)
             refresh(close.touched(clumped))
             history.append(total_energy())
             todo = fres > tolerance

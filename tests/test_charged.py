@@ -461,7 +461,6 @@ def test_split_with_far_field_updates_between_sweeps_reaches_the_monolithic_mini
     monkeypatch.setattr(ch, "FAR_MESH_ABOVE", 0.0)
     monkeypatch.setattr(ch, "FAR_MESH_CELL", 5e-3)
     monkeypatch.setattr(ch, "FAR_MESH_LAGGING", 0.0)  # all fibers
-    monkeypatch.setattr(ch, "FAR_MESH_IN_SOLVE", False)  # as dead loads
     s, tm, ref = _straight_tress_and_its_minimum(8)
     with caplog.at_level(logging.DEBUG, logger="hairfield.charged"):
         r = solve_charged(s, tm, coupling="split", method="direct", tolerance=3e-8, max_outer=200, inner="sweeps")
@@ -470,30 +469,6 @@ def test_split_with_far_field_updates_between_sweeps_reaches_the_monolithic_mini
     assert updates and max(updates) >= 1 and max(updates) <= ch.FAR_MESH_UPDATES
     np.testing.assert_allclose(r.equilibrium.nodes, ref.equilibrium.nodes, atol=1e-5)
     assert r.energy_monotone  # each stretch between updates lowered its energy
-
-
-def test_split_with_the_far_grid_in_the_sweeps_reaches_the_monolithic_minimum(caplog, monkeypatch):
-    # the particle-mesh correction as a potential inside the sweeps (`FarGrid`), on every
-    # other fiber at every outer iteration: the same minimum
-    import hairfield.charged as ch
-    import hairfield.closepairs as cp
-
-    monkeypatch.setattr(ch, "FAR_MESH_IN_SOLVE", True)
-    monkeypatch.setattr(ch, "_far_fibers", lambda residual, fres, n: np.arange(n) % 2 == 0)
-    grids = []
-    real = cp.FarGrid.__init__
-
-    def spy(self, *args, **kwargs):
-        real(self, *args, **kwargs)
-        grids.append(self)
-
-    monkeypatch.setattr(cp.FarGrid, "__init__", spy)
-    s, tm, ref = _straight_tress_and_its_minimum(8)
-    r = solve_charged(s, tm, coupling="split", method="direct", tolerance=3e-8, max_outer=200, inner="sweeps")
-    assert r.success and r.criterion == "torque residual"
-    assert len(grids) >= 2 and all(np.abs(g.lin).max() > 0 and np.abs(g.phi).max() > 0 for g in grids)
-    np.testing.assert_allclose(r.equilibrium.nodes, ref.equilibrium.nodes, atol=1e-5)
-    assert r.energy_monotone
 
 
 def test_far_correction_is_zero_where_frozen_and_follows_the_coulomb_change():

@@ -6,10 +6,7 @@ import pytest
 from hairfield.charged import NearField, _total_residual
 from hairfield.closepairs import (
     CloseList,
-    FarGrid,
     Springs,
-    _grid_terms,
-    _GridPotential,
     fiber_adjacency,
     fiber_colouring,
     pair_distance,
@@ -46,22 +43,17 @@ def _all_pairs_of_own_fibers(tm):
     return np.concatenate(out)
 
 
-@pytest.mark.parametrize(("curl", "clump", "spring", "grid"),
-                         [(False, False, False, False), (True, False, False, False), (False, True, False, False),
-                          (False, False, True, False), (False, True, True, False), (False, False, False, True),
-                          (False, True, False, True)])
-def test_sweeps_reach_the_minimum_of_the_coupled_inner_problem(curl, clump, spring, grid, monkeypatch, caplog):
+@pytest.mark.parametrize(("curl", "clump", "spring"),
+                         [(False, False, False), (True, False, False), (False, True, False), (False, False, True),
+                          (False, True, True)])
+def test_sweeps_reach_the_minimum_of_the_coupled_inner_problem(curl, clump, spring, monkeypatch, caplog):
     # 30x the paper's charge on a small tress: close pairs within 3 mm between fibers and every
     # pair inside a fiber exact, a frozen far field as dead loads. The coloured sweeps must end
     # where one L-BFGS problem over all fibers (NearField over the same pairs) ends; with
     # clump, the fibers left after CLUMP_AFTER sweeps are finished as one problem; with
     # spring, proximal springs on the nodes (compiled in the sweeps, `Springs` in the clump
     # and in the reference) pull towards anchors 1 mm aside (straight fibers: curled, the
-    # springs give this tress two minima 1.8 mm apart, and the sweeps found the other one);
-    # with grid, a `FarGrid` frozen with the tress 4 mm aside acts on all fibers but one,
-    # with a tenth of that one's charge on its grid (compiled in the sweeps,
-    # `_GridPotential` in the clump and in the reference; with all of it, it moves the
-    # tress by 1.4 cm, and the sweeps and the reference found different minima).
+    # springs give this tress two minima 1.8 mm apart, and the sweeps found the other one).
     import hairfield.closepairs as cp
 
     monkeypatch.setattr(cp, "CLUMP_MAX", 64 if clump else 0)
@@ -84,17 +76,6 @@ def test_sweeps_reach_the_minimum_of_the_coupled_inner_problem(curl, clump, spri
         k = np.linspace(2e-6, 2e-5, s.n_nodes)
         springs = Springs(k, nodes + np.array([0.0, 1e-3, 0.0]))
         pots.append(springs)
-    far_grid = None
-    if grid:
-        from hairfield.particlemesh import ParticleMesh
-
-        frozen = pos + np.array([4e-3, 0.0, 0.0])
-        marked = np.arange(s.n_fibers) != 3
-        far_grid = FarGrid(ParticleMesh(frozen.min(axis=0) - 0.02, frozen.max(axis=0) + 0.02, 2e-3), frozen,
-                           tm.charges, marked, tm.fiber)
-        far_grid.phi *= 0.1  # potentials and their gradients are linear in the charge
-        far_grid.lin *= 0.1
-        pots.append(_GridPotential(far_grid, tm, np.arange(len(pos)), marked[tm.fiber]))
     # the reference at 3e-8: scipy 1.18.1's L-BFGS-B found no lower energy beyond 1.88e-8 on
     # the sprung tress (restarted, `LBFGS_RESTARTS`); at 2e-7 m below, that does not matter
     ref = solve_equilibrium(s, external_forces=dead, tolerance=3e-8, potentials=pots, chunk=None,
@@ -103,10 +84,9 @@ def test_sweeps_reach_the_minimum_of_the_coupled_inner_problem(curl, clump, spri
     t_ref = reference_torque(s, s.gravity_forces() + dead)
     with caplog.at_level(logging.DEBUG, logger="hairfield.closepairs"):
         sw = solve_sweeps(s, tm, s.rest_theta, close, dead_loads=dead, barrier=None, regularisation=A, t_ref=t_ref,
-                          tolerance=1e-8, max_iterations=3000, max_sweeps=200, spring=springs, far_grid=far_grid,
-                          max_far_updates=0)
+                          tolerance=1e-8, max_iterations=3000, max_sweeps=200, spring=springs)
     assert sw.success, sw.message
-    if spring or grid:  # the springs (the grid) matter: without them the minimum lies elsewhere
+    if spring:  # the springs matter: without them the minimum lies elsewhere
         free = solve_equilibrium(s, external_forces=dead, tolerance=1e-8, potentials=[exact], chunk=None,
                                  max_iterations=5000)
         assert np.abs(free.nodes - ref.nodes).max() > 1e-4
@@ -297,65 +277,3 @@ def test_far_updates_between_sweeps_reach_the_equilibrium_of_the_field_they_foll
     else:
         assert sw.far_updates == limit
         assert np.abs(sw.nodes - ref.nodes).max() > 1e-2 * moved
-
-
-def _far_grid_case():
-    # a 4-fiber tress and a charged cluster 5 cm aside, frozen; the cluster then moves 1 cm closer
-    from hairfield.particlemesh import ParticleMesh
-
-    s = _tress(4, segments=10, curl=False)
-    tm = tracer_map_for_system(s, line_density=LAMBDA, tracer_density=330)
-    nodes, _ = s.positions(s.rest_theta)
-    m = len(tm.charges)
-    rng = np.random.default_rng(5)
-    cluster = rng.normal(size=(200, 3)) * 3e-3 + nodes.mean(axis=0) + np.array([0.05, 0.0, 0.0])
-    pos0 = np.vstack([tm.positions(nodes), cluster])
-    q = np.concatenate([tm.charges, np.full(len(cluster), 50 * tm.charges[0])])
-    fiber = np.concatenate([tm.fiber, np.full(len(cluster), 2)])  # the cluster: on the unmarked fiber's grid
-    marked = np.array([True, True, False, True])
-    pm = ParticleMesh(pos0.min(axis=0) - 0.02, pos0.max(axis=0) + 0.02, 4e-3)
-    return tm, m, pos0, q, fiber, marked, FarGrid(pm, pos0, q, marked, fiber)
-
-
-def test_far_grid_vanishes_where_frozen_and_follows_the_coulomb_change():
-    # FarGrid's force -grad U = q (E(p) - E_0(p0)): zero at the frozen configuration; after a
-    # refresh with the cluster moved, the change of the Coulomb field at the tress (the
-    # direct sum of hairfield.coulomb) to the grid's accuracy; nothing on unmarked fibers,
-    # and the marked fibers' own charges are not on the grid
-    tm, m, pos0, q, fiber, marked, fg = _far_grid_case()
-    on = np.flatnonzero(marked[tm.fiber])
-    _, g = fg.tracer_terms(pos0[on], on)
-    assert np.abs(g).max() <= 1e-9 * np.abs(q[on, None] * fg.lin[on, :3]).max()
-    pos = pos0.copy()
-    pos[m:, 0] -= 0.01
-    fg.refresh(pos)
-    _, g = fg.tracer_terms(pos[on], on)
-    e1 = evaluate(pos[m:], q[m:], targets=pos[:m], method="direct", regularisation=0.0)[1]
-    e0 = evaluate(pos0[m:], q[m:], targets=pos0[:m], method="direct", regularisation=0.0)[1]
-    change = q[on, None] * (e1 - e0)[on]
-    np.testing.assert_allclose(-g, change, rtol=0.05, atol=0.05 * np.abs(change).max())
-    assert np.all(fg.lin[~marked[fiber]] == 0.0)
-    np.testing.assert_array_equal(fg.sources, np.where(marked[fiber], 0.0, q))
-
-
-def test_far_grid_energy_gradient_and_the_compiled_terms_agree():
-    # the gradient of U is its finite difference (central, 1 um), and the compiled
-    # `_grid_terms` of the sweeps gives the same energy and forces as `tracer_terms`
-    tm, m, pos0, q, fiber, marked, fg = _far_grid_case()
-    rng = np.random.default_rng(2)
-    pos = pos0[:m] + rng.normal(size=(m, 3)) * 2e-3
-    t0, t1 = tm.offsets[1], tm.offsets[2]  # fiber 1 (marked)
-    idx = np.arange(t0, t1)
-    energy, g = fg.tracer_terms(pos[idx], idx)
-    h = 1e-6
-    for i in (0, len(idx) // 2, len(idx) - 1):
-        for c in range(3):
-            dp = np.zeros((len(idx), 3))
-            dp[i, c] = h
-            fd = (fg.tracer_terms(pos[idx] + dp, idx)[0] - fg.tracer_terms(pos[idx] - dp, idx)[0]) / (2 * h)
-            assert fd == pytest.approx(g[i, c], rel=1e-4, abs=1e-6 * np.abs(g).max())
-    tp = np.zeros((len(idx), 6))
-    tp[:, :3] = pos[idx]
-    e_c = _grid_terms(t0, len(idx), tp, q, *fg.near_args()[1:])
-    assert e_c == pytest.approx(energy, rel=1e-12, abs=1e-12 * abs(energy))
-    np.testing.assert_allclose(tp[:, 3:], -g, rtol=1e-12, atol=1e-12 * np.abs(g).max())

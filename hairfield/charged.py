@@ -879,7 +879,6 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
         inner_tol *= min(1.0, max(ratio, INNER_RATIO_FLOOR))
         if sweep_loads is not None:
             barrier, frozen = sweep_loads
-
             dead = f_far_nodes.copy()
             for p in frozen:
                 dead -= p(nodes)[1]

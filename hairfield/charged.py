@@ -1038,36 +1038,25 @@ def _far_correction(tracers: Any, pos0: FloatArray, q: FloatArray, cell: float,
     return update
 
 
-def _far_fibers(residual: float, fres: FloatArray | None, n_fibers: int) -> NDArray[np.bool_] | None:
-    """(F,) the fibers that get the particle-mesh correction this outer iteration, or None.
+def _far_update_for(tracers: Any, pos: FloatArray, q: FloatArray, residual: float,
+                    fres: FloatArray | None) -> Callable[[FloatArray], FloatArray] | None:
+    """The sweeps' far_update for this outer iteration (`_far_correction`), or None.
 
-    residual and fres (F,): the largest and the fiber residuals of the last fresh
-    evaluation (fres None at the first outer iteration). None while FAR_MESH_CELL is 0
-    or the residual is at most FAR_MESH_ABOVE; with FAR_MESH_LAGGING > 0 the fibers
-    above FAR_MESH_LAGGING x the median residual (at the first outer iteration all,
-    when FAR_MESH_FIRST; else none).
+    pos: (M, 3) tracers where the far field was frozen; residual and fres (F,): the
+    largest and the fiber residuals of the last fresh evaluation (fres None at the first
+    outer iteration). Off while FAR_MESH_CELL is 0 or the residual is at most
+    FAR_MESH_ABOVE; with FAR_MESH_LAGGING > 0 only the fibers above FAR_MESH_LAGGING x
+    the median residual get it (at the first outer iteration all, when FAR_MESH_FIRST).
     """
     if FAR_MESH_CELL <= 0 or residual <= FAR_MESH_ABOVE:
         return None
     if FAR_MESH_LAGGING <= 0 or (fres is None and FAR_MESH_FIRST):
-        return np.ones(n_fibers, dtype=bool)
+        return _far_correction(tracers, pos, q, FAR_MESH_CELL)
     if fres is None:
         return None
     chosen = fres > FAR_MESH_LAGGING * float(np.median(fres))
     log.debug("split: particle-mesh correction on %d fibers", int(chosen.sum()))
-    return chosen if chosen.any() else None
-
-
-def _far_update_for(tracers: Any, pos: FloatArray, q: FloatArray, residual: float,
-                    fres: FloatArray | None) -> Callable[[FloatArray], FloatArray] | None:
-    """The sweeps' far_update for this outer iteration (`_far_correction` on `_far_fibers`), or None.
-
-    pos: (M, 3) tracers where the far field was frozen; residual, fres as `_far_fibers`.
-    """
-    chosen = _far_fibers(residual, fres, len(tracers.offsets) - 1)
-    if chosen is None:
-        return None
-    return _far_correction(tracers, pos, q, FAR_MESH_CELL, None if chosen.all() else chosen)
+    return _far_correction(tracers, pos, q, FAR_MESH_CELL, chosen) if chosen.any() else None
 
 
 def _swinging(step: FloatArray, step_prev: FloatArray) -> NDArray[np.bool_]:

@@ -1,6 +1,7 @@
 # hairfield: two commands on a fresh machine.
 #   make demo   build .venv (Python from .python-version), install, run the default scene
 #   make test   same environment, then the whole test suite
+# (the versions installed are those in constraints.txt; `make constraints` refreshes them)
 SHELL := /bin/bash
 PYVER := $(shell cat .python-version)
 VENV := .venv
@@ -13,18 +14,26 @@ PYTEST_ARGS ?=
 find_python = $(shell (command -v pyenv >/dev/null 2>&1 && pyenv which python 2>/dev/null) \
 	|| command -v python$(PYVER) 2>/dev/null || command -v python3 2>/dev/null)
 
-.PHONY: demo test venv clean check lint bench
+.PHONY: demo test venv clean check lint bench constraints
 
 venv: $(STAMP)
 
-$(STAMP): pyproject.toml .python-version
+$(STAMP): pyproject.toml .python-version constraints.txt
 	@py="$(find_python)"; \
 	if [ -z "$$py" ]; then echo "error: no Python $(PYVER) found (install it, e.g. 'pyenv install $(PYVER)')" >&2; exit 2; fi; \
 	ver=$$("$$py" -c 'import sys; print("%d.%d" % sys.version_info[:2])'); \
 	if [ "$$ver" != "$(PYVER)" ]; then echo "error: $$py is Python $$ver, .python-version asks for $(PYVER)" >&2; exit 2; fi; \
 	if [ ! -x $(PY) ]; then echo "creating $(VENV) with $$py ($$ver)"; "$$py" -m venv $(VENV); fi
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e ".[fem,dev,usd]"
+	$(PY) -m pip install --quiet -e ".[fem,dev,usd]" -c constraints.txt
+	@touch $(STAMP)
+
+# The newest versions the registry serves, written to constraints.txt; run `make test` next
+# and commit both only if it passes.
+constraints: $(STAMP)
+	$(PY) -m pip install --quiet --upgrade --upgrade-strategy eager -e ".[fem,dev,usd]"
+	@{ sed -n '/^#/p' constraints.txt; $(PY) -m pip freeze --exclude-editable | grep -v '^setuptools=='; } > constraints.txt.new
+	@mv constraints.txt.new constraints.txt
 	@touch $(STAMP)
 
 demo: $(STAMP)

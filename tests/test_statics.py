@@ -198,9 +198,12 @@ def test_subsystem_of_scattered_fibers_solves_like_the_whole():
     sc = load_scene({"hair": {"layout": "tress", "count": 5, "length": "10 cm", "segments": 20, "direction": [1, 0, 0],
                               "curl": {"radius": "4 mm", "pitch": "2 cm"}}})
     s = system_for_scene(sc, from_scene(0.65, sc.material))[1]
-    whole = solve_equilibrium(s, tolerance=1e-9)
+    # 3e-9: the five fibers solved together stop at 1.6e-9 (L-BFGS-B finds no lower energy
+    # there: "ABNORMAL" with scipy 1.18.1), which a tolerance of 1e-9 reported as not converged
+    whole = solve_equilibrium(s, tolerance=3e-9)
     sub, js, ns = _subsystem_of(s, np.array([3, 0]))
-    part = solve_equilibrium(sub, tolerance=1e-9)
+    part = solve_equilibrium(sub, tolerance=3e-9)
+    assert whole.success and part.success
     np.testing.assert_allclose(part.nodes, whole.nodes[ns], atol=1e-9)
     np.testing.assert_allclose(sub.rest_theta, s.rest_theta[js])
 

@@ -26,6 +26,7 @@ def test_bench_rod_coarse_converges_at_second_order():
 
     r = bench_rod.run("coarse")
     assert all(x["converged"] for x in r["single"])
+    assert all(v["converged"] for v in r["references"].values()), r["references"]
     assert r["rate"] > 1.8
     at100 = next(x for x in r["single"] if x["segments"] == 100)
     # the goal is 5e-4 of the length at 3 nodes/cm; this curly, horizontal 30 cm fiber (the hardest

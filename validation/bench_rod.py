@@ -43,23 +43,28 @@ def _system(count: int, segments: int, direction=(1.0, 0.0, 0.0), curl=True):
 def run(resolution: str = "coarse") -> dict:
     full = resolution == "full"
     seg_list = [10, 20, 30, 50, 100, 200, 400] if full or resolution == "medium" else [10, 20, 50, 100]
-    tol = 1e-9
-    ref = solve_equilibrium(_system(1, 1600), tolerance=tol)
+    # references at 1e-8: at 1e-9 the curly 1,600-segment fiber stops at 3.8e-9 (L-BFGS-B's
+    # relative-reduction test, scipy 1.18.1), far below what moves a tip at 100 segments
+    tol = 1e-8
+    refs = {}
+    ref = refs["curly"] = solve_equilibrium(_system(1, 1600), tolerance=tol)
     ref_tip = ref.nodes[-1]
     rows = []
     for n in seg_list:
         s = _system(1, n)
-        solve_equilibrium(s, tolerance=tol)  # warm (numba cache, imports)
+        solve_equilibrium(s, tolerance=1e-7)  # warm (numba cache, imports)
         dt, r = _timed(lambda s=s: solve_equilibrium(s, tolerance=1e-7), repeat=5)
         err = float(np.linalg.norm(r.nodes[-1] - ref_tip)) / 0.30
         rows.append({"segments": n, "nodes_per_cm": (n + 1) / 30, "seconds": dt, "iterations": r.nit,
                      "tip_error_rel": err, "converged": r.success})
     # a straight horizontal fiber at 100 segments against 1600, same measure
-    sref = solve_equilibrium(_system(1, 1600, curl=False), tolerance=tol).nodes[-1]
+    refs["straight"] = solve_equilibrium(_system(1, 1600, curl=False), tolerance=tol)
+    sref = refs["straight"].nodes[-1]
     s100 = solve_equilibrium(_system(1, 100, curl=False), tolerance=1e-7).nodes[-1]
     straight = {"segments": 100, "tip_error_rel": float(np.linalg.norm(s100 - sref)) / 0.30}
     # the curly fiber hanging from its root (the paper's tress), same measure
-    href = solve_equilibrium(_system(1, 1600, direction=(0.0, 0.0, -1.0)), tolerance=tol).nodes[-1]
+    refs["hanging"] = solve_equilibrium(_system(1, 1600, direction=(0.0, 0.0, -1.0)), tolerance=tol)
+    href = refs["hanging"].nodes[-1]
     h100 = solve_equilibrium(_system(1, 100, direction=(0.0, 0.0, -1.0)), tolerance=1e-7).nodes[-1]
     hanging = {"segments": 100, "tip_error_rel": float(np.linalg.norm(h100 - href)) / 0.30}
     ns = np.array([r["segments"] for r in rows], float)
@@ -75,6 +80,7 @@ def run(resolution: str = "coarse") -> dict:
     tress_h = _system(300, 100, direction=(1.0, 0.0, 0.0))
     t_h, rh = _timed(lambda: solve_equilibrium(tress_h), repeat=2)
     out = {"single": rows, "rate": rate, "reference_segments": 1600, "straight": straight, "hanging": hanging,
+           "references": {k: {"converged": v.success, "residual": v.residual} for k, v in refs.items()},
            "tress": {"seconds": t_batched, "iterations": rb.nit, "converged": rb.success,
                      "per_fiber_loop_seconds": t_loop,
                      "horizontal_seconds": t_h, "horizontal_iterations": rh.nit, "horizontal_converged": rh.success}}

@@ -47,6 +47,7 @@ check: $(STAMP)
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check hairfield tests validation
+	$(VENV)/bin/mypy
 
 bench: $(STAMP)
 	$(PY) validation/bench_rod.py

@@ -52,7 +52,7 @@ import time
 import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 from numpy.typing import NDArray
@@ -356,7 +356,7 @@ def solve_charged(
             elif coupling in ("split", "auto"):
                 small = len(coul.charges) <= AUTO_DIRECT_FINISH_MAX
                 split_state: dict[str, Any] = {}
-                eq, outer, residual, force_change, crit, ok, hist = _split(
+                eq, outer, residual, force_change, crit, ok, hist = _split(  # type: ignore[no-untyped-call]
                     system, coul, theta, grav, tolerance, max_iterations, max_outer, near_radius, potentials,
                     histories, stall_exit=coupling == "auto",
                     stall_limit=2 if small else SPLIT_STALL_LIMIT_LARGE, group_size=group_size,
@@ -366,7 +366,7 @@ def solve_charged(
                 energies.extend(hist)
                 if (coupling == "auto" and not ok and not small and crit in ("stalled", "max_iterations")
                         and "t_ref" in split_state):
-                    eq2, residual2, ok2, n_local = _local_finish(system, coul, eq, grav, potentials, tolerance,
+                    eq2, residual2, ok2, n_local = _local_finish(system, coul, eq, grav, potentials, tolerance,  # type: ignore[no-untyped-call]
                                                                  max_iterations, split_state)
                     if residual2 < residual:
                         eq, residual, ok, theta = eq2, residual2, ok2, eq2.theta
@@ -393,7 +393,7 @@ def solve_charged(
                     ok = eq.success
                     crit = "torque residual (split, then monolithic)" if ok else _lbfgs_stop(eq, max_iterations)
             else:
-                eq, outer, residual, force_change, crit, ok, hist = _staggered(
+                eq, outer, residual, force_change, crit, ok, hist = _staggered(  # type: ignore[no-untyped-call]
                     system, coul, theta, grav, tolerance, max_iterations, max_outer, relaxation, force_tolerance,
                     potentials, histories, on_outer=tick,
                 )
@@ -711,7 +711,7 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
     # coupled); a 1,024-fiber half scalp (18 colours) converged with sweeps in 10
     # evaluations, 16 s, and stalled coupled at 8.3e-7 (38 s); on 4,096 fibers an outer
     # iteration takes 5-10 s with sweeps against 60-90 s for the grouped coupled solve
-    sweep_loads = _sweep_loads(potentials) if inner in ("auto", "sweeps") else None
+    sweep_loads = _sweep_loads(potentials) if inner in ("auto", "sweeps") else None  # type: ignore[no-untyped-call]
     if inner == "sweeps" and sweep_loads is None:
         raise ValueError("inner = 'sweeps' needs separable potentials with at most one compiled HeadBarrier")
     undecided = inner == "auto" and system.n_fibers <= group_size and sweep_loads is not None
@@ -738,7 +738,10 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
 
     def listed_forces(pos: FloatArray) -> FloatArray:
         """(M, 3) forces on the tracers at pos from the listed pairs (as listed now)."""
-        return close.tracer_forces(pos, q, a) if close is not None else near.tracer_forces(pos)[1]
+        if close is not None:
+            return close.tracer_forces(pos, q, a)
+        assert near is not None  # listed with close at the first outer iteration
+        return cast(FloatArray, near.tracer_forces(pos)[1])
 
     def widen(fibers: NDArray[np.int64], why: str, outer: int) -> None:
         """Give `fibers` their close pairs within WIDE_FACTOR x the radius (from the next listing)."""
@@ -748,7 +751,7 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
                   WIDE_FACTOR * (radius or near_radius))
 
     for outer in range(1, max_outer + 1):
-        nodes, pos, f_full, f_nodes, forces = _full_forces(system, coul, theta, grav, potentials)
+        nodes, pos, f_full, f_nodes, forces = _full_forces(system, coul, theta, grav, potentials)  # type: ignore[no-untyped-call]
         if t_ref is None:
             t_ref = reference_torque(system, forces)
         if outer > 1:
@@ -774,7 +777,8 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
             slow = slow + 1 if residual > SPLIT_STALL_RATIO * prev_residual else 0
             scale = float(np.abs(f_nodes).max()) or 1.0
             change = float(np.abs(f_nodes - f_prev).max()) / scale
-            hist.append(float(eq.energy))  # type: ignore[union-attr]
+            assert eq is not None  # an inner solve ran at the last outer iteration
+            hist.append(float(eq.energy))
             if not np.isfinite(residual):
                 return eq, outer - 1, residual, change, "diverged", False, hist
             if residual <= tolerance:
@@ -885,6 +889,7 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
             springs = None
             if spring.any():  # anchored where the far field was frozen
                 springs = Springs(spring[system.node_fiber] * plasma_stiffness(coul.tracers, pos, q), nodes)
+            assert close is not None  # listed whenever the inner solve is swept
             sw = solve_sweeps(system, coul.tracers, theta, close, dead_loads=dead, barrier=barrier, regularisation=a,
                               t_ref=t_ref, tolerance=inner_tol_outer, max_iterations=max_iterations,
                               max_sweeps=MAX_SWEEPS, charges=q, spring=springs,
@@ -897,9 +902,10 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
             log.debug("split outer %d: %d colours, %d sweeps, %d far-field updates: %s", outer, sw.colours, sw.sweeps,
                       sw.far_updates, sw.message)
         elif system.n_fibers > group_size:
-            eq = _grouped_inner(system, coul.tracers, theta, nodes, f_far_nodes, pos, q, a, pairs,
+            eq = _grouped_inner(system, coul.tracers, theta, nodes, f_far_nodes, pos, q, a, pairs,  # type: ignore[no-untyped-call]
                                 potentials, inner_tol, max_iterations, group_size)
         else:
+            assert near is not None  # listed at the first outer iteration when close is None
             eq = solve_equilibrium(system, external_forces=f_far_nodes, theta0=theta, tolerance=inner_tol,
                                    max_iterations=max_iterations, potentials=[near, *potentials], chunk=None)
         histories.extend(sw.histories if sweep_loads is not None else [eq.history])
@@ -909,7 +915,7 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
     assert eq is not None and t_ref is not None
     # out of outer iterations: judge the state returned (one more full evaluation), so that
     # the residual reported is its own and a local finish starts from its fields
-    forces = _full_forces(system, coul, theta, grav, potentials)[4]
+    forces = _full_forces(system, coul, theta, grav, potentials)[4]  # type: ignore[no-untyped-call]
     residual, fres = _total_residual(system, theta, forces, t_ref)
     if residual > best[0]:
         # the last step made it worse (a 4,096-fiber half scalp: 1.3e-6 before its 30th and
@@ -1067,7 +1073,8 @@ def _swinging(step: FloatArray, step_prev: FloatArray) -> NDArray[np.bool_]:
     """
     dot = np.einsum("ij,ij->i", step, step_prev)
     n_now, n_prev = np.linalg.norm(step, axis=1), np.linalg.norm(step_prev, axis=1)
-    return (dot < -0.5 * n_now * n_prev) & (n_now > OSCILLATION_RATIO * n_prev) & (n_now > 1e-5)
+    swung = (dot < -0.5 * n_now * n_prev) & (n_now > OSCILLATION_RATIO * n_prev) & (n_now > 1e-5)
+    return cast(NDArray[np.bool_], swung)
 
 
 def _sweep_loads(potentials):  # type: ignore[no-untyped-def]
@@ -1173,7 +1180,7 @@ def _hysteresis_pairs(pos: FloatArray, old: NDArray[np.int64], enter: float, lea
     # `enter` so that its rounding cannot drop a pair that the cut below keeps.
     cand = (cKDTree(pos) if tree is None else tree).query_pairs(enter * (1.0 + 1e-9), output_type="ndarray")
     cand = cand.astype(np.int64)
-    new = cand[pair_distance(pos, cand) < enter]
+    new: NDArray[np.int64] = cand[pair_distance(pos, cand) < enter]
     if len(old) == 0:
         return new
     d = pair_distance(pos, old)

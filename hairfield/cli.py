@@ -75,10 +75,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ConvergenceWarning)
         if show:
-            from rich.progress import Progress
+            from rich.progress import Progress, TaskID
 
             with Progress(console=err, transient=True) as prog:
-                tasks: dict[str, int] = {}
+                tasks: dict[str, TaskID] = {}
 
                 def progress(stage: str, done: int, total: int) -> None:
                     if stage not in tasks:

@@ -38,7 +38,7 @@ import logging
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, cast
 
 import numba
 import numpy as np
@@ -259,7 +259,8 @@ def _greedy_colours(adj_off, adj, order):  # type: ignore[no-untyped-def]
 
 def pair_distance(pos: FloatArray, pairs: IntArray) -> FloatArray:
     """(P,) distances |pos[i] - pos[j]| of the pairs (P, 2), pos (M, 3), m (compiled: no (P, 3) temporaries)."""
-    return _pair_distance(np.ascontiguousarray(pos, dtype=np.float64), np.ascontiguousarray(pairs, dtype=np.int64))
+    return cast(FloatArray, _pair_distance(np.ascontiguousarray(pos, dtype=np.float64),
+                                           np.ascontiguousarray(pairs, dtype=np.int64)))
 
 
 @numba.njit(cache=True, parallel=True)
@@ -354,7 +355,7 @@ def fiber_adjacency(pairs: IntArray, tracer_fiber: IntArray, n_fibers: int,
     """
     tracer_fiber = np.ascontiguousarray(tracer_fiber, dtype=np.int64)
     p_off, p_idx = partner_lists(pairs, len(tracer_fiber)) if partners is None else partners
-    return _fiber_graph(p_off, p_idx, tracer_fiber, int(n_fibers))
+    return cast(tuple[IntArray, IntArray], _fiber_graph(p_off, p_idx, tracer_fiber, int(n_fibers)))
 
 
 def fiber_colouring(pairs: IntArray, tracer_fiber: IntArray, n_fibers: int,
@@ -377,7 +378,7 @@ def fiber_colouring(pairs: IntArray, tracer_fiber: IntArray, n_fibers: int,
     """
     adj_off, adj = fiber_adjacency(pairs, tracer_fiber, n_fibers) if adjacency is None else adjacency
     order = np.argsort(-np.diff(adj_off), kind="stable").astype(np.int64)
-    return _greedy_colours(adj_off, adj, order)
+    return cast(IntArray, _greedy_colours(adj_off, adj, order))
 
 
 def partner_lists(pairs: IntArray, n_tracers: int) -> tuple[IntArray, IntArray]:
@@ -385,7 +386,8 @@ def partner_lists(pairs: IntArray, n_tracers: int) -> tuple[IntArray, IntArray]:
     # a counting sort (compiled) in place of numpy's stable argsort of 2P keys, which took
     # 19 s per listing of 4.6e7 pairs on 65,000 fibers (measured, README); same order
     pairs = np.asarray(pairs, dtype=np.int64)
-    return _partners_csr(np.ascontiguousarray(pairs[:, 0]), np.ascontiguousarray(pairs[:, 1]), int(n_tracers))
+    return cast(tuple[IntArray, IntArray],
+                _partners_csr(np.ascontiguousarray(pairs[:, 0]), np.ascontiguousarray(pairs[:, 1]), int(n_tracers)))
 
 
 @numba.njit(cache=True, parallel=True)
@@ -448,9 +450,9 @@ class CloseList:
         """(M, 3) force on every tracer from its listed partners, N (the regularised kernel)."""
         from .coulomb import K_COULOMB
 
-        return _partner_forces(self.p_off, self.p_idx, np.ascontiguousarray(pos, dtype=np.float64),
-                               np.ascontiguousarray(charges, dtype=np.float64), float(regularisation),
-                               float(K_COULOMB))
+        return cast(FloatArray, _partner_forces(self.p_off, self.p_idx, np.ascontiguousarray(pos, dtype=np.float64),
+                                                np.ascontiguousarray(charges, dtype=np.float64),
+                                                float(regularisation), float(K_COULOMB)))
 
 
 def near_radius_for(pos: FloatArray, limit: float, per_tracer: float, sample: int = 20_000, seed: int = 0,
@@ -687,7 +689,7 @@ def solve_sweeps(
         args = (system.joint_offsets, system.segment_length, system.root_position, system.root_frame,
                 system.stiffness, system.rest_theta, loads, bar, near, t_ref, float(tolerance), int(max_iter),
                 theta, nodes, frames, energy, fres, nit, nfev, status)
-        _run_packets(_lbfgs_fibers, fibers, args, workers)
+        _run_packets(_lbfgs_fibers, fibers, args, workers)  # type: ignore[no-untyped-call]
 
     by_colour = [np.flatnonzero(colour == c).astype(np.int64) for c in range(n_col)]
     a, kc = float(regularisation), float(K_COULOMB)
@@ -745,8 +747,8 @@ def solve_sweeps(
             # the few fibers left are coupled to each other too strongly for fiber-by-fiber
             # sweeps (two fibers hanging side by side along their length): solve them together
             clumped = np.flatnonzero(todo).astype(np.int64)
-            _clump(system, tracers, clumped, close, theta, nodes, frames, pos, q, a, loads[2], barrier,
-                   t_ref, tolerance, max_iterations, spring)
+            _clump(system, tracers, clumped, close, theta, nodes, frames, pos, q, a, loads[2],  # type: ignore[no-untyped-call]
+                   barrier, t_ref, tolerance, max_iterations, spring)
             refresh(close.touched(clumped))
             history.append(total_energy())
             todo = fres > tolerance

@@ -178,7 +178,7 @@ def _direct_raw(
     out = np.empty((4, targets.shape[0]))
     old = numba.get_num_threads()
     if threads is not None:
-        numba.set_num_threads(max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS)))
+        numba.set_num_threads(max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS)))  # type: ignore[attr-defined]
     try:
         _direct_kernel(s[0], s[1], s[2], np.ascontiguousarray(charges), t[0], t[1], t[2], out)
     finally:
@@ -338,7 +338,7 @@ def _mixed_raw(
     q32 = np.ascontiguousarray(charges / qscale, dtype=np.float32)
     old = numba.get_num_threads()
     if threads is not None:
-        numba.set_num_threads(max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS)))
+        numba.set_num_threads(max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS)))  # type: ignore[attr-defined]
     try:
         _mixed_kernel(
             s[0],
@@ -647,7 +647,7 @@ def _sym_kernel(x0, x1, x2, qs, q32, lo, hi, ext, rnear, frac, a, items, acc, co
     """All work items (row group, column tile) of `items` (n, 2); thread t adds into acc[t]."""
     nb = lo.shape[1]
     for w in numba.prange(items.shape[0]):
-        t = numba.get_thread_id()
+        t = numba.get_thread_id()  # type: ignore[attr-defined]
         g0 = items[w, 0]
         c0 = items[w, 1]
         c1 = min(nb, c0 + _SYM_COLS)
@@ -719,7 +719,7 @@ def _mixed_sym_raw(
     items = items[np.argsort(items[:, 0] - items[:, 1], kind="stable")]
     old = numba.get_num_threads()
     if threads is not None:
-        numba.set_num_threads(max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS)))
+        numba.set_num_threads(max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS)))  # type: ignore[attr-defined]
     try:
         acc = np.zeros((numba.get_num_threads(), 4, npad))
         counts = np.zeros(len(items))
@@ -756,7 +756,7 @@ def _with_threads(threads: int | None, fn: Any, *args: Any) -> Any:
     if threads is None:
         return fn(*args)
     old = numba.get_num_threads()
-    numba.set_num_threads(max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS)))
+    numba.set_num_threads(max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS)))  # type: ignore[attr-defined]
     try:
         return fn(*args)
     finally:
@@ -951,7 +951,7 @@ def estimate_seconds(
     digits = -math.log10(max(min(tolerance, 1.0), 1e-15))
     c3, c6 = FMM_SECONDS_PER_POINT[3], FMM_SECONDS_PER_POINT[6]
     per_point = c3 * (c6 / c3) ** ((digits - 3.0) / 3.0)
-    return fixed + (n_sources + n_targets) * per_point
+    return float(fixed + (n_sources + n_targets) * per_point)
 
 
 def choose_method(n_sources: int, n_targets: int, tolerance: float, *, targets: bool = False) -> str:

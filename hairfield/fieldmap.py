@@ -262,12 +262,12 @@ def read_vti(path: Path) -> FieldMap:
     for da in piece.findall("PointData/DataArray"):
         raw = base64.b64decode((da.text or "").strip())
         nbytes = int(np.frombuffer(raw[:8], dtype="<u8")[0])
-        a = np.frombuffer(raw[8 : 8 + nbytes], dtype="<f8")
+        flat = np.frombuffer(raw[8 : 8 + nbytes], dtype="<f8")
         ncomp = int(da.get("NumberOfComponents", "1"))
         a = (
-            a.reshape(shape[2], shape[1], shape[0], ncomp)
+            flat.reshape(shape[2], shape[1], shape[0], ncomp)
             if ncomp > 1
-            else a.reshape(shape[2], shape[1], shape[0])
+            else flat.reshape(shape[2], shape[1], shape[0])
         )
         data[da.get("Name", "")] = a.transpose(2, 1, 0, 3) if ncomp > 1 else a.transpose(2, 1, 0)
     return FieldMap(

@@ -296,9 +296,9 @@ def read_ply(path: str | Path) -> Strands:
                     f"{path}: binary PLY with list properties in element {name!r} is not supported"
                 )
             dt = np.dtype([(p[0], bo + p[1]) for p in props])
-            arr = np.frombuffer(buf, dtype=dt, count=count, offset=pos)
+            rec = np.frombuffer(buf, dtype=dt, count=count, offset=pos)  # a structured array
             pos += dt.itemsize * count
-            data[name] = {p[0]: arr[p[0]] for p in props}
+            data[name] = {p[0]: rec[p[0]] for p in props}
     else:
         raise HairFileError(f"{path}: unknown PLY format {fmt!r}")
     if "vertex" not in data:
@@ -616,7 +616,7 @@ def _rotate(w: FloatArray) -> FloatArray:
         return np.eye(3)
     k = w / th
     kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
-    return np.eye(3) + np.sin(th) * kx + (1.0 - np.cos(th)) * (kx @ kx)
+    return np.asarray(np.eye(3) + np.sin(th) * kx + (1.0 - np.cos(th)) * (kx @ kx), dtype=np.float64)
 
 
 def to_layout(strands: Strands, spacing: float, *, segments: int | None = None) -> Layout:

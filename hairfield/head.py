@@ -26,12 +26,13 @@ box. Grids are cached on disk (`cache_dir`), keyed by the mesh content and the g
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import logging
 import os
 import time
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -662,7 +663,7 @@ def _sdf_chunk(args: tuple[FloatArray, FloatArray, IntArray]) -> FloatArray:
     d2, _, _ = igl.point_mesh_squared_distance(p, v, f)
     w = igl.fast_winding_number(v, f, p)
     d = np.sqrt(np.maximum(d2, 0.0))
-    return np.where(w > 0.5, -d, d)
+    return np.asarray(np.where(w > 0.5, -d, d), dtype=np.float64)
 
 
 def compute_sdf(
@@ -806,7 +807,8 @@ class HeadModel:
     report: MeshReport
     field: DistanceField
     name: str = "head"
-    meta: dict[str, Any] = field(default_factory=dict)
+    # dataclasses.field spelt out: the attribute `field` above shadows it in this class body
+    meta: dict[str, Any] = dataclasses.field(default_factory=dict)
 
     def signed_distance(self, points: FloatArray) -> tuple[FloatArray, FloatArray]:
         """Signed distance to the head surface and its gradient.

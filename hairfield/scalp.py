@@ -104,7 +104,7 @@ def region_mask(points: FloatArray, head: HeadModel, region: str) -> NDArray[np.
     mask = p[:, 2] >= hi[2] - b * (1.0 - 0.5 * yrel)
     if region == "half":
         mask &= p[:, 0] >= cx
-    return mask
+    return np.asarray(mask, dtype=bool)
 
 
 # ----------------------------------------------------------------------------- sampling
@@ -216,7 +216,7 @@ def blue_noise(points: FloatArray, n_keep: int, area: float) -> NDArray[np.bool_
     i, j, wgt = i[order], j[order], wgt[order]
     off = np.zeros(m + 1, dtype=np.int64)
     np.cumsum(np.bincount(i, minlength=m), out=off[1:])
-    return _eliminate(int(n_keep), off, j.astype(np.int64), wgt)
+    return np.asarray(_eliminate(int(n_keep), off, j.astype(np.int64), wgt), dtype=bool)
 
 
 @dataclass(frozen=True)

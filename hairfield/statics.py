@@ -320,10 +320,11 @@ def solve_equilibrium(
     # (measured on the half scalp: 29 of 2,048 fibers, 31 iterations, 1.6 s).
     failed = np.flatnonzero(fres > tolerance)
     if step < nf and 0 < failed.size < nf:
-        sub, js, ns = _subsystem_of(system, failed)
-        ext = None if external_forces is None else external_forces[ns]
-        r = _minimise(sub, ext, theta[js], tolerance, max_iterations, [_restricted(p, ns, nn) for p in potentials])
-        theta[js], nodes[ns], frames[js], fres[failed] = r.theta, r.nodes, r.frames, r.fiber_residual
+        sub, js_of, ns_of = _subsystem_of(system, failed)
+        ext = None if external_forces is None else external_forces[ns_of]
+        restricted = [_restricted(p, ns_of, nn) for p in potentials]
+        r = _minimise(sub, ext, theta[js_of], tolerance, max_iterations, restricted)
+        theta[js_of], nodes[ns_of], frames[js_of], fres[failed] = r.theta, r.nodes, r.frames, r.fiber_residual
         nfev += r.nfev
         log.info("retried %d fibers alone: %s", failed.size, r.message)
         stops = [r.stop]
@@ -502,6 +503,8 @@ def _minimise(  # noqa: C901 - one closure-based objective
     def fun(z: FloatArray) -> tuple[float, FloatArray]:
         th = rest + z.reshape(-1, 3) / scale
         ftot, corr, _ = total_forces(th)
+        nodes: FloatArray
+        frames: FloatArray
         if potentials:
             _, nodes, frames = state["chain"]  # type: ignore[misc]
             e, g = system.energy_gradient_at(th, nodes, frames, ftot, stiff_over_l=k_over_l)
@@ -530,7 +533,8 @@ def _minimise(  # noqa: C901 - one closure-based objective
     # L-BFGS-B's BLAS calls are level-1 on one vector: threads only add hand-off cost,
     # which on a loaded 2-core machine was measured at 150 ms per solve (against 1.6 ms).
     with _blas_controller().limit(limits=1, user_api="blas"):
-        res = _run_lbfgs(fun, converged_at, callback, z0, rest, scale, system, t_ref, state, max_iterations, tolerance)
+        res: EquilibriumResult = _run_lbfgs(  # type: ignore[no-untyped-call]
+            fun, converged_at, callback, z0, rest, scale, system, t_ref, state, max_iterations, tolerance)
     res.history = history
     return res
 
@@ -546,8 +550,8 @@ def _run_lbfgs(fun, converged_at, callback, z0, rest, scale, system, t_ref, stat
             break
         if restart:
             log.debug("L-BFGS-B stopped (%s) at residual %.2e: restart %d with fresh memory", msg,
-                      float(fiber_residual(system, state["last"][1], t_ref).max()), restart)  # type: ignore[index]
-        g_before = np.asarray(state["last"][1])  # type: ignore[index]
+                      float(fiber_residual(system, state["last"][1], t_ref).max()), restart)
+        g_before = np.asarray(state["last"][1])
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
             res = minimize(
@@ -560,11 +564,11 @@ def _run_lbfgs(fun, converged_at, callback, z0, rest, scale, system, t_ref, stat
         converged_at(res_x)
         if status == 1 or not np.isfinite(res.fun) or res.nit == 0:
             break  # a limit, or no step at all: a restart would not help
-        if np.abs(state["last"][1]).max() >= np.abs(g_before).max():  # type: ignore[index]
+        if np.abs(state["last"][1]).max() >= np.abs(g_before).max():
             break
     z = np.asarray(res_x)
     converged_at(z)
-    _, g, e, nodes, frames, etot = state["last"]  # type: ignore[misc]
+    _, g, e, nodes, frames, etot = state["last"]
     fres = fiber_residual(system, g, t_ref)
     ok = bool(fres.max() <= tolerance) if fres.size else True
     # scipy's status 1: a limit (iterations or evaluations); else (2 = abnormal line search,
@@ -581,7 +585,7 @@ def _run_lbfgs(fun, converged_at, callback, z0, rest, scale, system, t_ref, stat
         stop = "no descent"
     return EquilibriumResult(
         success=ok, message="converged" if ok else f"stopped after {nit} iterations ({msg})",
-        nit=nit, nfev=int(state["nfev"]), residual=float(fres.max()) if fres.size else 0.0,  # type: ignore[call-overload]
+        nit=nit, nfev=int(state["nfev"]), residual=float(fres.max()) if fres.size else 0.0,
         energy=float(etot), theta=rest + z.reshape(-1, 3) / scale, nodes=nodes, frames=frames, fiber_residual=fres,
         stop=stop,
     )
@@ -615,8 +619,8 @@ _STATUS_TEXT = {_MAX_ITER: "iteration limit", _LINE_SEARCH: "line search found n
 
 
 @numba.njit(cache=True)
-def _fiber_eval(x, f, n0, rest, scale, stiff_over_l, u, h, root_pos, root_frame, loads, bar, near, th, nd, fr, forces,
-                grad, g, work, tp):  # type: ignore[no-untyped-def]
+def _fiber_eval(x, f, n0, rest, scale, stiff_over_l, u, h, root_pos, root_frame, loads, bar, near, th, nd, fr, forces,  # type: ignore[no-untyped-def]
+                grad, g, work, tp):
     """Scaled energy U / u and gradient g = dU/dz / u of one fiber at z = x; returns (U / u, max |dU/dtheta|).
 
     loads = (node_mass, gravity, ext, has_ext, spring, anchor), bar = (k, delta, k_in, origin,
@@ -676,8 +680,8 @@ def _dot(a, b):  # type: ignore[no-untyped-def]
 # compiled helpers they inline from other modules (rod.chain_fiber, rod.grad_fiber,
 # scalp.barrier_fiber, head.tricubic_at, closepairs.near_pairs_fiber), clear hairfield/__pycache__/statics.*.nbi/nbc.
 @numba.njit(cache=True, nogil=True)
-def _lbfgs_fibers(fibers, joint_off, h, root_pos, root_frame, stiffness, rest_theta, loads, bar, near, t_ref_in, tol,
-                  max_iter, theta, nodes, frames, energy, fres, nit, nfev, status):  # type: ignore[no-untyped-def]
+def _lbfgs_fibers(fibers, joint_off, h, root_pos, root_frame, stiffness, rest_theta, loads, bar, near, t_ref_in, tol,  # type: ignore[no-untyped-def]
+                  max_iter, theta, nodes, frames, energy, fres, nit, nfev, status):
     """Minimise every fiber in `fibers` on its own: L-BFGS with its own memory and line search.
 
     loads = (node_mass (N,), gravity (3,), ext (N, 3) dead loads or a dummy, has_ext,
@@ -713,13 +717,13 @@ def _lbfgs_fibers(fibers, joint_off, h, root_pos, root_frame, stiffness, rest_th
         scale = np.empty((nj, 3))
         for k in range(nj):
             lk = 0.5 * h[f] if k == 0 else h[f]
-            for a in range(3):
-                sol[k, a] = stiffness[f, a] / lk
-                scale[k, a] = np.sqrt(sol[k, a] / u)
+            for ax in range(3):
+                sol[k, ax] = stiffness[f, ax] / lk
+                scale[k, ax] = np.sqrt(sol[k, ax] / u)
         x = np.empty(n)
         for k in range(nj):
-            for a in range(3):
-                x[3 * k + a] = (th[k, a] - rest[k, a]) * scale[k, a]
+            for ax in range(3):
+                x[3 * k + ax] = (th[k, ax] - rest[k, ax]) * scale[k, ax]
         xt = np.empty(n)
         g = np.empty(n)
         gt = np.empty(n)
@@ -889,7 +893,7 @@ def _solve_per_fiber(
             _barrier_args(barrier),
             no_near_pairs(), np.zeros(0),
             float(tolerance), int(max_iterations), theta, nodes, frames, energy, fres, nit, nfev, status)
-    _run_packets(_lbfgs_fibers, np.arange(nf, dtype=np.int64), args, workers, progress)
+    _run_packets(_lbfgs_fibers, np.arange(nf, dtype=np.int64), args, workers, progress)  # type: ignore[no-untyped-call]
     return theta, nodes, frames, energy, fres, nit, nfev, status
 
 

@@ -487,7 +487,7 @@ def _m2l_batch(t, srcs, s_cen, t_cen, mom, order, minus1, minus2, fact, m2l, kpt
 
 
 @numba.njit(cache=True, parallel=True, fastmath=_FLAGS, error_model="numpy")
-def _fmm(
+def _fmm(  # type: ignore[no-untyped-def]
     tasks,
     sx,
     sy,
@@ -532,7 +532,7 @@ def _fmm(
     a_scaled,
     out,
     counts,
-):  # type: ignore[no-untyped-def]
+):
     """Dual tree walk, M2L, near field, L2L and L2P for each task's target subtree.
 
     Every task owns one target subtree (`tasks`), walks it against the whole source
@@ -889,7 +889,7 @@ def _relative_cost(p: int, theta: float, near32: bool) -> float:
     """
     near = 4000.0 * (0.5 / theta) ** 2.85 * (1.0 if near32 else 3.0)
     rows = math.comb(p + 6, 6)
-    return near + 4.7 * (0.5 / theta) ** 1.6 * 300.0 * (rows + 100.0) / 562.0
+    return float(near + 4.7 * (0.5 / theta) ** 1.6 * 300.0 * (rows + 100.0) / 562.0)
 
 
 @functools.lru_cache(maxsize=256)

@@ -60,6 +60,15 @@ def point_charge_mesh(cache: Path, h: float = 0.008, R: float = 0.25, **kw: obje
     return build_mesh(spec, cache_dir=cache)
 
 
+def test_numpy_scalar_sizes_mesh_like_floats(tmp_path: Path) -> None:
+    # gmsh reads the size fields from strings, and numpy 2 writes np.float64(0.05) as
+    # "np.float64(0.05)": an outer radius from numpy arithmetic made gmsh abort the process.
+    # Separate cache folders, so that both meshes are made by gmsh.
+    a = point_charge_mesh(tmp_path / "a", h=0.02, R=0.2)
+    b = point_charge_mesh(tmp_path / "b", h=np.float64(0.02), R=np.float64(0.2))
+    assert a.cells > 0 and b.cells == a.cells
+
+
 def test_point_charge_matches_coulomb(cache: Path) -> None:
     m = point_charge_mesh(cache)
     s = solve(m, ORIGIN, Q1, degree=2)

@@ -117,7 +117,7 @@ def write_fem_files(
     if plane is not None:
         p = folder / "plane.npz"
         if phi.function_space.mesh.comm.rank == 0:
-            np.savez_compressed(p, **{k: np.asarray(v) for k, v in plane.items()})
+            np.savez_compressed(p, **{k: np.asarray(v) for k, v in plane.items()})  # type: ignore[arg-type]
         out["plane"] = p
     log.info("FEM files: %s", ", ".join(str(p) for p in out.values()))
     return out

@@ -80,7 +80,7 @@ class Patch:
         e1 /= np.linalg.norm(e1)
         e2 = np.cross(n, e1)
         o = c - 0.5 * width * (e1 + e2)
-        return Patch(tuple(o.tolist()), tuple((width * e1).tolist()), tuple((width * e2).tolist()))  # type: ignore[arg-type]
+        return Patch(tuple(o.tolist()), tuple((width * e1).tolist()), tuple((width * e2).tolist()))
 
 
 Vec3 = tuple[float, float, float]
@@ -127,7 +127,7 @@ class HeadShape:
             (0.0, 0.0, float(z1 - z0)),
             float(r),
         )
-        return HeadShape(ells, (cyl,), "parametric")  # type: ignore[arg-type]
+        return HeadShape(ells, (cyl,), "parametric")
 
     def bounds(self) -> tuple[FloatArray, FloatArray]:
         """Axis-aligned bounding box (lo, hi), m."""
@@ -478,7 +478,8 @@ def _mesh_model(gmsh: object, spec: MeshSpec, threads: int) -> int:
     vol = vols[0][1]
     model.addPhysicalGroup(3, [vol], AIR, name="air")
     bnd = model.getBoundary([(3, vol)], oriented=False)
-    outer, head = [], []
+    outer: list[int] = []
+    head: list[int] = []
     for dim, tag in bnd:
         com = np.array(occ.getCenterOfMass(dim, tag))
         bb = np.array(model.getBoundingBox(dim, tag))
@@ -516,7 +517,7 @@ def _size_and_mesh(
         d = fields.add("Distance")
         fields.setNumbers(d, "PointsList", tags)
         m = fields.add("MathEval")
-        fields.setString(m, "F", f"{h0!r}+{spec.grading!r}*F{d}")
+        fields.setString(m, "F", f"{float(h0)!r}+{float(spec.grading)!r}*F{d}")
         sizes.append(m)
 
     graded(sample_points(spec.charge_points), spec.mesh_size)
@@ -527,10 +528,12 @@ def _size_and_mesh(
         fields.setNumbers(d, "SurfacesList", head)
         fields.setNumber(d, "Sampling", 60)
         m = fields.add("MathEval")
-        fields.setString(m, "F", f"{spec.head_mesh_size!r}+{spec.grading!r}*F{d}")
+        fields.setString(m, "F", f"{float(spec.head_mesh_size)!r}+{float(spec.grading)!r}*F{d}")
         sizes.append(m)
     cap = fields.add("MathEval")
-    fields.setString(cap, "F", repr(hmax))
+    # float(): gmsh parses the string, and numpy 2 writes a scalar as "np.float64(...)",
+    # which made gmsh abort the process (an outer_size from numpy arithmetic, found by mypy)
+    fields.setString(cap, "F", repr(float(hmax)))
     sizes.append(cap)
     mn = fields.add("Min")
     fields.setNumbers(mn, "FieldsList", sizes)

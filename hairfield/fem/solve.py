@@ -481,7 +481,7 @@ def solve(
             g_form = dolfinx.fem.form(g * v * ds(OUTER))
     else:
         odofs = dolfinx.fem.locate_dofs_topological(V, fdim, ft.find(OUTER))
-        bcs.append(dolfinx.fem.dirichletbc(PETSc.ScalarType(0.0), odofs, V))
+        bcs.append(dolfinx.fem.dirichletbc(PETSc.ScalarType(0.0), odofs, V))  # type: ignore[operator]  # a scalar type, stubbed as a dtype
     head_dofs = dolfinx.fem.locate_dofs_topological(V, fdim, head_facets)
     head_bc_value = dolfinx.fem.Function(V)  # the head's Dirichlet values (at the head dofs)
     phi0_head = np.zeros(len(head_dofs))
@@ -525,7 +525,7 @@ def solve(
         with b.localForm() as bl:
             bl.array[:] = rhs_local
         dolfinx.fem.petsc.apply_lifting(b, [a_form], bcs=[bcs])
-        b.ghostUpdate(addv=PETSc.InsertMode.ADD, mode=PETSc.ScatterMode.REVERSE)
+        b.ghostUpdate(addv=PETSc.InsertMode.ADD, mode=PETSc.ScatterMode.REVERSE)  # type: ignore[arg-type]
         for bc in bcs:
             bc.set(b.array_w)
         xv = phi.x.petsc_vec
@@ -533,8 +533,8 @@ def solve(
         ksp.solve(b, xv)
         phi.x.scatter_forward()
         reason = ksp.getConvergedReason()
-        bn = b.norm()
-        rn = ksp.getResidualNorm() if solver == "cg" else _residual(A, xv, b)
+        bn = float(b.norm())  # type: ignore[arg-type]  # one norm here (the stub allows a pair)
+        rn = float(ksp.getResidualNorm()) if solver == "cg" else _residual(A, xv, b)
         b.destroy()
         return ksp.getIterationNumber(), (rn / bn if bn > 0 else rn), reason
 
@@ -550,7 +550,7 @@ def solve(
         flux_form = dolfinx.fem.form(ufl.inner(ufl.grad(phi), ufl.grad(w)) * ufl.dx)
 
         def head_q_of() -> float:
-            return EPS0 * msh.comm.allreduce(dolfinx.fem.assemble_scalar(flux_form))
+            return EPS0 * float(msh.comm.allreduce(dolfinx.fem.assemble_scalar(flux_form)))
 
         if head == "floating":
             q0 = head_q_of() - wsrc
@@ -656,23 +656,23 @@ def _ksp(comm: Any, A: Any, solver: str, rtol: float, max_iterations: int) -> An
     ksp.setOptionsPrefix(prefix)
     opts = PETSc.Options()
     if solver == "cg":
-        opts[f"{prefix}ksp_type"] = "cg"
-        opts[f"{prefix}pc_type"] = "gamg"
-        opts[f"{prefix}ksp_rtol"] = rtol
-        opts[f"{prefix}ksp_atol"] = 1e-50
-        opts[f"{prefix}ksp_max_it"] = max_iterations
-        opts[f"{prefix}ksp_norm_type"] = "unpreconditioned"
+        opts.setValue(f"{prefix}ksp_type", "cg")
+        opts.setValue(f"{prefix}pc_type", "gamg")
+        opts.setValue(f"{prefix}ksp_rtol", rtol)
+        opts.setValue(f"{prefix}ksp_atol", 1e-50)
+        opts.setValue(f"{prefix}ksp_max_it", max_iterations)
+        opts.setValue(f"{prefix}ksp_norm_type", "unpreconditioned")
     else:
-        opts[f"{prefix}ksp_type"] = "preonly"
-        opts[f"{prefix}pc_type"] = "lu"
+        opts.setValue(f"{prefix}ksp_type", "preonly")
+        opts.setValue(f"{prefix}pc_type", "lu")
         if "mumps" in _solver_types():
-            opts[f"{prefix}pc_factor_mat_solver_type"] = "mumps"
+            opts.setValue(f"{prefix}pc_factor_mat_solver_type", "mumps")
         elif comm.size > 1:
             raise ValueError("solver = 'direct' in parallel needs PETSc with MUMPS; use solver = 'cg'")
     ksp.setFromOptions()
     for k in list(opts.getAll()):
         if k.startswith(prefix):
-            del opts[k]
+            opts.delValue(k)
     return ksp
 
 

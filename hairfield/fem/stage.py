@@ -151,7 +151,7 @@ def settings(
         side = max(np.linalg.norm(patch.u), np.linalg.norm(patch.v))
         fine.append(patch.grid(max(2, int(np.ceil(side / hp)) + 1)))
     fine_pts = np.concatenate(fine, axis=0)
-    reach = [np.linalg.norm(a - center, axis=1).max() for a in (pos, fine_pts) if len(a)]
+    reach = [float(np.linalg.norm(a - center, axis=1).max()) for a in (pos, fine_pts) if len(a)]
     if hs is not None:
         lo, hi = hs.bounds()
         corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
@@ -172,7 +172,7 @@ def settings(
         )
     grading = getattr(fem, "grading", None) or DEFAULT_GRADING_STAGE
     spec = MeshSpec(
-        center=tuple(center.tolist()),  # type: ignore[arg-type]
+        center=tuple(center.tolist()),
         outer_radius=float(R),
         charge_points=pos,
         mesh_size=h,

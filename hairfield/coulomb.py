@@ -73,9 +73,11 @@ OMP_NUM_THREADS do not change it.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import time
+from collections.abc import Iterator
 from typing import Any
 
 import numba
@@ -176,14 +178,8 @@ def _direct_raw(
     s = np.ascontiguousarray(sources.T)
     t = np.ascontiguousarray(targets.T)
     out = np.empty((4, targets.shape[0]))
-    old = numba.get_num_threads()
-    if threads is not None:
-        numba.set_num_threads(max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS)))  # type: ignore[attr-defined]
-    try:
+    with _numba_threads(threads):
         _direct_kernel(s[0], s[1], s[2], np.ascontiguousarray(charges), t[0], t[1], t[2], out)
-    finally:
-        if threads is not None:
-            numba.set_num_threads(old)
     return out[0].copy(), np.ascontiguousarray(out[1:].T)
 
 
@@ -336,10 +332,7 @@ def _mixed_raw(
     t = np.ascontiguousarray(y.T)
     out = np.empty((4, y.shape[0]))
     q32 = np.ascontiguousarray(charges / qscale, dtype=np.float32)
-    old = numba.get_num_threads()
-    if threads is not None:
-        numba.set_num_threads(max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS)))  # type: ignore[attr-defined]
-    try:
+    with _numba_threads(threads):
         _mixed_kernel(
             s[0],
             s[1],
@@ -354,9 +347,6 @@ def _mixed_raw(
             np.float32(inv_w),
             out,
         )
-    finally:
-        if threads is not None:
-            numba.set_num_threads(old)
     pot = out[0] * (qscale / scale)
     field = np.ascontiguousarray(out[1:].T) * (qscale / scale**2)
     # near part in float64: the complement (1 - w) of the fade, the ball kernel inside a
@@ -717,10 +707,7 @@ def _mixed_sym_raw(
     keep = c + _SYM_COLS > g
     items = np.stack([g[keep], c[keep]], axis=1).astype(np.int64)
     items = items[np.argsort(items[:, 0] - items[:, 1], kind="stable")]
-    old = numba.get_num_threads()
-    if threads is not None:
-        numba.set_num_threads(max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS)))  # type: ignore[attr-defined]
-    try:
+    with _numba_threads(threads):
         acc = np.zeros((numba.get_num_threads(), 4, npad))
         counts = np.zeros(len(items))
         with numba.parallel_chunksize(1):
@@ -740,9 +727,6 @@ def _mixed_sym_raw(
                 acc,
                 counts,
             )
-    finally:
-        if threads is not None:
-            numba.set_num_threads(old)
     tot = acc.sum(axis=0) if acc.shape[0] > 1 else acc[0]
     pot = np.empty(n)
     field = np.empty((n, 3))
@@ -751,16 +735,27 @@ def _mixed_sym_raw(
     return pot, field, int(round(float(counts.sum())))
 
 
-def _with_threads(threads: int | None, fn: Any, *args: Any) -> Any:
-    """Call fn(*args) with numba's thread count set to `threads` (None: unchanged)."""
+@contextlib.contextmanager
+def _numba_threads(threads: int | None) -> Iterator[None]:
+    """Set numba's thread count to `threads` (clipped to 1..NUMBA_NUM_THREADS) for the block, then restore it.
+
+    None leaves it unchanged.
+    """
     if threads is None:
-        return fn(*args)
+        yield
+        return
     old = numba.get_num_threads()
     numba.set_num_threads(max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS)))  # type: ignore[attr-defined]
     try:
-        return fn(*args)
+        yield
     finally:
         numba.set_num_threads(old)
+
+
+def _with_threads(threads: int | None, fn: Any, *args: Any) -> Any:
+    """Call fn(*args) with numba's thread count set to `threads` (None: unchanged)."""
+    with _numba_threads(threads):
+        return fn(*args)
 
 
 # ----------------------------------------------------------------------------- FMM3D adapter

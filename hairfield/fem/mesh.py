@@ -502,6 +502,15 @@ def _mesh_discrete(g: Any, spec: MeshSpec, threads: int, hmax: float) -> int:
     return _size_and_mesh(g, model.geo, spec, threads, hmax, [], algorithm3d=1)
 
 
+def _gmsh_number(x: float) -> str:
+    """The literal of x in gmsh's MathEval expressions (round-trip exact).
+
+    Why float() first: numpy 2 writes a scalar as "np.float64(0.05)", which gmsh's parser
+    rejects by aborting the whole process (an outer_size from numpy arithmetic did).
+    """
+    return repr(float(x))
+
+
 def _size_and_mesh(
     g: Any, kernel: Any, spec: MeshSpec, threads: int, hmax: float, head: list[int], *, algorithm3d: int
 ) -> int:
@@ -517,7 +526,7 @@ def _size_and_mesh(
         d = fields.add("Distance")
         fields.setNumbers(d, "PointsList", tags)
         m = fields.add("MathEval")
-        fields.setString(m, "F", f"{float(h0)!r}+{float(spec.grading)!r}*F{d}")
+        fields.setString(m, "F", f"{_gmsh_number(h0)}+{_gmsh_number(spec.grading)}*F{d}")
         sizes.append(m)
 
     graded(sample_points(spec.charge_points), spec.mesh_size)
@@ -528,12 +537,10 @@ def _size_and_mesh(
         fields.setNumbers(d, "SurfacesList", head)
         fields.setNumber(d, "Sampling", 60)
         m = fields.add("MathEval")
-        fields.setString(m, "F", f"{float(spec.head_mesh_size)!r}+{float(spec.grading)!r}*F{d}")
+        fields.setString(m, "F", f"{_gmsh_number(spec.head_mesh_size)}+{_gmsh_number(spec.grading)}*F{d}")
         sizes.append(m)
     cap = fields.add("MathEval")
-    # float(): gmsh parses the string, and numpy 2 writes a scalar as "np.float64(...)",
-    # which made gmsh abort the process (an outer_size from numpy arithmetic, found by mypy)
-    fields.setString(cap, "F", repr(float(hmax)))
+    fields.setString(cap, "F", _gmsh_number(hmax))
     sizes.append(cap)
     mn = fields.add("Min")
     fields.setNumbers(mn, "FieldsList", sizes)

@@ -48,6 +48,7 @@ check: $(STAMP)
 lint: $(STAMP)
 	$(VENV)/bin/ruff check hairfield tests validation
 	$(VENV)/bin/mypy
+	$(VENV)/bin/lint-imports
 
 bench: $(STAMP)
 	$(PY) validation/bench_rod.py

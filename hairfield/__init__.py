@@ -13,15 +13,14 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any
 
-from .errors import ConvergenceWarning, HairfieldError, NotImplementedYetError, SceneError, StageError
-from .scene import Scene, load_scene
-
-__version__ = "0.1.0"
+from hairfield.errors import ConvergenceWarning, HairfieldError, NotImplementedYetError, SceneError, StageError
+from hairfield.scene import Scene, load_scene
+from hairfield.version import __version__
 
 if TYPE_CHECKING:
     from pathlib import Path
 
-    from .pipeline import RunResult
+    from hairfield.pipeline.runner import RunResult
 
 __all__ = [
     "ConvergenceWarning",
@@ -39,13 +38,13 @@ __all__ = [
 
 def run(scene: Any = None, out: str | Path | None = None, **kwargs: Any) -> RunResult:
     """Run a scene and return its result (see `hairfield.pipeline.run`)."""
-    from .pipeline import run as _run
+    from hairfield.pipeline.runner import run as _run
 
     return _run(scene, out, **kwargs)
 
 
 def plan(scene: Any = None) -> Any:
     """The plan of a scene: stages, sizes and cost (see `hairfield.pipeline.plan`)."""
-    from .pipeline import plan as _plan
+    from hairfield.pipeline.planning import plan as _plan
 
     return _plan(scene)

@@ -1,5 +1,5 @@
 """``python -m hairfield`` runs the command-line interface."""
 
-from .cli import main
+from hairfield.cli import main
 
 raise SystemExit(main())

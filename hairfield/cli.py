@@ -19,8 +19,8 @@ import warnings
 from collections.abc import Sequence
 from pathlib import Path
 
-from . import __version__
-from .errors import ConvergenceWarning, HairfieldError, SceneError
+from hairfield.errors import ConvergenceWarning, HairfieldError, SceneError
+from hairfield.version import __version__
 
 EXIT_OK, EXIT_FAILED, EXIT_INVALID = 0, 1, 2
 
@@ -50,7 +50,7 @@ def _console(stderr: bool = False):  # type: ignore[no-untyped-def]
 
 
 def _cmd_check(args: argparse.Namespace) -> int:
-    from .pipeline import plan
+    from hairfield.pipeline.planning import plan
 
     pl = plan(args.scene)
     print(pl.format())
@@ -58,7 +58,7 @@ def _cmd_check(args: argparse.Namespace) -> int:
 
 
 def _cmd_keys(args: argparse.Namespace) -> int:
-    from .scene import schema_rows
+    from hairfield.scene import schema_rows
 
     for key, default, doc in schema_rows():
         print(f"{key:<28} {default:<28} {doc}")
@@ -66,7 +66,8 @@ def _cmd_keys(args: argparse.Namespace) -> int:
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    from .pipeline import plan, run
+    from hairfield.pipeline.planning import plan
+    from hairfield.pipeline.runner import run
 
     pl = plan(args.scene)  # invalid input fails here, before any work or file
     out = Path(args.out) if args.out else Path(pl.scene.output.directory)
@@ -109,9 +110,23 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
 
 def _cmd_fem(args: argparse.Namespace) -> int:
-    from .fem.__main__ import main as fem_main
+    """The FEM of a scene, MPI-parallel under ``mpirun -n N hairfield fem SCENE``.
 
-    return fem_main([args.scene] + (["-o", args.out] if args.out else []))
+    Prints the probe values as JSON (rank 0); errors are mapped to exit codes by `main`.
+    """
+    import json
+
+    from mpi4py import MPI
+
+    from hairfield.pipeline.runner import run_scene
+
+    comm = MPI.COMM_WORLD
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        s = run_scene(args.scene, args.out, comm=comm)
+    if comm.rank == 0:
+        print(json.dumps({"fem": s["fem"], "probes": s["probes"]}, indent=1, default=str))
+    return EXIT_OK if s["fem"]["converged"] else EXIT_FAILED
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -19,8 +19,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from .errors import NotImplementedYetError, SceneError
-from .units import parse_quantity
+from hairfield.errors import NotImplementedYetError, SceneError
+from hairfield.units import parse_quantity
 
 Parser = Callable[[object, str, "_Context"], Any]
 

@@ -14,7 +14,7 @@ import re
 from functools import lru_cache
 from typing import Any
 
-from .errors import SceneError
+from hairfield.errors import SceneError
 
 #: 1 statcoulomb in coulombs (= 0.1 C / c in SI, c in m/s).
 STATCOULOMB = 1.0 / 2.99792458e9

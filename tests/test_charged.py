@@ -5,13 +5,14 @@ import re
 import numpy as np
 import pytest
 
-from hairfield.charged import CoulombPotential, NearField, _Anderson, charging_schedule, fiber_groups, solve_charged
+from hairfield.charged.equilibrium import Anderson, CoulombPotential, charging_schedule, fiber_groups, solve_charged
+from hairfield.charged.nearfield import NearField
+from hairfield.charged.tracers import tracer_map_for_system
 from hairfield.errors import ConvergenceWarning
-from hairfield.layouts import system_for_scene
-from hairfield.material import from_scene
+from hairfield.pipeline.layouts import system_for_scene
+from hairfield.rod.material import from_scene
+from hairfield.rod.statics import solve_equilibrium
 from hairfield.scene import load_scene
-from hairfield.statics import solve_equilibrium
-from hairfield.tracers import tracer_map_for_system
 
 LAMBDA = -2.568e-11  # the paper's -7.7e-4 statC/cm in C/m
 
@@ -115,7 +116,7 @@ def test_split_with_springs_on_every_fiber_reaches_the_monolithic_minimum(caplog
     # every fiber taken for a swinging one from the third outer iteration on: all get proximal
     # springs (SPRING_START x the plasma stiffness) towards where the far field was frozen.
     # They vanish at the fixed point, so the split must still end at the same minimum
-    import hairfield.charged as ch
+    import hairfield.charged.equilibrium as ch
 
     monkeypatch.setattr(ch, "_swinging", lambda step, prev: np.ones(len(step), dtype=bool))
     monkeypatch.setattr(ch, "SPRING_MAX", ch.SPRING_START)
@@ -255,7 +256,7 @@ def test_charged_run_writes_fields_for_paraview(tmp_path):
     import json
 
     import hairfield
-    from hairfield.output import read_points_vtp, read_vtp
+    from hairfield.io.vtk import read_points_vtp, read_vtp
 
     raw = {"hair": {"layout": "tress", "count": 6, "length": "10 cm", "segments": 20},
            "charge": {"line_density": "-2e-2 statC/cm"}, "output": {"png": False}}
@@ -283,7 +284,7 @@ def test_anderson_acceleration_solves_a_slow_linear_fixed_point():
     fixed = np.linalg.solve(np.eye(3) - a, b)
 
     def steps(depth):
-        mix, u = _Anderson(depth), np.zeros(3)
+        mix, u = Anderson(depth), np.zeros(3)
         for k in range(1, 1000):
             u = mix.next_input(a @ u + b)
             if np.linalg.norm(u - fixed) < 1e-8 * np.linalg.norm(fixed):
@@ -293,7 +294,7 @@ def test_anderson_acceleration_solves_a_slow_linear_fixed_point():
     assert steps(0) > 300
     assert steps(3) <= 8
     with pytest.raises(ValueError, match="anderson depth"):
-        _Anderson(-1)
+        Anderson(-1)
 
 
 def test_damped_mixing_settles_a_map_that_plain_iteration_swings_in():
@@ -303,11 +304,11 @@ def test_damped_mixing_settles_a_map_that_plain_iteration_swings_in():
     b = np.array([1.0, 2.0])
     fixed = b / 2.5
     for depth in (0, 3):
-        mix, u = _Anderson(depth), np.zeros(2)
+        mix, u = Anderson(depth), np.zeros(2)
         for _ in range(30):
             u = mix.next_input(-1.5 * u + b, beta=np.array([0.4, 0.4]))
         np.testing.assert_allclose(u, fixed, rtol=1e-9)
-    mix, u = _Anderson(0), np.zeros(2)
+    mix, u = Anderson(0), np.zeros(2)
     for _ in range(30):
         u = mix.next_input(-1.5 * u + b)
     assert np.abs(u - fixed).max() > 1e3
@@ -321,7 +322,7 @@ def test_anderson_shift_is_a_change_of_variables():
     a = q @ np.diag([0.9, -0.8, 0.4, 0.1]) @ q.T
     b, c = rng.normal(size=4), rng.normal(size=4)
     for depth in (0, 3):
-        plain, shifted = _Anderson(depth), _Anderson(depth)
+        plain, shifted = Anderson(depth), Anderson(depth)
         u = v = np.zeros(4)
         for k in range(12):
             u = plain.next_input(a @ u + b, beta=0.7)
@@ -361,22 +362,22 @@ def test_progress_counts_the_outer_iterations_of_every_charging_step(coupling):
 
 
 def test_close_pair_list_has_hysteresis_and_wide_fibers_get_all_partners():
-    from hairfield.charged import _hysteresis_pairs, _wide_pairs
+    from hairfield.charged.equilibrium import hysteresis_pairs, wide_pairs
 
     pos = np.array([[0.0, 0, 0], [1.5e-3, 0, 0], [0, 2.5e-3, 0], [0, 0, 9e-3]])
-    first = _hysteresis_pairs(pos, np.zeros((0, 2), dtype=np.int64), 2e-3, 3e-3)
+    first = hysteresis_pairs(pos, np.zeros((0, 2), dtype=np.int64), 2e-3, 3e-3)
     assert first.tolist() == [[0, 1]]
     # 0-1 moves to 2.6 mm (still listed: below 3 mm), 0-2 stays at 2.5 mm (not listed: it never entered)
     moved = pos.copy()
     moved[1, 0] = 2.6e-3
-    assert _hysteresis_pairs(moved, first, 2e-3, 3e-3).tolist() == [[0, 1]]
+    assert hysteresis_pairs(moved, first, 2e-3, 3e-3).tolist() == [[0, 1]]
     moved[1, 0] = 3.1e-3
-    assert _hysteresis_pairs(moved, first, 2e-3, 3e-3).tolist() == []
+    assert hysteresis_pairs(moved, first, 2e-3, 3e-3).tolist() == []
     # on a random cloud: the same pairs in the same order as the union of numpy's unique
     # (the construction the band cut replaces), each pair once
     from scipy.spatial import cKDTree
 
-    from hairfield.charged import _union_pairs
+    from hairfield.charged.equilibrium import union_pairs
 
     rng = np.random.default_rng(1)
     cloud = rng.random((400, 3)) * 1e-2
@@ -384,11 +385,11 @@ def test_close_pair_list_has_hysteresis_and_wide_fibers_get_all_partners():
     shifted = cloud + rng.normal(scale=2e-4, size=cloud.shape)
     new = cKDTree(shifted).query_pairs(1e-3, output_type="ndarray").astype(np.int64)
     kept = old[np.linalg.norm(shifted[old[:, 0]] - shifted[old[:, 1]], axis=1) < 1.6e-3]
-    got = _hysteresis_pairs(shifted, old, 1e-3, 1.6e-3)
-    want = _union_pairs(new, kept, len(cloud))
+    got = hysteresis_pairs(shifted, old, 1e-3, 1.6e-3)
+    want = union_pairs(new, kept, len(cloud))
     assert len(got) > len(new) > 100 and got.tolist() == want.tolist()
     # a wide tracer (3) gets every partner within 1 cm, the list stays unique and ordered i < j
-    got = _wide_pairs(pos, first, np.array([3]), 1e-2)
+    got = wide_pairs(pos, first, np.array([3]), 1e-2)
     assert sorted(map(tuple, got.tolist())) == [(0, 1), (0, 3), (1, 3), (2, 3)]
 
 
@@ -398,7 +399,7 @@ def test_auto_on_a_large_scene_finishes_locally_or_stops_loudly(monkeypatch):
     # local monolithic finish; if that fails too, the result is "stalled", not converged,
     # with the likely cause in the message, long before max_outer. 100x the paper's charge
     # on 8 fibers stalls the split.
-    import hairfield.charged as ch
+    import hairfield.charged.equilibrium as ch
 
     s = _tress(8, 30)
     tm = tracer_map_for_system(s, line_density=LAMBDA * 100, tracer_density=330)
@@ -409,13 +410,13 @@ def test_auto_on_a_large_scene_finishes_locally_or_stops_loudly(monkeypatch):
     assert r.success and r.criterion == "torque residual (split, then local finish)"
     assert r.residual <= 1e-7 and r.coulomb_evaluations < 25
     # the residual is judged with fresh full forces: recompute it independently
-    from hairfield.charged import _total_residual
-    from hairfield.statics import reference_torque
+    from hairfield.charged.equilibrium import total_residual
+    from hairfield.rod.statics import reference_torque
 
     pot = CoulombPotential(tm, method="direct")
     _, _, e = pot.fields(r.equilibrium.nodes)
     forces = s.gravity_forces() + tm.to_nodes(tm.charges[:, None] * e)
-    res, _ = _total_residual(s, r.equilibrium.theta, forces, reference_torque(s, forces))
+    res, _ = total_residual(s, r.equilibrium.theta, forces, reference_torque(s, forces))
     assert res < 1e-6
     with pytest.warns(ConvergenceWarning, match="stopped contracting"):
         # inner solves cut to 2 iterations: the outer iteration stops contracting (with 3 it
@@ -433,8 +434,8 @@ def test_plasma_stiffness_is_q_rho_over_eps0_of_the_binned_charge():
     # a 1 mm lattice of tracers filling a 2 cm cube, charged only where x < 1 cm: every 5 mm
     # cell on that side holds 125 charges q, rho = q / (1 mm)^3, so k = q^2 1e9 / eps0 there
     # and 0 on the uncharged side (the stand-in map puts each tracer on its own node)
-    from hairfield.charged import plasma_stiffness
-    from hairfield.coulomb import EPSILON_0
+    from hairfield.charged.equilibrium import plasma_stiffness
+    from hairfield.constants import EPSILON_0
 
     g = (np.arange(20) + 0.5) * 1e-3  # points off the cell boundaries
     pos = np.stack(np.meshgrid(g, g, g, indexing="ij"), axis=-1).reshape(-1, 3)
@@ -456,7 +457,7 @@ def test_split_with_far_field_updates_between_sweeps_reaches_the_monolithic_mini
     # the particle-mesh correction of the frozen far field, given to all fibers at every
     # outer iteration (not only above FAR_MESH_ABOVE): it vanishes at the fixed point, so
     # the same minimum
-    import hairfield.charged as ch
+    import hairfield.charged.equilibrium as ch
 
     monkeypatch.setattr(ch, "FAR_MESH_ABOVE", 0.0)
     monkeypatch.setattr(ch, "FAR_MESH_CELL", 5e-3)
@@ -474,7 +475,7 @@ def test_split_with_far_field_updates_between_sweeps_reaches_the_monolithic_mini
 def test_far_correction_is_zero_where_frozen_and_follows_the_coulomb_change():
     # q (E_pm(pos) - E_pm(pos0)) at the tracers of a tress 10 cm from a charged cluster
     # that moves 1 cm closer: the change of the Coulomb field there, to the grid's accuracy
-    from hairfield.charged import _far_correction
+    from hairfield.charged.equilibrium import far_correction
 
     s = _tress(4, segments=10, length="5 cm")
     tm = tracer_map_for_system(s, line_density=LAMBDA, tracer_density=330)
@@ -488,7 +489,7 @@ def test_far_correction_is_zero_where_frozen_and_follows_the_coulomb_change():
         def to_nodes(self, f):
             return tm.to_nodes(f[: len(tm.charges)])
 
-    update = _far_correction(Map(), pos0, q, 5e-3)
+    update = far_correction(Map(), pos0, q, 5e-3)
     np.testing.assert_array_equal(update(pos0.copy()), 0.0)
     pos = pos0.copy()
     pos[len(tm.charges):, 0] -= 0.01
@@ -500,7 +501,7 @@ def test_far_correction_is_zero_where_frozen_and_follows_the_coulomb_change():
 def test_far_correction_only_on_the_lagging_fibers(monkeypatch):
     # FAR_MESH_LAGGING: the correction on the fibers above that multiple of the median
     # residual only, the others keep their frozen far field (zero correction)
-    import hairfield.charged as ch
+    import hairfield.charged.equilibrium as ch
 
     s = _tress(4, segments=10, length="5 cm")
     tm = tracer_map_for_system(s, line_density=LAMBDA, tracer_density=330)
@@ -508,7 +509,7 @@ def test_far_correction_only_on_the_lagging_fibers(monkeypatch):
     pos0 = tm.positions(nodes)
     q = tm.charges
     pos = pos0 + np.array([2e-3, 0.0, 0.0]) * (np.asarray(tm.fiber) == 0)[:, None]  # fiber 0 moves
-    full = ch._far_correction(tm, pos0, q, 5e-3)(pos)
+    full = ch.far_correction(tm, pos0, q, 5e-3)(pos)
     assert np.abs(full).max() > 0
     fres = np.array([1e-3, 1e-5, 2e-5, 1e-5])
     monkeypatch.setattr(ch, "FAR_MESH_CELL", 5e-3)
@@ -532,6 +533,6 @@ def test_far_correction_only_on_the_lagging_fibers(monkeypatch):
 
 def _direct(src, q, at):
     """(K, 3) bare Coulomb field of charges q at src, at the points `at` (direct sum)."""
-    from hairfield.coulomb import evaluate
+    from hairfield.coulomb.engine import evaluate
 
     return evaluate(src, q, at, method="direct", regularisation=0.0)[1]

@@ -7,7 +7,7 @@ import pytest
 
 from hairfield import __version__
 from hairfield.cli import main
-from hairfield.output import read_vtp
+from hairfield.io.vtk import read_vtp
 
 SMALL = """
 [hair]

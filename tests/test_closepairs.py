@@ -3,8 +3,7 @@ import logging
 import numpy as np
 import pytest
 
-from hairfield.charged import NearField, _total_residual
-from hairfield.closepairs import (
+from hairfield.charged.closepairs import (
     CloseList,
     Springs,
     fiber_adjacency,
@@ -14,12 +13,15 @@ from hairfield.closepairs import (
     self_forces,
     solve_sweeps,
 )
-from hairfield.coulomb import DEFAULT_REGULARISATION, K_COULOMB, evaluate
-from hairfield.layouts import system_for_scene
-from hairfield.material import from_scene
+from hairfield.charged.equilibrium import total_residual
+from hairfield.charged.nearfield import NearField
+from hairfield.charged.tracers import tracer_map_for_system
+from hairfield.constants import K_COULOMB
+from hairfield.coulomb.engine import DEFAULT_REGULARISATION, evaluate
+from hairfield.pipeline.layouts import system_for_scene
+from hairfield.rod.material import from_scene
+from hairfield.rod.statics import reference_torque, solve_equilibrium
 from hairfield.scene import load_scene
-from hairfield.statics import reference_torque, solve_equilibrium
-from hairfield.tracers import tracer_map_for_system
 
 LAMBDA = -2.568e-11  # the paper's -7.7e-4 statC/cm in C/m
 A = DEFAULT_REGULARISATION
@@ -54,7 +56,7 @@ def test_sweeps_reach_the_minimum_of_the_coupled_inner_problem(curl, clump, spri
     # spring, proximal springs on the nodes (compiled in the sweeps, `Springs` in the clump
     # and in the reference) pull towards anchors 1 mm aside (straight fibers: curled, the
     # springs give this tress two minima 1.8 mm apart, and the sweeps found the other one).
-    import hairfield.closepairs as cp
+    import hairfield.charged.closepairs as cp
 
     monkeypatch.setattr(cp, "CLUMP_MAX", 64 if clump else 0)
     monkeypatch.setattr(cp, "CLUMP_AFTER", 1 if clump else 3)
@@ -82,7 +84,7 @@ def test_sweeps_reach_the_minimum_of_the_coupled_inner_problem(curl, clump, spri
                             max_iterations=5000)
     assert ref.success
     t_ref = reference_torque(s, s.gravity_forces() + dead)
-    with caplog.at_level(logging.DEBUG, logger="hairfield.closepairs"):
+    with caplog.at_level(logging.DEBUG, logger="hairfield.charged.closepairs"):
         sw = solve_sweeps(s, tm, s.rest_theta, close, dead_loads=dead, barrier=None, regularisation=A, t_ref=t_ref,
                           tolerance=1e-8, max_iterations=3000, max_sweeps=200, spring=springs)
     assert sw.success, sw.message
@@ -95,7 +97,7 @@ def test_sweeps_reach_the_minimum_of_the_coupled_inner_problem(curl, clump, spri
     np.testing.assert_allclose(sw.nodes, ref.nodes, atol=2e-7)
     # its residual, recomputed independently with NearField's forces
     forces = s.gravity_forces() + dead - sum(p(sw.nodes)[1] for p in pots)
-    res, fres = _total_residual(s, sw.theta, forces, t_ref)
+    res, fres = total_residual(s, sw.theta, forces, t_ref)
     assert res <= 1e-8 * 1.01
     # every fiber's residual, though later sweeps refresh only the fibers solved and their partners
     np.testing.assert_allclose(sw.fiber_residual, fres, rtol=1e-6, atol=1e-6 * res)
@@ -203,8 +205,8 @@ def test_self_forces_are_the_direct_sum_over_each_fiber():
 def test_close_list_forces_are_the_direct_sum_over_the_listed_partners():
     from scipy.spatial import cKDTree
 
-    from hairfield.closepairs import CloseList
-    from hairfield.coulomb import regularised_kernel
+    from hairfield.charged.closepairs import CloseList
+    from hairfield.coulomb.engine import regularised_kernel
 
     s, tm, pos = _bent_tracers(1)
     pairs = cKDTree(pos).query_pairs(3e-3, output_type="ndarray")

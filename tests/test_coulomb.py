@@ -3,8 +3,11 @@ import math
 import numpy as np
 import pytest
 
-from hairfield import coulomb
-from hairfield.coulomb import K_COULOMB, evaluate
+from hairfield.constants import K_COULOMB
+from hairfield.coulomb import engine as coulomb
+from hairfield.coulomb import mixed as mixed_mod
+from hairfield.coulomb import potential as potential_mod
+from hairfield.coulomb.engine import evaluate
 
 K = 8.9875517923e9  # 1 / (4 pi eps0), N m^2 / C^2, by hand
 
@@ -107,7 +110,7 @@ def test_fast_engines_meet_1e6_on_hair_with_close_pairs(method):
 
 def test_mixed_is_continuous_across_its_near_radius():
     # a pair swept through the float32/float64 hand-over: the field follows 1/r^2 smoothly
-    r = coulomb.MIXED_NEAR_RADIUS * np.linspace(0.3, 1.7, 141)
+    r = mixed_mod.MIXED_NEAR_RADIUS * np.linspace(0.3, 1.7, 141)
     x = np.array([[0.0, 0.0, 0.0]])
     t = np.stack([r, np.zeros_like(r), np.zeros_like(r)], axis=1)
     _, e = evaluate(x, np.array([1e-12]), t, method="mixed", tolerance=1e-6)
@@ -287,7 +290,7 @@ def test_symmetric_mixed_across_its_near_radius():
     rng = np.random.default_rng(11)
     c = rng.normal(scale=5e-5, size=(64, 3))
     q = np.full(128, 1e-13)
-    for d in coulomb.MIXED_NEAR_RADIUS * np.array([0.3, 0.9, 1.0, 1.1, 2.0, 5.0]) + 4e-4:
+    for d in mixed_mod.MIXED_NEAR_RADIUS * np.array([0.3, 0.9, 1.0, 1.1, 2.0, 5.0]) + 4e-4:
         x = np.concatenate([c, c[::-1] + [d, 0.0, 0.0]])
         _, e0 = evaluate(x, q, method="direct")
         _, e = evaluate(x, q, method="mixed")
@@ -381,7 +384,7 @@ def test_bad_input_raises_value_error_naming_the_argument(kwargs, fragment):
 
 
 def test_tracer_energy_gradient_is_minus_the_nodal_coulomb_force():
-    from hairfield.tracers import tracer_map
+    from hairfield.charged.tracers import tracer_map
 
     # fiber 1 runs 20 um beside fiber 0 (close pairs inside the ball), fiber 2 crosses them
     rng = np.random.default_rng(11)
@@ -391,7 +394,7 @@ def test_tracer_energy_gradient_is_minus_the_nodal_coulomb_force():
     f2 = np.stack([np.full(11, 0.02), s_ - 0.02, np.full(11, 0.001)], axis=1)
     nodes = np.concatenate([f0, f1, f2]) + rng.normal(scale=2e-6, size=(33, 3))
     tm = tracer_map(np.array([0, 11, 22, 33]), np.full(3, 0.004), line_density=-2.6e-11, tracer_density=500.0)
-    pot = coulomb.TracerCoulombPotential(tm, method="direct", regularisation=5e-5)
+    pot = potential_mod.TracerCoulombPotential(tm, method="direct", regularisation=5e-5)
     u0, g = pot(nodes)
     assert pot.last_info["close_pairs"] > 0 and not pot.separable
     dx = rng.normal(size=nodes.shape)
@@ -409,10 +412,10 @@ def test_tracer_energy_gradient_is_minus_the_nodal_coulomb_force():
 
 @pytest.mark.slow
 def test_fmm_on_the_tress_meets_the_tolerance():
-    from hairfield.layouts import system_for_scene
-    from hairfield.material import from_scene
-    from hairfield.pipeline import resolve_scene
-    from hairfield.tracers import tracer_map_for_system
+    from hairfield.charged.tracers import tracer_map_for_system
+    from hairfield.pipeline.layouts import system_for_scene
+    from hairfield.pipeline.planning import resolve_scene
+    from hairfield.rod.material import from_scene
 
     sc = resolve_scene(None)
     _, system = system_for_scene(sc, from_scene(sc.environment.humidity, sc.material))

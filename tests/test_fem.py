@@ -15,7 +15,13 @@ import pytest
 pytest.importorskip("gmsh")
 
 from hairfield.errors import SceneError  # noqa: E402
-from hairfield.fem import EPS0, HeadShape, MeshSpec, build_mesh, solve  # noqa: E402
+from hairfield.fem import (
+    EPS0,
+    HeadShape,
+    MeshSpec,
+    build_mesh,
+    solve,  # noqa: E402
+)
 
 pytestmark = pytest.mark.fem
 K = 1.0 / (4.0 * np.pi * EPS0)
@@ -99,7 +105,7 @@ def test_charge_cloud_matches_coulomb_engine(cache: Path) -> None:
     pe, ee = direct_sum(pos, q, pts)
     assert rel_max(phi, pe) < 2e-3
     assert rel_max(e, ee) < 1e-2
-    from hairfield.coulomb import evaluate
+    from hairfield.coulomb.engine import evaluate
 
     pc, ec = evaluate(pos, q, pts, method="direct", regularisation=0.0)
     np.testing.assert_allclose(pc, pe, rtol=1e-10)  # the two references agree
@@ -314,7 +320,7 @@ def test_bad_input_is_rejected(cache: Path) -> None:
 
 
 def test_scene_validation_of_fem_keys() -> None:
-    from hairfield.pipeline import plan
+    from hairfield.pipeline.planning import plan
 
     base = {
         "hair": {"layout": "single", "length": "10 cm", "segments": 10},
@@ -383,7 +389,7 @@ vtp = false
 
 
 def test_pipeline_fem_stage_summary_and_files(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    from hairfield.pipeline import run
+    from hairfield.pipeline.runner import run
 
     monkeypatch.setenv("HAIRFIELD_CACHE", str(tmp_path / "cache"))
 
@@ -508,8 +514,8 @@ def test_paraview_reads_and_renders_the_fem_files() -> None:
 
 def test_head_correction_potential_gradient_and_sign(cache: Path) -> None:
     """The frozen image load: consistent gradient, and it pulls the charges towards the head."""
+    from hairfield.charged.tracers import tracer_map
     from hairfield.fem.coupling import HeadCorrectionPotential
-    from hairfield.tracers import tracer_map
 
     a = 0.05
     nodes = np.column_stack([np.full(11, 0.08), np.zeros(11), np.linspace(-0.05, 0.05, 11)])
@@ -542,7 +548,8 @@ def test_head_correction_potential_gradient_and_sign(cache: Path) -> None:
 @pytest.mark.slow
 def test_pipeline_scalp_on_a_grounded_head(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """[head] + [fem] head = grounded: the head takes the opposite charge and shields the probe."""
-    from hairfield.pipeline import plan, run
+    from hairfield.pipeline.planning import plan
+    from hairfield.pipeline.runner import run
 
     monkeypatch.setenv("HAIRFIELD_CACHE", str(tmp_path / "cache"))
 
@@ -579,7 +586,7 @@ def test_direct_solver_matches_cg_and_non_convergence_is_reported(cache: Path) -
 def test_triangle_mesh_head_matches_image_charge(cache: Path) -> None:
     """A head given as a triangle surface (a mesh file) is a conductor boundary too."""
     from hairfield.fem import HeadSurface
-    from hairfield.head import ellipsoid_mesh
+    from hairfield.head.model import ellipsoid_mesh
 
     a, d = 0.05, 0.08
     v, f = ellipsoid_mesh((a, a, a), subdivisions=4)
@@ -608,12 +615,12 @@ def test_triangle_mesh_head_matches_image_charge(cache: Path) -> None:
 
 
 def test_head_corrected_equilibrium_pulls_a_charged_fiber_towards_a_grounded_head(cache: Path) -> None:
-    from hairfield.charged import solve_charged
+    from hairfield.charged.equilibrium import solve_charged
+    from hairfield.charged.tracers import tracer_map_for_system
     from hairfield.fem.coupling import head_corrected_equilibrium
-    from hairfield.layouts import system_for_scene
-    from hairfield.material import from_scene
+    from hairfield.pipeline.layouts import system_for_scene
+    from hairfield.rod.material import from_scene
     from hairfield.scene import load_scene
-    from hairfield.tracers import tracer_map_for_system
 
     # one straight fiber hanging 2 cm from a grounded sphere of radius 5 cm centred at x = -7 cm
     sc = load_scene({"hair": {"layout": "single", "length": "10 cm", "segments": 20, "root": ["0 cm", "0 cm", "0 cm"]}})
@@ -646,7 +653,8 @@ def test_head_corrected_equilibrium_pulls_a_charged_fiber_towards_a_grounded_hea
 
 @pytest.mark.slow
 def test_pipeline_correct_equilibrium_on_a_grounded_head(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    from hairfield.pipeline import plan, run
+    from hairfield.pipeline.planning import plan
+    from hairfield.pipeline.runner import run
 
     monkeypatch.setenv("HAIRFIELD_CACHE", str(tmp_path / "cache"))
     scene = {

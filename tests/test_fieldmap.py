@@ -3,16 +3,9 @@ import json
 import numpy as np
 import pytest
 
-from hairfield.coulomb import K_COULOMB as K  # pinned by hand in test_coulomb
-from hairfield.fieldmap import (
-    FieldMap,
-    field_map,
-    grid_box,
-    probe_values,
-    read_vti,
-    render_slice,
-    write_vti,
-)
+from hairfield.constants import K_COULOMB as K  # pinned by hand in test_coulomb
+from hairfield.coulomb.fieldmap import FieldMap, field_map, grid_box, probe_values, read_vti, write_vti
+from hairfield.io.render import render_slice
 
 
 def test_single_charge_map_matches_coulomb_at_every_grid_point():
@@ -86,7 +79,7 @@ def test_vti_orders_points_x_fastest_as_vtk_expects(tmp_path):
 
 
 def test_probes_match_evaluate_and_report_the_method():
-    from hairfield.coulomb import evaluate
+    from hairfield.coulomb.engine import evaluate
 
     rng = np.random.default_rng(1)
     x = rng.uniform(-0.01, 0.01, size=(100, 3))
@@ -130,7 +123,8 @@ grid = { resolution = 10, padding = "1 cm" }
 
 
 def test_charged_run_writes_the_contract_files(tmp_path):
-    from hairfield.pipeline import plan, run
+    from hairfield.pipeline.planning import plan
+    from hairfield.pipeline.runner import run
 
     p = tmp_path / "s.toml"
     p.write_text(SCENE)
@@ -156,7 +150,7 @@ def test_charged_run_writes_the_contract_files(tmp_path):
 
 
 def test_uncharged_scene_has_no_coulomb_stage(tmp_path):
-    from hairfield.pipeline import plan
+    from hairfield.pipeline.planning import plan
 
     text = SCENE.replace('line_density = "-7.7e-4 statC/cm"', "line_density = 0")
     p = tmp_path / "s.toml"
@@ -173,10 +167,10 @@ def test_uncharged_scene_has_no_coulomb_stage(tmp_path):
 def test_charged_run_reuses_the_equilibrium_field_only_where_it_is_exact(tmp_path, caplog):
     import logging
 
-    from hairfield.coulomb import evaluate
-    from hairfield.fieldmap import coulomb_stage
-    from hairfield.layouts import system_for_scene
-    from hairfield.material import from_scene
+    from hairfield.coulomb.engine import evaluate
+    from hairfield.pipeline.coulomb_stage import coulomb_stage
+    from hairfield.pipeline.layouts import system_for_scene
+    from hairfield.rod.material import from_scene
     from hairfield.scene import load_scene
 
     p = tmp_path / "s.toml"
@@ -191,7 +185,7 @@ def test_charged_run_reuses_the_equilibrium_field_only_where_it_is_exact(tmp_pat
     # exact positions and charges: the given evaluation is taken as it is (marked here by a scaled field)
     marked = {"positions": x.copy(), "charges": q.copy(), "potential": 2 * ref_pot, "field": 2 * ref_e,
               "method": "mixed"}
-    with caplog.at_level(logging.DEBUG, logger="hairfield.fieldmap"):
+    with caplog.at_level(logging.DEBUG, logger="hairfield.pipeline.coulomb_stage"):
         st = coulomb_stage(sc, system, nodes, reuse=marked)
     np.testing.assert_array_equal(st.field, 2 * ref_e)
     assert st.method == "mixed" and "reused" in caplog.text

@@ -10,9 +10,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hairfield import hairio
-from hairfield.layouts import build_system
-from hairfield.material import from_scene
+from hairfield.io import groom as hairio
+from hairfield.pipeline import layouts as layouts_mod
+from hairfield.pipeline.layouts import build_system
+from hairfield.rod.material import from_scene
 from hairfield.scene import Material, load_scene
 
 DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
@@ -63,7 +64,7 @@ def test_real_samples_hair_and_data_agree():
 @needs_data
 def test_real_groom_becomes_a_rest_shape(tmp_path):
     strands = hairio.read(HAIR, units="mm")
-    lay = hairio.to_layout(strands, 3e-3)
+    lay = layouts_mod.to_layout(strands, 3e-3)
     assert lay.n_fibers == 100 and lay.segments.sum() == lay.rest_u.shape[0]
     assert np.allclose(lay.root_position, [s[0] for s in strands.to_list()])
     system, nodes = rest_nodes(lay)
@@ -77,7 +78,7 @@ def test_real_groom_becomes_a_rest_shape(tmp_path):
     sc = load_scene(
         {"hair": {"layout": "file", "path": str(HAIR), "units": "mm", "node_spacing": "5 mm"}}
     )
-    from hairfield.pipeline import plan
+    from hairfield.pipeline.planning import plan
 
     p = plan(sc)
     assert p.sizes["fibers"] == 100
@@ -152,7 +153,7 @@ def test_rest_curvature_of_an_arc_and_a_helix():
     R = 0.05
     t = np.linspace(0, 1.5, 61)
     arc = np.column_stack([R * np.sin(t), np.zeros_like(t), R * (1 - np.cos(t))])
-    _, u, h = hairio.polyline_rest_shape(arc)
+    _, u, h = layouts_mod.polyline_rest_shape(arc)
     dphi = t[1] - t[0]  # turning angle between chords; the chord is h = 2 R sin(dphi / 2)
     assert h == pytest.approx(2 * R * np.sin(dphi / 2))
     kappa = dphi / h
@@ -163,7 +164,7 @@ def test_rest_curvature_of_an_arc_and_a_helix():
     r, pitch = 0.01, 0.03
     c = pitch / (2 * math.pi)
     hx = hairio.resample(helix(2000, r, pitch), 150)
-    _, u, _ = hairio.polyline_rest_shape(hx)
+    _, u, _ = layouts_mod.polyline_rest_shape(hx)
     assert np.allclose(np.linalg.norm(u[1:], axis=1), r / (r**2 + c**2), rtol=5e-3)
 
 
@@ -175,7 +176,7 @@ def test_file_shape_is_reproduced_by_the_rod():
             hairio.resample(np.cumsum(rng.normal(size=(40, 3)), axis=0) * 2e-3, 39),
         ]
     )
-    lay = hairio.to_layout(strands, 2e-3)
+    lay = layouts_mod.to_layout(strands, 2e-3)
     assert lay.segments[0] != lay.segments[1]  # variable lengths in one system
     system, nodes = rest_nodes(lay)
     res, _, _ = hairio.resample_strands(strands, 2e-3)

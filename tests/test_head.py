@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from scipy.optimize import brentq
 
-from hairfield import head as hd
-from hairfield import scalp
+from hairfield.head import model as hd
+from hairfield.loads import barrier as barrier_mod
 
 R = 0.09
 
@@ -226,7 +226,7 @@ def test_repulsion_is_eq8_continuous_and_capped(tmp_path):
     r_min = 1e-3
     a = 2.0
     r = np.array([-0.01, -1e-12, 0.0, 1e-12, r_min - 1e-12, r_min, r_min + 1e-12, 0.01, 0.1])
-    e, de = scalp.repulsion_law(r, a, r_min)
+    e, de = barrier_mod.repulsion_law(r, a, r_min)
     # 1/r energy and 1/r^2 force beyond the cap
     assert e[-1] == pytest.approx(a / 0.1) and de[-1] == pytest.approx(-a / 0.01)
     # continuous at the surface and C^1 at r_min
@@ -243,8 +243,8 @@ def test_repulsion_and_barrier_gradients_match_finite_differences(tmp_path):
     p = shell_points(rng, 200, 0.8 * R, 1.3 * R)
     q_node = 2.6e-11 * 3e-3
     pots = [
-        scalp.ScalpRepulsion(h, q_node, 1e-9, min_distance=2e-3),
-        scalp.HeadBarrier(h, 2e-4, thickness=5e-3),
+        barrier_mod.ScalpRepulsion(h, q_node, 1e-9, min_distance=2e-3),
+        barrier_mod.HeadBarrier(h, 2e-4, thickness=5e-3),
     ]
     for pot in pots:
         e, g = pot(p)
@@ -267,7 +267,7 @@ def test_repulsion_and_barrier_gradients_match_finite_differences(tmp_path):
 def test_repulsion_force_magnitude_is_coulomb(tmp_path):
     h = hd.load("ellipsoid", semi_axes=(R, R, R), resolution=48, cache_dir=tmp_path)
     q, qs, r = 1e-12, 1e-9, 0.03
-    pot = scalp.ScalpRepulsion(h, q, -qs)  # only |q Q_S| enters
+    pot = barrier_mod.ScalpRepulsion(h, q, -qs)  # only |q Q_S| enters
     x = np.array([[0.0, 0.0, R + r]])
     f = pot.force(x)[0]
     k_e = 1 / (4 * np.pi * 8.8541878128e-12)
@@ -282,7 +282,7 @@ def test_repulsion_force_magnitude_is_coulomb(tmp_path):
 
 def test_per_node_parameters_must_match_the_nodes(tmp_path):
     h = hd.load("ellipsoid", resolution=16, cache_dir=tmp_path)
-    bar = scalp.HeadBarrier(h, np.full(10, 1e-4))
+    bar = barrier_mod.HeadBarrier(h, np.full(10, 1e-4))
     with pytest.raises(ValueError, match="per-node"):
         bar(np.zeros((4, 3)))
     sub = bar.restrict(slice(0, 4))

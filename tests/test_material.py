@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from hairfield import material
-from hairfield.material import at_humidity, from_scene
+from hairfield.rod import material
+from hairfield.rod.material import at_humidity, from_scene
 from hairfield.scene import Material
 
 

@@ -3,7 +3,8 @@ import json
 import numpy as np
 import pytest
 
-from hairfield.output import read_vtp, staged_directory, write_fibers_npz, write_summary, write_vtp
+from hairfield.io.output import staged_directory, write_fibers_npz, write_summary
+from hairfield.io.vtk import read_vtp, write_vtp
 
 
 def test_vtp_round_trip(tmp_path):
@@ -50,7 +51,7 @@ def test_staged_directory_leaves_nothing_half_written(tmp_path):
 
 
 def test_points_vtp_round_trip(tmp_path):
-    from hairfield.output import read_points_vtp, write_points_vtp
+    from hairfield.io.vtk import read_points_vtp, write_points_vtp
 
     rng = np.random.default_rng(2)
     pts = rng.normal(size=(17, 3))

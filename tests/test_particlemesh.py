@@ -1,8 +1,9 @@
 import numpy as np
 import pytest
 
-from hairfield.coulomb import K_COULOMB, evaluate
-from hairfield.particlemesh import ParticleMesh
+from hairfield.constants import K_COULOMB
+from hairfield.coulomb.engine import evaluate
+from hairfield.coulomb.particlemesh import ParticleMesh
 
 
 def _direct_field(src, q, at):
@@ -66,7 +67,7 @@ def test_bad_boxes_and_cells_are_refused(lower, upper, cell, match):
 
 
 def test_a_wide_box_gets_a_coarser_cell():
-    from hairfield.particlemesh import MAX_CELLS
+    from hairfield.coulomb.particlemesh import MAX_CELLS
 
     pm = ParticleMesh(np.zeros(3), np.array([10.0, 0.1, 0.1]), 1e-3)
     assert pm.h == pytest.approx(10.0 / (MAX_CELLS - 1))

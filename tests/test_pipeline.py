@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 import hairfield
-from hairfield.pipeline import plan
+from hairfield.pipeline.planning import plan
 
 
 def test_default_scene_plan_and_run_without_files():
@@ -67,8 +67,8 @@ def test_probe_needs_exactly_one_placement():
 
 
 def test_result_theta_reproduces_the_nodes_and_restarts_at_equilibrium():
-    from hairfield.layouts import system_for_scene
-    from hairfield.statics import solve_equilibrium
+    from hairfield.pipeline.layouts import system_for_scene
+    from hairfield.rod.statics import solve_equilibrium
 
     raw = {"hair": {"layout": "tress", "count": 4, "length": "15 cm", "segments": 30, "direction": [1, 0, 0]}}
     r = hairfield.run(raw)

@@ -1,9 +1,9 @@
 import numpy as np
 import pytest
 
-from hairfield.layouts import generate
-from hairfield.material import at_humidity
-from hairfield.rod import make_system
+from hairfield.pipeline.layouts import generate
+from hairfield.rod.material import at_humidity
+from hairfield.rod.system import make_system
 from hairfield.scene import Curl, Hair
 
 from .conftest import vertical_frame

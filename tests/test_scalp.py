@@ -11,13 +11,15 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from hairfield import head as hd
-from hairfield import scalp
 from hairfield.errors import SceneError
-from hairfield.layouts import build_system, generate
-from hairfield.material import from_scene
+from hairfield.head import model as hd
+from hairfield.head import scalp
+from hairfield.loads import barrier as barrier_mod
+from hairfield.pipeline import head_stage
+from hairfield.pipeline.layouts import build_system, generate
+from hairfield.rod.material import from_scene
+from hairfield.rod.statics import solve_equilibrium
 from hairfield.scene import Material, load_scene
-from hairfield.statics import solve_equilibrium
 
 
 @pytest.fixture(scope="module")
@@ -125,7 +127,7 @@ def test_barrier_keeps_a_hanging_fiber_out_of_the_head(tmp_path):
     through the sphere; with the barrier it drapes over it."""
     radius = 0.09
     h = hd.load("ellipsoid", semi_axes=(radius, radius, radius), resolution=40, cache_dir=tmp_path)
-    from hairfield.layouts import Layout
+    from hairfield.pipeline.layouts import Layout
 
     tilt = math.radians(80)  # combed sideways from the top of the sphere
     d3 = np.array([math.sin(tilt), 0.0, math.cos(tilt)])
@@ -145,9 +147,9 @@ def test_barrier_keeps_a_hanging_fiber_out_of_the_head(tmp_path):
         warnings.simplefilter("ignore")
         bare = solve_equilibrium(system)
     d_bare = h.signed_distance(bare.nodes[free])[0]
-    k = scalp.barrier_stiffness(mat.linear_mass, 0.2, 9.81, 0.005, thickness=5e-3, radius=radius)
+    k = barrier_mod.barrier_stiffness(mat.linear_mass, 0.2, 9.81, 0.005, thickness=5e-3, radius=radius)
     t0 = time.perf_counter()
-    res = solve_equilibrium(system, potentials=[scalp.HeadBarrier(h, k, thickness=5e-3)], max_iterations=3000)
+    res = solve_equilibrium(system, potentials=[barrier_mod.HeadBarrier(h, k, thickness=5e-3)], max_iterations=3000)
     d = h.signed_distance(res.nodes[free])[0]
     assert d_bare.min() < -0.02  # straight through without the barrier
     assert res.success and d.min() > -1e-4
@@ -156,7 +158,8 @@ def test_barrier_keeps_a_hanging_fiber_out_of_the_head(tmp_path):
 
 
 def test_scalp_scene_runs_end_to_end(tmp_path, monkeypatch):
-    from hairfield.pipeline import plan, run
+    from hairfield.pipeline.planning import plan
+    from hairfield.pipeline.runner import run
 
     monkeypatch.setenv("HAIRFIELD_CACHE", str(tmp_path / "cache"))
     scene = {
@@ -184,7 +187,7 @@ def test_scalp_scene_runs_end_to_end(tmp_path, monkeypatch):
 
 
 def test_no_head_section_skips_the_stage():
-    from hairfield.pipeline import plan
+    from hairfield.pipeline.planning import plan
 
     p = plan({"hair": {"layout": "tress", "count": 3, "segments": 5}})
     assert not p.stage("head").runs
@@ -193,7 +196,7 @@ def test_no_head_section_skips_the_stage():
 
 
 def test_builtin_half_scalp_scene_is_the_papers_case():
-    from hairfield.pipeline import plan
+    from hairfield.pipeline.planning import plan
     from hairfield.scene import builtin_scene_path
 
     p = plan(builtin_scene_path("half_scalp"))
@@ -214,7 +217,7 @@ def test_hundred_thousand_roots_fast(head):
 
 def test_charged_scalp_repels_a_charged_fiber(tmp_path):
     """Eq. (8) in the minimisation: with Q_S and q of the same sign the fiber stands off."""
-    from hairfield.layouts import Layout
+    from hairfield.pipeline.layouts import Layout
 
     radius = 0.09
     h = hd.load("ellipsoid", semi_axes=(radius, radius, radius), resolution=40, cache_dir=tmp_path)
@@ -226,10 +229,10 @@ def test_charged_scalp_repels_a_charged_fiber(tmp_path):
     )
     mat = from_scene(0.65, Material())
     system = build_system(lay, mat, np.array([0.0, 0.0, -9.81]))
-    k = scalp.barrier_stiffness(mat.linear_mass, 0.15, 9.81, 0.005, thickness=5e-3, radius=radius)
-    bar = scalp.HeadBarrier(h, k, thickness=5e-3)
+    k = barrier_mod.barrier_stiffness(mat.linear_mass, 0.15, 9.81, 0.005, thickness=5e-3, radius=radius)
+    bar = barrier_mod.HeadBarrier(h, k, thickness=5e-3)
     q = 4.3e-10 * 0.005  # C per node: the charge that lifts fibers (hair_properties.md)
-    rep = scalp.ScalpRepulsion(h, q, 1e-8, min_distance=1e-3)
+    rep = barrier_mod.ScalpRepulsion(h, q, 1e-8, min_distance=1e-3)
     plain = solve_equilibrium(system, potentials=[bar], max_iterations=3000)
     charged = solve_equilibrium(system, potentials=[bar, rep], max_iterations=3000)
     assert plain.success and charged.success
@@ -253,12 +256,12 @@ def test_compiled_barrier_matches_the_potential(sphere):
     u = rng.normal(size=(400, 3))
     pts = u / np.linalg.norm(u, axis=1, keepdims=True) * (radius + rng.uniform(-0.012, 0.03, 400))[:, None]
     pts[0] = [0.0, 0.0, radius]  # the "root"
-    bar = scalp.HeadBarrier(h, 3e-4, thickness=5e-3)
+    bar = barrier_mod.HeadBarrier(h, 3e-4, thickness=5e-3)
     e, g = bar(pts)
     grid = bar.grid_kernel()
-    assert grid is not None and grid.inner_stiffness == pytest.approx(scalp.INNER_FACTOR * 3e-4)
+    assert grid is not None and grid.inner_stiffness == pytest.approx(barrier_mod.INNER_FACTOR * 3e-4)
     forces = np.zeros_like(pts)
-    e2, work = scalp.barrier_fiber(pts, forces, grid.stiffness, grid.thickness, grid.inner_stiffness,
+    e2, work = barrier_mod.barrier_fiber(pts, forces, grid.stiffness, grid.thickness, grid.inner_stiffness,
                                    grid.origin, grid.spacing, grid.values, grid.cells)
     d = h.signed_distance(pts)[0]
     assert (d < 0).sum() > 50 and ((d > 0) & (d < 5e-3)).sum() > 20 and (d > 5e-3).sum() > 100
@@ -266,14 +269,14 @@ def test_compiled_barrier_matches_the_potential(sphere):
     np.testing.assert_allclose(forces, -g, rtol=1e-12, atol=1e-18)
     assert work == pytest.approx(float(np.sum(g * (pts - pts[0]))), rel=1e-12)
     # what the compiled solver cannot take: per-node stiffness, excluded nodes, trilinear fields
-    assert scalp.HeadBarrier(h, np.full(400, 3e-4)).grid_kernel() is None
-    assert scalp.HeadBarrier(h, 3e-4, exclude=np.zeros(400, bool)).grid_kernel() is None
+    assert barrier_mod.HeadBarrier(h, np.full(400, 3e-4)).grid_kernel() is None
+    assert barrier_mod.HeadBarrier(h, 3e-4, exclude=np.zeros(400, bool)).grid_kernel() is None
 
 
 def test_barrier_cells_skip_only_cells_the_barrier_cannot_reach(sphere):
     radius, h = sphere
     delta = 5e-3
-    grid = scalp.HeadBarrier(h, 1e-4, thickness=delta).grid_kernel()
+    grid = barrier_mod.HeadBarrier(h, 1e-4, thickness=delta).grid_kernel()
     f = h.field
     lo = f.origin
     hi = f.origin + f.spacing * (np.array(f.shape) - 1)
@@ -293,8 +296,8 @@ def test_barrier_keeps_fibers_rooted_on_the_head_within_a_millimetre(tmp_path):
     inside): the contact layer alone lets the curl near the clamped roots sink 6.7 mm into
     the head; the stiffer law inside keeps every node within 1 mm (measured 0.94 mm) at
     the same cost for a style resting in the layer (validation/bench_head.py)."""
-    from hairfield.head import from_scene as head_from_scene
-    from hairfield.layouts import system_for_scene
+    from hairfield.head.model import from_scene as head_from_scene
+    from hairfield.pipeline.layouts import system_for_scene
 
     sc = load_scene({"hair": {"layout": "tress", "count": 30, "length": "20 cm", "segments": 40, "root": [0, 0, 0.1],
                               "direction": [1, 0, 0], "cross_section": ["4 mm", "2 mm"],
@@ -302,15 +305,15 @@ def test_barrier_keeps_fibers_rooted_on_the_head_within_a_millimetre(tmp_path):
                      "head": {"shape": "ellipsoid", "semi_axes": ["7 cm", "9 cm", "10 cm"], "sdf_resolution": 48}})
     h = head_from_scene(sc.head, cache_dir=tmp_path)
     system = system_for_scene(sc, from_scene(0.65, sc.material), head=h)[1]
-    bar = scalp.head_potentials(sc, system, h)[0]
-    assert bar.inner_factor == scalp.INNER_FACTOR
+    bar = head_stage.head_potentials(sc, system, h)[0]
+    assert bar.inner_factor == barrier_mod.INNER_FACTOR
     free = np.ones(system.n_nodes, dtype=bool)
     free[system.node_offsets[:-1]] = False
     depth = {}
-    for c in (0.0, scalp.INNER_FACTOR):
-        b = scalp.HeadBarrier(h, bar.stiffness, thickness=bar.thickness, inner_factor=c)
+    for c in (0.0, barrier_mod.INNER_FACTOR):
+        b = barrier_mod.HeadBarrier(h, bar.stiffness, thickness=bar.thickness, inner_factor=c)
         r = solve_equilibrium(system, potentials=[b], max_iterations=3000)
         assert r.success
         depth[c] = -h.signed_distance(r.nodes[free])[0].min()
     assert h.signed_distance(system.root_position)[0].min() < -1.5e-3  # roots start inside
-    assert depth[0.0] > 5e-3 and depth[scalp.INNER_FACTOR] < 1e-3
+    assert depth[0.0] > 5e-3 and depth[barrier_mod.INNER_FACTOR] < 1e-3

@@ -3,11 +3,11 @@ import warnings
 import numpy as np
 import pytest
 
-from hairfield.elastica import cantilever_bvp, follower_half_turn_load, follower_quarter_turn_load
 from hairfield.errors import ConvergenceWarning
-from hairfield.material import at_humidity
-from hairfield.rod import make_system
-from hairfield.statics import solve_equilibrium, solve_follower, total_energy
+from hairfield.rod.elastica import cantilever_bvp, follower_half_turn_load, follower_quarter_turn_load
+from hairfield.rod.material import at_humidity
+from hairfield.rod.statics import solve_equilibrium, solve_follower, total_energy
+from hairfield.rod.system import make_system
 
 from .conftest import horizontal_frame, vertical_frame
 
@@ -190,10 +190,10 @@ def test_energy_never_increases_during_the_minimisation():
 
 
 def test_subsystem_of_scattered_fibers_solves_like_the_whole():
-    from hairfield.layouts import system_for_scene
-    from hairfield.material import from_scene
+    from hairfield.pipeline.layouts import system_for_scene
+    from hairfield.rod.material import from_scene
+    from hairfield.rod.statics import subsystem_of
     from hairfield.scene import load_scene
-    from hairfield.statics import _subsystem_of
 
     sc = load_scene({"hair": {"layout": "tress", "count": 5, "length": "10 cm", "segments": 20, "direction": [1, 0, 0],
                               "curl": {"radius": "4 mm", "pitch": "2 cm"}}})
@@ -201,7 +201,7 @@ def test_subsystem_of_scattered_fibers_solves_like_the_whole():
     # 3e-9: the five fibers solved together stop at 1.6e-9 (L-BFGS-B finds no lower energy
     # there: "ABNORMAL" with scipy 1.18.1), which a tolerance of 1e-9 reported as not converged
     whole = solve_equilibrium(s, tolerance=3e-9)
-    sub, js, ns = _subsystem_of(s, np.array([3, 0]))
+    sub, js, ns = subsystem_of(s, np.array([3, 0]))
     part = solve_equilibrium(sub, tolerance=3e-9)
     assert whole.success and part.success
     np.testing.assert_allclose(part.nodes, whole.nodes[ns], atol=1e-9)
@@ -212,10 +212,10 @@ def test_subsystem_of_scattered_fibers_solves_like_the_whole():
 @pytest.fixture(scope="module")
 def draped(tmp_path_factory):
     """24 fibers grown on half an ellipsoidal head, combed back, with the default head barrier."""
-    from hairfield.head import from_scene as head_from_scene
-    from hairfield.layouts import system_for_scene
-    from hairfield.material import from_scene
-    from hairfield.scalp import head_potentials
+    from hairfield.head.model import from_scene as head_from_scene
+    from hairfield.pipeline.head_stage import head_potentials
+    from hairfield.pipeline.layouts import system_for_scene
+    from hairfield.rod.material import from_scene
     from hairfield.scene import load_scene
 
     sc = load_scene({"hair": {"layout": "scalp", "count": 24, "segments": 20, "length": "15 cm",
@@ -244,7 +244,7 @@ def test_per_fiber_solver_agrees_with_the_chunked_one_under_contact(draped):
 
 
 def test_concurrent_per_fiber_solve_equals_the_serial_one(draped, monkeypatch):
-    import hairfield.statics as st
+    import hairfield.rod.statics as st
 
     system, pots, _ = draped
     monkeypatch.setattr(st, "PACKET", 3)  # 8 packets for 3 threads
@@ -255,7 +255,7 @@ def test_concurrent_per_fiber_solve_equals_the_serial_one(draped, monkeypatch):
     np.testing.assert_array_equal(serial.nodes, threads.nodes)
     assert serial.nfev == threads.nfev and serial.energy == threads.energy
     # and a fiber's solution does not depend on its neighbours
-    sub, js, ns = st._subsystem_of(system, np.array([17, 4]))
+    sub, js, ns = st.subsystem_of(system, np.array([17, 4]))
     alone = solve_equilibrium(sub, potentials=pots, workers=1)
     np.testing.assert_array_equal(alone.theta, serial.theta[js])
 
@@ -311,7 +311,7 @@ def test_lbfgsb_that_stops_short_is_restarted_with_fresh_memory(monkeypatch):
     # (`LBFGS_RESTARTS`). Here every call is cut to 2 iterations and reported as such a stop
     import scipy.optimize
 
-    import hairfield.statics as st
+    import hairfield.rod.statics as st
 
     real = scipy.optimize.minimize
     calls = []

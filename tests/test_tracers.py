@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from hairfield.tracers import tracer_map, tracer_map_for_system, tracers_per_fiber
+from hairfield.charged.tracers import tracer_map, tracer_map_for_system, tracers_per_fiber
 
 
 def _two_fibers():
@@ -83,9 +83,9 @@ def test_bad_input_is_rejected_with_the_argument_named():
 
 
 def test_tress_has_the_papers_29700_tracers_and_follows_the_rod():
-    from hairfield.layouts import system_for_scene
-    from hairfield.material import from_scene
-    from hairfield.pipeline import resolve_scene
+    from hairfield.pipeline.layouts import system_for_scene
+    from hairfield.pipeline.planning import resolve_scene
+    from hairfield.rod.material import from_scene
 
     sc = resolve_scene(None)
     _, system = system_for_scene(sc, from_scene(sc.environment.humidity, sc.material))
@@ -104,10 +104,10 @@ def test_tress_has_the_papers_29700_tracers_and_follows_the_rod():
 
 
 def test_subset_maps_some_fibers_from_their_own_nodes():
-    from hairfield.layouts import system_for_scene
-    from hairfield.material import from_scene
+    from hairfield.pipeline.layouts import system_for_scene
+    from hairfield.rod.material import from_scene
+    from hairfield.rod.statics import subsystem_of
     from hairfield.scene import load_scene
-    from hairfield.statics import _subsystem_of
 
     sc = load_scene({"hair": {"layout": "tress", "count": 6, "length": "10 cm", "segments": 7,
                               "curl": {"radius": "3 mm", "pitch": "2 cm"}}})
@@ -115,7 +115,7 @@ def test_subset_maps_some_fibers_from_their_own_nodes():
     tm = tracer_map_for_system(system, line_density=-2.57e-11, tracer_density=330.0)
     nodes, _ = system.positions(system.rest_theta + 0.1)
     fibers = np.array([4, 1])  # any order
-    _, _, ns = _subsystem_of(system, fibers)
+    _, _, ns = subsystem_of(system, fibers)
     sub, index = tm.subset(fibers, ns)
     expect = np.concatenate([np.arange(tm.offsets[f], tm.offsets[f + 1]) for f in fibers])
     np.testing.assert_array_equal(index, expect)

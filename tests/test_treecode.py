@@ -3,8 +3,10 @@
 import numpy as np
 import pytest
 
-from hairfield import coulomb, treecode
-from hairfield.coulomb import evaluate
+from hairfield import constants
+from hairfield.coulomb import engine as coulomb
+from hairfield.coulomb import treecode
+from hairfield.coulomb.engine import evaluate
 
 from .conftest import load_validation
 
@@ -133,7 +135,7 @@ def test_error_falls_with_the_order_on_hair(hair):
         pot, e, regularised = treecode.tree_raw(x, q, None, 1e-5, coulomb.DEFAULT_REGULARISATION, order=p, theta=0.5)
         assert not regularised
         coulomb._close_pair_correction(x, q, None, coulomb.DEFAULT_REGULARISATION, pot, e)
-        errs.append(field_error(e * coulomb.K_COULOMB, e0))
+        errs.append(field_error(e * constants.K_COULOMB, e0))
     assert all(b < 0.5 * a for a, b in zip(errs, errs[1:], strict=False))
 
 
@@ -149,13 +151,13 @@ def test_task_split_and_threads_do_not_change_the_sum(hair):
     for threads, per in ((1, 16), (2, 8), (2, 1), (1, 64)):
         stats = {}
         runs[threads, per] = (
-            coulomb._with_threads(
+            coulomb.with_threads(
                 threads,
                 lambda per=per, stats=stats: treecode.tree_raw(
                     x, q, None, 1e-3, a, theta=1e-4, tasks_per_thread=per, stats=stats
                 ),
             )[1]
-            * coulomb.K_COULOMB
+            * constants.K_COULOMB
         )
         assert stats["m2l"] < 100 and stats["near_pairs"] < len(q) ** 2  # only point-like boxes are far
         assert field_error(runs[threads, per], e0) < 1e-4  # float32 rounding of the whole sum

@@ -72,10 +72,10 @@ class _Exact:
     """The scene's rods with the exact (direct-sum) Coulomb energy, for polishing results."""
 
     def __init__(self, n: int) -> None:
-        from hairfield.charged import CoulombPotential
-        from hairfield.layouts import system_for_scene
-        from hairfield.pipeline import plan
-        from hairfield.tracers import tracer_map_for_system
+        from hairfield.charged.equilibrium import CoulombPotential
+        from hairfield.charged.tracers import tracer_map_for_system
+        from hairfield.pipeline.layouts import system_for_scene
+        from hairfield.pipeline.planning import plan
 
         sc = _scene(n)
         p = plan(sc)
@@ -85,7 +85,7 @@ class _Exact:
         self.coul = CoulombPotential(tm, method="direct", tolerance=1e-6, regularisation=sc.coulomb.regularisation)
 
     def polish(self, theta: np.ndarray) -> Any:
-        from hairfield.statics import solve_equilibrium
+        from hairfield.rod.statics import solve_equilibrium
 
         return solve_equilibrium(self.system, theta0=theta, tolerance=1e-9, max_iterations=2000,
                                  potentials=[self.coul], chunk=None)
@@ -95,7 +95,7 @@ class _Exact:
 
     def energy(self, theta: np.ndarray) -> float:
         """Total energy (J): elastic + gravity + Coulomb, as the solvers minimise it."""
-        from hairfield.statics import total_energy
+        from hairfield.rod.statics import total_energy
 
         return total_energy(self.system, theta, potentials=[self.coul])
 

@@ -31,12 +31,14 @@ import sys
 import time
 from pathlib import Path
 
+import numba
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import md_table, output_dir  # noqa: E402
 
-from hairfield import coulomb  # noqa: E402
+from hairfield import constants
+from hairfield.coulomb import engine as coulomb  # noqa: E402
 
 LINE_DENSITY = -7.7e-4 * 3.33564e-10 * 100.0  # C/m, the paper's
 FIBERS_PER_M2 = 1.6e6  # about 100,000 hairs on 600 cm^2 of scalp
@@ -227,7 +229,7 @@ def run(resolution: str = "coarse") -> dict:
         "crossover": cross,
         "load": (load0, os.getloadavg()[0]),
         "cpus": os.cpu_count(),
-        "threads": coulomb.numba.get_num_threads(),
+        "threads": numba.get_num_threads(),
     }
 
 
@@ -316,7 +318,7 @@ def large_n(
 
                 def fn(x=x, q=q):
                     pot, e, _ = old.tree_raw(x, q, None, tolerance, a)
-                    return pot * coulomb.K_COULOMB, e * coulomb.K_COULOMB
+                    return pot * constants.K_COULOMB, e * constants.K_COULOMB
             elif key == "tree":
 
                 def fn(x=x, q=q, stats=stats):
@@ -339,7 +341,7 @@ def large_n(
             del e
             print(f"N = {n:,} {key}: {dt:.1f} s, {mem:.0f} MB, max err / rms {mx:.2e}", flush=True)
         del x, q
-    from hairfield import treecode
+    from hairfield.coulomb import treecode
 
     p, theta = treecode.expansion_for_tolerance(tolerance)
     return {
@@ -347,7 +349,7 @@ def large_n(
         "order": p,
         "theta": theta,
         "cpus": os.cpu_count(),
-        "threads": coulomb.numba.get_num_threads(),
+        "threads": numba.get_num_threads(),
     }
 
 

@@ -34,16 +34,13 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import md_table, output_dir  # noqa: E402
 
-from hairfield import head as hd  # noqa: E402
-from hairfield import scalp  # noqa: E402
-from hairfield.layouts import (  # noqa: E402
-    Layout,  # noqa: E402
-    _bases,
-    build_system,
-)
-from hairfield.material import from_scene  # noqa: E402
+from hairfield.head import model as hd  # noqa: E402
+from hairfield.head import scalp  # noqa: E402
+from hairfield.loads import barrier as barrier_mod
+from hairfield.pipeline.layouts import Layout, build_system, fiber_bases
+from hairfield.rod.material import from_scene  # noqa: E402
+from hairfield.rod.statics import DEFAULT_CHUNK, solve_equilibrium  # noqa: E402
 from hairfield.scene import Material  # noqa: E402
-from hairfield.statics import DEFAULT_CHUNK, solve_equilibrium  # noqa: E402
 
 
 def _near_surface_points(
@@ -123,7 +120,7 @@ def half_scalp(
     r = scalp.scalp_roots(h, total, region="half", comb_direction=(0, -1, -1))
     # a random sample of the roots (the order of blue-noise roots is spatially mixed)
     idx = np.sort(np.random.default_rng(1).choice(total, size=min(fibers, total), replace=False))
-    e1, e2, a = _bases(r.direction[idx])
+    e1, e2, a = fiber_bases(r.direction[idx])
     nf = len(idx)
     lay = Layout(
         r.position[idx],
@@ -135,7 +132,7 @@ def half_scalp(
     mat = from_scene(0.65, Material())
     system = build_system(lay, mat, np.array([0.0, 0.0, -9.81]))
     lo, hi = h.bounds
-    k = scalp.barrier_stiffness(
+    k = barrier_mod.barrier_stiffness(
         mat.linear_mass,
         length,
         9.81,
@@ -157,7 +154,7 @@ def half_scalp(
             "converged": bare.success,
             "inside": int((h.signed_distance(bare.nodes[free])[0] < 0).sum()),
         }
-        barrier = [scalp.HeadBarrier(h, k, thickness=thickness)]
+        barrier = [barrier_mod.HeadBarrier(h, k, thickness=thickness)]
         solve_equilibrium(_first(system, 4), potentials=barrier)  # compile outside the timing
         t = time.perf_counter()
         res = solve_equilibrium(system, potentials=barrier, max_iterations=3000)
@@ -204,9 +201,9 @@ def half_scalp(
 
 
 def _first(system, n):  # type: ignore[no-untyped-def]
-    from hairfield.statics import _subsystem
+    from hairfield.rod.statics import subsystem
 
-    return _subsystem(system, 0, min(n, system.n_fibers))[0]
+    return subsystem(system, 0, min(n, system.n_fibers))[0]
 
 
 def run(resolution: str = "coarse", scalp_fibers: int | None = None, baseline: bool = True) -> dict:

@@ -23,10 +23,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import md_table, output_dir  # noqa: E402
 from _common import timed as _timed  # noqa: E402
 
-from hairfield.layouts import system_for_scene  # noqa: E402
-from hairfield.material import from_scene  # noqa: E402
+from hairfield.pipeline.layouts import system_for_scene  # noqa: E402
+from hairfield.rod.material import from_scene  # noqa: E402
+from hairfield.rod.statics import solve_equilibrium  # noqa: E402
 from hairfield.scene import load_scene  # noqa: E402
-from hairfield.statics import solve_equilibrium  # noqa: E402
 
 
 def _system(count: int, segments: int, direction=(1.0, 0.0, 0.0), curl=True):

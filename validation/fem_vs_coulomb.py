@@ -26,7 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import md_table, output_dir  # noqa: E402
 
 from hairfield.fem.mesh import MeshSpec, Patch, build_mesh  # noqa: E402
-from hairfield.fem.stage import point_from_surface, tracers_of  # noqa: E402
+from hairfield.pipeline.fem_stage import point_from_surface, tracers_of  # noqa: E402
 
 LINE_DENSITY = -7.7e-4 * 3.33564e-10 / 1e-2  # statC/cm -> C/m: -2.568e-11
 DISTANCE = 0.12
@@ -45,7 +45,8 @@ DEFAULT = {
 
 def tress_charges() -> tuple[np.ndarray, np.ndarray]:
     """Tracer positions (M, 3) and charges (M,) of the paper's tress."""
-    from hairfield.pipeline import resolve_scene, run
+    from hairfield.pipeline.planning import resolve_scene
+    from hairfield.pipeline.runner import run
 
     sc = resolve_scene(None)
     nodes = run(sc).nodes
@@ -150,7 +151,7 @@ def configurations(resolution: str) -> list[dict]:
 
 def run(resolution: str = "coarse") -> dict:
     """Compare FEM and Coulomb over the patch for the configurations of `resolution`."""
-    from hairfield.coulomb import evaluate
+    from hairfield.coulomb.engine import evaluate
     from hairfield.fem.solve import solve
 
     t = time.perf_counter()

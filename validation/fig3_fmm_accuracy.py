@@ -32,8 +32,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import md_table, output_dir  # noqa: E402
 from _common import timed as _timed  # noqa: E402
 
-from hairfield import coulomb  # noqa: E402
-from hairfield.tracers import tracer_map_for_system  # noqa: E402
+from hairfield import constants
+from hairfield.charged.tracers import tracer_map_for_system  # noqa: E402
+from hairfield.coulomb import engine as coulomb  # noqa: E402
 
 #: the paper's line charge, -7.7e-4 statC/cm in C/m (hair_properties.md)
 LINE_DENSITY = -7.7e-4 * 3.33564e-10 * 100.0
@@ -41,12 +42,12 @@ LINE_DENSITY = -7.7e-4 * 3.33564e-10 * 100.0
 
 def tress_tracers() -> tuple[np.ndarray, np.ndarray]:
     """Tracer positions (29,700, 3) and charges of the built-in tress at equilibrium."""
-    from hairfield.layouts import system_for_scene
-    from hairfield.pipeline import resolve_scene
-    from hairfield.statics import solve_equilibrium
+    from hairfield.pipeline.layouts import system_for_scene
+    from hairfield.pipeline.planning import resolve_scene
+    from hairfield.rod.statics import solve_equilibrium
 
     sc = resolve_scene(None)
-    from hairfield.material import from_scene
+    from hairfield.rod.material import from_scene
 
     _, system = system_for_scene(sc, from_scene(sc.environment.humidity, sc.material))
     with warnings.catch_warnings():
@@ -82,7 +83,7 @@ def plummer_field(x: np.ndarray, q: np.ndarray, a: float) -> np.ndarray:
 
     out = np.empty_like(x)
     kern(np.ascontiguousarray(x), q, a * a, out)
-    return out * coulomb.K_COULOMB
+    return out * constants.K_COULOMB
 
 
 def errors(e: np.ndarray, e0: np.ndarray) -> dict[str, float]:

@@ -18,10 +18,10 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import md_table, output_dir  # noqa: E402
 
-from hairfield.elastica import follower_half_turn_load, follower_quarter_turn_load  # noqa: E402
-from hairfield.material import at_humidity  # noqa: E402
-from hairfield.rod import make_system  # noqa: E402
-from hairfield.statics import solve_follower  # noqa: E402
+from hairfield.rod.elastica import follower_half_turn_load, follower_quarter_turn_load  # noqa: E402
+from hairfield.rod.material import at_humidity  # noqa: E402
+from hairfield.rod.statics import solve_follower  # noqa: E402
+from hairfield.rod.system import make_system  # noqa: E402
 
 
 def _tip_turn(nodes: np.ndarray) -> float:

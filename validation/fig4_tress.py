@@ -28,7 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import md_table, output_dir  # noqa: E402
 
 import hairfield  # noqa: E402
-from hairfield.render import render_fibers  # noqa: E402
+from hairfield.io.render import render_fibers  # noqa: E402
 
 PAPER_LINE_DENSITY = "-7.7e-4 statC/cm"
 PAPER_C_PER_M = -7.7e-4 * 3.3356409519815204e-10 / 0.01

@@ -29,7 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import md_table, output_dir  # noqa: E402
 
 import hairfield  # noqa: E402
-from hairfield.render import render_fibers  # noqa: E402
+from hairfield.io.render import render_fibers  # noqa: E402
 
 SURFACE_CHARGE = "-1e-12 C"
 

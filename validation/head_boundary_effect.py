@@ -32,7 +32,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import md_table, output_dir  # noqa: E402
 
 from hairfield.fem.mesh import HeadShape, MeshSpec, build_mesh  # noqa: E402
-from hairfield.fem.stage import point_from_surface  # noqa: E402
+from hairfield.pipeline.fem_stage import point_from_surface  # noqa: E402
 
 #: head centre: the cranium's back (y = c - 9.8 cm) 5 mm behind the tress (|y| <= 1.2 cm)
 HEAD_CENTER = (0.0, 0.115, 0.0)
@@ -43,7 +43,7 @@ CASES = ("grounded", "potential", "floating")
 def run(resolution: str = "coarse") -> dict:
     from fem_vs_coulomb import tress_charges
 
-    from hairfield.coulomb import evaluate
+    from hairfield.coulomb.engine import evaluate
     from hairfield.fem.solve import solve
 
     t0 = time.perf_counter()

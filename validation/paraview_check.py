@@ -99,8 +99,8 @@ def write_inputs(folder: Path) -> dict:
     from hairfield.fem.io import write_fem_files
     from hairfield.fem.mesh import MeshSpec, build_mesh
     from hairfield.fem.solve import solve
-    from hairfield.output import write_vtp
-    from hairfield.pipeline import run as run_scene
+    from hairfield.io.vtk import write_vtp
+    from hairfield.pipeline.runner import run as run_scene
 
     pos, q = tress_charges()
     nodes = run_scene(None).nodes

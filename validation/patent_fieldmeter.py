@@ -31,7 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import md_table, output_dir  # noqa: E402
 
 from hairfield.fem.mesh import HeadShape, MeshSpec, build_mesh  # noqa: E402
-from hairfield.fem.stage import point_from_surface  # noqa: E402
+from hairfield.pipeline.fem_stage import point_from_surface  # noqa: E402
 
 STATC_PER_CM = 3.33564e-10 / 1e-2  # C/m per statC/cm
 PAPER_DENSITY = -7.7e-4  # statC/cm
@@ -43,7 +43,7 @@ def run(resolution: str = "coarse") -> dict:
     from fem_vs_coulomb import LINE_DENSITY, tress_charges
     from head_boundary_effect import HEAD_CENTER
 
-    from hairfield.coulomb import evaluate
+    from hairfield.coulomb.engine import evaluate
     from hairfield.fem.solve import solve
 
     t0 = time.perf_counter()

@@ -24,11 +24,11 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import md_table, output_dir  # noqa: E402
 
-from hairfield.charged import solve_charged  # noqa: E402
-from hairfield.layouts import system_for_scene  # noqa: E402
-from hairfield.material import from_scene  # noqa: E402
+from hairfield.charged.equilibrium import solve_charged  # noqa: E402
+from hairfield.charged.tracers import tracer_map_for_system  # noqa: E402
+from hairfield.pipeline.layouts import system_for_scene  # noqa: E402
+from hairfield.rod.material import from_scene  # noqa: E402
 from hairfield.scene import load_scene  # noqa: E402
-from hairfield.tracers import tracer_map_for_system  # noqa: E402
 
 PAPER_C_PER_M = -7.7e-4 * 3.3356409519815204e-10 / 0.01
 
@@ -79,8 +79,8 @@ def run_case(raw: dict[str, Any]) -> dict[str, Any]:
     head = None
     potentials = []
     if sc.head is not None:
-        from hairfield.head import from_scene as head_from_scene
-        from hairfield.scalp import head_potentials
+        from hairfield.head.model import from_scene as head_from_scene
+        from hairfield.pipeline.head_stage import head_potentials
 
         head = head_from_scene(sc.head)
     _, system = system_for_scene(sc, mat, head=head)

@@ -11,8 +11,8 @@ The package imports neither gmsh nor DOLFINx until a function needs them:
 
 from __future__ import annotations
 
-from .mesh import HeadShape, HeadSurface, MeshResult, MeshSpec, Patch, build_mesh
-from .solve import EPS0, FemSolution, SolverResult, evaluate, solve
+from hairfield.fem.mesh import HeadShape, HeadSurface, MeshResult, MeshSpec, Patch, build_mesh
+from hairfield.fem.solve import EPS0, FemSolution, SolverResult, evaluate, solve
 
 __all__ = [
     "EPS0",

@@ -118,8 +118,8 @@ def head_corrected_equilibrium(
     """
     import time
 
-    from .mesh import build_mesh
-    from .solve import solve
+    from hairfield.fem.mesh import build_mesh
+    from hairfield.fem.solve import solve
 
     if rounds < 1:
         raise ValueError(f"rounds = {rounds!r}: must be >= 1")

@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from .._optional import import_dolfinx
+from hairfield.optional import import_dolfinx
 
 log = logging.getLogger(__name__)
 FloatArray = NDArray[np.float64]

@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from .._optional import require
+from hairfield.optional import require
 
 log = logging.getLogger(__name__)
 FloatArray = NDArray[np.float64]
@@ -183,7 +183,7 @@ class HeadSurface:
 
     def contains(self, points: FloatArray) -> NDArray[np.bool_]:
         """Whether points (n, 3) lie inside (signed distance < 0, `hairfield.head.compute_sdf`)."""
-        from ..head import compute_sdf
+        from hairfield.head.model import compute_sdf
 
         p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         if not len(p):

@@ -69,9 +69,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from .._optional import import_dolfinx, require
-from ..errors import ConvergenceWarning
-from .mesh import HEAD, OUTER, MeshResult
+from hairfield.errors import ConvergenceWarning
+from hairfield.fem.mesh import HEAD, OUTER, MeshResult
+from hairfield.optional import import_dolfinx, require
 
 log = logging.getLogger(__name__)
 FloatArray = NDArray[np.float64]
@@ -486,7 +486,7 @@ def solve(
     head_bc_value = dolfinx.fem.Function(V)  # the head's Dirichlet values (at the head dofs)
     phi0_head = np.zeros(len(head_dofs))
     if correction and len(head_dofs) and len(q):
-        from ..coulomb import evaluate as coulomb_evaluate
+        from hairfield.coulomb.engine import evaluate as coulomb_evaluate
 
         xyz = V.tabulate_dof_coordinates()[head_dofs]
         phi0_head = coulomb_evaluate(pos, q, xyz, method="auto", tolerance=1e-9, regularisation=0.0)[0]
@@ -610,7 +610,7 @@ def _free_space_on_outer(V: Any, ft: Any, pos: FloatArray, q: FloatArray) -> tup
     free space (a conductor head's induced charges still see the plain Robin condition).
     """
     dolfinx = import_dolfinx()
-    from ..coulomb import evaluate as coulomb_evaluate
+    from hairfield.coulomb.engine import evaluate as coulomb_evaluate
 
     msh = V.mesh
     fdim = msh.topology.dim - 1

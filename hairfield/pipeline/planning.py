@@ -1,0 +1,209 @@
+"""The plan of a scene: which stages run, why, their sizes and rough cost (`hairfield check`)."""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from hairfield.rod.material import FiberMaterial, from_scene
+from hairfield.scene import Scene, builtin_scene_path, load_scene
+
+log = logging.getLogger(__name__)
+FloatArray = NDArray[np.float64]
+
+
+#: measured cost of one rod energy+gradient evaluation per joint (s), see validation/bench_rod.py
+ROD_SECONDS_PER_JOINT_EVAL = 1.5e-7
+#: typical number of evaluations of an L-BFGS equilibrium solve
+ROD_TYPICAL_EVALS = 60
+#: typical number of full Coulomb evaluations of a charged equilibrium (split coupling)
+CHARGED_TYPICAL_EVALS = 8
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One stage of a run: whether it runs, why, and an estimated cost."""
+
+    name: str
+    runs: bool
+    reason: str
+    seconds: float = 0.0
+
+
+@dataclass(frozen=True)
+class Plan:
+    """What a run of a scene will do."""
+
+    scene: Scene
+    material: FiberMaterial
+    stages: tuple[Stage, ...]
+    sizes: dict[str, int]
+    notes: tuple[str, ...] = ()
+
+    @property
+    def seconds(self) -> float:
+        """Estimated total cost, s (rough)."""
+        return sum(s.seconds for s in self.stages if s.runs)
+
+    def stage(self, name: str) -> Stage:
+        """The stage called `name`."""
+        for s in self.stages:
+            if s.name == name:
+                return s
+        raise KeyError(name)
+
+    def format(self) -> str:
+        """The plan as text (``hairfield check``)."""
+        sc = self.scene
+        m = self.material
+        lines = [f"scene: {sc.source}", "", "sizes:"]
+        for k, v in self.sizes.items():
+            lines.append(f"  {k:<22} {v:,}")
+        lines += [
+            "",
+            f"material at {sc.environment.humidity * 100:.0f} % RH, {sc.environment.temperature - 273.15:.0f} degC:",
+            f"  E = {m.youngs_modulus / 1e9:.3g} GPa, G = {m.shear_modulus / 1e9:.3g} GPa, "
+            f"d = {m.diameter * 1e6:.3g} um, mass = {m.linear_mass * 1e7:.3g} ug/cm",
+            "",
+            "stages:",
+        ]
+        for s in self.stages:
+            mark = "run " if s.runs else "skip"
+            cost = f"  ~{_fmt_seconds(s.seconds)}" if s.runs and s.seconds > 0 else ""
+            lines.append(f"  [{mark}] {s.name:<14} {s.reason}{cost}")
+        lines += ["", f"estimated cost: ~{_fmt_seconds(self.seconds)} (rough, 2 cores)"]
+        for n in self.notes:
+            lines.append(f"note: {n}")
+        return "\n".join(lines)
+
+
+def _fmt_seconds(s: float) -> str:
+    if s < 1:
+        return f"{s * 1000:.0f} ms"
+    if s < 120:
+        return f"{s:.1f} s"
+    return f"{s / 60:.1f} min"
+
+
+def resolve_scene(scene: Any = None) -> Scene:
+    """A Scene from None (the built-in default), a path, a mapping or a Scene."""
+    if scene is None:
+        return load_scene(builtin_scene_path("tress"))
+    return load_scene(scene)
+
+
+def plan(scene: Any = None) -> Plan:
+    """Validate a scene and say what a run will do, without doing it.
+
+    Parameters
+    ----------
+    scene : path, mapping, Scene or None
+        None runs the built-in default (the paper's curly tress).
+    """
+    sc = resolve_scene(scene)
+    mat = from_scene(sc.environment.humidity, sc.material)
+    hair = sc.hair
+    fibers = 1 if hair.layout == "single" else hair.count
+    segs = hair.n_segments
+    if hair.layout == "file" and hair.path is not None:
+        from hairfield.io.groom import read
+
+        _strands = read(hair.path, units=hair.units)
+        fibers = _strands.n_strands
+        spacing = hair.node_spacing if hair.node_spacing is not None else 1.0 / 300.0
+        segs = hair.segments or max(2, int(round(float(_strands.lengths().max()) / spacing)))
+    sizes = {"fibers": fibers, "segments per fiber": segs, "nodes": fibers * (segs + 1), "unknowns": fibers * segs * 3}
+    notes = []
+    if abs(sc.environment.temperature - 298.15) > 0.5:
+        notes.append(
+            f"temperature {sc.environment.temperature - 273.15:.1f} degC: the material model is the 25 degC "
+            "isotherm; the temperature is recorded but does not change the material"
+        )
+    stages = [
+        Stage("material", True, f"humidity model at {sc.environment.humidity * 100:.0f} % RH"
+              + (" with [material] overrides"
+                 if any(getattr(sc.material, k) for k in ("youngs_modulus", "shear_modulus", "density", "diameter"))
+                 else "")),
+        Stage("layout", True, f"layout = {hair.layout!r}: {fibers} fiber(s), {segs} segments, "
+              f"{'helical' if hair.curl else 'straight'} rest shape"),
+    ]
+    from hairfield.pipeline.head_stage import plan_stage as _head_plan  # numpy only: no igl until the run
+
+    stages.append(Stage("head", *_head_plan(sc)))
+    if stages[-1].runs and sc.head is not None:
+        sizes["distance grid points"] = sc.head.sdf_resolution**3
+    if sc.charged:
+        assert sc.charge is not None
+        ntr = int(fibers * max(1, round(sc.charge.tracer_density * hair.length)))
+        sizes["tracers"] = ntr
+        from hairfield.coulomb.engine import choose_method, estimate_seconds
+
+        cl = sc.coulomb
+        how = choose_method(ntr, ntr, cl.tolerance) if cl.method == "auto" else cl.method
+        stages.append(Stage("coulomb", True, f"{ntr:,} tracer charges, field at the tracers by {how!r} "
+                            f"(method = {cl.method!r}, tolerance {cl.tolerance:g}) on the final nodes",
+                            estimate_seconds(ntr, ntr, cl.method, cl.tolerance)))
+    else:
+        why = "no [charge] section" if sc.charge is None else "charge.line_density = 0"
+        stages.append(Stage("coulomb", False, f"{why}: no tracers, no Coulomb forces"))
+    g = np.linalg.norm(sc.environment.gravity)
+    eq_cost = ROD_SECONDS_PER_JOINT_EVAL * fibers * segs * ROD_TYPICAL_EVALS + 0.05
+    eq_why = f"rods under gravity {g:.3g} m/s^2" if g else "rods, gravity off"
+    if any(s.name == "head" and s.runs for s in stages):
+        from hairfield.loads.barrier import CONTACT_EVALS
+
+        eq_cost = ROD_SECONDS_PER_JOINT_EVAL * fibers * segs * CONTACT_EVALS + 0.05
+        eq_why += ", head contact barrier"
+    if sc.charged:
+        assert sc.charge is not None
+        from hairfield.coulomb.engine import choose_method, estimate_seconds
+
+        ntr = sizes.get("tracers", fibers)
+        how = choose_method(ntr, ntr, sc.coulomb.tolerance) if sc.coulomb.method == "auto" else sc.coulomb.method
+        # the split coupling needs a handful of full evaluations at the paper's charge (charged.py)
+        n_eval = CHARGED_TYPICAL_EVALS * sc.charge.steps
+        eq_cost += n_eval * estimate_seconds(ntr, ntr, how)
+        eq_why += (f", Coulomb forces ({sc.solver.coupling} coupling, about {n_eval} {how!r} evaluations"
+                   + (f", {sc.charge.steps} charging steps)" if sc.charge.steps > 1 else ")"))
+    stages.append(Stage("equilibrium", True, eq_why, eq_cost))
+    stages.extend(_field_stages(sc, sizes))
+    from hairfield.pipeline.fem_stage import plan_stage as _fem_plan  # numpy only: no gmsh, no DOLFINx
+
+    stages.append(Stage("fem", *_fem_plan(sc)))
+    stages.append(Stage("write", True, "summary.json, fibers.npz" + (", fibers.vtp" if sc.output.vtp else "")
+                        + (", fibers.png" if sc.output.png else ""), 0.01 * fibers * segs / 3e4))
+    return Plan(sc, mat, tuple(stages), sizes, tuple(notes))
+
+
+def _field_stages(sc: Scene, sizes: dict[str, int]) -> list[Stage]:
+    """The probes and field map stages of the plan (they need charge to run)."""
+    from hairfield.coulomb.engine import choose_method, estimate_seconds
+
+    cl = sc.coulomb
+    ntr = sizes.get("tracers", 0)
+    out = []
+    if not sc.probes:
+        out.append(Stage("probes", False, "no [[probe]] points"))
+    elif not sc.charged:
+        out.append(Stage("probes", False, f"{len(sc.probes)} probe(s) but no charge: the field is zero"))
+    else:
+        how = choose_method(ntr, len(sc.probes), cl.tolerance, targets=True) if cl.method == "auto" else cl.method
+        out.append(Stage("probes", True, f"{len(sc.probes)} probe(s) by {how!r}",
+                         estimate_seconds(ntr, len(sc.probes), cl.method, cl.tolerance, targets=True)))
+    grid = sc.output.grid
+    if grid is None:
+        out.append(Stage("field map", False, "no [output] grid"))
+    elif not sc.charged:
+        out.append(Stage("field map", False, "[output] grid but no charge: the field is zero"))
+    else:
+        npts = grid.resolution**3
+        sizes["grid points"] = npts
+        how = choose_method(ntr, npts, cl.tolerance, targets=True) if cl.method == "auto" else cl.method
+        out.append(Stage("field map", True, f"{grid.resolution}^3 = {npts:,} grid points by {how!r}: "
+                         "field.vti, field_slice.png",
+                         estimate_seconds(ntr, npts, cl.method, cl.tolerance, targets=True)))
+    return out

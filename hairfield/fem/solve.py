@@ -69,6 +69,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from hairfield.constants import EPSILON_0
 from hairfield.errors import ConvergenceWarning
 from hairfield.fem.mesh import HEAD, OUTER, MeshResult
 from hairfield.optional import import_dolfinx, require
@@ -77,8 +78,8 @@ log = logging.getLogger(__name__)
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
-#: vacuum permittivity, F/m (CODATA 2018)
-EPS0 = 8.8541878128e-12
+#: vacuum permittivity, F/m (`hairfield.constants`: the one definition)
+EPS0 = EPSILON_0
 BOUNDARIES = ("robin", "coulomb", "dirichlet")
 HEADS = ("transparent", "grounded", "potential", "floating")
 SOLVERS = ("cg", "direct")

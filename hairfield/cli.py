@@ -7,16 +7,20 @@
     hairfield --version
 
 Exit status: 0 on success, 1 when a stage did not converge or failed at run time,
-2 for invalid input.
+2 for invalid input (an unusable output folder included, refused before any work),
+130 on SIGINT and 143 on SIGTERM (the output folder is left as it was).
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
+import signal
 import sys
+import threading
 import warnings
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 
 from hairfield.errors import ConvergenceWarning, HairfieldError, SceneError
@@ -129,6 +133,31 @@ def _cmd_fem(args: argparse.Namespace) -> int:
     return EXIT_OK if s["fem"]["converged"] else EXIT_FAILED
 
 
+class _Terminated(KeyboardInterrupt):
+    """SIGTERM turned into an exception, so staged output folders are cleaned up."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(f"signal {signum}")
+        self.signum = signum
+
+
+@contextmanager
+def _signals_as_interrupts() -> Iterator[None]:
+    """SIGTERM raises `_Terminated` while the command runs (SIGINT already raises KeyboardInterrupt)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def _raise(signum: int, frame: object) -> None:
+        raise _Terminated(signum)
+
+    previous = signal.signal(signal.SIGTERM, _raise)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line; returns the exit status (never calls sys.exit)."""
     args = _parser().parse_args(argv)
@@ -136,7 +165,13 @@ def main(argv: Sequence[str] | None = None) -> int:
                         format="%(levelname)s %(name)s: %(message)s")
     handlers = {"run": _cmd_run, "check": _cmd_check, "keys": _cmd_keys, "fem": _cmd_fem}
     try:
-        return handlers[args.command](args)
+        with _signals_as_interrupts():
+            return handlers[args.command](args)
+    except KeyboardInterrupt as e:  # SIGINT, or SIGTERM through _signals_as_interrupts
+        signum = int(getattr(e, "signum", signal.SIGINT))
+        print(f"hairfield: interrupted by {signal.Signals(signum).name}; output folders left as they were",
+              file=sys.stderr)
+        return 128 + signum
     except SceneError as e:
         print(f"hairfield: invalid input: {e}", file=sys.stderr)
         return EXIT_INVALID

@@ -113,3 +113,85 @@ def test_package_root_imports_no_heavy_modules():
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == "[]"
+
+
+# --- output folders and signals (issue 23) ------------------------------------------------
+
+
+def test_an_unusable_output_location_exits_2_before_any_work(tmp_path, capsys, monkeypatch):
+    import hairfield.rod.statics as statics
+
+    def no_work(*a, **k):
+        raise AssertionError("the solve ran before the output location was checked")
+
+    monkeypatch.setattr(statics, "solve_equilibrium", no_work)
+    p = tmp_path / "s.toml"
+    p.write_text(SMALL)
+    (tmp_path / "taken").write_text("a file")
+    assert main(["run", str(p), "-o", str(tmp_path / "taken"), "-q"]) == 2
+    err = capsys.readouterr().err
+    assert "invalid input" in err and "output.directory" in err and "not a folder" in err
+    assert sorted(x.name for x in tmp_path.iterdir()) == ["s.toml", "taken"]
+
+
+def test_a_second_run_lists_only_its_own_files(tmp_path, capsys):
+    p = tmp_path / "s.toml"
+    p.write_text(SMALL)
+    out = tmp_path / "res"
+    out.mkdir()
+    (out / "summary.json").write_text("{}")  # a previous run, with files this one does not write
+    (out / "tracers.vtp").write_text("old")
+    (out / "fem").mkdir()
+    assert main(["run", str(p), "-o", str(out), "-q"]) == 0
+    assert sorted(x.name for x in out.iterdir()) == ["fibers.npz", "fibers.vtp", "summary.json"]
+    line = [s for s in capsys.readouterr().out.splitlines() if "files in" in s][0]
+    assert "tracers" not in line and "fem" not in line
+
+
+@pytest.mark.parametrize(("signame", "code"), [("SIGINT", 130), ("SIGTERM", 143)])
+def test_a_signal_ends_the_run_with_its_exit_code_and_keeps_the_previous_folder(tmp_path, capsys, monkeypatch,
+                                                                                 signame, code):
+    import os
+    import signal
+
+    import hairfield.io.output as output
+
+    p = tmp_path / "s.toml"
+    p.write_text(SMALL)
+    out = tmp_path / "res"
+    out.mkdir()
+    (out / "summary.json").write_text('{"previous": true}')
+
+    def killed(path, summary):
+        os.kill(os.getpid(), getattr(signal, signame))
+
+    monkeypatch.setattr(output, "write_summary", killed)
+    before = signal.getsignal(signal.SIGTERM)
+    assert main(["run", str(p), "-o", str(out), "-q"]) == code
+    assert signal.getsignal(signal.SIGTERM) is before  # handler restored for the caller
+    err = capsys.readouterr().err
+    assert err.strip().count("\n") == 0 and signame in err and "Traceback" not in err
+    assert json.loads((out / "summary.json").read_text()) == {"previous": True}
+    assert sorted(x.name for x in tmp_path.iterdir()) == ["res", "s.toml"]
+
+
+def test_sigterm_to_a_real_process_exits_143_without_a_traceback(tmp_path):
+    import signal
+    import time
+
+    p = tmp_path / "s.toml"
+    p.write_text(SMALL)
+    code = ("import time, hairfield.io.output as o\n"
+            "o.write_summary = lambda *a: time.sleep(60)\n"
+            "from hairfield.cli import main\n"
+            f"raise SystemExit(main(['run', {str(p)!r}, '-o', {str(tmp_path / 'res')!r}, '-q']))\n")
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    t0 = time.monotonic()
+    while not list(tmp_path.glob(".res.partial-*")) and time.monotonic() - t0 < 120:
+        time.sleep(0.05)
+    time.sleep(0.2)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 143, err
+    assert "Traceback" not in err and "SIGTERM" in err
+    assert sorted(x.name for x in tmp_path.iterdir()) == ["s.toml"]

@@ -1,4 +1,5 @@
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -61,3 +62,150 @@ def test_points_vtp_round_trip(tmp_path):
     np.testing.assert_array_equal(p, pts)
     np.testing.assert_array_equal(d["charge"], data["charge"])
     np.testing.assert_array_equal(d["field"], data["field"])
+
+
+# --- one output folder holds exactly one run (issue 23) ---------------------------------
+
+
+def test_a_second_run_replaces_the_folder_as_a_whole(tmp_path):
+    out = tmp_path / "out"
+    with staged_directory(out) as tmp:
+        (tmp / "summary.json").write_text('{"run": 1}')
+        (tmp / "tracers.vtp").write_text("first run only")
+        (tmp / "fem").mkdir()
+        (tmp / "fem" / "potential.h5").write_text("first run only")
+    with staged_directory(out) as tmp:
+        (tmp / "summary.json").write_text('{"run": 2}')
+        (tmp / "fibers.npz").write_text("second")
+    assert sorted(p.name for p in out.iterdir()) == ["fibers.npz", "summary.json"]
+    assert json.loads((out / "summary.json").read_text()) == {"run": 2}
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+
+
+def test_a_failed_swap_keeps_the_previous_run_whole(tmp_path, monkeypatch):
+    import hairfield.io.atomic as atomic
+
+    out = tmp_path / "out"
+    with staged_directory(out) as tmp:
+        (tmp / "summary.json").write_text("old")
+        (tmp / "fibers.npz").write_text("old")
+    real = atomic.os.replace
+
+    def failing(src, dst):
+        if ".partial-" in str(src):
+            raise PermissionError(13, "Permission denied", str(dst))
+        return real(src, dst)
+
+    monkeypatch.setattr(atomic.os, "replace", failing)
+    with pytest.raises(PermissionError):
+        with staged_directory(out) as tmp:
+            (tmp / "summary.json").write_text("new")
+            (tmp / "tracers.vtp").write_text("new")
+    assert sorted(p.name for p in out.iterdir()) == ["fibers.npz", "summary.json"]
+    assert (out / "summary.json").read_text() == "old" and (out / "fibers.npz").read_text() == "old"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+
+
+def test_an_interrupted_run_leaves_the_previous_folder(tmp_path):
+    out = tmp_path / "out"
+    with staged_directory(out) as tmp:
+        (tmp / "summary.json").write_text("old")
+    with pytest.raises(KeyboardInterrupt):
+        with staged_directory(out) as tmp:
+            (tmp / "summary.json").write_text("new")
+            raise KeyboardInterrupt
+    assert (out / "summary.json").read_text() == "old"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+
+
+def _dead_pid() -> int:
+    import subprocess
+    import sys
+
+    p = subprocess.Popen([sys.executable, "-c", "pass"])
+    p.wait()
+    return p.pid
+
+
+def test_leftovers_of_killed_runs_are_cleaned_up_at_the_next_run(tmp_path):
+    import os
+
+    dead = _dead_pid()
+    out = tmp_path / "out"
+    stale = tmp_path / f".out.partial-{dead}-abc123"
+    stale.mkdir()
+    (stale / "fibers.npz").write_text("half")
+    alive = tmp_path / f".out.partial-{os.getppid()}-def456"  # a live process: never touched
+    alive.mkdir()
+    other = tmp_path / f".other.partial-{dead}-xyz789"  # another output folder's: not ours to clean
+    other.mkdir()
+    with staged_directory(out) as tmp:
+        (tmp / "summary.json").write_text("{}")
+    assert not stale.exists()
+    assert alive.is_dir() and other.is_dir()
+
+
+def test_a_swap_killed_halfway_is_undone_at_the_next_run(tmp_path):
+    from hairfield.io.atomic import remove_stale
+
+    dead = _dead_pid()
+    old = tmp_path / f".out.old-{dead}-abc123"  # killed between its two renames: no out/
+    old.mkdir()
+    (old / "summary.json").write_text("previous")
+    assert remove_stale(tmp_path, "out") == [old]
+    assert (tmp_path / "out" / "summary.json").read_text() == "previous"
+
+
+@pytest.mark.parametrize("case", ["file", "file_parent", "foreign_folder", "read_only_fs"])
+def test_unusable_output_locations_are_refused_before_any_work(tmp_path, case):
+    from hairfield.errors import SceneError
+    from hairfield.io.atomic import check_output_folder
+
+    (tmp_path / "a_file").write_text("x")
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "thesis.tex").write_text("precious")
+    out, fragment = {
+        "file": (tmp_path / "a_file", "not a folder"),
+        "file_parent": (tmp_path / "a_file" / "sub" / "out", "is a file"),
+        "foreign_folder": (tmp_path / "mine", "not a hairfield output folder"),
+        "read_only_fs": (Path("/proc/hairfield-test/out"), "cannot write"),
+    }[case]
+    with pytest.raises(SceneError, match=fragment) as e:
+        check_output_folder(out)
+    assert e.value.key == "output.directory"
+    with pytest.raises(SceneError):
+        with staged_directory(out):
+            raise AssertionError("the body must not run")
+    assert (tmp_path / "mine" / "thesis.tex").read_text() == "precious"
+
+
+def test_usable_output_locations_pass(tmp_path):
+    from hairfield.io.atomic import check_output_folder
+
+    assert check_output_folder(tmp_path / "new" / "deep" / "out") == tmp_path / "new" / "deep" / "out"
+    (tmp_path / "empty").mkdir()
+    check_output_folder(tmp_path / "empty")
+    (tmp_path / "prev").mkdir()
+    (tmp_path / "prev" / "summary.json").write_text("{}")
+    check_output_folder(tmp_path / "prev")
+    assert not (tmp_path / "new").exists()  # checking makes nothing
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["empty", "prev"]
+
+
+def test_atomic_write_leaves_the_old_file_when_the_writer_fails(tmp_path):
+    from hairfield.io.atomic import atomic_write
+
+    p = tmp_path / "entry.npz"
+    p.write_bytes(b"old")
+
+    def half(tmp):
+        assert tmp.suffix == ".npz" and tmp.parent == tmp_path
+        tmp.write_bytes(b"ha")
+        raise OSError("disk full")
+
+    with pytest.raises(OSError, match="disk full"):
+        atomic_write(p, half)
+    assert p.read_bytes() == b"old"
+    assert [x.name for x in tmp_path.iterdir()] == ["entry.npz"]
+    atomic_write(p, lambda tmp: tmp.write_bytes(b"new"))
+    assert p.read_bytes() == b"new" and [x.name for x in tmp_path.iterdir()] == ["entry.npz"]

@@ -1,7 +1,8 @@
 """Output files: ``summary.json``, ``fibers.npz`` and ``fibers.vtp`` (ParaView).
 
-Files are written into a temporary folder next to the output folder and moved into
-place only when every file is complete, so a failed run leaves nothing half-written.
+Files are written into a hidden folder next to the output folder, which replaces the
+output folder as a whole (by rename) only when every file is complete, so a failed run
+leaves nothing half-written and a new run never leaves an old run's files behind.
 
 We write VTP (VTK XML PolyData) ourselves: meshio stores polylines as separate
 two-node line cells, whereas one POLYLINE cell per fiber keeps a fiber one object in
@@ -12,9 +13,6 @@ XML with ASCII data arrays, and `read_vtp` reads it back for the round-trip test
 from __future__ import annotations
 
 import json
-import os
-import shutil
-import tempfile
 from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
 from pathlib import Path
@@ -23,31 +21,28 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-FloatArray = NDArray[np.float64]
+from hairfield.io.atomic import check_output_folder, commit_folder, discard_folder, staging_folder
 
+FloatArray = NDArray[np.float64]
 
 
 @contextmanager
 def staged_directory(out: Path) -> Iterator[Path]:
-    """Yield a temporary folder; on success move its files into `out`, else delete it."""
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
+    """Yield an empty hidden folder beside `out`; on success it replaces `out` as a whole.
+
+    The previous content of `out` (an earlier run) is kept until the new folder is in
+    place, then deleted: `out` never mixes two runs' files. On any exception, including
+    KeyboardInterrupt, the hidden folder is deleted and `out` is left as it was. Folders
+    left by killed runs are removed first (`hairfield.io.atomic.remove_stale`).
+    """
+    out = check_output_folder(out)
+    tmp = staging_folder(out)
     try:
         yield tmp
+        commit_folder(tmp, out)
     except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
+        discard_folder(tmp)
         raise
-    out.mkdir(parents=True, exist_ok=True)
-    for item in sorted(tmp.rglob("*")):
-        rel = item.relative_to(tmp)
-        target = out / rel
-        if item.is_dir():
-            target.mkdir(parents=True, exist_ok=True)
-        else:
-            target.parent.mkdir(parents=True, exist_ok=True)
-            os.replace(item, target)
-    shutil.rmtree(tmp, ignore_errors=True)
 
 
 def _jsonable(x: Any) -> Any:

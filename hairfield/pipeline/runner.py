@@ -12,7 +12,8 @@ import logging
 import platform
 import time
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -136,6 +137,10 @@ def run(
 
     p = plan(scene)  # validates everything first
     sc = p.scene
+    if out is not None:
+        from hairfield.io.atomic import check_output_folder
+
+        check_output_folder(out)  # an unusable output location is refused before any work
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
     mat = p.material
@@ -374,22 +379,54 @@ def run_scene(scene: Any, out: Path | None = None, *, comm: Any = None) -> dict[
         from hairfield.errors import SceneError
 
         raise SceneError("fem", None, "the scene has no [fem] section")
+    fem_out = None if out is None else Path(out) / "fem"
+    if fem_out is not None and comm.rank == 0:
+        from hairfield.io.atomic import check_output_folder
+
+        check_output_folder(fem_out)  # before any work
     base = run(sc.replace(fem=None))
     pos, q = tracers_of(sc, base.nodes)
     probes = {pr.name: np.asarray(pr.position, dtype=np.float64) for pr in sc.probes}
-    res = run_stage(sc, pos, q, probes, out=None if out is None else Path(out) / "fem", comm=comm)
-    summary: dict[str, Any] = {"fem": {**res.summary, "ranks": comm.size}, "probes": {}}
-    coul = base.summary.get("probes", {})
-    for name, val in res.probes.items():
-        entry: dict[str, Any] = {"position": probes[name].tolist(), "fem": val}
-        if name in coul:
-            entry["coulomb"] = {"potential": coul[name]["potential"], "field": coul[name]["field"]}
-            entry["fem_vs_coulomb"] = relative_difference(val, coul[name]["potential"], np.asarray(coul[name]["field"]))
-        summary["probes"][name] = entry
-    if out is not None and comm.rank == 0:
-        from hairfield.io.output import write_summary
+    with _staged_on_rank0(fem_out, comm) as tmp:
+        res = run_stage(sc, pos, q, probes, out=tmp, comm=comm)
+        summary: dict[str, Any] = {"fem": {**res.summary, "ranks": comm.size}, "probes": {}}
+        coul = base.summary.get("probes", {})
+        for name, val in res.probes.items():
+            entry: dict[str, Any] = {"position": probes[name].tolist(), "fem": val}
+            if name in coul:
+                entry["coulomb"] = {"potential": coul[name]["potential"], "field": coul[name]["field"]}
+                entry["fem_vs_coulomb"] = relative_difference(val, coul[name]["potential"],
+                                                              np.asarray(coul[name]["field"]))
+            summary["probes"][name] = entry
+        if tmp is not None and comm.rank == 0:
+            from hairfield.io.output import write_summary
 
-        d = Path(out) / "fem"
-        d.mkdir(parents=True, exist_ok=True)
-        write_summary(d / "summary.json", summary)
+            write_summary(tmp / "summary.json", summary)
     return summary
+
+
+@contextmanager
+def _staged_on_rank0(out: Path | None, comm: Any) -> Iterator[Path | None]:
+    """`hairfield.io.output.staged_directory` for a collective writer.
+
+    Rank 0 makes the hidden folder and tells the other ranks its name; every rank
+    writes into it; after a barrier rank 0 swaps it in for `out` (``OUT/fem`` replaced as
+    a whole, so a kill never leaves a new ``potential.h5`` beside an old ``field.h5``).
+    """
+    if out is None:
+        yield None
+        return
+    from hairfield.io.atomic import commit_folder, discard_folder, staging_folder
+
+    tmp = staging_folder(out) if comm.rank == 0 else None
+    tmp = comm.bcast(tmp, root=0)
+    assert tmp is not None
+    try:
+        yield tmp
+        comm.Barrier()
+        if comm.rank == 0:
+            commit_folder(tmp, out)
+    except BaseException:
+        if comm.rank == 0:
+            discard_folder(tmp)
+        raise

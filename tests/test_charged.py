@@ -5,9 +5,10 @@ import re
 import numpy as np
 import pytest
 
-from hairfield.charged.equilibrium import Anderson, CoulombPotential, charging_schedule, fiber_groups, solve_charged
+from hairfield.charged.equilibrium import Anderson, charging_schedule, fiber_groups, solve_charged
 from hairfield.charged.nearfield import NearField
 from hairfield.charged.tracers import tracer_map_for_system
+from hairfield.coulomb.potential import CoulombPotential
 from hairfield.errors import ConvergenceWarning
 from hairfield.pipeline.layouts import system_for_scene
 from hairfield.rod.material import from_scene

@@ -394,7 +394,7 @@ def test_tracer_energy_gradient_is_minus_the_nodal_coulomb_force():
     f2 = np.stack([np.full(11, 0.02), s_ - 0.02, np.full(11, 0.001)], axis=1)
     nodes = np.concatenate([f0, f1, f2]) + rng.normal(scale=2e-6, size=(33, 3))
     tm = tracer_map(np.array([0, 11, 22, 33]), np.full(3, 0.004), line_density=-2.6e-11, tracer_density=500.0)
-    pot = potential_mod.TracerCoulombPotential(tm, method="direct", regularisation=5e-5)
+    pot = potential_mod.CoulombPotential(tm, method="direct", regularisation=5e-5)
     u0, g = pot(nodes)
     assert pot.last_info["close_pairs"] > 0 and not pot.separable
     dx = rng.normal(size=nodes.shape)

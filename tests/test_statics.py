@@ -189,10 +189,9 @@ def test_energy_never_increases_during_the_minimisation():
     assert np.all(np.diff(h) <= 1e-12 * np.abs(h).max())
 
 
-def test_subsystem_of_scattered_fibers_solves_like_the_whole():
+def test_subset_of_scattered_fibers_solves_like_the_whole():
     from hairfield.pipeline.layouts import system_for_scene
     from hairfield.rod.material import from_scene
-    from hairfield.rod.statics import subsystem_of
     from hairfield.scene import load_scene
 
     sc = load_scene({"hair": {"layout": "tress", "count": 5, "length": "10 cm", "segments": 20, "direction": [1, 0, 0],
@@ -201,11 +200,39 @@ def test_subsystem_of_scattered_fibers_solves_like_the_whole():
     # 3e-9: the five fibers solved together stop at 1.6e-9 (L-BFGS-B finds no lower energy
     # there: "ABNORMAL" with scipy 1.18.1), which a tolerance of 1e-9 reported as not converged
     whole = solve_equilibrium(s, tolerance=3e-9)
-    sub, js, ns = subsystem_of(s, np.array([3, 0]))
-    part = solve_equilibrium(sub, tolerance=3e-9)
+    sub = s.subset(np.array([3, 0]))
+    part = solve_equilibrium(sub.system, tolerance=3e-9)
     assert whole.success and part.success
-    np.testing.assert_allclose(part.nodes, whole.nodes[ns], atol=1e-9)
-    np.testing.assert_allclose(sub.rest_theta, s.rest_theta[js])
+    np.testing.assert_allclose(part.nodes, whole.nodes[sub.nodes], atol=1e-9)
+    np.testing.assert_allclose(sub.system.rest_theta, s.rest_theta[sub.joints])
+    # a range of fibers comes as slices, and the same fibers either way
+    rng = s.subset(slice(1, 4))
+    assert isinstance(rng.joints, slice) and rng.fibers.tolist() == [1, 2, 3]
+    arr = s.subset(np.array([1, 2, 3]))
+    np.testing.assert_array_equal(rng.system.rest_theta, arr.system.rest_theta)
+    np.testing.assert_array_equal(rng.system.joint_offsets, arr.system.joint_offsets)
+    np.testing.assert_array_equal(s.node_mass[rng.nodes], arr.system.node_mass)
+
+
+def test_solve_subset_holds_the_rest_and_restricts_the_loads():
+    from hairfield.pipeline.layouts import system_for_scene
+    from hairfield.rod.material import from_scene
+    from hairfield.rod.statics import solve_subset
+    from hairfield.scene import load_scene
+
+    sc = load_scene({"hair": {"layout": "tress", "count": 4, "length": "8 cm", "segments": 16, "direction": [1, 0, 0]}})
+    s = system_for_scene(sc, from_scene(0.65, sc.material))[1]
+    pull = np.zeros((s.n_nodes, 3))
+    pull[s.node_offsets[1:] - 1, 2] = 1e-6  # a dead load on every tip
+    whole = solve_equilibrium(s, external_forces=pull, tolerance=1e-9)
+    part = s.subset(np.array([2]))
+    for solver in ("lbfgsb", "equilibrium"):
+        r = solve_subset(part, theta0=None, external_forces=pull[part.nodes], tolerance=1e-9, max_iterations=2000,
+                         solver=solver)
+        assert r.success
+        np.testing.assert_allclose(r.nodes, whole.nodes[part.nodes], atol=1e-8)
+    with pytest.raises(ValueError, match="solver"):
+        solve_subset(part, theta0=None, tolerance=1e-9, max_iterations=10, solver="newton")
 
 
 # ----------------------------------------------------------------------------- per-fiber L-BFGS
@@ -255,9 +282,9 @@ def test_concurrent_per_fiber_solve_equals_the_serial_one(draped, monkeypatch):
     np.testing.assert_array_equal(serial.nodes, threads.nodes)
     assert serial.nfev == threads.nfev and serial.energy == threads.energy
     # and a fiber's solution does not depend on its neighbours
-    sub, js, ns = st.subsystem_of(system, np.array([17, 4]))
-    alone = solve_equilibrium(sub, potentials=pots, workers=1)
-    np.testing.assert_array_equal(alone.theta, serial.theta[js])
+    sub = system.subset(np.array([17, 4]))
+    alone = solve_equilibrium(sub.system, potentials=pots, workers=1)
+    np.testing.assert_array_equal(alone.theta, serial.theta[sub.joints])
 
 
 def test_per_fiber_solver_without_contact_matches_the_elastica():

@@ -106,7 +106,6 @@ def test_tress_has_the_papers_29700_tracers_and_follows_the_rod():
 def test_subset_maps_some_fibers_from_their_own_nodes():
     from hairfield.pipeline.layouts import system_for_scene
     from hairfield.rod.material import from_scene
-    from hairfield.rod.statics import subsystem_of
     from hairfield.scene import load_scene
 
     sc = load_scene({"hair": {"layout": "tress", "count": 6, "length": "10 cm", "segments": 7,
@@ -115,7 +114,7 @@ def test_subset_maps_some_fibers_from_their_own_nodes():
     tm = tracer_map_for_system(system, line_density=-2.57e-11, tracer_density=330.0)
     nodes, _ = system.positions(system.rest_theta + 0.1)
     fibers = np.array([4, 1])  # any order
-    _, _, ns = subsystem_of(system, fibers)
+    ns = system.subset(fibers).nodes
     sub, index = tm.subset(fibers, ns)
     expect = np.concatenate([np.arange(tm.offsets[f], tm.offsets[f + 1]) for f in fibers])
     np.testing.assert_array_equal(index, expect)

@@ -72,8 +72,8 @@ class _Exact:
     """The scene's rods with the exact (direct-sum) Coulomb energy, for polishing results."""
 
     def __init__(self, n: int) -> None:
-        from hairfield.charged.equilibrium import CoulombPotential
         from hairfield.charged.tracers import tracer_map_for_system
+        from hairfield.coulomb.potential import CoulombPotential
         from hairfield.pipeline.layouts import system_for_scene
         from hairfield.pipeline.planning import plan
 

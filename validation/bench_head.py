@@ -201,9 +201,8 @@ def half_scalp(
 
 
 def _first(system, n):  # type: ignore[no-untyped-def]
-    from hairfield.rod.statics import subsystem
 
-    return subsystem(system, 0, min(n, system.n_fibers))[0]
+    return system.subset(slice(0, min(n, system.n_fibers))).system
 
 
 def run(resolution: str = "coarse", scalp_fibers: int | None = None, baseline: bool = True) -> dict:

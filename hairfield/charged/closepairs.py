@@ -472,9 +472,10 @@ def _clump(system, tracers, fibers, close, theta, nodes, frames, pos, q, a, dead
     pairs with other fibers see those at their positions `pos`.
     """
     from hairfield.charged.nearfield import GroupNear
-    from hairfield.rod.statics import minimise, restricted, subsystem_of
+    from hairfield.rod.statics import solve_subset
 
-    sub, js, ns = subsystem_of(system, fibers)
+    part = system.subset(fibers)
+    js, ns = part.joints, part.nodes
     sub_map, tr = tracers.subset(fibers, ns)
     loc = np.full(len(q), -1, dtype=np.int64)
     loc[tr] = np.arange(len(tr))
@@ -490,11 +491,9 @@ def _clump(system, tracers, fibers, close, theta, nodes, frames, pos, q, a, dead
     out_i = np.concatenate([i[in_i & ~in_j], j[in_j & ~in_i]])  # clump side
     out_j = np.concatenate([j[in_i & ~in_j], i[in_j & ~in_i]])  # fixed side
     near = GroupNear(sub_map, intra, q[tr], a, loc[out_i], pos[out_j], q[out_j])
-    pots = [near] if barrier is None else [near, restricted(barrier, ns, system.n_nodes)]
-    if spring is not None:
-        pots.append(spring.restrict(ns))
-    t_sub = t_ref[fibers]
-    r = minimise(sub, dead[ns], theta[js], tolerance, max_iterations, pots, t_ref=t_sub)
+    held = [p for p in (barrier, spring) if p is not None]  # restricted to the clump's nodes
+    r = solve_subset(part, theta0=theta[js], external_forces=dead[ns], potentials=held, own_potentials=[near],
+                     tolerance=tolerance, max_iterations=max_iterations, t_ref=t_ref[fibers])
     theta[js], nodes[ns], frames[js] = r.theta, r.nodes, r.frames
     pos[tr] = sub_map.positions(r.nodes)
     log.debug("clump of %d fibers: %d mutual and %d outside pairs, %s", len(fibers), len(mutual), len(out_i),

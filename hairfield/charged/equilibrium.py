@@ -58,6 +58,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from hairfield.charged.nearfield import GroupNear, NearField
+from hairfield.coulomb.potential import CoulombPotential
 from hairfield.errors import ConvergenceWarning
 from hairfield.loads.protocol import NodePotential
 from hairfield.rod.statics import EquilibriumResult, fiber_residual, reference_torque, solve_equilibrium
@@ -108,62 +109,6 @@ def charging_schedule(steps: int) -> FloatArray:
     f = np.log1p((math.e - 1.0) * k / steps)
     f[-1] = 1.0
     return f
-
-
-class CoulombPotential:
-    """The Coulomb energy of the tracers as a function of the node positions.
-
-    Energy 1/2 sum_i q_i phi_i; gradient W^T (-q E) with W the tracer map. Not
-    separable: it couples all fibers.
-    """
-
-    separable = False
-
-    def __init__(self, tracers: Any, *, scale: float = 1.0, method: str = "auto", tolerance: float = 1e-6,
-                 regularisation: float | None = None) -> None:
-        self.tracers = tracers
-        self.scale = float(scale)
-        self.method = method
-        self.tolerance = tolerance
-        self.regularisation = regularisation
-        self.evaluations = 0
-        self.seconds = 0.0
-        self.last: dict[str, FloatArray] = {}
-
-    @property
-    def charges(self) -> FloatArray:
-        """(M,) tracer charges at the current charging fraction, C."""
-        return np.asarray(self.tracers.charges) * self.scale
-
-    def fields(self, nodes: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
-        """Tracer positions (M, 3), potential (M,) and field (M, 3) for node positions (N, 3)."""
-        from hairfield.coulomb.engine import evaluate
-
-        t = time.perf_counter()
-        pos = self.tracers.positions(nodes)
-        kw: dict[str, Any] = {"method": self.method, "tolerance": self.tolerance}
-        if self.regularisation is not None:
-            kw["regularisation"] = self.regularisation
-        info: dict[str, Any] = {}
-        phi, e = evaluate(pos, self.charges, info=info, **kw)
-        self.evaluations += 1
-        self.seconds += time.perf_counter() - t
-        self.last = {"positions": pos, "charges": self.charges, "potential": phi, "field": e,
-                     "method": info.get("method", self.method)}
-        return pos, phi, e
-
-    def node_forces(self, nodes: FloatArray) -> FloatArray:
-        """(N, 3) Coulomb forces handed to the nodes, N."""
-        _, _, e = self.fields(nodes)
-        return np.asarray(self.tracers.to_nodes(self.charges[:, None] * e))
-
-    def __call__(self, nodes: FloatArray) -> tuple[float, FloatArray]:
-        """Coulomb energy 1/2 q . phi (J) and its gradient with respect to the nodes (N, 3)."""
-        _, phi, e = self.fields(nodes)
-        q = self.charges
-        energy = 0.5 * float(q @ phi)
-        grad = -np.asarray(self.tracers.to_nodes(q[:, None] * e))
-        return energy, grad
 
 
 @dataclass
@@ -566,7 +511,7 @@ def _local_finish(system, coul, eq, grav, potentials, tolerance, max_iterations,
 
     Returns (EquilibriumResult of the whole system, residual, converged, fibers solved).
     """
-    from hairfield.rod.statics import restricted, subsystem_of
+    from hairfield.rod.statics import solve_subset
 
     tm = coul.tracers
     fres, pairs, t_ref = state["fiber_residual"], state["pairs"], state["t_ref"]
@@ -579,16 +524,16 @@ def _local_finish(system, coul, eq, grav, potentials, tolerance, max_iterations,
         log.info("no local finish: %d fibers above tolerance or next to one (at most %d)", len(fibers),
                  LOCAL_FINISH_MAX)
         return eq, math.inf, False, 0
-    sub, js, ns = subsystem_of(system, fibers)
+    part = system.subset(fibers)
+    js, ns = part.joints, part.nodes
     sub_map, tr = tm.subset(fibers, ns)
     own = CoulombPotential(sub_map, scale=coul.scale, method="direct", regularisation=coul.regularisation)
     q = coul.charges
     _, _, e_own = own.fields(eq.nodes[ns])
     e_ext = coul.last["field"][tr] - e_own  # the field of all other tracers, frozen
     f_ext = np.asarray(sub_map.to_nodes(q[tr][:, None] * e_ext))
-    pots = [restricted(p, ns, system.n_nodes) for p in potentials]
-    r = solve_equilibrium(sub, external_forces=f_ext, theta0=eq.theta[js], tolerance=0.5 * tolerance,
-                          max_iterations=max_iterations, potentials=[own, *pots], chunk=None)
+    r = solve_subset(part, theta0=eq.theta[js], external_forces=f_ext, potentials=potentials, own_potentials=[own],
+                     tolerance=0.5 * tolerance, max_iterations=max_iterations, solver="equilibrium")
     theta = eq.theta.copy()
     theta[js] = r.theta
     nodes, frames = system.positions(theta)
@@ -1193,7 +1138,7 @@ def _grouped_inner(system, tracers, theta, nodes0, f_far_nodes, pos, q, a, pairs
     sweep; the outer iteration's residual, computed with all forces fresh, is what
     judges convergence, so the lag can cost outer iterations but not accuracy.
     """
-    from hairfield.rod.statics import restricted, subsystem_of
+    from hairfield.rod.statics import solve_subset
 
     t0 = time.perf_counter()
     groups = fiber_groups(system, nodes0, group_size)
@@ -1212,7 +1157,8 @@ def _grouped_inner(system, tracers, theta, nodes0, f_far_nodes, pos, q, a, pairs
     failed: list[str] = []
     loc = np.full(len(q), -1, dtype=np.int64)
     for k, g in enumerate(groups):
-        sub, js, ns = subsystem_of(system, g)
+        part = system.subset(g)
+        js, ns = part.joints, part.nodes
         sub_map, tr = tracers.subset(g, ns)
         loc[tr] = np.arange(len(tr))
         in_i, in_j = gi == k, gj == k
@@ -1222,9 +1168,9 @@ def _grouped_inner(system, tracers, theta, nodes0, f_far_nodes, pos, q, a, pairs
         ci = np.concatenate([loc[c1[:, 0]], loc[c2[:, 1]]])
         cj = np.concatenate([c1[:, 1], c2[:, 0]])
         near = GroupNear(sub_map, loc[intra], q[tr], a, ci, pos[cj], q[cj])
-        pots = [restricted(p, ns, system.n_nodes) for p in potentials]
-        r = solve_equilibrium(sub, external_forces=f_far_nodes[ns], theta0=theta[js], tolerance=tolerance,
-                              max_iterations=max_iterations, potentials=[near, *pots], chunk=None)
+        r = solve_subset(part, theta0=theta[js], external_forces=f_far_nodes[ns], potentials=potentials,
+                         own_potentials=[near], tolerance=tolerance, max_iterations=max_iterations,
+                         solver="equilibrium")
         theta[js], nodes[ns], frames[js], fres[g] = r.theta, r.nodes, r.frames, r.fiber_residual
         pos[tr] = sub_map.positions(r.nodes)
         loc[tr] = -1

@@ -102,7 +102,7 @@ class TracerMap:
             Fiber indices, in the order of the subset.
         nodes : (n,) int
             Node indices of those fibers, back to back in the same order (as
-            `hairfield.statics.subsystem_of` returns them).
+            `hairfield.rod.system.RodSystem.subset` returns them).
 
         Returns
         -------

@@ -42,7 +42,7 @@ from hairfield.errors import ConvergenceWarning
 from hairfield.loads.barrier import BarrierGrid, barrier_fiber
 from hairfield.loads.pairs import near_pairs_fiber, no_near_pairs
 from hairfield.loads.protocol import NodePotential
-from hairfield.rod.system import RodSystem, chain_fiber, grad_fiber
+from hairfield.rod.system import RodSubset, RodSystem, chain_fiber, grad_fiber
 
 log = logging.getLogger(__name__)
 FloatArray = NDArray[np.float64]
@@ -144,46 +144,6 @@ def fiber_residual(system: RodSystem, grad: FloatArray, t_ref: FloatArray) -> Fl
     return out / t_ref
 
 
-def subsystem(system: RodSystem, f0: int, f1: int) -> tuple[RodSystem, slice, slice]:
-    """Fibers f0..f1-1 of `system` as a system of their own, with their joint and node slices."""
-    jo = system.joint_offsets
-    no = system.node_offsets
-    js = slice(int(jo[f0]), int(jo[f1]))
-    ns = slice(int(no[f0]), int(no[f1]))
-    sub = RodSystem(
-        joint_offsets=jo[f0 : f1 + 1] - jo[f0],
-        segment_length=system.segment_length[f0:f1],
-        root_position=system.root_position[f0:f1],
-        root_frame=system.root_frame[f0:f1],
-        stiffness=system.stiffness[f0:f1],
-        rest_theta=system.rest_theta[js],
-        node_mass=system.node_mass[ns],
-        gravity=system.gravity,
-    )
-    return sub, js, ns
-
-
-def subsystem_of(
-    system: RodSystem, fibers: NDArray[np.int64]
-) -> tuple[RodSystem, NDArray[np.int64], NDArray[np.int64]]:
-    """The fibers `fibers` (any order) as a RodSystem of their own, with their joint and node indices."""
-    jo, no = system.joint_offsets, system.node_offsets
-    js = np.concatenate([np.arange(jo[f], jo[f + 1]) for f in fibers])
-    ns = np.concatenate([np.arange(no[f], no[f + 1]) for f in fibers])
-    seg = system.segments_per_fiber[fibers]
-    sub = RodSystem(
-        joint_offsets=np.concatenate([[0], np.cumsum(seg)]).astype(np.int64),
-        segment_length=system.segment_length[fibers],
-        root_position=np.ascontiguousarray(system.root_position[fibers]),
-        root_frame=np.ascontiguousarray(system.root_frame[fibers]),
-        stiffness=np.ascontiguousarray(system.stiffness[fibers]),
-        rest_theta=np.ascontiguousarray(system.rest_theta[js]),
-        node_mass=system.node_mass[ns],
-        gravity=system.gravity,
-    )
-    return sub, js, ns
-
-
 def solve_equilibrium(
     system: RodSystem,
     *,
@@ -281,15 +241,17 @@ def solve_equilibrium(
     history: list[float] = []
     for f0 in range(0, nf, step):
         f1 = min(nf, f0 + step)
-        sub, js, ns = subsystem(system, f0, f1) if (f0, f1) != (0, nf) else (system, slice(None), slice(None))
-        ext = None if external_forces is None else external_forces[ns]
-        th0 = None if theta0 is None else theta0[js]
-        if potentials and (f0, f1) != (0, nf):
-            ns_ = ns
-            pots = [restricted(p, ns_, nn) for p in potentials]
+        js: slice | NDArray[np.int64]
+        ns: slice | NDArray[np.int64]
+        if (f0, f1) == (0, nf):
+            js, ns = slice(None), slice(None)
+            r = minimise(system, external_forces, theta0, tolerance, max_iterations, list(potentials))
         else:
-            pots = list(potentials)
-        r = minimise(sub, ext, th0, tolerance, max_iterations, pots)
+            part = system.subset(slice(f0, f1))
+            js, ns = part.joints, part.nodes
+            r = solve_subset(part, theta0=None if theta0 is None else theta0[js],
+                             external_forces=None if external_forces is None else external_forces[ns],
+                             potentials=potentials, tolerance=tolerance, max_iterations=max_iterations)
         theta[js], nodes[ns], frames[js], fres[f0:f1] = r.theta, r.nodes, r.frames, r.fiber_residual
         energy += r.energy
         if (f0, f1) == (0, nf):
@@ -307,11 +269,12 @@ def solve_equilibrium(
     # (measured on the half scalp: 29 of 2,048 fibers, 31 iterations, 1.6 s).
     failed = np.flatnonzero(fres > tolerance)
     if step < nf and 0 < failed.size < nf:
-        sub, js_of, ns_of = subsystem_of(system, failed)
-        ext = None if external_forces is None else external_forces[ns_of]
-        restricted_pots = [restricted(p, ns_of, nn) for p in potentials]
-        r = minimise(sub, ext, theta[js_of], tolerance, max_iterations, restricted_pots)
-        theta[js_of], nodes[ns_of], frames[js_of], fres[failed] = r.theta, r.nodes, r.frames, r.fiber_residual
+        part = system.subset(failed)
+        r = solve_subset(part, theta0=theta[part.joints],
+                         external_forces=None if external_forces is None else external_forces[part.nodes],
+                         potentials=potentials, tolerance=tolerance, max_iterations=max_iterations)
+        theta[part.joints], nodes[part.nodes], frames[part.joints] = r.theta, r.nodes, r.frames
+        fres[failed] = r.fiber_residual
         nfev += r.nfev
         log.info("retried %d fibers alone: %s", failed.size, r.message)
         stops = [r.stop]
@@ -353,11 +316,12 @@ def _equilibrium_per_fiber(
         messages.append(f"{failed.size} of {nf} fibers missed the tolerance ({why})")
         stops = [_STATUS_STOP.get(int(c), "tolerance") for c in np.unique(status[failed])]
         # a second chance with scipy's L-BFGS-B on those fibers alone
-        sub, js, ns = subsystem_of(system, failed)
-        ext = None if external_forces is None else external_forces[ns]
-        r = minimise(sub, ext, theta[js], tolerance, max_iterations,
-                      [restricted(p, ns, system.n_nodes) for p in potentials])
-        theta[js], nodes[ns], frames[js], fres[failed] = r.theta, r.nodes, r.frames, r.fiber_residual
+        part = system.subset(failed)
+        r = solve_subset(part, theta0=theta[part.joints],
+                         external_forces=None if external_forces is None else external_forces[part.nodes],
+                         potentials=potentials, tolerance=tolerance, max_iterations=max_iterations)
+        theta[part.joints], nodes[part.nodes], frames[part.joints] = r.theta, r.nodes, r.frames
+        fres[failed] = r.fiber_residual
         nfev += r.nfev
         log.info("retried %d fibers with L-BFGS-B: %s", failed.size, r.message)
         stops = [r.stop]
@@ -412,6 +376,54 @@ def restricted(pot: NodePotential, ns: slice | NDArray[np.int64], n_total: int) 
             return pot(nodes)
 
     return _Sub()
+
+
+def solve_subset(
+    part: RodSubset,
+    *,
+    theta0: FloatArray | None,
+    external_forces: FloatArray | None = None,
+    potentials: Sequence[NodePotential] = (),
+    own_potentials: Sequence[NodePotential] = (),
+    tolerance: float,
+    max_iterations: int,
+    solver: str = "lbfgsb",
+    t_ref: FloatArray | None = None,
+) -> EquilibriumResult:
+    """Solve some fibers with the rest of the system held: the one place every caller does this.
+
+    Parameters
+    ----------
+    part : RodSubset
+        The fibers (`RodSystem.subset`).
+    theta0 : (J_sub,) x 3 float64 or None
+        Their starting joint rotations (None: the rest state).
+    external_forces : (N_sub, 3) float64, optional
+        Dead loads on their nodes, N (the held fibers' fields frozen into them).
+    potentials : sequence of NodePotential
+        Loads of the whole system, restricted here to the subset's nodes (separable ones).
+    own_potentials : sequence of NodePotential
+        Loads built for the subset itself (its own Coulomb or close pairs); they come first.
+    tolerance, max_iterations
+        As for `solve_equilibrium`.
+    solver : {"lbfgsb", "equilibrium"}
+        ``"lbfgsb"``: scipy's L-BFGS-B on all of them as one problem (`minimise`);
+        ``"equilibrium"``: `solve_equilibrium` with its method choice, unchunked.
+    t_ref : (K,) float64, optional
+        Torque references of the residual (``"lbfgsb"`` only).
+
+    Returns
+    -------
+    EquilibriumResult
+        Of the subset alone; the caller writes it back with ``part.joints`` / ``part.nodes``.
+    """
+    pots = [*own_potentials, *(restricted(p, part.nodes, -1) for p in potentials)]
+    if solver == "lbfgsb":
+        return minimise(part.system, external_forces, theta0, tolerance, max_iterations, pots, t_ref=t_ref)
+    if solver == "equilibrium":
+        return solve_equilibrium(part.system, external_forces=external_forces, theta0=theta0, tolerance=tolerance,
+                                 max_iterations=max_iterations, potentials=pots, chunk=None)
+    raise ValueError(f"solver = {solver!r}: expected 'lbfgsb' or 'equilibrium'")
 
 
 def _potential_terms(potentials: Sequence[NodePotential], nodes: FloatArray,

@@ -238,6 +238,41 @@ class RodSystem:
         """Number of fibers F."""
         return int(self.segment_length.shape[0])
 
+    def subset(self, fibers: slice | IntArray) -> RodSubset:
+        """Some fibers as a system of their own, with their joint and node indices in this one.
+
+        Parameters
+        ----------
+        fibers : slice or (K,) int64
+            A range of fibers (joints and nodes then come as slices, no copy of the
+            index), or any fibers in any order.
+        """
+        jo, no = self.joint_offsets, self.node_offsets
+        if isinstance(fibers, slice):
+            f0, f1, _ = fibers.indices(self.n_fibers)
+            js: slice | IntArray = slice(int(jo[f0]), int(jo[f1]))
+            ns: slice | IntArray = slice(int(no[f0]), int(no[f1]))
+            joint_offsets = jo[f0 : f1 + 1] - jo[f0]
+            picked: slice | IntArray = slice(f0, f1)
+            fiber_ids = np.arange(f0, f1, dtype=np.int64)
+        else:
+            fiber_ids = np.asarray(fibers, dtype=np.int64)
+            picked = fiber_ids
+            js = np.concatenate([np.arange(jo[f], jo[f + 1]) for f in fiber_ids])
+            ns = np.concatenate([np.arange(no[f], no[f + 1]) for f in fiber_ids])
+            joint_offsets = np.concatenate([[0], np.cumsum(self.segments_per_fiber[fiber_ids])]).astype(np.int64)
+        sub = RodSystem(
+            joint_offsets=joint_offsets,
+            segment_length=self.segment_length[picked],
+            root_position=np.ascontiguousarray(self.root_position[picked]),
+            root_frame=np.ascontiguousarray(self.root_frame[picked]),
+            stiffness=np.ascontiguousarray(self.stiffness[picked]),
+            rest_theta=np.ascontiguousarray(self.rest_theta[js]),
+            node_mass=self.node_mass[ns],
+            gravity=self.gravity,
+        )
+        return RodSubset(system=sub, fibers=fiber_ids, joints=js, nodes=ns)
+
     @property
     def n_joints(self) -> int:
         """Total number of joints J (= segments)."""
@@ -415,3 +450,24 @@ def make_system(
         node_mass=mass,
         gravity=_c(np.asarray(gravity, float).reshape(3)),
     )
+
+
+@dataclass(frozen=True)
+class RodSubset:
+    """Fibers of a `RodSystem` as a system of their own (`RodSystem.subset`).
+
+    Attributes
+    ----------
+    system : RodSystem
+        The fibers alone, in the order asked for.
+    fibers : (K,) int64
+        Their indices in the whole system.
+    joints, nodes : slice or int64 arrays
+        Their joints (J_sub,) and nodes (N_sub,) in the whole system, so that
+        ``theta[subset.joints]`` and ``nodes[subset.nodes]`` are the subset's.
+    """
+
+    system: RodSystem
+    fibers: IntArray
+    joints: slice | IntArray
+    nodes: slice | IntArray

@@ -33,6 +33,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from hairfield.io.atomic import atomic_write, remove_stale
+from hairfield.io.cache import discard, file_digest, read_json, write_json
 from hairfield.optional import require
 
 log = logging.getLogger(__name__)
@@ -344,10 +346,10 @@ def build_mesh(
     cache.mkdir(parents=True, exist_ok=True)
     path = cache / f"air-{spec.key()}.msh"
     meta = path.with_suffix(".json")
-    if use_cache and path.is_file() and meta.is_file():
-        info = json.loads(meta.read_text())
-        log.info("mesh from cache: %s (%d cells)", path, info["cells"])
-        return MeshResult(path, int(info["cells"]), 0.0, True, spec)
+    if use_cache:
+        cached = _read_cached_mesh(path, meta, spec)
+        if cached is not None:
+            return cached
     gmsh = require("gmsh")
     t0 = time.perf_counter()
     was_init = gmsh.isInitialized()
@@ -357,19 +359,53 @@ def build_mesh(
         gmsh.option.setNumber("General.Terminal", 0)
         gmsh.model.add(f"air-{spec.key()}")
         cells = _mesh_model(gmsh, spec, threads)
-        tmp = path.with_suffix(f".{os.getpid()}.tmp.msh")
         gmsh.option.setNumber("Mesh.MshFileVersion", 4.1)
         gmsh.option.setNumber("Mesh.SaveAll", 0)
-        gmsh.write(str(tmp))
-        os.replace(tmp, path)
+        atomic_write(path, lambda tmp: gmsh.write(str(tmp)))  # gmsh picks the format by the suffix
         gmsh.model.remove()
     finally:
         if not was_init:
             gmsh.finalize()
     seconds = time.perf_counter() - t0
-    meta.write_text(json.dumps({"cells": cells, "seconds": seconds, "key": spec.key()}))
+    # the .json is written after the .msh, and holds its checksum: a .msh without a
+    # matching .json is never used
+    write_json(meta, {"cells": cells, "seconds": seconds, "key": spec.key(), "msh_sha256": file_digest(path),
+                      "msh_bytes": path.stat().st_size}, version=MESH_CACHE_VERSION)
     log.info("meshed %d cells in %.2f s -> %s", cells, seconds, path)
     return MeshResult(path, cells, seconds, False, spec)
+
+
+#: bump when the meshing changes, so old cache entries are not reused
+MESH_CACHE_VERSION = "air-mesh-v1"
+
+
+def _read_cached_mesh(path: Path, meta: Path, spec: MeshSpec) -> MeshResult | None:
+    """The cached mesh of `spec`, or None; a bad entry is discarded (with a warning) for remeshing.
+
+    The ``.json`` must read back with its version and checksum, name `spec`'s key, and
+    hold the size and SHA-256 of the ``.msh``: a truncated or foreign ``.msh`` is caught
+    here, before the equilibrium, not when DOLFINx reads it.
+    """
+    remove_stale(path.parent)
+    if not path.is_file():
+        if meta.is_file():
+            discard(meta, f"its mesh {path.name} is missing")
+        return None
+    info = read_json(meta, version=MESH_CACHE_VERSION)
+    problem = None
+    if info is None:
+        problem = f"no valid {meta.name} beside it"
+    elif info.get("key") != spec.key() or not isinstance(info.get("cells"), int):
+        problem = f"{meta.name} names key {info.get('key')!r}"
+    elif path.stat().st_size != info.get("msh_bytes") or file_digest(path) != info.get("msh_sha256"):
+        problem = "size or checksum differs from the one recorded when it was written"
+    if problem is not None or info is None:
+        discard(path, problem or "")
+        if meta.is_file():
+            discard(meta, "its mesh was discarded")
+        return None
+    log.info("mesh from cache: %s (%d cells)", path, info["cells"])
+    return MeshResult(path, int(info["cells"]), 0.0, True, spec)
 
 
 def _check_spec(spec: MeshSpec) -> None:

@@ -761,27 +761,25 @@ def build_field(
     key = _cache_key(v, f, origin, spacing, shape)
     folder = (Path(cache_dir) if cache_dir is not None else default_cache_dir()) / "sdf"
     path = folder / f"{key}.npz"
-    if use_cache and path.is_file():
-        try:
-            with np.load(path) as z:
-                values = np.ascontiguousarray(z["values"])
-            if values.shape == shape:
+    if use_cache:  # a bad entry (truncated, wrong version, checksum) is discarded and recomputed
+        from hairfield.io.cache import discard, read_arrays
+
+        entry = read_arrays(path, version=f"sdf-v{CACHE_VERSION}")
+        if entry is not None:
+            values = entry.get("values")
+            if values is not None and values.shape == shape and values.dtype == np.float64:
                 log.info("distance field %s^3 read from the cache %s", resolution, path)
-                return DistanceField(origin, spacing, values, 0.0, path, order)
-        except (OSError, ValueError, KeyError) as err:
-            log.warning("ignoring unreadable cache file %s (%s)", path, err)
+                return DistanceField(origin, spacing, np.ascontiguousarray(values), 0.0, path, order)
+            discard(path, f"values of shape {None if values is None else values.shape}, expected {shape}")
     t0 = time.perf_counter()
     values = compute_sdf(v, f, grid_points(origin, spacing, shape)).reshape(shape)
     seconds = time.perf_counter() - t0
     log.info("distance field %d^3 computed in %.1f s", resolution, seconds)
     if use_cache:
-        try:
-            folder.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_suffix(f".{os.getpid()}.tmp.npz")
-            np.savez(tmp, values=values, origin=origin, spacing=spacing)
-            os.replace(tmp, path)
-        except OSError as err:
-            log.warning("could not write the distance field cache %s (%s)", path, err)
+        from hairfield.io.cache import write_arrays
+
+        if not write_arrays(path, {"values": values, "origin": origin, "spacing": spacing},
+                            version=f"sdf-v{CACHE_VERSION}"):
             path = None  # type: ignore[assignment]
     return DistanceField(origin, spacing, values, seconds, path if use_cache else None, order)
 

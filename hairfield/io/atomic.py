@@ -30,6 +30,8 @@ log = logging.getLogger(__name__)
 #: files of which a folder must hold one to be replaced as a previous output folder
 #: (``summary.json`` of `run` and `fem`; ``potential.xdmf`` of the ``fem/`` of a run)
 OUTPUT_MARKERS = ("summary.json", "potential.xdmf")
+#: temporaries of earlier versions (``air-KEY.PID.tmp.msh``, ``KEY.PID.tmp.npz``)
+_LEGACY_TEMP = re.compile(r"^(?P<name>[^.].*)\.(?P<pid>\d+)\.tmp\.(?:msh|npz|json)$")
 _TEMP = re.compile(r"^\.(?P<name>.+)\.(?P<kind>partial|old|tmp)-(?P<pid>\d+)-[a-z0-9_]+(?:\.[A-Za-z0-9]+)?$")
 
 
@@ -69,12 +71,12 @@ def remove_stale(folder: Path, name: str | None = None) -> list[Path]:
     except OSError:
         return done
     for p in entries:
-        m = _TEMP.match(p.name)
+        m = _TEMP.match(p.name) or _LEGACY_TEMP.match(p.name)
         if m is None or (name is not None and m["name"] != name) or _pid_alive(int(m["pid"])):
             continue
         target = folder / m["name"]
         try:
-            if m["kind"] == "old" and not target.exists():
+            if m.groupdict().get("kind") == "old" and not target.exists():
                 os.replace(p, target)
                 log.warning("restored %s from an interrupted swap", target)
             elif p.is_dir() and not p.is_symlink():

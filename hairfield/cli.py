@@ -4,6 +4,7 @@
     hairfield check SCENE            validate and print the plan
     hairfield keys                   list every scene key with its default
     hairfield fem SCENE [-o OUT]     the FEM solve alone (mpirun -n 2 hairfield fem SCENE)
+    hairfield sweep SWEEP -o OUT     a grid of runs over scene keys, on Dask (--check: validate, price)
     hairfield --version
 
 Exit status: 0 on success, 1 when a stage did not converge or failed at run time,
@@ -44,6 +45,14 @@ def _parser() -> argparse.ArgumentParser:
     f = sub.add_parser("fem", help="the FEM field solve of a scene (MPI-parallel under mpirun)")
     f.add_argument("scene", help="scene file (TOML) with a [fem] section")
     f.add_argument("-o", "--out", help="output folder: OUT/fem/{summary.json, potential.xdmf, field.xdmf}")
+    w = sub.add_parser("sweep", help="run a grid of scenes over scene keys (Dask when installed)")
+    w.add_argument("sweep", help="sweep file (TOML): base scene, [axes], [collect] metrics")
+    w.add_argument("-o", "--out", help="sweep folder: points/<key>/, sweep.csv, sweep.png, summary.json "
+                   "(default: out/<sweep file name>)")
+    w.add_argument("--check", action="store_true", help="validate, print the points and the estimated cost")
+    w.add_argument("--scheduler", metavar="ADDRESS", help="an existing Dask scheduler (default: a LocalCluster)")
+    w.add_argument("--workers", type=int, metavar="N", help="LocalCluster worker processes (default: one per core)")
+    w.add_argument("-q", "--quiet", action="store_true", help="no progress display")
     return p
 
 
@@ -158,12 +167,38 @@ def _signals_as_interrupts() -> Iterator[None]:
         signal.signal(signal.SIGTERM, previous)
 
 
+def _cmd_sweep(args: argparse.Namespace) -> int:
+    from hairfield.pipeline.sweep import CONVERGED, load_sweep, run_sweep
+
+    sw = load_sweep(args.sweep)  # the whole sweep validated before any point runs
+    if args.check:
+        print(sw.format(workers=args.workers))
+        return EXIT_OK
+    out = Path(args.out) if args.out else Path("out") / Path(args.sweep).stem
+    kw = {"scheduler": args.scheduler, "workers": args.workers}
+    if not args.quiet and sys.stderr.isatty():
+        from rich.progress import Progress
+
+        with Progress(console=_console(stderr=True), transient=True) as prog:
+            task = prog.add_task("points", total=len(sw.points))
+            result = run_sweep(sw, out, **kw, progress=lambda done, n, r: prog.update(task, completed=done))
+    else:
+        result = run_sweep(sw, out, **kw)
+    print(result.message)
+    print(f"  on {result.executor}; time {result.summary['timings']['total']:.1f} s")
+    for r in result.points:
+        if r.status != CONVERGED:
+            print(f"  {r.key}: {r.status}: {r.message}")
+    print(f"  files in {result.out}/: {', '.join(result.summary['files'])}, points/")
+    return EXIT_OK if result.success else EXIT_FAILED
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line; returns the exit status (never calls sys.exit)."""
     args = _parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")
-    handlers = {"run": _cmd_run, "check": _cmd_check, "keys": _cmd_keys, "fem": _cmd_fem}
+    handlers = {"run": _cmd_run, "check": _cmd_check, "keys": _cmd_keys, "fem": _cmd_fem, "sweep": _cmd_sweep}
     try:
         with _signals_as_interrupts():
             return handlers[args.command](args)

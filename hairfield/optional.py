@@ -19,6 +19,8 @@ _HINTS = {
     "numba": "compiled kernels need numba: pip install numba",
     "h5py": "XDMF output needs h5py: pip install h5py",
     "pxr": "USD output needs usd-core: pip install usd-core",
+    "dask": "sweeps on a cluster need Dask: pip install 'hairfield[dist]' (dask[distributed])",
+    "distributed": "sweeps on a cluster need Dask: pip install 'hairfield[dist]' (dask[distributed])",
 }
 
 

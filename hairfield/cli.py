@@ -51,7 +51,8 @@ def _parser() -> argparse.ArgumentParser:
                    "(default: out/<sweep file name>)")
     w.add_argument("--check", action="store_true", help="validate, print the points and the estimated cost")
     w.add_argument("--scheduler", metavar="ADDRESS", help="an existing Dask scheduler (default: a LocalCluster)")
-    w.add_argument("--workers", type=int, metavar="N", help="LocalCluster worker processes (default: one per core)")
+    w.add_argument("--workers", type=int, metavar="N",
+                   help="LocalCluster worker processes (default: one per core; 0: in this process)")
     w.add_argument("-q", "--quiet", action="store_true", help="no progress display")
     return p
 

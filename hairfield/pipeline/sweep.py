@@ -174,7 +174,7 @@ def load_sweep(source: str | Path | Mapping[str, Any]) -> Sweep:
     base_raw, base_name = _base(raw.get("base"), base_dir)
     axes = _axes(raw.get("axes"))
     metrics = _metrics(raw.get("collect", {}))
-    points = _points(base_raw, base_name, axes)
+    points = _points(base_raw, base_name, axes, base_dir)
     log.info("sweep %s: %d axes, %d points", name, len(axes), len(points))
     return Sweep(name, base_name, axes, metrics, points)
 
@@ -291,8 +291,9 @@ def _metrics(value: object) -> tuple[str, ...]:
     return tuple(metrics)
 
 
-def _points(base_raw: dict[str, Any], base_name: str, axes: tuple[Axis, ...]) -> tuple[Point, ...]:
+def _points(base_raw: dict[str, Any], base_name: str, axes: tuple[Axis, ...], base_dir: Path) -> tuple[Point, ...]:
     names = _short_names([a.key for a in axes])
+    path_keys = {f"{sec}.{key}" for sec, key in _path_keys()}
     points: list[Point] = []
     seen: dict[str, dict[str, Any]] = {}
     for combo in itertools.product(*(a.values for a in axes)):
@@ -304,6 +305,8 @@ def _points(base_raw: dict[str, Any], base_name: str, axes: tuple[Axis, ...]) ->
         seen[key] = values
         raw = json.loads(json.dumps(base_raw))
         for k, v in values.items():
+            if k in path_keys and isinstance(v, str) and not Path(v).expanduser().is_absolute():
+                v = str(base_dir / v)  # file paths relative to the sweep file, as in a scene file
             _set(raw, k, v)
         try:
             scene = load_scene(raw)
@@ -542,7 +545,8 @@ def run_sweep(
         Address of an existing Dask scheduler (``tcp://host:8786``); None starts a
         LocalCluster, or runs in this process when Dask is not installed.
     workers : int, optional
-        Worker processes of the LocalCluster (default: one per core).
+        Worker processes of the LocalCluster (default: one per core); 0 runs the points
+        one after another in this process, as without Dask.
     progress : callable, optional
         ``progress(done, total, point_result)`` after each point (resumed ones included).
 
@@ -561,8 +565,8 @@ def run_sweep(
     if scheduler is not None and workers is not None:
         raise SceneError("--workers", workers, "sets the local cluster's size; an existing cluster (--scheduler) "
                          "has its own workers")
-    if workers is not None and workers < 1:
-        raise SceneError("--workers", workers, "must be >= 1")
+    if workers is not None and workers < 0:
+        raise SceneError("--workers", workers, "must be >= 0 (0: one point after another in this process)")
     root = _sweep_folder(out)
     results: dict[str, PointResult] = {}
     pending = []
@@ -611,6 +615,8 @@ def _sweep_folder(out: str | Path) -> Path:
 def _executor(pending: Sequence[Point], root: Path, metrics: Sequence[str], scheduler: str | None,
               workers: int | None, timings: dict[str, float]) -> tuple[str, Iterator[PointResult]]:
     """Where the pending points run, and the stream of their results (in order of completion)."""
+    if workers == 0:
+        return "this process, one point after another (workers = 0)", _serial(pending, root, metrics)
     if scheduler is None:
         try:
             from hairfield.optional import require

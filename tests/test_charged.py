@@ -93,7 +93,7 @@ def test_couplings_agree_with_the_monolithic_minimum(coupling):
     # straight fibers that do not cross: one minimum (curly fibers that wind around each other
     # have several, and different paths may end in different ones)
     s, tm, ref = _straight_tress_and_its_minimum(8)
-    assert ref.success and ref.criterion == "torque residual"
+    assert ref.success and ref.status == "torque residual"
     r = solve_charged(s, tm, coupling=coupling, method="direct", tolerance=3e-8, max_outer=200)
     assert r.success
     np.testing.assert_allclose(r.equilibrium.nodes, ref.equilibrium.nodes, atol=1e-5)
@@ -105,7 +105,7 @@ def test_split_with_sweeps_reaches_the_monolithic_minimum(caplog):
     s, tm, ref = _straight_tress_and_its_minimum(8)
     with caplog.at_level(logging.DEBUG, logger="hairfield.charged"):
         r = solve_charged(s, tm, coupling="split", method="direct", tolerance=3e-8, max_outer=200, inner="sweeps")
-    assert r.success and r.criterion == "torque residual"
+    assert r.success and r.status == "torque residual"
     assert re.search(r"split outer \d+: \d+ colours, \d+ sweeps", caplog.text)
     np.testing.assert_allclose(r.equilibrium.nodes, ref.equilibrium.nodes, atol=1e-5)
     assert r.energy_monotone  # every sweep lowered its inner energy
@@ -124,7 +124,7 @@ def test_split_with_springs_on_every_fiber_reaches_the_monolithic_minimum(caplog
     s, tm, ref = _straight_tress_and_its_minimum(8)
     with caplog.at_level(logging.DEBUG, logger="hairfield.charged"):
         r = solve_charged(s, tm, coupling="split", method="direct", tolerance=3e-8, max_outer=200, inner="sweeps")
-    assert r.success and r.criterion == "torque residual"
+    assert r.success and r.status == "torque residual"
     assert "springs on 8 fibers, up to 0.25 x the plasma stiffness" in caplog.text
     np.testing.assert_allclose(r.equilibrium.nodes, ref.equilibrium.nodes, atol=1e-5)
 
@@ -137,7 +137,7 @@ def test_grouped_split_reaches_the_monolithic_minimum(caplog):
     with caplog.at_level(logging.DEBUG, logger="hairfield.charged"):
         r = solve_charged(s, tm, coupling="split", method="direct", tolerance=3e-8, max_outer=200, group_size=3,
                           near_radius=3e-3, inner="coupled")
-    assert ref.success and r.success and r.criterion == "torque residual"
+    assert ref.success and r.success and r.status == "torque residual"
     cross = [int(m.group(1)) for m in re.finditer(r"group \d+/4: 3 fibers, \d+ intra and (\d+) cross", caplog.text)]
     assert len(cross) >= 4 and max(cross) > 0  # four groups, coupled by lagged pairs
     np.testing.assert_allclose(r.equilibrium.nodes, ref.equilibrium.nodes, atol=1e-5)
@@ -172,7 +172,7 @@ def test_staggered_converges_without_close_pairs_and_agrees():
     tm = tracer_map_for_system(s, line_density=LAMBDA * 100, tracer_density=330)
     ref = solve_charged(s, tm, coupling="monolithic", method="direct", tolerance=1e-8)
     r = solve_charged(s, tm, coupling="staggered", method="direct", tolerance=1e-8)
-    assert ref.success and r.success and r.criterion == "torque residual"
+    assert ref.success and r.success and r.status == "torque residual"
     np.testing.assert_allclose(r.equilibrium.nodes, ref.equilibrium.nodes, atol=2e-6)
     gap0 = np.linalg.norm(s.root_position[0] - s.root_position[1])
     gap = np.linalg.norm(r.equilibrium.nodes[30] - r.equilibrium.nodes[61])
@@ -202,7 +202,7 @@ def test_non_convergence_is_reported():
     tm = tracer_map_for_system(s, line_density=LAMBDA * 100, tracer_density=330)
     with pytest.warns(ConvergenceWarning, match="not converged"):
         r = solve_charged(s, tm, coupling="staggered", method="direct", max_outer=1, tolerance=1e-9)
-    assert not r.success and r.criterion == "max_iterations"
+    assert not r.success and r.status == "max_iterations"
     assert "not converged" in r.message
 
 
@@ -213,11 +213,11 @@ def test_a_monolithic_stop_before_the_limit_is_not_called_max_iterations():
     tm = tracer_map_for_system(s, line_density=LAMBDA * 30, tracer_density=330)
     with pytest.warns(ConvergenceWarning, match=r"not converged \(no descent\)"):
         r = solve_charged(s, tm, coupling="monolithic", method="direct", tolerance=1e-15, max_iterations=500)
-    assert not r.success and r.criterion == "no descent"
+    assert not r.success and r.status == "no descent"
     assert r.equilibrium.nit < 500 and re.search("ABNORMAL|REDUCTION OF F", r.equilibrium.message.upper())
     with pytest.warns(ConvergenceWarning, match=r"not converged \(max_iterations\)"):
         r = solve_charged(s, tm, coupling="monolithic", method="direct", tolerance=1e-15, max_iterations=3)
-    assert r.criterion == "max_iterations" and r.equilibrium.nit == 3
+    assert r.status == "max_iterations" and r.equilibrium.nit == 3
 
 
 def test_out_of_outer_iterations_returns_the_state_its_figures_describe():
@@ -230,7 +230,7 @@ def test_out_of_outer_iterations_returns_the_state_its_figures_describe():
     tm = tracer_map_for_system(s, line_density=LAMBDA * 30, tracer_density=330)
     with pytest.warns(ConvergenceWarning, match="max_iterations"):
         r = solve_charged(s, tm, coupling="split", method="direct", tolerance=1e-13, max_outer=3)
-    assert not r.success and r.criterion == "max_iterations"
+    assert not r.success and r.status == "max_iterations"
     np.testing.assert_array_equal(r.fields["positions"], tm.positions(r.equilibrium.nodes))
     assert r.coulomb_evaluations == 4  # three outer iterations and the final judgement
 
@@ -341,7 +341,7 @@ def test_split_mixing_moves_relisted_pairs_out_of_the_frozen_field():
     s = _tress(8, 30)
     tm = tracer_map_for_system(s, line_density=LAMBDA * 100, tracer_density=330)
     r = solve_charged(s, tm, coupling="split", method="direct", max_outer=50)
-    assert r.success and r.criterion == "torque residual" and r.residual <= 1e-7
+    assert r.success and r.status == "torque residual" and r.residual <= 1e-7
 
 
 @pytest.mark.parametrize("coupling", ["split", "staggered"])
@@ -405,10 +405,10 @@ def test_auto_on_a_large_scene_finishes_locally_or_stops_loudly(monkeypatch):
     s = _tress(8, 30)
     tm = tracer_map_for_system(s, line_density=LAMBDA * 100, tracer_density=330)
     small = solve_charged(s, tm, coupling="auto", method="direct")
-    assert small.success and "monolithic" in small.criterion
+    assert small.success and "monolithic" in small.status
     monkeypatch.setattr(ch, "AUTO_DIRECT_FINISH_MAX", 0)
     r = solve_charged(s, tm, coupling="auto", method="direct", max_outer=50)
-    assert r.success and r.criterion == "torque residual (split, then local finish)"
+    assert r.success and r.status == "torque residual (split, then local finish)"
     assert r.residual <= 1e-7 and r.coulomb_evaluations < 25
     # the residual is judged with fresh full forces: recompute it independently
     from hairfield.charged.equilibrium import total_residual
@@ -423,12 +423,12 @@ def test_auto_on_a_large_scene_finishes_locally_or_stops_loudly(monkeypatch):
         # inner solves cut to 2 iterations: the outer iteration stops contracting (with 3 it
         # converges since the mixer's bookkeeping of re-listed pairs, 33 evaluations)
         bad = solve_charged(s, tm, coupling="auto", method="direct", max_outer=50, max_iterations=2)
-    assert not bad.success and bad.criterion == "stalled"
+    assert not bad.success and bad.status == "stalled"
     # more fibers left than a local finish takes: no finish, a loud "stalled"
     monkeypatch.setattr(ch, "LOCAL_FINISH_MAX", 0)
     with pytest.warns(ConvergenceWarning, match="stopped contracting"):
         many = solve_charged(s, tm, coupling="auto", method="direct", max_outer=50)
-    assert not many.success and many.criterion == "stalled"
+    assert not many.success and many.status == "stalled"
 
 
 def test_plasma_stiffness_is_q_rho_over_eps0_of_the_binned_charge():
@@ -466,7 +466,7 @@ def test_split_with_far_field_updates_between_sweeps_reaches_the_monolithic_mini
     s, tm, ref = _straight_tress_and_its_minimum(8)
     with caplog.at_level(logging.DEBUG, logger="hairfield.charged"):
         r = solve_charged(s, tm, coupling="split", method="direct", tolerance=3e-8, max_outer=200, inner="sweeps")
-    assert r.success and r.criterion == "torque residual"
+    assert r.success and r.status == "torque residual"
     updates = [int(n) for n in re.findall(r"sweeps, (\d+) far-field updates", caplog.text)]
     assert updates and max(updates) >= 1 and max(updates) <= ch.FAR_MESH_UPDATES
     np.testing.assert_allclose(r.equilibrium.nodes, ref.equilibrium.nodes, atol=1e-5)

@@ -96,16 +96,16 @@ def test_non_convergence_is_reported_not_silent():
     assert not r.success
     assert "not converged" in r.message
     assert r.residual > 1e-12
-    assert r.stop == "max_iterations"
+    assert r.status == "max_iterations"
 
 
 def test_the_result_says_why_the_minimiser_stopped():
     # scipy's own status, not guessed from the iteration count: a tolerance below float
     # precision ends in "no descent" long before the iteration limit
-    assert solve_equilibrium(cantilever(50)).stop == "converged"
+    assert solve_equilibrium(cantilever(50)).status == "converged"
     with pytest.warns(ConvergenceWarning, match="not converged"):
         r = solve_equilibrium(cantilever(50), tolerance=1e-16, max_iterations=2000)
-    assert r.stop == "no descent" and r.nit < 2000
+    assert r.status == "no descent" and r.nit < 2000
 
 
 @pytest.mark.filterwarnings("ignore:invalid value:RuntimeWarning")
@@ -118,7 +118,7 @@ def test_a_non_finite_potential_is_reported_as_such():
 
     with pytest.warns(ConvergenceWarning, match="not converged"):
         r = solve_equilibrium(cantilever(50), potentials=[Nan()])
-    assert not r.success and r.stop == "not finite"
+    assert not r.success and r.status == "not finite"
 
 
 @pytest.mark.parametrize(
@@ -308,7 +308,7 @@ def test_per_fiber_non_convergence_is_reported_not_silent(draped):
     with pytest.warns(ConvergenceWarning, match="fibers missed the tolerance"):
         r = solve_equilibrium(system, potentials=pots, max_iterations=3)
     assert not r.success and r.residual > 1e-7 and "iteration limit" in r.message
-    assert r.stop == "max_iterations"
+    assert r.status == "max_iterations"
     assert np.all(np.isfinite(r.nodes))
 
 
@@ -360,4 +360,45 @@ def test_lbfgsb_that_stops_short_is_restarted_with_fresh_memory(monkeypatch):
     monkeypatch.setattr(st, "LBFGS_RESTARTS", 0)
     with pytest.warns(ConvergenceWarning, match="not converged"):
         r = solve_equilibrium(cantilever(50), tolerance=1e-8, method="chunks")
-    assert calls == [2] and r.stop == "no descent"
+    assert calls == [2] and r.status == "no descent"
+
+
+# --- nothing absurd called converged (issue 23) -------------------------------------------
+
+
+def test_one_singular_node_cannot_swamp_the_residual_reference():
+    from hairfield.rod.statics import LOAD_CAP, reference_torque
+
+    s = cantilever(20)
+    weight = s.node_mass[:, None] * np.array([0.0, 0.0, -9.81])
+    base = reference_torque(s, weight)
+    spiked = weight.copy()
+    spiked[7] = [1e20, 0.0, 0.0]  # the pair force of two tracers 1e-12 m apart, bare 1/r
+    t = reference_torque(s, spiked)
+    typical = float(np.median(np.linalg.norm(weight, axis=1)))
+    # at most LOAD_CAP typical nodes more than without the spike (before: 1e20 N x L)
+    assert base[0] < t[0] <= base[0] + s.lengths[0] * LOAD_CAP * typical * (1 + 1e-12)
+    assert not np.isfinite(reference_torque(s, np.where(np.arange(len(weight))[:, None] == 3, np.inf, weight))[0])
+
+
+def test_non_finite_residuals_are_never_small():
+    from hairfield.rod.statics import fiber_residual
+
+    s = cantilever(5)
+    g = np.ones((s.n_joints, 3))
+    assert fiber_residual(s, g, np.array([np.inf]))[0] == np.inf  # g / inf = 0 before
+    assert fiber_residual(s, np.full_like(g, np.nan), np.array([1.0]))[0] == np.inf
+    assert fiber_residual(s, g, np.array([2.0]))[0] == 0.5
+
+
+def test_an_absurd_load_is_not_called_converged():
+    # one node pushed with an absurd force: the reference used to grow with it, so the
+    # start's residual looked tiny and 0 iterations were reported as converged
+    s = cantilever(20)
+    ext = np.zeros((s.n_nodes, 3))
+    ext[10] = [0.0, 1e300, 0.0]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        r = solve_equilibrium(s, external_forces=ext, tolerance=1e-7, max_iterations=50)
+    assert not r.success
+    assert r.status != "converged"

@@ -157,7 +157,7 @@ def run(resolution: str = "coarse") -> dict:
             break
         # the X window could not be made (SIGABRT in CreateAWindow) before anything was
         # read: seen in 2 of about 10 fresh clones' `make test`, once in both of two
-        # tries; every rerun alone passed (6 of 6 in the sixth session)
+        # tries; every rerun alone passed (6 of 6 measured)
         log.warning("pvbatch could not open an X window (try %d of %d)", attempt + 1, X_ATTEMPTS)
         time.sleep(2.0)
     seconds = time.perf_counter() - t

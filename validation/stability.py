@@ -100,7 +100,7 @@ def run_case(raw: dict[str, Any]) -> dict[str, Any]:
     if head is not None:
         d, _ = head.signed_distance(nodes)
         inside = int(np.sum(d < -1e-4))
-    return {"converged": r.success, "status": r.message, "criterion": r.criterion, "iterations": r.nit,
+    return {"converged": r.success, "status": r.message, "criterion": r.status, "iterations": r.nit,
             "coulomb_evaluations": r.coulomb_evaluations, "seconds": dt, "finite": finite,
             "energy_monotone": r.energy_monotone, "residual": r.residual, "nodes_inside_head": inside}
 

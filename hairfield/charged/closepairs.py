@@ -255,7 +255,7 @@ def fiber_adjacency(pairs: IntArray, tracer_fiber: IntArray, n_fibers: int,
     Every fiber's partner fibers are sorted. partners: the pairs' `partner_lists`, if the
     caller has them. Compiled passes over the partner lists rather than numpy's unique
     over one key per pair: on 65,000 fibers (4.6e7 pairs) that sort took 17 s per listing
-    (measured, README).
+    (measured, docs/notes/charged-half-scalp.md).
     """
     tracer_fiber = np.ascontiguousarray(tracer_fiber, dtype=np.int64)
     p_off, p_idx = partner_lists(pairs, len(tracer_fiber)) if partners is None else partners
@@ -288,7 +288,7 @@ def fiber_colouring(pairs: IntArray, tracer_fiber: IntArray, n_fibers: int,
 def partner_lists(pairs: IntArray, n_tracers: int) -> tuple[IntArray, IntArray]:
     """CSR of every tracer's close partners, both directions: (M+1,) offsets, (2P,) indices."""
     # a counting sort (compiled) in place of numpy's stable argsort of 2P keys, which took
-    # 19 s per listing of 4.6e7 pairs on 65,000 fibers (measured, README); same order
+    # 19 s per listing of 4.6e7 pairs on 65,000 fibers (measured, docs/notes/charged-half-scalp.md); same order
     pairs = np.asarray(pairs, dtype=np.int64)
     return cast(tuple[IntArray, IntArray],
                 _partners_csr(np.ascontiguousarray(pairs[:, 0]), np.ascontiguousarray(pairs[:, 1]), int(n_tracers)))
@@ -631,7 +631,7 @@ def solve_sweeps(
         # the residuals with all partners where they now are (no iteration): only the
         # fibers solved and their partners can have changed. Why not all: on 65,000 fibers
         # (4.6e7 pairs) the pass over all of them took most of a late sweep's time, when
-        # a few hundred fibers were left to solve (measured, README)
+        # a few hundred fibers were left to solve (measured, docs/notes/charged-half-scalp.md)
         refresh(close.touched(solved))
         history.append(total_energy())
         if far_update is not None and sweeps < max_sweeps and (max_far_updates is None or updates < max_far_updates):

@@ -111,7 +111,7 @@ def charging_schedule(steps: int) -> FloatArray:
     return f
 
 
-@dataclass
+@dataclass(frozen=True)
 class ChargedResult:
     """Result of a charged equilibrium (SciPy-style, with the coupling's statistics).
 
@@ -119,7 +119,7 @@ class ChargedResult:
     ----------
     success : bool
     message : str
-    criterion : str
+    status : str
         What stopped it: ``"torque residual"``, ``"force change"``, ``"max_iterations"``,
         ``"no descent"`` (a monolithic L-BFGS-B stopped before its iteration limit
         because no step lowered the energy: a tolerance below what the engine's float
@@ -148,7 +148,7 @@ class ChargedResult:
 
     success: bool
     message: str
-    criterion: str
+    status: str
     nit: int
     coulomb_evaluations: int
     coulomb_seconds: float
@@ -168,6 +168,90 @@ class ChargedResult:
             if a.size > 1 and np.any(np.diff(a) > 1e-12 * np.abs(a).max()):
                 return False
         return True
+
+
+@dataclass(frozen=True)
+class CloseState:
+    """The split coupling's state at its last fresh evaluation, for a local finish.
+
+    Attributes
+    ----------
+    t_ref : (F,) float64
+        Torque references of the fiber residuals, N m.
+    fiber_residual : (F,) float64
+        Relative torque residual of every fiber.
+    pairs : (P, 2) int64
+        The close tracer pairs listed last.
+    """
+
+    t_ref: FloatArray
+    fiber_residual: FloatArray
+    pairs: NDArray[np.int64]
+
+
+@dataclass(frozen=True)
+class CouplingResult:
+    """How one charging step's outer iteration (split or staggered coupling) ended.
+
+    Attributes
+    ----------
+    equilibrium : EquilibriumResult
+        The last inner rod solve (or the best state seen).
+    nit : int
+        Outer iterations.
+    residual : float
+        Relative torque residual with fresh Coulomb forces.
+    force_change : float
+        Last relative change of the Coulomb node forces.
+    status : str
+        What stopped it (`ChargedResult.status`).
+    success : bool
+    energies : list of float
+        Total energy after every outer iteration.
+    close : CloseState or None
+        Split coupling only: its state at the end.
+    """
+
+    equilibrium: EquilibriumResult
+    nit: int
+    residual: float
+    force_change: float
+    status: str
+    success: bool
+    energies: list[float]
+    close: CloseState | None = None
+
+
+@dataclass(frozen=True)
+class LocalFinish:
+    """A local finish (`_local_finish`): the whole system's state after it, judged afresh."""
+
+    equilibrium: EquilibriumResult
+    residual: float
+    success: bool
+    fibers: int
+
+
+@dataclass(frozen=True)
+class FullForces:
+    """One full Coulomb evaluation and the node forces it gives (`_full_forces`).
+
+    nodes (N, 3), tracer positions (M, 3), tracer forces (M, 3), their node forces (N, 3)
+    and the total node forces with gravity and the potentials (N, 3).
+    """
+
+    nodes: FloatArray
+    positions: FloatArray
+    tracer_forces: FloatArray
+    coulomb_node_forces: FloatArray
+    forces: FloatArray
+
+
+def _ended(eq: EquilibriumResult, nit: int, residual: float, change: float, status: str, success: bool,
+           energies: list[float], close: CloseState | None = None) -> CouplingResult:
+    """The `CouplingResult` of an outer iteration that stops here (keyword-built in one place)."""
+    return CouplingResult(equilibrium=eq, nit=nit, residual=residual, force_change=change, status=status,
+                          success=success, energies=energies, close=close)
 
 
 def total_residual(
@@ -304,23 +388,24 @@ def solve_charged(
                 outer = eq.nit
             elif coupling in ("split", "auto"):
                 small = len(coul.charges) <= AUTO_DIRECT_FINISH_MAX
-                split_state: dict[str, Any] = {}
-                eq, outer, residual, force_change, crit, ok, hist = _split(  # type: ignore[no-untyped-call]
+                cr = _split(  # type: ignore[no-untyped-call]
                     system, coul, theta, grav, tolerance, max_iterations, max_outer, near_radius, potentials,
                     histories, stall_exit=coupling == "auto",
                     stall_limit=2 if small else SPLIT_STALL_LIMIT_LARGE, group_size=group_size,
-                    anderson=anderson, state=split_state, inner=inner, on_outer=tick)
+                    anderson=anderson, inner=inner, on_outer=tick)
+                eq, outer, residual, force_change, crit, ok = (cr.equilibrium, cr.nit, cr.residual, cr.force_change,
+                                                               cr.status, cr.success)
                 theta = eq.theta
                 nit += outer
-                energies.extend(hist)
+                energies.extend(cr.energies)
                 if (coupling == "auto" and not ok and not small and crit in ("stalled", "max_iterations")
-                        and "t_ref" in split_state):
-                    eq2, residual2, ok2, n_local = _local_finish(system, coul, eq, grav, potentials, tolerance,  # type: ignore[no-untyped-call]
-                                                                 max_iterations, split_state)
-                    if residual2 < residual:
-                        eq, residual, ok, theta = eq2, residual2, ok2, eq2.theta
+                        and cr.close is not None):
+                    fin_local = _local_finish(system, coul, eq, grav, potentials, tolerance, max_iterations, cr.close)
+                    if fin_local.residual < residual:
+                        eq, residual, ok = fin_local.equilibrium, fin_local.residual, fin_local.success
+                        theta = eq.theta
                         crit = "torque residual (split, then local finish)" if ok else crit
-                    log.info("local finish of %d fibers: residual %.2e", n_local, residual2)
+                    log.info("local finish of %d fibers: residual %.2e", fin_local.fibers, fin_local.residual)
                 if coupling == "auto" and not ok and small and np.all(np.isfinite(theta)):
                     # strong charge: the far field is collectively stiff, finish monolithically. The
                     # line search needs an energy free of engine noise: float64 direct sum where affordable.
@@ -342,13 +427,15 @@ def solve_charged(
                     ok = eq.success
                     crit = "torque residual (split, then monolithic)" if ok else _lbfgs_stop(eq, max_iterations)
             else:
-                eq, outer, residual, force_change, crit, ok, hist = _staggered(  # type: ignore[no-untyped-call]
+                cr = _staggered(  # type: ignore[no-untyped-call]
                     system, coul, theta, grav, tolerance, max_iterations, max_outer, relaxation, force_tolerance,
                     potentials, histories, on_outer=tick,
                 )
+                eq, outer, residual, force_change, crit, ok = (cr.equilibrium, cr.nit, cr.residual, cr.force_change,
+                                                               cr.status, cr.success)
                 theta = eq.theta
                 nit += outer
-                energies.extend(hist)
+                energies.extend(cr.energies)
             step_log.append({"fraction": float(frac), "iterations": outer, "residual": residual, "criterion": crit,
                              "converged": ok, "seconds": time.perf_counter() - t0})
             log.info("charging step %d/%d (fraction %.3f): %s after %d iterations, residual %.2e",
@@ -372,8 +459,10 @@ def solve_charged(
     if not np.all(np.isfinite(eq.nodes)):
         success = False
         message = "not converged: non-finite node positions"
-    return ChargedResult(success, message, criterion, nit, coul.evaluations, coul.seconds, residual, force_change,
-                         eq, step_log, energies, [list(h) for h in histories], dict(coul.last))
+    return ChargedResult(success=success, message=message, status=criterion, nit=nit,
+                         coulomb_evaluations=coul.evaluations, coulomb_seconds=coul.seconds, residual=residual,
+                         force_change=force_change, equilibrium=eq, steps=step_log, energy_history=energies,
+                         minimisations=[list(h) for h in histories], fields=dict(coul.last))
 
 
 def _staggered(system, coul, theta, grav, tolerance, max_iterations, max_outer, relaxation,  # type: ignore[no-untyped-def]
@@ -405,17 +494,17 @@ def _staggered(system, coul, theta, grav, tolerance, max_iterations, max_outer, 
         hist.append(eq.energy + 0.5 * float(coul.charges @ coul.last["potential"])
                     + float(np.sum(f_c * (eq.nodes - system.root_position[system.node_fiber]))))
         if not np.isfinite(residual):
-            return eq, outer, residual, change, "diverged", False, hist
+            return _ended(eq, outer, residual, change, "diverged", False, hist)
         if residual <= tolerance:
-            return eq, outer, residual, change, "torque residual", True, hist
+            return _ended(eq, outer, residual, change, "torque residual", True, hist)
         if force_tolerance > 0 and change <= force_tolerance:
-            return eq, outer, residual, change, "force change", True, hist
+            return _ended(eq, outer, residual, change, "force change", True, hist)
         if residual > residual_prev:
             omega = max(0.05, omega * 0.5)
         residual_prev = residual
         f_c = (1 - omega) * f_c + omega * f_new
     assert eq is not None
-    return eq, max_outer, residual, change, "max_iterations", False, hist
+    return _ended(eq, max_outer, residual, change, "max_iterations", False, hist)
 
 
 class Anderson:
@@ -498,7 +587,9 @@ class Anderson:
         return u
 
 
-def _local_finish(system, coul, eq, grav, potentials, tolerance, max_iterations, state):  # type: ignore[no-untyped-def]
+def _local_finish(system: RodSystem, coul: CoulombPotential, eq: EquilibriumResult, grav: FloatArray,
+                  potentials: Sequence[NodePotential], tolerance: float, max_iterations: int,
+                  state: CloseState) -> LocalFinish:
     """Finish the few fibers a stalled split leaves above tolerance, with the rest held.
 
     Why: on a half scalp the residual that stops contracting sits on a handful of soft
@@ -509,12 +600,12 @@ def _local_finish(system, coul, eq, grav, potentials, tolerance, max_iterations,
     the field of all other tracers frozen at its last full evaluation (dead loads).
     A fresh full evaluation then judges the result, as everywhere in this module.
 
-    Returns (EquilibriumResult of the whole system, residual, converged, fibers solved).
+    Returns the whole system's state after it, its residual judged afresh.
     """
     from hairfield.rod.statics import solve_subset
 
     tm = coul.tracers
-    fres, pairs, t_ref = state["fiber_residual"], state["pairs"], state["t_ref"]
+    fres, pairs, t_ref = state.fiber_residual, state.pairs, state.t_ref
     bad = fres > tolerance
     tf = np.asarray(tm.fiber)
     fi, fj = tf[pairs[:, 0]], tf[pairs[:, 1]]
@@ -523,7 +614,7 @@ def _local_finish(system, coul, eq, grav, potentials, tolerance, max_iterations,
         # not a few fibers: the direct sum over their tracers, every energy evaluation, is out of reach
         log.info("no local finish: %d fibers above tolerance or next to one (at most %d)", len(fibers),
                  LOCAL_FINISH_MAX)
-        return eq, math.inf, False, 0
+        return LocalFinish(equilibrium=eq, residual=math.inf, success=False, fibers=0)
     part = system.subset(fibers)
     js, ns = part.joints, part.nodes
     sub_map, tr = tm.subset(fibers, ns)
@@ -546,15 +637,12 @@ def _local_finish(system, coul, eq, grav, potentials, tolerance, max_iterations,
     out = EquilibriumResult(success=ok, message="converged" if ok else "not converged", nit=eq.nit + r.nit,
                             nfev=eq.nfev + r.nfev, residual=residual, energy=eq.energy, theta=theta, nodes=nodes,
                             frames=frames, fiber_residual=fr, seconds=eq.seconds + r.seconds, history=[])
-    return out, residual, ok, len(fibers)
+    return LocalFinish(equilibrium=out, residual=residual, success=ok, fibers=len(fibers))
 
 
-def _full_forces(system, coul, theta, grav, potentials):  # type: ignore[no-untyped-def]
-    """One full Coulomb evaluation at theta, and the node forces it gives.
-
-    Returns nodes (N, 3), tracer positions (M, 3), tracer forces (M, 3), their node forces
-    (N, 3) and the total node forces with gravity and the potentials (N, 3).
-    """
+def _full_forces(system: RodSystem, coul: CoulombPotential, theta: FloatArray, grav: FloatArray,
+                 potentials: Sequence[NodePotential]) -> FullForces:
+    """One full Coulomb evaluation at theta, and the node forces it gives."""
     nodes, _ = system.positions(theta)
     pos, _, e_full = coul.fields(nodes)
     f_full = coul.charges[:, None] * e_full
@@ -562,7 +650,7 @@ def _full_forces(system, coul, theta, grav, potentials):  # type: ignore[no-unty
     forces = grav + f_nodes
     for p in potentials:
         forces = forces - p(nodes)[1]
-    return nodes, pos, f_full, f_nodes, forces
+    return FullForces(nodes=nodes, positions=pos, tracer_forces=f_full, coulomb_node_forces=f_nodes, forces=forces)
 
 
 def _lbfgs_stop(eq: EquilibriumResult, max_iterations: int) -> str:
@@ -572,16 +660,16 @@ def _lbfgs_stop(eq: EquilibriumResult, max_iterations: int) -> str:
     solver tolerance 1e-9 (direct sum) stopped in its monolithic finish long before the
     limit of 2,000 (18 iterations in all, the split's included), at a residual of 1.2e-8,
     because L-BFGS-B found no step that lowered the energy (measured). Taken from the
-    minimiser's own status (`EquilibriumResult.stop`) since the eighth session: before,
+    minimiser's own status (`EquilibriumResult.status`): before that was recorded,
     a stop on scipy's evaluation limit was called "no descent".
     """
-    if eq.stop in ("max_iterations", "max_evaluations", "not finite"):
-        return eq.stop
+    if eq.status in ("max_iterations", "max_evaluations", "not finite"):
+        return eq.status
     return "max_iterations" if eq.nit >= max_iterations else "no descent"
 
 
 def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near_radius, potentials,  # type: ignore[no-untyped-def]
-           histories, stall_exit=False, group_size=None, anderson=None, stall_limit=2, state=None, inner="auto",
+           histories, stall_exit=False, group_size=None, anderson=None, stall_limit=2, inner="auto",
            on_outer=None):
     """Exact near field inside the minimisation, frozen far field between outer iterations.
 
@@ -653,14 +741,14 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
                   WIDE_FACTOR * (radius or near_radius))
 
     for outer in range(1, max_outer + 1):
-        nodes, pos, f_full, f_nodes, forces = _full_forces(system, coul, theta, grav, potentials)  # type: ignore[no-untyped-call]
+        full = _full_forces(system, coul, theta, grav, potentials)
+        nodes, pos, f_full, f_nodes, forces = (full.nodes, full.positions, full.tracer_forces,
+                                               full.coulomb_node_forces, full.forces)
         if t_ref is None:
             t_ref = reference_torque(system, forces)
         if outer > 1:
             prev_residual = residual
             residual, fres = total_residual(system, theta, forces, t_ref)
-            if state is not None:
-                state.update(t_ref=t_ref, fiber_residual=fres, pairs=pairs)
             if residual < best[0]:
                 best = (residual, eq, fres, dict(coul.last), pairs)
             log.info("split outer %d/%d: fresh residual %.3e, median fiber %.3e, fibers above 1e-4 %d, above 1e-3 %d",
@@ -678,15 +766,16 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
             # stalled: the far field is collectively too stiff for the frozen iteration
             slow = slow + 1 if residual > SPLIT_STALL_RATIO * prev_residual else 0
             scale = float(np.abs(f_nodes).max()) or 1.0
+            assert f_prev is not None and eq is not None  # an inner solve ran at the last outer iteration
             change = float(np.abs(f_nodes - f_prev).max()) / scale
-            assert eq is not None  # an inner solve ran at the last outer iteration
             hist.append(float(eq.energy))
+            closed = CloseState(t_ref=t_ref, fiber_residual=fres, pairs=pairs)
             if not np.isfinite(residual):
-                return eq, outer - 1, residual, change, "diverged", False, hist
+                return _ended(eq, outer - 1, residual, change, "diverged", False, hist, closed)
             if residual <= tolerance:
-                return eq, outer - 1, residual, change, "torque residual", True, hist
+                return _ended(eq, outer - 1, residual, change, "torque residual", True, hist, closed)
             if stall_exit and slow >= stall_limit:
-                return eq, outer - 1, residual, change, "stalled", False, hist
+                return _ended(eq, outer - 1, residual, change, "stalled", False, hist, closed)
             if residual > ANDERSON_RESET_GROWTH * prev_residual:
                 mixer.reset()  # the history no longer describes the map near here
         f_prev = f_nodes
@@ -760,7 +849,7 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
             np.asarray(coul.tracers.to_nodes(f_full - f_own - (f_listed if f_listed_old is None else f_listed_old))))
         if f_listed_old is not None:
             # Why: a mixed input that keeps part of earlier far fields (Anderson's combination;
-            # until the seventh session also 1 - beta of the last one) holds the force of
+            # formerly also 1 - beta of the last one) holds the force of
             # each pair that entered the list since, which the inner solve also counts exactly,
             # and only part of each pair that left it. Measured on a 4,096 x 100 half scalp at
             # 4x the charge (re-listed at every outer iteration, 12 outer iterations): before,
@@ -817,18 +906,17 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
     assert eq is not None and t_ref is not None
     # out of outer iterations: judge the state returned (one more full evaluation), so that
     # the residual reported is its own and a local finish starts from its fields
-    forces = _full_forces(system, coul, theta, grav, potentials)[4]  # type: ignore[no-untyped-call]
+    forces = _full_forces(system, coul, theta, grav, potentials).forces
     residual, fres = total_residual(system, theta, forces, t_ref)
     if residual > best[0]:
         # the last step made it worse (a 4,096-fiber half scalp: 1.3e-6 before its 30th and
         # last inner solve, 2.1e-5 after): return the best state seen, with its fields
         residual, eq, fres, coul.last, pairs = best
         log.info("split: out of outer iterations; the best state had residual %.2e", residual)
-    if state is not None:
-        state.update(t_ref=t_ref, fiber_residual=fres, pairs=pairs)
     hist.append(float(eq.energy))
     ok = bool(residual <= tolerance)
-    return eq, max_outer, residual, change, "torque residual" if ok else "max_iterations", ok, hist
+    return _ended(eq, max_outer, residual, change, "torque residual" if ok else "max_iterations", ok, hist,
+                  CloseState(t_ref=t_ref, fiber_residual=fres, pairs=pairs))
 
 
 #: A fiber whose tip swings to and fro between outer iterations of the split coupling
@@ -837,21 +925,21 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
 #: plasma stiffness of its tracers (`plasma_stiffness`), doubled at every further swing
 #: up to SPRING_MAX times it. Why a spring: the frozen far field misses the restoring
 #: force of the charged hair around a fiber (about the plasma stiffness), so soft fibers
-#: overshoot and swing. Until the seventh session such a fiber had its mixing factor of
+#: overshoot and swing. Formerly such a fiber had its mixing factor of
 #: the far field halved (down to 1/16), which slows all of its modes alike, the stiff
 #: ones that converged too; a spring slows only the modes softer than itself. At the
 #: fixed point x = x_frozen, so the springs leave the equilibrium as it is. Measured
 #: (4,096 x 100 half scalp, FMM 1e-3, a driver calling `solve_charged(coupling="split")`):
 #: at 4x the paper's charge after 20 outer iterations the largest fiber residual was
 #: 1.5e-3 and the median 3.2e-5, against 1.5e-2 and 1.6e-4 with the halved mixing factor
-#: (sixth session's run); at the paper's charge it converged in 19 outer iterations
+#: (measured, docs/notes/charged-half-scalp.md); at the paper's charge it converged in 19 outer iterations
 #: against 27 (same day). The 65,000-fiber half scalp: median halved after 10 outer
-#: iterations (1.3e-4 against 2.8e-4), the largest residual not lower (README).
+#: iterations (1.3e-4 against 2.8e-4), the largest residual not lower (docs/notes/charged-half-scalp.md).
 #: Starting the spring at 1/16 gave 1.3e-3 and 3.4e-5 at 4x but 8e-6 after 14
 #: at 1x (as slow as before); the plasma stiffness on every fiber from the start, 2.8e-2
 #: and 5.8e-4 after 12 at 4x (1.6e-2 and 2.4e-4 without). Worse: small tresses forced to
 #: inner = "sweeps" at 30-100x, where the plasma stiffness holds the fibers back (`auto`
-#: solves those coupled, without this damping; README).
+#: solves those coupled, without this damping; docs/notes/charged-half-scalp.md).
 SPRING_START = 0.25
 SPRING_MAX = 4.0
 #: cell of the charge-density grid of `plasma_stiffness`, m
@@ -891,11 +979,11 @@ MAX_SWEEPS = 10
 
 #: cell of the split coupling's particle-mesh correction of the frozen far field between
 #: sweeps (`far_correction`), m; 0 switches it off. It is given only to the fibers that
-#: lag (`FAR_MESH_LAGGING`), from the second outer iteration on. Measured (README;
-#: 4,096 x 100 half scalp, FMM 1e-3, one run each, eleventh session):
+#: lag (`FAR_MESH_LAGGING`), from the second outer iteration on. Measured (docs/notes/charged-half-scalp.md;
+#: 4,096 x 100 half scalp, FMM 1e-3, one run each; docs/notes/charged-half-scalp.md):
 #: - 4x the paper's charge, after 11 outer iterations (largest residual, median,
 #:   fibers above 1e-3, time): off 1.65e-2, 8.25e-5, 113, 177.6 s; on the lagging
-#:   fibers 3.0e-3, 7.8e-5, 61, 192.1 s; on all fibers (tenth session) 8.8e-4,
+#:   fibers 3.0e-3, 7.8e-5, 61, 192.1 s; on all fibers 8.8e-4,
 #:   1.7e-5, 0 but 1.4-1.5 times the time, and on 65,000 fibers no better per outer
 #:   iteration while each took 1.55 times as long (nearly all fibers re-swept after
 #:   every update);
@@ -903,7 +991,7 @@ MAX_SWEEPS = 10
 #:   against 178.9 s);
 #: - 65,000 x 100, 16 outer iterations: about the same residuals per outer iteration
 #:   (after the 15th median 7.6e-5 either way), 4 % more time, the best state 1.10e-2
-#:   against 1.54e-2 (tenth session, close pairs within 0.40 mm instead of 0.386 mm).
+#:   against 1.54e-2 (close pairs within 0.40 mm instead of 0.386 mm).
 FAR_MESH_CELL = 5e-3
 #: far-field updates per inner solve at most (0: after every sweep but the last)
 FAR_MESH_UPDATES = 3
@@ -1023,8 +1111,8 @@ WIDE_MAX = 64
 #: where that holds more than this many pairs (`near_radius_for`; memory: ~50 bytes a
 #: pair). A radius smaller than needed costs outer iterations: capped at 10 partners per
 #: tracer, the charged tress needed a monolithic finish (84 s instead of 9 s, measured).
-#: Larger than needed costs time: on the 65,000-fiber half scalp (tenth session, one
-#: run each, README) a radius of 0.40 mm (1.28e7 pairs) against 0.62 mm (4.6e7, the
+#: Larger than needed costs time: on the 65,000-fiber half scalp (one
+#: run each, docs/notes/charged-half-scalp.md) a radius of 0.40 mm (1.28e7 pairs) against 0.62 mm (4.6e7, the
 #: cap of 5e7 before) gave about the same residuals per outer iteration and outer
 #: iterations 1.3 times as fast: median fiber residual 1.08e-4 after 12 against 1.53e-4
 #: after 9, both about 24 min after the warm start; peak memory 9.8 GB against 11.1 GB
@@ -1078,7 +1166,7 @@ def hysteresis_pairs(pos: FloatArray, old: NDArray[np.int64], enter: float, leav
     # are in `new` already. Both sides are cut with one distance function, so they are
     # disjoint and a concatenation is their union, in the same order as `union_pairs`
     # gives; its unique over one key per pair took about 35 s per listing of 4.6e7 pairs on
-    # 65,000 fibers (measured, README). The tree's query is taken a hair wider than
+    # 65,000 fibers (measured, docs/notes/charged-half-scalp.md). The tree's query is taken a hair wider than
     # `enter` so that its rounding cannot drop a pair that the cut below keeps.
     cand = (cKDTree(pos) if tree is None else tree).query_pairs(enter * (1.0 + 1e-9), output_type="ndarray")
     cand = cand.astype(np.int64)

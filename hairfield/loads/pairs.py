@@ -108,7 +108,10 @@ def near_pairs_fiber(f, n0, nodes, forces, near, tp):  # type: ignore[no-untyped
 
 
 def no_near_pairs() -> tuple[Any, ...]:
-    """The `near` argument of `hairfield.statics.lbfgs_fibers` for "no close pairs"."""
+    """The `near` argument of `hairfield.rod.statics.lbfgs_fibers` for "no close pairs".
+
+    A tuple, not a dataclass: it is an argument pack for a compiled (numba nopython) kernel.
+    """
     i1 = np.zeros(1, dtype=np.int64)
     f1 = np.zeros(1)
     return (False, i1, i1, f1, f1, i1, i1, i1, np.zeros((1, 3)), 0.0, 0.0, False)

@@ -191,8 +191,8 @@ def run(
             else:
                 charged_result = _solve_charged([])
             eq = charged_result.equilibrium
-            eq.success, eq.message, eq.residual = (charged_result.success, charged_result.message,
-                                                   charged_result.residual)
+            # the charged solve judges the state (fresh Coulomb forces): its verdict, not the last rod solve's
+            success, message, residual = charged_result.success, charged_result.message, charged_result.residual
         else:
             eq = solve_equilibrium(
                 system,
@@ -201,11 +201,11 @@ def run(
                 progress=(lambda d, n: progress("equilibrium", d, n)) if progress else None,
                 potentials=potentials,
             )
+            success, message, residual = eq.success, eq.message, eq.residual
     timings["equilibrium"] = time.perf_counter() - t
     nodes = system.nodes_by_fiber(eq.nodes)
     if not np.all(np.isfinite(eq.nodes)):
-        eq.success = False
-        eq.message = "non-finite node positions"
+        success, message = False, "non-finite node positions"
 
     if any(pr.relative for pr in sc.probes) and np.all(np.isfinite(eq.nodes)):
         sc = sc.replace(probes=resolve_probes(sc.probes, eq.nodes))
@@ -226,16 +226,16 @@ def run(
         fem_stage = pipeline_stage(sc, coulomb_stage)
         timings["fem"] = time.perf_counter() - t
 
-    converged = bool(eq.success)
+    converged = bool(success)
     if fem_stage is not None and not fem_stage.summary["converged"]:
         converged = False
-        eq.message = f"{eq.message}; FEM linear solve did not converge"
+        message = f"{message}; FEM linear solve did not converge"
     status = "converged" if converged else "not converged"
     summary: dict[str, Any] = {
         "hairfield_version": __version__,
         "converged": converged,
         "status": status,
-        "message": eq.message,
+        "message": message,
         "stages": {s.name: {"runs": s.runs, "reason": s.reason} for s in p.stages},
         "counts": {
             "fibers": system.n_fibers,
@@ -253,11 +253,11 @@ def run(
             "stiffness": mat.stiffness.tolist(),
         },
         "solver": {
-            "method": ("L-BFGS per fiber (compiled, hairfield.statics), scaled exponential-map coordinates"
-                       if getattr(eq, "method", "chunks") == "fibers"
+            "method": ("L-BFGS per fiber (compiled, hairfield.rod.statics), scaled exponential-map coordinates"
+                       if eq.method == "fibers"
                        else "L-BFGS-B (scipy), scaled exponential-map coordinates"),
             "tolerance": sc.solver.tolerance,
-            "residual": eq.residual,
+            "residual": residual,
             "iterations": eq.nit,
             "evaluations": eq.nfev,
             "criterion": "relative torque residual",
@@ -278,7 +278,7 @@ def run(
     if charged_result is not None:
         cr = charged_result
         summary["solver"].update({
-            "coupling": sc.solver.coupling, "criterion": cr.criterion, "iterations": cr.nit,
+            "coupling": sc.solver.coupling, "criterion": cr.status, "iterations": cr.nit,
             "coulomb_evaluations": cr.coulomb_evaluations, "coulomb_seconds": cr.coulomb_seconds,
             "force_change": cr.force_change, "charging_steps": cr.steps,
         })
@@ -347,8 +347,9 @@ def run(
     else:
         timings["total"] = time.perf_counter() - t0
     if not converged:
-        warnings.warn(f"equilibrium {status}: {eq.message}", ConvergenceWarning, stacklevel=2)
-    return RunResult(converged, status, eq.message, summary, nodes, out_path, timings, theta=eq.theta)
+        warnings.warn(f"equilibrium {status}: {message}", ConvergenceWarning, stacklevel=2)
+    return RunResult(converged=converged, status=status, message=message, summary=summary, nodes=nodes, out=out_path,
+                     timings=timings, theta=eq.theta)
 
 
 __all__ = [ "RunResult", "SceneError", "plan", "run"]

@@ -27,6 +27,7 @@ in the load.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 import warnings
@@ -52,7 +53,7 @@ FloatArray = NDArray[np.float64]
 DEFAULT_CHUNK = 2048
 
 
-@dataclass
+@dataclass(frozen=True)
 class EquilibriumResult:
     """Result of an equilibrium solve (SciPy-style).
 
@@ -87,7 +88,7 @@ class EquilibriumResult:
         compiled L-BFGS per fiber).
     fiber_iterations : (F,) int64
         Iterations per fiber (``"fibers"`` only; empty otherwise).
-    stop : str
+    status : str
         Why the minimiser stopped: ``"converged"``, ``"max_iterations"``,
         ``"max_evaluations"`` (scipy's limit of 4 max_iterations + 20 energy evaluations),
         ``"no descent"`` (the line search found no lower energy), ``"not finite"`` or
@@ -109,10 +110,10 @@ class EquilibriumResult:
     history: list[float] = field(default_factory=list)
     method: str = "chunks"
     fiber_iterations: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
-    stop: str = "converged"
+    status: str = "converged"
 
 
-#: the values of `EquilibriumResult.stop`, the first failing one taken for a result over chunks
+#: the values of `EquilibriumResult.status`, the first failing one taken for a result over chunks
 STOPS = ("converged", "not finite", "max_iterations", "max_evaluations", "no descent", "tolerance")
 
 
@@ -130,18 +131,49 @@ def _blas_controller():  # type: ignore[no-untyped-def]
 
 
 def reference_torque(system: RodSystem, forces: FloatArray) -> FloatArray:
-    """(F,) torque scale T_ref = max(C_max / L, L * sum_m |F_m|) per fiber, N m."""
+    """(F,) torque scale T_ref = max(C_max / L, L * W) per fiber, N m.
+
+    W = sum_m min(|F_m|, LOAD_CAP * median of the fiber's non-zero |F_m|): no node counts
+    for more than `LOAD_CAP` typical nodes, so one singular pair (two tracers 1e-12 m
+    apart with bare 1/r) or an absurd barrier cannot swamp the reference and make every
+    residual look small (issue 23). Non-finite forces give an infinite T_ref, whose
+    residual `fiber_residual` reports as infinite (never converged).
+    """
     lengths = system.lengths
-    load = np.bincount(system.node_fiber, weights=np.linalg.norm(forces, axis=1), minlength=system.n_fibers)
+    norms = np.linalg.norm(forces, axis=1)
+    load = np.zeros(system.n_fibers)
+    for f, (a, b) in enumerate(zip(system.node_offsets[:-1], system.node_offsets[1:], strict=True)):
+        load[f] = robust_load(norms[a:b])
     return np.maximum(system.stiffness.max(axis=1) / lengths, lengths * load)
 
 
+#: a node's load counts at most this many times its fiber's median nodal load (`reference_torque`)
+LOAD_CAP = 10.0
+
+
+@numba.njit(cache=True)
+def robust_load(norms: FloatArray) -> float:
+    """sum_m min(|F_m|, LOAD_CAP * median of the non-zero |F_m|) of one fiber's node loads (n,), N."""
+    total = 0.0
+    nz = norms[norms > 0.0]
+    if nz.shape[0] == 0:
+        return 0.0
+    if not np.isfinite(nz).all():
+        return np.inf
+    cap = LOAD_CAP * np.median(nz)
+    for v in nz:
+        total += min(v, cap)
+    return total
+
+
 def fiber_residual(system: RodSystem, grad: FloatArray, t_ref: FloatArray) -> FloatArray:
-    """(F,) largest |dU/dtheta| over each fiber's joints, divided by T_ref."""
+    """(F,) largest |dU/dtheta| over each fiber's joints, divided by T_ref; inf where either is not finite."""
     gmax = np.abs(grad).max(axis=1)
     out = np.zeros(system.n_fibers)
-    np.maximum.at(out, system.joint_fiber, gmax)
-    return out / t_ref
+    with np.errstate(invalid="ignore", over="ignore"):
+        np.maximum.at(out, system.joint_fiber, gmax)
+        res = out / t_ref
+    return np.where(np.isfinite(res) & np.isfinite(t_ref), res, np.inf)  # nan, inf/inf or g/inf: not converged
 
 
 def solve_equilibrium(
@@ -260,7 +292,7 @@ def solve_equilibrium(
         nfev += r.nfev
         if not r.success:
             messages.append(f"fibers {f0}-{f1 - 1}: {r.message}")
-            stops.append(r.stop)
+            stops.append(r.status)
         if progress is not None:
             progress(f1, nf)
     # Retry the fibers that missed the tolerance on their own: in a chunk of thousands, the
@@ -277,14 +309,12 @@ def solve_equilibrium(
         fres[failed] = r.fiber_residual
         nfev += r.nfev
         log.info("retried %d fibers alone: %s", failed.size, r.message)
-        stops = [r.stop]
+        stops = [r.status]
         if r.success:
             messages = []
     residual = float(fres.max()) if nf else 0.0
-    out = _finish(residual, tolerance, messages, nit, nfev, energy, theta, nodes, frames, fres, t_start, history, 3)
-    if not out.success:
-        out.stop = _first_stop(stops)
-    return out
+    return _finish(residual, tolerance, messages, nit, nfev, energy, theta, nodes, frames, fres, t_start, history, 3,
+                   stops=stops)
 
 
 def _equilibrium_per_fiber(
@@ -301,9 +331,9 @@ def _equilibrium_per_fiber(
 ) -> EquilibriumResult:
     """`solve_equilibrium` with ``method="fibers"`` (arguments validated there)."""
     nf = system.n_fibers
-    theta, nodes, frames, energies, fres, nits, nfevs, status = _solve_per_fiber(
-        system, external_forces, theta0, tolerance, max_iterations, barrier, progress, workers
-    )
+    pf = _solve_per_fiber(system, external_forces, theta0, tolerance, max_iterations, barrier, progress, workers)
+    theta, nodes, frames, energies, fres = pf.theta, pf.nodes, pf.frames, pf.energy, pf.fiber_residual
+    nits, nfevs, status = pf.nit, pf.nfev, pf.status
     nfev = int(nfevs.sum())
     failed = np.flatnonzero((fres > tolerance) | (status != _CONVERGED))
     log.info("per-fiber L-BFGS: %d fibers, iterations mean %.1f, max %d; %d missed the tolerance",
@@ -324,7 +354,7 @@ def _equilibrium_per_fiber(
         fres[failed] = r.fiber_residual
         nfev += r.nfev
         log.info("retried %d fibers with L-BFGS-B: %s", failed.size, r.message)
-        stops = [r.stop]
+        stops = [r.status]
         kept = np.ones(nf, dtype=bool)
         kept[failed] = False
         energy = float(energies[kept].sum()) + r.energy
@@ -334,17 +364,20 @@ def _equilibrium_per_fiber(
         energy = float(energies.sum())
     residual = float(fres.max()) if nf else 0.0
     nit = int(nits.max()) if nf else 0
-    out = _finish(residual, tolerance, messages, nit, nfev, energy, theta, nodes, frames, fres, t_start, [], 4)
-    out.method, out.fiber_iterations = "fibers", nits
-    if not out.success:
-        out.stop = _first_stop(stops)
-    return out
+    return _finish(residual, tolerance, messages, nit, nfev, energy, theta, nodes, frames, fres, t_start, [], 4,
+                   stops=stops, method="fibers", fiber_iterations=nits)
 
 
 def _finish(residual: float, tolerance: float, messages: list[str], nit: int, nfev: int, energy: float,
             theta: FloatArray, nodes: FloatArray, frames: FloatArray, fres: FloatArray, t_start: float,
-            history: list[float], stacklevel: int) -> EquilibriumResult:
-    """The result object; a ConvergenceWarning (at the caller of `solve_equilibrium`) when the tolerance was missed."""
+            history: list[float], stacklevel: int, *, stops: Sequence[str] = (), method: str = "chunks",
+            fiber_iterations: NDArray[np.int64] | None = None) -> EquilibriumResult:
+    """The result object; a ConvergenceWarning (at the caller of `solve_equilibrium`) when the tolerance was missed.
+
+    Its status is "converged", or the first failing one of `stops` (`STOPS`).
+    """
+    if not (np.isfinite(energy) and np.isfinite(residual)):  # overflowed: never converged (issue 23)
+        messages = [*messages, f"non-finite energy {energy:g} J or residual {residual:g}"]
     success = residual <= tolerance and not messages
     if success:
         message = f"converged: torque residual {residual:.2e} <= tolerance {tolerance:.1e}"
@@ -355,7 +388,9 @@ def _finish(residual: float, tolerance: float, messages: list[str], nit: int, nf
     return EquilibriumResult(
         success=success, message=message, nit=nit, nfev=nfev, residual=residual, energy=energy,
         theta=theta, nodes=nodes, frames=frames, fiber_residual=fres, seconds=time.perf_counter() - t_start,
-        history=history,
+        history=history, method=method,
+        fiber_iterations=np.zeros(0, dtype=np.int64) if fiber_iterations is None else fiber_iterations,
+        status="converged" if success else _first_stop(stops),
     )
 
 
@@ -534,8 +569,7 @@ def minimise(  # noqa: C901 - one closure-based objective
     with _blas_controller().limit(limits=1, user_api="blas"):
         res: EquilibriumResult = _run_lbfgs(  # type: ignore[no-untyped-call]
             fun, converged_at, callback, z0, rest, scale, system, t_ref, state, max_iterations, tolerance)
-    res.history = history
-    return res
+    return dataclasses.replace(res, history=history)
 
 
 def _run_lbfgs(fun, converged_at, callback, z0, rest, scale, system, t_ref, state, max_iterations, tolerance):  # type: ignore[no-untyped-def]
@@ -586,7 +620,7 @@ def _run_lbfgs(fun, converged_at, callback, z0, rest, scale, system, t_ref, stat
         success=ok, message="converged" if ok else f"stopped after {nit} iterations ({msg})",
         nit=nit, nfev=int(state["nfev"]), residual=float(fres.max()) if fres.size else 0.0,
         energy=float(etot), theta=rest + z.reshape(-1, 3) / scale, nodes=nodes, frames=frames, fiber_residual=fres,
-        stop=stop,
+        status=stop,
     )
 
 
@@ -595,7 +629,7 @@ def _run_lbfgs(fun, converged_at, callback, z0, rest, scale, system, t_ref, stat
 #: ftol = 0 the C version (scipy >= 1.15) stops at the first iteration that does not
 #: lower the energy (scipy issue #23161); with scipy 1.18.1 the staggered coupling of
 #: test_charged's small tress stopped at a residual of 1.05e-8 against its tolerance
-#: of 1e-8, and converges with the restarts (measured, twelfth session)
+#: of 1e-8, and converges with the restarts (measured; docs/notes/environment.md)
 LBFGS_RESTARTS = 3
 
 
@@ -738,17 +772,17 @@ def lbfgs_fibers(fibers, joint_off, h, root_pos, root_frame, stiffness, rest_the
         phi, gmax = _fiber_eval(x, f, n0, rest, scale, sol, u, h[f], root_pos[f], root_frame[f], loads, bar,
                                 near, th, nd, fr, forces, grad, g, work, tp)
         evals = 1
-        load = 0.0
+        norms = np.empty(nj + 1)
         for m in range(nj + 1):
-            load += np.sqrt(forces[m, 0] ** 2 + forces[m, 1] ** 2 + forces[m, 2] ** 2)
-        t_ref = max(u, length * load) if t_ref_in.shape[0] == 0 else t_ref_in[f]
+            norms[m] = np.sqrt(forces[m, 0] ** 2 + forces[m, 1] ** 2 + forces[m, 2] ** 2)
+        t_ref = max(u, length * robust_load(norms)) if t_ref_in.shape[0] == 0 else t_ref_in[f]
         it = 0
         st = _MAX_ITER
         n_hist = 0
         newest = -1
         gamma = 1.0
         while True:
-            if not np.isfinite(phi):
+            if not (np.isfinite(phi) and np.isfinite(gmax) and np.isfinite(t_ref)):
                 st = _NOT_FINITE
                 break
             if gmax <= tol * t_ref:
@@ -866,15 +900,12 @@ def _solve_per_fiber(
     barrier: BarrierGrid | None,
     progress: Callable[[int, int], None] | None,
     workers: int | None = None,
-) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray, NDArray[np.int64], NDArray[np.int64],
-           NDArray[np.int64]]:
+) -> PerFiberSolution:
     """Every fiber minimised on its own by the compiled `lbfgs_fibers`, in `workers` threads.
 
     Packets of `PACKET` fibers go to the threads as they free up (fibers differ by 4x in
     cost, and the cores are shared), so the result does not depend on the number of
     threads. workers=None: numba's thread count (NUMBA_NUM_THREADS, default the cores).
-    Returns theta, nodes, frames, energy (F,), residual (F,), iterations (F,),
-    evaluations (F,), status (F,).
     """
     nf = system.n_fibers
     theta = np.array(system.rest_theta if theta0 is None else theta0, dtype=np.float64, order="C")
@@ -893,7 +924,33 @@ def _solve_per_fiber(
             no_near_pairs(), np.zeros(0),
             float(tolerance), int(max_iterations), theta, nodes, frames, energy, fres, nit, nfev, status)
     run_packets(lbfgs_fibers, np.arange(nf, dtype=np.int64), args, workers, progress)  # type: ignore[no-untyped-call]
-    return theta, nodes, frames, energy, fres, nit, nfev, status
+    return PerFiberSolution(theta=theta, nodes=nodes, frames=frames, energy=energy, fiber_residual=fres, nit=nit,
+                            nfev=nfev, status=status)
+
+
+@dataclass(frozen=True)
+class PerFiberSolution:
+    """What the compiled per-fiber L-BFGS left in its output arrays (`_solve_per_fiber`).
+
+    Attributes
+    ----------
+    theta : (J, 3) float64
+    nodes : (N, 3) float64
+    frames : (J, 3, 3) float64
+    energy, fiber_residual : (F,) float64
+        Per fiber.
+    nit, nfev, status : (F,) int64
+        Per fiber: iterations, energy evaluations, the kernel's status code.
+    """
+
+    theta: FloatArray
+    nodes: FloatArray
+    frames: FloatArray
+    energy: FloatArray
+    fiber_residual: FloatArray
+    nit: NDArray[np.int64]
+    nfev: NDArray[np.int64]
+    status: NDArray[np.int64]
 
 
 #: the (spring, anchor) entries of `lbfgs_fibers`'s loads for no proximal springs
@@ -901,7 +958,10 @@ NO_SPRINGS = (np.zeros(0), np.zeros((0, 3)))
 
 
 def barrier_args(barrier: BarrierGrid | None) -> tuple:  # type: ignore[type-arg]
-    """The `bar` argument of `lbfgs_fibers` for a compiled head barrier (None: none)."""
+    """The `bar` argument of `lbfgs_fibers` for a compiled head barrier (None: none).
+
+    A tuple, not a dataclass: it is an argument pack for a compiled (numba nopython) kernel.
+    """
     if barrier is None:
         return (0.0, 0.0, 0.0, np.zeros(3), np.ones(3), np.zeros((2, 2, 2)), np.zeros((1, 1, 1), dtype=np.uint8))
     b = barrier

@@ -37,6 +37,7 @@ of different lengths are one vectorised problem. The kernels are compiled with n
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numba
 import numpy as np
@@ -199,6 +200,15 @@ PARALLEL_MIN_FIBERS = 64
 
 
 # ----------------------------------------------------------------------------- system
+class EnergyGradient(NamedTuple):
+    """`RodSystem.energy_gradient`: energy (F,), J; grad (J, 3), N m; nodes (N, 3), m; frames (J, 3, 3)."""
+
+    energy: FloatArray
+    grad: FloatArray
+    nodes: FloatArray
+    frames: FloatArray
+
+
 @dataclass(frozen=True)
 class RodSystem:
     """A set of clamped fibers stored back to back.
@@ -352,8 +362,8 @@ class RodSystem:
 
     def energy_gradient(
         self, theta: FloatArray, forces: FloatArray, *, stiff_over_l: FloatArray | None = None
-    ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
-        """Energy per fiber and its gradient for total dead nodal loads.
+    ) -> EnergyGradient:
+        """Energy per fiber and its gradient for total dead nodal loads (an `EnergyGradient`).
 
         Parameters
         ----------
@@ -375,7 +385,7 @@ class RodSystem:
         """
         nodes, frames = self.positions(theta)
         energy, grad = self.energy_gradient_at(theta, nodes, frames, forces, stiff_over_l=stiff_over_l)
-        return energy, grad, nodes, frames
+        return EnergyGradient(energy=energy, grad=grad, nodes=nodes, frames=frames)
 
     def nodes_by_fiber(self, nodes: FloatArray) -> FloatArray:
         """Reshape (N, 3) nodes to (F, n+1, 3); NaN-padded when fibers differ in length."""

@@ -41,6 +41,9 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("-q", "--quiet", action="store_true", help="no progress display")
     c = sub.add_parser("check", help="validate a scene and print the plan")
     c.add_argument("scene", nargs="?", help="scene file (TOML); default: the built-in tress")
+    for sp in (r, c):
+        sp.add_argument("--max-memory", metavar="SIZE",
+                        help='refuse a scene whose memory estimate exceeds SIZE ("4GB"; default: the machine\'s)')
     sub.add_parser("keys", help="list every scene key with its default")
     f = sub.add_parser("fem", help="the FEM field solve of a scene (MPI-parallel under mpirun)")
     f.add_argument("scene", help="scene file (TOML) with a [fem] section")
@@ -63,10 +66,16 @@ def _console(stderr: bool = False):  # type: ignore[no-untyped-def]
     return Console(stderr=stderr, highlight=False, soft_wrap=True)
 
 
+def _max_memory(args: argparse.Namespace) -> float | None:
+    from hairfield.pipeline.planning import parse_memory
+
+    return parse_memory(args.max_memory) if args.max_memory else None
+
+
 def _cmd_check(args: argparse.Namespace) -> int:
     from hairfield.pipeline.planning import plan
 
-    pl = plan(args.scene)
+    pl = plan(args.scene, max_memory=_max_memory(args))
     print(pl.format())
     return EXIT_OK
 
@@ -83,7 +92,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from hairfield.pipeline.planning import plan
     from hairfield.pipeline.runner import run
 
-    pl = plan(args.scene)  # invalid input fails here, before any work or file
+    pl = plan(args.scene, max_memory=_max_memory(args))  # invalid input fails here, before any work or file
     out = Path(args.out) if args.out else Path(pl.scene.output.directory)
     err = _console(stderr=True)
     show = not args.quiet and sys.stderr.isatty()

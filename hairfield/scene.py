@@ -152,6 +152,10 @@ def existing_path() -> Parser:
     return parse
 
 
+#: the size range of a direction vector (its square must stay a normal float64)
+MIN_DIRECTION_NORM, MAX_DIRECTION_NORM = 1e-100, 1e100
+
+
 def vector(dimension: str, n: int = 3, *, nonzero: bool = False, positive: bool = False) -> Parser:
     """Parser of an n-vector of quantities ([x, y, z] with a unit per entry or bare SI)."""
 
@@ -161,6 +165,12 @@ def vector(dimension: str, n: int = 3, *, nonzero: bool = False, positive: bool 
         out = tuple(parse_quantity(v, dimension, key=f"{key}[{i}]") for i, v in enumerate(value))
         if nonzero and not any(out):
             raise SceneError(key, value, "must not be the zero vector")
+        if nonzero:  # a direction: v / |v| and v . v must not underflow or overflow (issue 23)
+            sq = math.fsum(v * v for v in out)
+            if not (MIN_DIRECTION_NORM**2 <= sq <= MAX_DIRECTION_NORM**2):
+                raise SceneError(key, value, f"cannot be normalised reliably (|v| = {math.sqrt(sq):.3g}); give a "
+                                 f"direction with {MIN_DIRECTION_NORM:g} <= |v| <= {MAX_DIRECTION_NORM:g}, "
+                                 "e.g. [0, 0, -1]")
         if positive and not all(v > 0 for v in out):
             raise SceneError(key, value, "every entry must be > 0")
         return out

@@ -60,6 +60,37 @@ EXAMPLES = {
 }
 
 
+#: longest unit string parsed (a scene value is a number and a unit, "-7.7e-4 statC/cm")
+MAX_TEXT = 80
+#: largest |exponent| of a power in a unit string ("m^3", "s**-2", "10**-9 C")
+MAX_EXPONENT = 12
+_POWER = re.compile(r"\*\*|\^")
+_EXPONENT = re.compile(r"\s*\(?\s*[+-]?(\d{1,3})(?:\.\d*)?\s*\)?")
+
+
+def check_bounded(text: str, *, key: str, value: object) -> None:
+    """Refuse, at once, unit strings whose evaluation could cost more than a moment.
+
+    pint evaluates a string as an expression: ``"9**9**9 cm"`` computes a power tower
+    with a 370-million-digit integer. Allowed: at most `MAX_TEXT` characters, and every
+    power (``**`` or ``^``) a literal exponent of magnitude at most `MAX_EXPONENT`,
+    not itself raised to a power.
+
+    Raises
+    ------
+    SceneError
+    """
+    if len(text) > MAX_TEXT:
+        raise SceneError(key, value, f"is {len(text)} characters long; a quantity is at most {MAX_TEXT}")
+    for m in _POWER.finditer(text):
+        e = _EXPONENT.match(text, m.end())
+        if e is None or int(e.group(1)) > MAX_EXPONENT:
+            raise SceneError(key, value, f"powers must have a literal exponent of at most {MAX_EXPONENT} "
+                             "(as in \"m^3\" or \"s**-2\")")
+        if _POWER.match(text[e.end():].lstrip()):
+            raise SceneError(key, value, "a power of a power is not allowed")
+
+
 @lru_cache(maxsize=1)
 def registry() -> Any:
     """Return the shared pint UnitRegistry (created on first use)."""
@@ -98,6 +129,7 @@ def parse_quantity(value: object, dimension: str, *, key: str) -> float:
     if isinstance(value, int | float):
         out = float(value)
     elif isinstance(value, str):
+        check_bounded(value.strip(), key=key, value=value)  # before pint evaluates anything
         text = _STAT_RE.sub("statcoulomb_si", value.strip())
         ureg = registry()
         try:

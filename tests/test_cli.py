@@ -195,3 +195,83 @@ def test_sigterm_to_a_real_process_exits_143_without_a_traceback(tmp_path):
     assert proc.returncode == 143, err
     assert "Traceback" not in err and "SIGTERM" in err
     assert sorted(x.name for x in tmp_path.iterdir()) == ["s.toml"]
+
+
+# --- hostile input refused up front, within 2 s (issue 23 §3) -----------------------------
+
+TRESS = '[hair]\nlayout = "tress"\ncount = 12\nlength = "10 cm"\nsegments = 20\n'
+CHARGED = TRESS + '[charge]\nline_density = "-7.7e-4 statC/cm"\n[[probe]]\nname = "p"\nposition = [0, 0.08, -0.05]\n'
+
+
+def _groom(tmp_path, kind):
+    import struct
+
+    p = tmp_path / {"ply_counts": "g.ply", "ply_index": "g.ply", "ply_type": "g.ply", "ply_xyz": "g.ply",
+                    "data_trunc": "g.data", "data_claims": "g.data"}.get(kind, "g.hair")
+    header = b"HAIR" + struct.pack("<4I", 4_000_000_000, 4_000_000_000, 0b10, 10) + bytes(108)
+    pts = np.array([[0, 0, 0], [0, 0, -0.01], [0, 0, -0.02]], dtype="<f4")
+    hair = b"HAIR" + struct.pack("<4I", 1, 3, 0b10, 2) + bytes(108)
+    body = {
+        "hair_claims": header,  # 128 bytes claiming 4e9 strands: before, a 32 GB allocation
+        "hair_trunc": (hair + pts.tobytes())[:150],
+        "hair_nan": hair + np.array([[0, 0, 0], [np.nan, 0, 0], [0, 0, 1]], dtype="<f4").tobytes(),
+        "hair_empty": b"",
+        "hair_zero_length": hair + np.zeros((3, 3), dtype="<f4").tobytes(),
+        "data_trunc": struct.pack("<ii", 2, 3) + pts.tobytes()[:20],
+        "data_claims": struct.pack("<i", 2_000_000_000),
+        "ply_counts": b"ply\nformat ascii 1.0\nelement vertex 9\nproperty float x\nproperty float y\n"
+                      b"property float z\nend_header\n0 0 0\n",
+        "ply_index": b"ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\n"
+                     b"property float z\nelement edge 1\nproperty int vertex1\nproperty int vertex2\n"
+                     b"end_header\n0 0 0\n0 0 1\n0 7\n",
+        "ply_type": b"ply\nformat ascii 1.0\nelement vertex 1\nproperty quaternion x\nend_header\n0\n",
+        "ply_xyz": b"ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float strand\n"
+                   b"end_header\n0 0\n1 0\n",
+    }[kind]
+    p.write_bytes(body)
+    return f'[hair]\nlayout = "file"\npath = "{p}"\n'
+
+
+HOSTILE = {
+    "power_tower": ('[hair]\nlength = "9**9**9 cm"\n', "hair.length"),
+    "tiny_direction": (TRESS + "direction = [1e-200, 1e-200, 0]\n", "hair.direction"),
+    "tiny_along": (TRESS.replace("count = 12", "count = 2") + '[charge]\nline_density = "-7.7e-4 statC/cm"\n'
+                   '[[probe]]\nname = "p"\nfrom_surface = "1 cm"\nalong = [1e-200, 0, 1e-200]\n', "along"),
+    "nm_spacing": ('[hair]\nlayout = "tress"\ncount = 300\nlength = "30 cm"\nnode_spacing = "1 nm"\n', "hair"),
+    "huge_counts": ('[hair]\nlayout = "tress"\ncount = 10000000\nsegments = 100000\n', "hair.count"),
+    "sdf_1024": ('[hair]\nlayout = "scalp"\nregion = "half"\ncount = 10\nsegments = 10\n'
+                 '[head]\nsdf_resolution = 1024\n', "head.sdf_resolution"),
+    "fem_10um": (CHARGED + '[fem]\nmesh_size = "10 um"\n', "fem.mesh_size"),
+}
+GROOMS = ["hair_claims", "hair_trunc", "hair_nan", "hair_empty", "hair_zero_length", "data_trunc", "data_claims",
+          "ply_counts", "ply_index", "ply_type", "ply_xyz"]
+
+
+@pytest.mark.parametrize("case", [*HOSTILE, *GROOMS])
+def test_check_refuses_hostile_input_with_exit_2_within_2_s(tmp_path, capsys, case):
+    import time
+
+    body, fragment = HOSTILE[case] if case in HOSTILE else (_groom(tmp_path, case), "hair.path")
+    p = tmp_path / "s.toml"
+    p.write_text(body)
+    (tmp_path / "warm.toml").write_text(SMALL)
+    main(["check", str(tmp_path / "warm.toml")])  # the imports, once, outside the timing
+    capsys.readouterr()
+    t0 = time.perf_counter()
+    code = main(["check", str(p), "--max-memory", "8GB"])
+    seconds = time.perf_counter() - t0
+    err = capsys.readouterr().err
+    assert code == 2, err
+    assert seconds < 2.0
+    assert "invalid input" in err and fragment in err and "Traceback" not in err
+
+
+def test_the_memory_limit_names_the_keys_and_the_estimate(tmp_path, capsys):
+    p = tmp_path / "s.toml"
+    p.write_text('[hair]\nlayout = "tress"\ncount = 3000\nsegments = 1000\n')  # 3e6 nodes, ~3 GB
+    assert main(["check", str(p)]) == 0
+    assert "memory ~" in capsys.readouterr().out
+    assert main(["check", str(p), "--max-memory", "1GB"]) == 2
+    err = capsys.readouterr().err
+    assert "hair.count" in err and "GB" in err and "--max-memory" in err
+    assert main(["check", str(p), "--max-memory", "lots"]) == 2

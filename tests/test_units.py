@@ -52,3 +52,26 @@ def test_bad_quantities_name_key_value_and_allowed(value, dim, fragment):
     assert e.value.key == "hair.length"
     if not (isinstance(value, float) and math.isnan(value)):
         assert repr(value) in msg
+
+
+# --- bounded cost (issue 23) ---------------------------------------------------------------
+
+
+@pytest.mark.parametrize("text", ["9**9**9 cm", "9^9^9 cm", "2**(9**9) m", "10**99999 m", "1 " + "m*" * 60 + "m",
+                                  "(" * 60 + "1" + ")" * 60 + " m", "m**1e9"])
+def test_unit_strings_of_unbounded_cost_are_refused_at_once(text):
+    import time
+
+    t0 = time.perf_counter()
+    with pytest.raises(SceneError) as e:
+        parse_quantity(text, "length", key="hair.length")
+    assert time.perf_counter() - t0 < 0.5
+    assert e.value.key == "hair.length"
+
+
+@pytest.mark.parametrize(("text", "dim", "si"), [("2**3 cm", "length", 0.08), ("9.81 m/s^2", "acceleration", 9.81),
+                                                 ("1.32 g/cm^3", "density", 1320.0),
+                                                 ("1e-6 m**2 / m", "length", 1e-6),
+                                                 ("10**-9 C", "charge", 1e-9)])
+def test_ordinary_powers_still_parse(text, dim, si):
+    assert parse_quantity(text, dim, key="k") == pytest.approx(si)

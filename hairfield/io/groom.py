@@ -151,7 +151,32 @@ def read(path: str | Path, *, units: str = "m") -> Strands:
         raise HairFileError(
             f"{path}: unknown strand format {suffix!r}; known: {', '.join(FORMATS)}"
         )
-    return readers[suffix](path).scaled(UNITS[units])
+    try:
+        strands = readers[suffix](path)
+    except HairFileError:
+        raise
+    except (OSError, ValueError, IndexError, KeyError, struct.error, UnicodeError, MemoryError) as err:
+        # broken counts, indices, types or properties: one error naming the file (issue 23)
+        raise HairFileError(f"{path}: not a readable {suffix} file ({type(err).__name__}: {err})") from err
+    return check_strands(strands, path).scaled(UNITS[units])
+
+
+def check_strands(strands: Strands, path: str | Path) -> Strands:
+    """Refuse strands that no run can use: none at all, or non-finite coordinates.
+
+    Raises
+    ------
+    HairFileError
+        Naming the file and the problem.
+    """
+    if strands.n_strands == 0 or len(strands.points) == 0:
+        raise HairFileError(f"{path}: the file holds no strands")
+    bad = ~np.isfinite(strands.points).all(axis=1)
+    if bad.any():
+        first = int(np.searchsorted(strands.offsets, np.flatnonzero(bad)[0], side="right") - 1)
+        raise HairFileError(f"{path}: {int(bad.sum())} point(s) with NaN or infinite coordinates "
+                            f"(the first in strand {first})")
+    return strands
 
 
 def read_hair(path: str | Path) -> Strands:
@@ -162,6 +187,10 @@ def read_hair(path: str | Path) -> Strands:
         raise HairFileError(f"{path}: not a .hair file (no 'HAIR' signature in a 128-byte header)")
     n_strands, n_points, flags, dseg = struct.unpack_from("<4I", buf, 4)
     pos = 128
+    # the counts against the file size before anything is allocated (a 128-byte file may claim 4e9 strands)
+    if 12 * n_points > len(buf) - pos or n_strands > n_points:
+        raise HairFileError(f"{path}: the header claims {n_strands} strands and {n_points} points, "
+                            f"more than the {len(buf)}-byte file holds")
     if flags & 1:
         need = 2 * n_strands
         if len(buf) < pos + need:
@@ -197,6 +226,8 @@ def read_data(path: str | Path) -> Strands:
     (n,) = struct.unpack_from("<i", buf, 0)
     if n < 0:
         raise HairFileError(f"{path}: negative strand count {n}")
+    if 4 * n > len(buf) - 4:
+        raise HairFileError(f"{path}: the header claims {n} strands, more than the {len(buf)}-byte file holds")
     pos = 4
     strands = []
     for s in range(n):

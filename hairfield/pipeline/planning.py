@@ -23,6 +23,27 @@ ROD_TYPICAL_EVALS = 60
 #: typical number of full Coulomb evaluations of a charged equilibrium (split coupling)
 CHARGED_TYPICAL_EVALS = 8
 
+# Memory per item, bytes (rough: the float64 arrays each stage holds at its peak, counted
+# from the code, not measured). The rod: node positions, forces, masses; per joint theta,
+# frames, gradients, scalings and the L-BFGS memory (10 pairs of 3-vectors), plus copies.
+ROD_BYTES_PER_NODE = 1000
+#: the distance grid: values, grid points (3) and the distance/winding temporaries
+SDF_BYTES_PER_POINT = 48
+#: a tracer: position, charge, field, potential, tree/FMM work and its tracer-map entries
+COULOMB_BYTES_PER_TRACER = 400
+#: a field map point: position, potential, field
+GRID_BYTES_PER_POINT = 56
+#: a tetrahedron of the FEM mesh: gmsh's and DOLFINx's mesh, the P2 matrix and Krylov work
+FEM_BYTES_PER_CELL = 4000
+#: the scene keys that set each stage's size, named when a scene is refused for memory
+MEMORY_KEYS = {
+    "equilibrium": "hair.count, hair.segments or hair.node_spacing (or the groom file)",
+    "head": "head.sdf_resolution",
+    "coulomb": "hair.count, charge.tracer_density",
+    "field map": "output.grid.resolution",
+    "fem": "fem.mesh_size, fem.probe_mesh_size, fem.outer_radius",
+}
+
 
 @dataclass(frozen=True)
 class Stage:
@@ -32,6 +53,7 @@ class Stage:
     runs: bool
     reason: str
     seconds: float = 0.0
+    memory: float = 0.0  # estimated peak bytes (rough)
 
 
 @dataclass(frozen=True)
@@ -48,6 +70,11 @@ class Plan:
     def seconds(self) -> float:
         """Estimated total cost, s (rough)."""
         return sum(s.seconds for s in self.stages if s.runs)
+
+    @property
+    def memory(self) -> float:
+        """Estimated peak memory, bytes (rough): every running stage's arrays held at once."""
+        return sum(s.memory for s in self.stages if s.runs)
 
     def stage(self, name: str) -> Stage:
         """The stage called `name`."""
@@ -74,8 +101,10 @@ class Plan:
         for s in self.stages:
             mark = "run " if s.runs else "skip"
             cost = f"  ~{_fmt_seconds(s.seconds)}" if s.runs and s.seconds > 0 else ""
+            cost += f", ~{_fmt_bytes(s.memory)}" if s.runs and s.memory > 0 else ""
             lines.append(f"  [{mark}] {s.name:<14} {s.reason}{cost}")
-        lines += ["", f"estimated cost: ~{_fmt_seconds(self.seconds)} (rough, 2 cores)"]
+        lines += ["", f"estimated cost: ~{_fmt_seconds(self.seconds)} (rough, 2 cores), "
+                  f"memory ~{_fmt_bytes(self.memory)}"]
         for n in self.notes:
             lines.append(f"note: {n}")
         return "\n".join(lines)
@@ -89,6 +118,87 @@ def _fmt_seconds(s: float) -> str:
     return f"{s / 60:.1f} min"
 
 
+def _fmt_bytes(b: float) -> str:
+    for unit, size in (("GB", 1e9), ("MB", 1e6), ("kB", 1e3)):
+        if b >= size:
+            return f"{b / size:.3g} {unit}"
+    return f"{b:.0f} B"
+
+
+def machine_memory() -> float:
+    """Memory this process may use, bytes: the physical memory, or the cgroup limit if lower."""
+    import os
+
+    total = float(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+    for p in ("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory/memory.limit_in_bytes"):
+        try:
+            text = open(p).read().strip()
+        except OSError:
+            continue
+        if text.isdigit():
+            total = min(total, float(text))
+    return total
+
+
+def parse_memory(text: str) -> float:
+    """Bytes from ``"4GB"``, ``"512 MiB"``, ``"2e9"`` (``--max-memory``); SceneError if it does not parse."""
+    import re
+
+    from hairfield.errors import SceneError
+
+    m = re.fullmatch(r"\s*([0-9]*\.?[0-9]+(?:[eE][+-]?\d{1,3})?)\s*([kKMGT]?)(i?)B?\s*", str(text))
+    if m is None:
+        raise SceneError("--max-memory", text, 'expected a size such as "4GB", "512 MiB" or 2e9 (bytes)')
+    power = " kMGT".index(m.group(2).upper() if m.group(2) else " ")
+    value = float(m.group(1)) * (1024.0 if m.group(3) else 1000.0) ** power
+    if not (value > 0 and value < 1e18):
+        raise SceneError("--max-memory", text, "must be a positive size below 1 EB")
+    return value
+
+
+def _with_memory(stages: list[Stage], sc: Scene, sizes: dict[str, int]) -> list[Stage]:
+    """The stages with their memory estimates (constants above; rough)."""
+    import dataclasses
+    import re
+
+    mem = {
+        "equilibrium": ROD_BYTES_PER_NODE * sizes["nodes"],
+        "head": SDF_BYTES_PER_POINT * sizes.get("distance grid points", 0),
+        "coulomb": COULOMB_BYTES_PER_TRACER * sizes.get("tracers", 0),
+        "field map": GRID_BYTES_PER_POINT * sizes.get("grid points", 0),
+    }
+    out = []
+    for s in stages:
+        b = float(mem.get(s.name, 0))
+        if s.name == "fem" and s.runs:
+            m = re.search(r"~([\d,]+) cells", s.reason)  # fem_stage.plan_stage states its estimate
+            if m:
+                sizes["FEM cells (estimate)"] = int(m.group(1).replace(",", ""))
+                b = float(FEM_BYTES_PER_CELL * sizes["FEM cells (estimate)"])
+        out.append(dataclasses.replace(s, memory=b))
+    return out
+
+
+def check_memory(p: Plan, limit: float | None = None) -> None:
+    """Refuse a plan whose memory estimate exceeds `limit` (default: `machine_memory`).
+
+    Raises
+    ------
+    SceneError
+        Naming the keys of the largest stage, its estimate and the limit.
+    """
+    from hairfield.errors import SceneError
+
+    limit = machine_memory() if limit is None else float(limit)
+    if p.memory <= limit:
+        return
+    big = max((s for s in p.stages if s.runs), key=lambda s: s.memory)
+    raise SceneError(MEMORY_KEYS.get(big.name, big.name), f"~{_fmt_bytes(p.memory)}",
+                     f"the run would need about {_fmt_bytes(p.memory)} of memory ({big.name} stage "
+                     f"~{_fmt_bytes(big.memory)}), more than the {_fmt_bytes(limit)} "
+                     "available (machine memory, or --max-memory); make these smaller")
+
+
 def resolve_scene(scene: Any = None) -> Scene:
     """A Scene from None (the built-in default), a path, a mapping or a Scene."""
     if scene is None:
@@ -96,13 +206,43 @@ def resolve_scene(scene: Any = None) -> Scene:
     return load_scene(scene)
 
 
-def plan(scene: Any = None) -> Plan:
+#: the caps of generated hair (scene.Hair.count, scene.Hair.segments), which groom files obey too
+MAX_FIBERS, MAX_SEGMENTS = 10_000_000, 100_000
+
+
+def _groom_sizes(hair: Any) -> tuple[int, int]:
+    """(fibers, segments per fiber) of a groom file; a bad file or size is a SceneError naming ``hair.path``."""
+    from hairfield.errors import SceneError
+    from hairfield.io.groom import HairFileError, read
+
+    try:
+        strands = read(hair.path, units=hair.units)
+    except HairFileError as err:
+        raise SceneError("hair.path", str(hair.path), str(err)) from err
+    longest = float(strands.lengths().max())
+    if not longest > 0:
+        raise SceneError("hair.path", str(hair.path), "every strand has zero length")
+    spacing = hair.node_spacing if hair.node_spacing is not None else 1.0 / 300.0
+    segs = hair.segments or max(2, int(round(longest / spacing)))
+    if strands.n_strands > MAX_FIBERS:
+        raise SceneError("hair.path", str(hair.path), f"{strands.n_strands:,} strands; at most {MAX_FIBERS:,}, "
+                         "as for hair.count")
+    if segs > MAX_SEGMENTS:
+        raise SceneError("hair.node_spacing", spacing, f"gives {segs:,} segments for the longest strand "
+                         f"({longest:g} m); at most {MAX_SEGMENTS:,}, as for hair.segments")
+    return strands.n_strands, segs
+
+
+def plan(scene: Any = None, *, max_memory: float | None = None) -> Plan:
     """Validate a scene and say what a run will do, without doing it.
 
     Parameters
     ----------
     scene : path, mapping, Scene or None
         None runs the built-in default (the paper's curly tress).
+    max_memory : float, optional
+        Bytes a run may use (default: the machine's memory, `machine_memory`); a scene
+        whose estimate exceeds it is refused with a SceneError (`check_memory`).
     """
     sc = resolve_scene(scene)
     mat = from_scene(sc.environment.humidity, sc.material)
@@ -110,12 +250,7 @@ def plan(scene: Any = None) -> Plan:
     fibers = 1 if hair.layout == "single" else hair.count
     segs = hair.n_segments
     if hair.layout == "file" and hair.path is not None:
-        from hairfield.io.groom import read
-
-        _strands = read(hair.path, units=hair.units)
-        fibers = _strands.n_strands
-        spacing = hair.node_spacing if hair.node_spacing is not None else 1.0 / 300.0
-        segs = hair.segments or max(2, int(round(float(_strands.lengths().max()) / spacing)))
+        fibers, segs = _groom_sizes(hair)
     sizes = {"fibers": fibers, "segments per fiber": segs, "nodes": fibers * (segs + 1), "unknowns": fibers * segs * 3}
     notes = []
     if abs(sc.environment.temperature - 298.15) > 0.5:
@@ -176,7 +311,9 @@ def plan(scene: Any = None) -> Plan:
     stages.append(Stage("fem", *_fem_plan(sc)))
     stages.append(Stage("write", True, "summary.json, fibers.npz" + (", fibers.vtp" if sc.output.vtp else "")
                         + (", fibers.png" if sc.output.png else ""), 0.01 * fibers * segs / 3e4))
-    return Plan(sc, mat, tuple(stages), sizes, tuple(notes))
+    p = Plan(sc, mat, tuple(_with_memory(stages, sc, sizes)), sizes, tuple(notes))
+    check_memory(p, max_memory)
+    return p
 
 
 def _field_stages(sc: Scene, sizes: dict[str, int]) -> list[Stage]:

@@ -23,10 +23,10 @@ ROD_TYPICAL_EVALS = 60
 #: typical number of full Coulomb evaluations of a charged equilibrium (split coupling)
 CHARGED_TYPICAL_EVALS = 8
 
-# Memory per item, bytes (rough: the float64 arrays each stage holds at its peak, counted
-# from the code, not measured). The rod: node positions, forces, masses; per joint theta,
-# frames, gradients, scalings and the L-BFGS memory (10 pairs of 3-vectors), plus copies.
-ROD_BYTES_PER_NODE = 1000
+# Memory per item, bytes (rough). The rod: measured, the 65,000-fiber half scalp peaked at
+# 3.9 GB for 6.6 million nodes while writing fibers.vtp (docs/validation.md), 590 B a node.
+# The others are counted from the float64 arrays each stage holds, not measured.
+ROD_BYTES_PER_NODE = 600
 #: the distance grid: values, grid points (3) and the distance/winding temporaries
 SDF_BYTES_PER_POINT = 48
 #: a tracer: position, charge, field, potential, tree/FMM work and its tracer-map entries

@@ -79,23 +79,55 @@ def test_exact_sdf_of_ellipsoid_matches_analytic(tmp_path):
     assert np.abs(di - exact[near]).max() < 5e-4
 
 
-def test_interpolation_error_converges(tmp_path):
-    """Error against the exact mesh distance, O(h^2) trilinear, better tricubic."""
-    v, f = hd.ellipsoid_mesh((R, R, R), subdivisions=5)
+def test_interpolation_error_converges():
+    """Grid of the exact sphere against |p| - R: O(h^2) trilinear, O(h^3) tricubic, up to the box.
+
+    The shell reaches within 0.05 R of the box (+-1.5 R), into the outermost cells, whose
+    stencil takes quadratic ghost points: the old copied end values gave 1e-3 there at 16^3
+    and hid the rate (the mesh distance's own kinks set a 2e-5 floor, so no mesh here)."""
     rng = np.random.default_rng(2)
-    p = shell_points(rng, 3000, 1.05 * R, 1.4 * R)  # outside, away from the medial axis
-    exact = hd.compute_sdf(v, f, p, workers=1)
+    p = shell_points(rng, 3000, 1.05 * R, 1.45 * R)
+    exact = np.linalg.norm(p, axis=1) - R
     hs, e1, e3 = [], [], []
     for n in (16, 24, 32, 48):
-        fld = hd.build_field(v, f, resolution=n, cache_dir=tmp_path, order=1)
+        fld = hd.load("ellipsoid", semi_axes=(R, R, R), resolution=n, order=1).field
         hs.append(float(fld.spacing.max()))
         e1.append(np.abs(fld(p)[0] - exact).max())
         e3.append(np.abs(fld.with_order(3)(p)[0] - exact).max())
     rate1 = np.polyfit(np.log(hs), np.log(e1), 1)[0]
     rate3 = np.polyfit(np.log(hs), np.log(e3), 1)[0]
-    assert 1.6 < rate1 < 2.8, (rate1, e1)
-    assert rate3 > 2.2, (rate3, e3)
-    assert e3[-1] < 0.5 * e1[-1], (e1, e3)
+    assert 1.8 < rate1 < 2.3, (rate1, e1)  # measured 2.00
+    assert rate3 > 2.9, (rate3, e3)  # measured 3.16
+    assert e3[-1] < 2e-6, e3  # measured 9.5e-7 at 48^3
+
+
+def test_ellipsoid_head_distance_is_exact_everywhere():
+    """`HeadModel.signed_distance` of an ellipsoid head is the analytic one (issue 21: the
+    5,120-triangle mesh's field was 27-87 um too far and 1.9 deg off radial), inside, outside,
+    far beyond the grid and on the plane of the smallest axis (no root there)."""
+    axes = (0.075, 0.095, 0.115)
+    h = hd.load("ellipsoid", semi_axes=axes, center=(0.01, -0.02, 0.03), resolution=16)
+    rng = np.random.default_rng(5)
+    p = rng.uniform(-0.6, 0.6, size=(2000, 3))
+    d, g = h.signed_distance(p + [0.01, -0.02, 0.03])
+    assert np.abs(d - ellipsoid_distance(p, axes)).max() < 1e-9
+    assert np.abs(np.linalg.norm(g, axis=1) - 1.0).max() < 1e-12
+    # the closest point p - d g lies on the ellipsoid
+    y = p - d[:, None] * g
+    assert np.abs(np.sum((y / axes) ** 2, axis=1) - 1.0).max() < 1e-9
+    # inside on the plane x = 0 of the smallest axis, near the centre: the closest point
+    # is on the x axis's ends, distance sqrt(a^2 (1 - r)) ... checked by brute force
+    q = np.array([[0.0, 0.01, -0.02], [0.0, 0.0, 0.0]])
+    th, ph = np.meshgrid(np.linspace(0, np.pi, 1500), np.linspace(0, 2 * np.pi, 3000))
+    surf = np.column_stack([np.sin(th.ravel()) * np.cos(ph.ravel()), np.sin(th.ravel()) * np.sin(ph.ravel()),
+                            np.cos(th.ravel())]) * axes
+    brute = np.array([np.linalg.norm(surf - x, axis=1).min() for x in q])
+    dq = h.signed_distance(q + [0.01, -0.02, 0.03])[0]
+    assert np.all(dq < 0) and np.abs(-dq - brute).max() < 2e-5
+    assert dq[1] == pytest.approx(-0.075, rel=1e-12)
+    # the grid (for the compiled barrier) is tabulated from the same surface
+    near = p[:200] * 0.2
+    assert np.abs(h.field(near)[0] - h.signed_distance(near)[0]).max() < 2e-3
 
 
 @pytest.mark.parametrize("order", [1, 3])
@@ -122,6 +154,35 @@ def test_distance_continues_outside_the_grid(tmp_path):
     assert abs(d[1] - d[0]) < 1e-7
     far = np.array([[1.0, 0.0, 0.0]])
     assert fld(far)[0][0] == pytest.approx(1.0 - R, abs=2e-3)
+
+
+def test_distance_beyond_the_box_is_hopf_lax_with_unit_gradient():
+    """Beyond the grid box d(x) = min over the box of d(y) + |x - y| (issue 21: the old
+    d(c) + |x - c| was up to 4.5 cm too large 30 cm out, its gradient up to 1.36 long), and
+    in the outermost cell the slope is right (the copied end value halved it: 0.498)."""
+    fld = hd.load("ellipsoid", semi_axes=(R, R, R), resolution=32).field
+    lo = fld.origin
+    hi = lo + fld.spacing * (np.array(fld.shape) - 1)
+    rng = np.random.default_rng(6)
+    p = rng.uniform(lo - 0.3, hi + 0.3, size=(3000, 3))
+    out = np.any((p < lo) | (p > hi), axis=1)
+    d, g = fld(p)
+    exact = np.linalg.norm(p, axis=1) - R
+    assert out.sum() > 2500
+    assert np.abs(d - exact)[out].max() < 5e-6  # measured 1.9e-6 at 32^3: the face values' own error
+    assert np.abs(np.linalg.norm(g[out], axis=1) - 1.0).max() < 1e-12
+    # the gradient is the derivative of the value (envelope theorem at the minimiser)
+    q, eps = p[out][:100], 1e-7
+    fd = np.column_stack([(fld(q + eps * e)[0] - fld(q - eps * e)[0]) / (2 * eps) for e in np.eye(3)])
+    assert np.abs(fd - fld(q)[1]).max() < 1e-5
+    # continuous across a face, an edge and a corner
+    for x in ([hi[0], 0.01, 0.02], [hi[0], hi[1], 0.02], list(hi)):
+        pair = np.array([x, x]) + np.array([[-1e-9] * 3, [1e-9] * 3])
+        assert abs(np.diff(fld(pair)[0])[0]) < 1e-7
+    # the outermost cell keeps the slope: d/dx of |x| - R along the x axis
+    xs = np.linspace(hi[0] - 2 * fld.spacing[0], hi[0], 40)
+    gx = fld(np.column_stack([xs, 0 * xs, 0 * xs]))[1][:, 0]
+    assert np.abs(gx - 1.0).max() < 1e-3
 
 
 def test_tricubic_gradient_is_continuous_across_cells(tmp_path):
@@ -276,8 +337,22 @@ def test_repulsion_force_magnitude_is_coulomb(tmp_path):
     assert np.linalg.norm(f) == pytest.approx(
         k_e * q * qs / d[0] ** 2 * np.linalg.norm(g), rel=1e-9
     )
-    # and against the sphere (the inscribed mesh is ~5e-5 m smaller)
-    assert f[2] == pytest.approx(k_e * q * qs / r**2, rel=1e-2) and abs(f[0]) < 1e-3 * f[2]
+    # and against the sphere: exact (the analytic distance, not the inscribed mesh's)
+    assert f[2] == pytest.approx(k_e * q * qs / r**2, rel=1e-12) and abs(f[0]) < 1e-12 * f[2]
+
+
+def test_repulsion_is_coulomb_all_round_a_sphere():
+    """Issue 21 goal: eq. (8) within 3e-3 of k_e |q Q_S| / r^2 at r >= 5 mm, in every direction
+    (measured before: 3.0e-2 at 5 mm, 27 % at 10 cm beyond the grid; now round-off)."""
+    h = hd.load("ellipsoid", semi_axes=(0.06,) * 3, resolution=32)
+    u = np.random.default_rng(7).normal(size=(5000, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    k_e = 1 / (4 * np.pi * 8.8541878128e-12)
+    pot = barrier_mod.ScalpRepulsion(h, 1e-12, 1e-9, min_distance=1e-4)
+    for r in (5e-3, 2e-2, 0.1, 0.3):
+        f = pot.force(u * (0.06 + r))
+        assert np.abs(np.linalg.norm(f, axis=1) / (k_e * 1e-21 / r**2) - 1.0).max() < 3e-3
+        assert np.abs(f / np.linalg.norm(f, axis=1, keepdims=True) - u).max() < 1e-9
 
 
 def test_per_node_parameters_must_match_the_nodes(tmp_path):

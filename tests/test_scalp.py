@@ -317,3 +317,39 @@ def test_barrier_keeps_fibers_rooted_on_the_head_within_a_millimetre(tmp_path):
         depth[c] = -h.signed_distance(r.nodes[free])[0].min()
     assert h.signed_distance(system.root_position)[0].min() < -1.5e-3  # roots start inside
     assert depth[0.0] > 5e-3 and depth[barrier_mod.INNER_FACTOR] < 1e-3
+
+
+def test_bent_fiber_tip_converges_at_second_order_with_the_half_tip_charge():
+    """Eq. (8) on the trapezoidal node charges (`head_stage.node_charges`: half at the tip):
+    a 6 cm fiber laid tangent on a 6 cm sphere and bent off it by the repulsion; its tip
+    height against a 640-segment reference, fitted with np.polyfit. Measured: order 2.43
+    with the half tip charge, 1.54 with a full share at every node (issue 21)."""
+    from hairfield.pipeline.layouts import Layout
+
+    radius, length, lam, qs = 0.06, 0.06, 4.3e-10, 5e-10
+    h = hd.load("ellipsoid", semi_axes=(radius,) * 3, resolution=24)
+    mat = from_scene(0.65, Material())
+    d3 = np.array([1.0, 0.0, 0.0])
+    frame = np.column_stack([np.array([0.0, 1.0, 0.0]), np.cross(d3, [0.0, 1.0, 0.0]), d3])
+
+    def tip_height(n, half):
+        lay = Layout(np.array([[0.0, 0.0, radius]]), frame[None], np.zeros((n, 3)), np.array([length]),
+                     np.array([n], dtype=np.int64))
+        system = build_system(lay, mat, np.zeros(3))
+        q = head_stage.node_charges(system, lam) if half else np.r_[0.0, np.full(n, lam * length / n)]
+        rep = barrier_mod.ScalpRepulsion(h, q, qs, min_distance=1e-3)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            r = solve_equilibrium(system, potentials=[rep], tolerance=1e-8, max_iterations=20000)
+        assert r.success
+        return float(r.nodes[-1, 2])
+
+    ref = tip_height(640, True)
+    assert ref - radius > 5e-3  # bent off the head by millimetres
+    ns = np.array([10, 20, 40, 80])
+    rates = {}
+    for half in (True, False):
+        err = [abs(tip_height(int(n), half) - ref) for n in ns]
+        rates[half] = np.polyfit(np.log(1.0 / ns), np.log(err), 1)[0]
+    assert rates[True] > 1.8, rates
+    assert rates[True] > rates[False] + 0.4, rates

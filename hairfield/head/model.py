@@ -18,10 +18,15 @@ The signed distance Phi_S of paper eq. (7), negative inside, is tabulated on a
 rectilinear grid around the head: the unsigned distance exactly (libigl's AABB
 point-mesh distance), the sign from libigl's fast winding number (inside where the
 winding number exceeds 1/2, which survives holes and flipped faces). Between grid
-points it is trilinear; `signed_distance` returns the interpolant and its exact
-gradient, so an energy of the distance and its gradient are consistent. Outside the
-grid box the distance is continued as d(c) + |p - c| with c the nearest point of the
-box. Grids are cached on disk (`cache_dir`), keyed by the mesh content and the grid.
+points it is tricubic (or trilinear); `signed_distance` returns the interpolant and its
+exact gradient, so an energy of the distance and its gradient are consistent. Outside
+the grid box the distance is continued by the Hopf-Lax formula
+d(x) = min over the box boundary of d(y) + |x - y| (`_beyond_box`: continuous, unit
+gradient). Grids are cached on disk (`cache_dir`), keyed by the mesh content and the grid.
+
+An ellipsoid head is exact: `Ellipsoid` gives its signed distance by a 1-D root find,
+`HeadModel.signed_distance` uses it everywhere, and its grid (for the compiled barrier)
+is tabulated from it.
 """
 
 from __future__ import annotations
@@ -517,24 +522,71 @@ def _catmull_rom(t: float, w: FloatArray, dw: FloatArray) -> None:
 
 
 @numba.njit(cache=True, inline="always")
-def tricubic_at(x, origin, spacing, values, c, idx, t, inside, w, dw):  # type: ignore[no-untyped-def]
-    """Tricubic Catmull-Rom interpolant (C^1) of `values` and its exact gradient at one point x (3,).
+def _fold_ends(w: FloatArray, i: int, n: int) -> None:
+    """Fold the stencil weights w (4,) of cell i (points i-1..i+2) onto the grid at its ends.
 
-    Returns (d, gx, gy, gz). Indices beyond the grid are clamped (the end slopes become
-    one-sided), so the interpolant stays C^1 inside the box; outside it d = d(c) + |x - c|
-    as for `_trilinear`. c, t (3,) float, idx (3,) int, inside (3,) bool, w, dw (3, 4)
-    float are work arrays.
+    The point beyond an end is the quadratic extrapolation v[-1] = 3 v[0] - 3 v[1] + v[2]
+    (and v[n] = 3 v[n-1] - 3 v[n-2] + v[n-3]; `ghost_padded`), not a copy of the end
+    value: a copy halves the slope in the outermost cell (measured 0.498 instead of 1 on a
+    sphere's grid), and a linear extrapolation flips the sign of the curvature there (which
+    the Newton steps of `_beyond_box` need); the quadratic keeps the interpolant exact
+    for quadratics up to the box, like Catmull-Rom inside it.
+    """
+    if i - 1 < 0:
+        w[1] += 3.0 * w[0]
+        w[2] -= 3.0 * w[0]
+        w[3] += w[0]
+        w[0] = 0.0
+    if i + 2 > n - 1:
+        w[2] += 3.0 * w[3]
+        w[1] -= 3.0 * w[3]
+        w[0] += w[3]
+        w[3] = 0.0
+
+
+def ghost_padded(values: FloatArray) -> FloatArray:
+    """(nx+2, ny+2, nz+2): the grid with the ghost layer the tricubic stencil reads (`_fold_ends`)."""
+    out = np.asarray(values, dtype=np.float64)
+    for a in range(3):
+        v = np.moveaxis(out, a, 0)
+        first = 3.0 * v[0] - 3.0 * v[1] + v[2]
+        last = 3.0 * v[-1] - 3.0 * v[-2] + v[-3]
+        out = np.moveaxis(np.concatenate([first[None], v, last[None]]), 0, a)
+    return np.ascontiguousarray(out)
+
+
+@numba.njit(cache=True)
+def _tricubic_box(x, origin, spacing, values, idx, t, w, dw, ddw, hess):  # type: ignore[no-untyped-def]
+    """Tricubic Catmull-Rom value and gradient at x (3,) inside the grid box; Hessian into hess (6,) if given.
+
+    idx, t: the cell and local coordinates (`clamp_to_cell`); w, dw, ddw (3, 4) work
+    arrays; hess (6,) (xx, yy, zz, xy, xz, yz) is filled when it has 6 entries (any
+    other length: no Hessian, and ddw is not touched).
     """
     nx, ny, nz = values.shape
-    for a in range(3):
-        inside[a] = True
-    ext2 = clamp_to_cell(x, origin, spacing, (nx, ny, nz), c, idx, t, inside)
+    dims = (nx, ny, nz)
+    want = hess.shape[0] == 6
     for a in range(3):
         _catmull_rom(t[a], w[a], dw[a])
+        _fold_ends(w[a], idx[a], dims[a])
+        _fold_ends(dw[a], idx[a], dims[a])
+        if want:
+            tt = t[a]
+            ddw[a, 0] = 0.5 * (-6.0 * tt + 4.0)
+            ddw[a, 1] = 0.5 * (18.0 * tt - 10.0)
+            ddw[a, 2] = 0.5 * (-18.0 * tt + 8.0)
+            ddw[a, 3] = 0.5 * (6.0 * tt - 2.0)
+            _fold_ends(ddw[a], idx[a], dims[a])
     d = 0.0
     gx = 0.0
     gy = 0.0
     gz = 0.0
+    hxx = 0.0
+    hyy = 0.0
+    hzz = 0.0
+    hxy = 0.0
+    hxz = 0.0
+    hyz = 0.0
     for ii in range(4):
         xi = min(max(idx[0] - 1 + ii, 0), nx - 1)
         for jj in range(4):
@@ -549,16 +601,202 @@ def tricubic_at(x, origin, spacing, values, c, idx, t, inside, w, dw):  # type: 
                 gx += dxy * w[2, kk] * v
                 gy += xdy * w[2, kk] * v
                 gz += wxy * dw[2, kk] * v
-    gx /= spacing[0]
-    gy /= spacing[1]
-    gz /= spacing[2]
+                if want:
+                    hxx += ddw[0, ii] * w[1, jj] * w[2, kk] * v
+                    hyy += w[0, ii] * ddw[1, jj] * w[2, kk] * v
+                    hzz += wxy * ddw[2, kk] * v
+                    hxy += dw[0, ii] * dw[1, jj] * w[2, kk] * v
+                    hxz += dxy * dw[2, kk] * v
+                    hyz += xdy * dw[2, kk] * v
+    if want:
+        hess[0] = hxx / spacing[0] ** 2
+        hess[1] = hyy / spacing[1] ** 2
+        hess[2] = hzz / spacing[2] ** 2
+        hess[3] = hxy / (spacing[0] * spacing[1])
+        hess[4] = hxz / (spacing[0] * spacing[2])
+        hess[5] = hyz / (spacing[1] * spacing[2])
+    return d, gx / spacing[0], gy / spacing[1], gz / spacing[2]
+
+
+#: Newton iterations of the distance beyond the grid box (`_beyond_box`); converged in 3-6
+BEYOND_ITERATIONS = 30
+#: grid points per face side scanned for the second start of `_beyond_box`
+SCAN_POINTS = 8
+
+
+@numba.njit(cache=True)
+def _face_phi(x, y, origin, spacing, values, idx, t, inside, c, w, dw, ddw, hess):  # type: ignore[no-untyped-def]
+    """phi(y) = d(y) + |x - y| for y (3,) on the box boundary: (phi, d, gx, gy, gz, L); hess filled."""
+    nx, ny, nz = values.shape
+    clamp_to_cell(y, origin, spacing, (nx, ny, nz), c, idx, t, inside)
+    d, gx, gy, gz = _tricubic_box(c, origin, spacing, values, idx, t, w, dw, ddw, hess)
+    e = np.sqrt((x[0] - c[0]) ** 2 + (x[1] - c[1]) ** 2 + (x[2] - c[2]) ** 2)
+    return d + e, d, gx, gy, gz, e
+
+
+@numba.njit(cache=True)
+def _beyond_box(x, origin, spacing, values, out):  # type: ignore[no-untyped-def]
+    """Signed distance and unit gradient at x (3,) outside the grid box, into out (4,).
+
+    Every path from x to the head crosses the box's boundary B, so the distance is
+    d(x) = min over y in B of d(y) + |x - y| (the Hopf-Lax formula of the eikonal
+    equation |grad d| = 1; exact when the head lies inside the box). The minimum is taken
+    on each face that x lies beyond, by Newton's method in the face's two coordinates
+    (the tricubic's Hessian plus that of |x - y|), projected onto the face and with
+    backtracking, from the nearest box point (where the old continuation d(c) + |x - c|
+    stopped: up to 4.5 cm too large 30 cm out, gradients up to 1.36 long). The gradient
+    is (x - y*) / |x - y*|: unit length, and the derivative of the minimum (envelope
+    theorem); the value is continuous at the box (y* -> x).
+    """
+    nx, ny, nz = values.shape
+    dims = (nx, ny, nz)
+    lo = np.empty(3)
+    hi = np.empty(3)
+    for a in range(3):
+        lo[a] = origin[a]
+        hi[a] = origin[a] + spacing[a] * (dims[a] - 1)
+    c = np.empty(3)
+    idx = np.empty(3, dtype=np.int64)
+    t = np.empty(3)
+    inside = np.ones(3, dtype=np.bool_)
+    w = np.empty((3, 4))
+    dw = np.empty((3, 4))
+    ddw = np.empty((3, 4))
+    hess = np.empty(6)
+    y = np.empty(3)
+    trial = np.empty(3)
+    best = np.inf
+    best_y = np.empty(3)
+    for a in range(3):
+        for side in range(2):
+            face = lo[a] if side == 0 else hi[a]
+            if (side == 0 and x[a] >= lo[a]) or (side == 1 and x[a] <= hi[a]):
+                continue
+            b = (a + 1) % 3
+            bb = (a + 2) % 3
+            # second start: the best of a coarse scan of the face's grid points (a
+            # non-convex head, chin and neck, has several local minima on a face)
+            ia = 0 if side == 0 else dims[a] - 1
+            sb = max(1, dims[b] // SCAN_POINTS)
+            sc = max(1, dims[bb] // SCAN_POINTS)
+            scan_best = np.inf
+            for jb in range(0, dims[b] + sb - 1, sb):
+                jb = min(jb, dims[b] - 1)
+                for jc in range(0, dims[bb] + sc - 1, sc):
+                    jc = min(jc, dims[bb] - 1)
+                    node = [0, 0, 0]
+                    node[a] = ia
+                    node[b] = jb
+                    node[bb] = jc
+                    yb = origin[b] + spacing[b] * jb
+                    yc = origin[bb] + spacing[bb] * jc
+                    val = values[node[0], node[1], node[2]] + np.sqrt(
+                        (x[a] - face) ** 2 + (x[b] - yb) ** 2 + (x[bb] - yc) ** 2)
+                    if val < scan_best:
+                        scan_best = val
+                        scan_b = yb
+                        scan_c = yc
+            for start in range(2):
+                if start == 0:
+                    for m in range(3):
+                        y[m] = min(max(x[m], lo[m]), hi[m])
+                else:
+                    y[b] = scan_b
+                    y[bb] = scan_c
+                y[a] = face
+                phi = _face_newton(x, y, a, b, bb, face, lo, hi, origin, spacing, values, idx, t, inside,
+                                   c, w, dw, ddw, hess, trial)
+                if phi < best:
+                    best = phi
+                    for m in range(3):
+                        best_y[m] = y[m]
+    e = 0.0
+    for m in range(3):
+        e += (x[m] - best_y[m]) ** 2
+    e = np.sqrt(e)
+    out[0] = best
+    for m in range(3):
+        out[1 + m] = (x[m] - best_y[m]) / e
+    return out
+
+
+@numba.njit(cache=True)
+def _face_newton(x, y, a, b, bb, face, lo, hi, origin, spacing, values, idx, t, inside,  # type: ignore[no-untyped-def]
+                 c, w, dw, ddw, hess, trial):
+    """Minimise phi(y) = d(y) + |x - y| over the face y[a] = face from y (3,), updated in place; return phi."""
+    hij = ((0, 3, 4), (3, 1, 5), (4, 5, 2))
+    phi, _d, gx, gy, gz, e = _face_phi(x, y, origin, spacing, values, idx, t, inside, c, w, dw, ddw, hess)
+    for _ in range(BEYOND_ITERATIONS):
+        g = (gx, gy, gz)
+        if e <= 0.0:
+            break
+        r_b = (x[b] - y[b]) / e
+        r_c = (x[bb] - y[bb]) / e
+        f1 = g[b] - r_b
+        f2 = g[bb] - r_c
+        # active set: a coordinate on the edge of the face whose slope points out
+        free1 = not ((y[b] <= lo[b] and f1 > 0.0) or (y[b] >= hi[b] and f1 < 0.0))
+        free2 = not ((y[bb] <= lo[bb] and f2 > 0.0) or (y[bb] >= hi[bb] and f2 < 0.0))
+        f1 = f1 if free1 else 0.0
+        f2 = f2 if free2 else 0.0
+        if abs(f1) + abs(f2) < 1e-12:
+            break  # stationary on the face
+        h11 = hess[hij[b][b]] + (1.0 - r_b * r_b) / e
+        h22 = hess[hij[bb][bb]] + (1.0 - r_c * r_c) / e
+        h12 = hess[hij[b][bb]] - r_b * r_c / e
+        if not free2:
+            h12 = 0.0
+            h22 = 1.0
+        if not free1:
+            h12 = 0.0
+            h11 = 1.0
+        det = h11 * h22 - h12 * h12
+        if h11 > 0.0 and det > 1e-6 * h11 * h22:
+            s1 = -(h22 * f1 - h12 * f2) / det
+            s2 = -(h11 * f2 - h12 * f1) / det
+        else:  # not convex here: a gradient step of the size of |x - y|
+            s1 = -f1 * e
+            s2 = -f2 * e
+        step = 1.0
+        moved = False
+        for _k in range(12):
+            trial[a] = face
+            trial[b] = min(max(y[b] + step * s1, lo[b]), hi[b])
+            trial[bb] = min(max(y[bb] + step * s2, lo[bb]), hi[bb])
+            p2, _d2, g2x, g2y, g2z, e2 = _face_phi(x, trial, origin, spacing, values, idx, t,
+                                                  inside, c, w, dw, ddw, hess)
+            if p2 <= phi:
+                moved = abs(trial[b] - y[b]) + abs(trial[bb] - y[bb]) > 1e-14 * (1.0 + e)
+                y[b] = trial[b]
+                y[bb] = trial[bb]
+                phi, gx, gy, gz, e = p2, g2x, g2y, g2z, e2
+                break
+            step *= 0.5
+        if not moved:
+            break
+    return phi
+
+
+@numba.njit(cache=True, inline="always")
+def tricubic_at(x, origin, spacing, values, c, idx, t, inside, w, dw):  # type: ignore[no-untyped-def]
+    """Tricubic Catmull-Rom interpolant (C^1) of `values` and its exact gradient at one point x (3,).
+
+    Returns (d, gx, gy, gz). Beyond the ends of the grid the stencil takes the linear
+    extrapolation of the last two points (`_fold_ends`), so the interpolant stays C^1
+    with the right slope up to the box; outside the box the distance is continued by the
+    Hopf-Lax formula (`_beyond_box`: continuous, unit gradient). c, t (3,) float,
+    idx (3,) int, inside (3,) bool, w, dw (3, 4) float are work arrays.
+    """
+    nx, ny, nz = values.shape
+    for a in range(3):
+        inside[a] = True
+    ext2 = clamp_to_cell(x, origin, spacing, (nx, ny, nz), c, idx, t, inside)
     if ext2 > 0.0:
-        e = np.sqrt(ext2)
-        d += e
-        gx = (gx if inside[0] else 0.0) + (x[0] - c[0]) / e
-        gy = (gy if inside[1] else 0.0) + (x[1] - c[1]) / e
-        gz = (gz if inside[2] else 0.0) + (x[2] - c[2]) / e
-    return d, gx, gy, gz
+        out = np.empty(4)
+        _beyond_box(x, origin, spacing, values, out)
+        return out[0], out[1], out[2], out[3]
+    # no Hessian (t, of length 3, stands in for it): no allocation on the solvers' hot path
+    return _tricubic_box(c, origin, spacing, values, idx, t, w, dw, w, t)
 
 
 @numba.njit(cache=True, parallel=True)
@@ -784,6 +1022,114 @@ def build_field(
     return DistanceField(origin, spacing, values, seconds, path if use_cache else None, order)
 
 
+# ----------------------------------------------------------------------------- exact heads
+@numba.njit(cache=True, parallel=True)
+def _ellipsoid_distance(points, axes, center, out_d, out_g):  # type: ignore[no-untyped-def]
+    """Exact signed distance to an ellipsoid and its gradient (the unit normal at the closest point).
+
+    The closest point of x (relative to the centre, |x_i| by symmetry) is
+    y_i = a_i^2 x_i / (a_i^2 + s) with s the largest root of
+    F(s) = sum_i (a_i x_i / (a_i^2 + s))^2 - 1 (Lagrange; D. Eberly, "Distance from a
+    point to an ellipse, an ellipsoid, or a hyperellipsoid", 2013). F falls strictly on
+    s > -a_min^2, so the root lies in [a_min |x_min| - a_min^2, |a x| - a_min^2] and is
+    found by bisection to round-off. When x_min = 0 inside and F stays below zero the
+    closest point has y_min = a_min (1 - sum_others (y_i / a_i)^2)^(1/2) at s = -a_min^2.
+    """
+    m = 0
+    for i in range(3):
+        if axes[i] < axes[m]:
+            m = i
+    am = axes[m]
+    for p in numba.prange(points.shape[0]):
+        x = np.empty(3)
+        sgn = np.empty(3)
+        q = 0.0
+        for i in range(3):
+            v = points[p, i] - center[i]
+            sgn[i] = 1.0 if v >= 0.0 else -1.0
+            x[i] = abs(v)
+            q += (v / axes[i]) ** 2
+        y = np.empty(3)
+        ax = 0.0
+        for i in range(3):
+            ax += (axes[i] * x[i]) ** 2
+        ax = np.sqrt(ax)
+        lo = am * x[m] - am * am
+        hi = ax - am * am
+        # x on the plane(s) of the smallest axis, inside: F may stay below 0 (no root)
+        degenerate = False
+        if q < 1.0:
+            f = -1.0
+            on_plane = True
+            for i in range(3):
+                if axes[i] == am:
+                    on_plane = on_plane and x[i] == 0.0
+                else:
+                    f += (axes[i] * x[i] / (axes[i] ** 2 - am * am)) ** 2
+            degenerate = on_plane and f <= 0.0
+        if degenerate:
+            r = 0.0
+            for i in range(3):
+                if axes[i] != am:
+                    y[i] = axes[i] ** 2 * x[i] / (axes[i] ** 2 - am * am)
+                    r += (y[i] / axes[i]) ** 2
+                else:
+                    y[i] = 0.0
+            y[m] = am * np.sqrt(max(1.0 - r, 0.0))
+        else:
+            for _ in range(200):
+                mid = 0.5 * (lo + hi)
+                if mid <= lo or mid >= hi:
+                    break
+                f = -1.0
+                for i in range(3):
+                    f += (axes[i] * x[i] / (axes[i] ** 2 + mid)) ** 2
+                if f > 0.0:
+                    lo = mid
+                else:
+                    hi = mid
+            s = 0.5 * (lo + hi)
+            for i in range(3):
+                den = axes[i] ** 2 + s
+                y[i] = axes[i] ** 2 * x[i] / den if den > 0.0 else 0.0
+        dist = 0.0
+        nn = 0.0
+        for i in range(3):
+            dist += (x[i] - y[i]) ** 2
+            nn += (y[i] / axes[i] ** 2) ** 2
+        dist = np.sqrt(dist)
+        nn = np.sqrt(nn)
+        out_d[p] = dist if q >= 1.0 else -dist
+        for i in range(3):
+            out_g[p, i] = sgn[i] * y[i] / axes[i] ** 2 / nn if nn > 0.0 else (1.0 if i == 2 else 0.0)
+
+
+@dataclass(frozen=True)
+class Ellipsoid:
+    """An ellipsoid head's exact signed distance (the analytic surface, not its mesh).
+
+    Attributes
+    ----------
+    semi_axes : (3,) float64
+        a, b, c along x, y, z, m.
+    center : (3,) float64
+        m.
+    """
+
+    semi_axes: FloatArray
+    center: FloatArray
+
+    def __call__(self, points: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Signed distance (n,), m, and its gradient (n, 3) (unit) at (n, 3) points, m."""
+        p = np.ascontiguousarray(np.asarray(points, dtype=np.float64).reshape(-1, 3))
+        d = np.empty(len(p))
+        g = np.empty((len(p), 3))
+        if len(p):
+            _ellipsoid_distance(p, np.asarray(self.semi_axes, dtype=np.float64),
+                                np.asarray(self.center, dtype=np.float64), d, g)
+        return d, g
+
+
 # ----------------------------------------------------------------------------- head
 @dataclass(frozen=True)
 class HeadModel:
@@ -799,6 +1145,9 @@ class HeadModel:
     field : DistanceField
     name : str
         Where it came from (``"parametric"``, ``"ellipsoid"`` or the file name).
+    exact : Ellipsoid or None
+        The analytic surface of an ellipsoid head: `signed_distance` is then exact
+        everywhere (the grid `field`, tabulated from it, serves the compiled barrier).
     """
 
     vertices: FloatArray
@@ -808,6 +1157,7 @@ class HeadModel:
     name: str = "head"
     # dataclasses.field spelt out: the attribute `field` above shadows it in this class body
     meta: dict[str, Any] = dataclasses.field(default_factory=dict)
+    exact: Ellipsoid | None = None
 
     def signed_distance(self, points: FloatArray) -> tuple[FloatArray, FloatArray]:
         """Signed distance to the head surface and its gradient.
@@ -822,8 +1172,11 @@ class HeadModel:
         distance : (n,) float64
             m, negative inside the head.
         gradient : (n, 3) float64
-            d distance / d x (about unit length; exact gradient of the interpolant).
+            d distance / d x: the unit normal of the closest point for an ellipsoid
+            (`exact`), else the exact gradient of the grid's interpolant (about unit).
         """
+        if self.exact is not None:
+            return self.exact(points)
         return self.field(points)
 
     @property
@@ -942,15 +1295,26 @@ def load(
             f"shape = {shape!r}: must be 'parametric' or 'ellipsoid', or give mesh=path"
         )
     v, f, report = check_mesh(v, f, name=name)
-    fld = build_field(
-        v,
-        f,
-        resolution=resolution,
-        padding=padding,
-        cache_dir=cache_dir,
-        use_cache=use_cache,
-        order=order,
-    )
+    exact = None
+    if mesh is None and shape == "ellipsoid":
+        # the grid from the analytic surface, not from its 5,120-triangle mesh (whose
+        # distances were 27-87 um too large, gradients 1.9 deg off radial): 2 M exact
+        # distances take about a second, no cache needed
+        exact = Ellipsoid(np.asarray(semi_axes, dtype=np.float64), c)
+        t0 = time.perf_counter()
+        origin, spacing, gshape = default_grid(v, resolution, padding)
+        values = exact(grid_points(origin, spacing, gshape))[0].reshape(gshape)
+        fld = DistanceField(origin, spacing, np.ascontiguousarray(values), time.perf_counter() - t0, None, order)
+    else:
+        fld = build_field(
+            v,
+            f,
+            resolution=resolution,
+            padding=padding,
+            cache_dir=cache_dir,
+            use_cache=use_cache,
+            order=order,
+        )
     return HeadModel(
         v,
         f,
@@ -958,6 +1322,7 @@ def load(
         fld,
         name,
         {"shape": shape if mesh is None else "mesh", "resolution": resolution},
+        exact,
     )
 
 
@@ -978,6 +1343,7 @@ def from_scene(head: Any, *, cache_dir: str | Path | None = None) -> HeadModel |
 
 __all__ = [
     "DistanceField",
+    "Ellipsoid",
     "HeadMeshError",
     "HeadMeshWarning",
     "HeadModel",
@@ -987,6 +1353,7 @@ __all__ = [
     "compute_sdf",
     "ellipsoid_mesh",
     "from_scene",
+    "ghost_padded",
     "load",
     "read_mesh",
 ]

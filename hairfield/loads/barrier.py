@@ -11,7 +11,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from hairfield.constants import K_COULOMB
-from hairfield.head.model import HeadModel, clamp_to_cell, tricubic_at
+from hairfield.head.model import HeadModel, clamp_to_cell, ghost_padded, tricubic_at
+from hairfield.loads.protocol import NodeLoad
 
 if TYPE_CHECKING:
     pass
@@ -31,7 +32,7 @@ CONTACT_EVALS = 42 * 3 // 2
 
 
 # ----------------------------------------------------------------------------- potentials
-class ScalpRepulsion:
+class ScalpRepulsion(NodeLoad):
     """Scalp repulsion of paper eq. (8) as a node potential (`hairfield.statics.NodePotential`).
 
     Parameters
@@ -70,7 +71,7 @@ class ScalpRepulsion:
         e, de = repulsion_law(d, self.strength, self.min_distance)
         return float(e.sum()), de[:, None] * g
 
-    def restrict(self, nodes: slice) -> ScalpRepulsion:
+    def restrict(self, nodes: slice | NDArray[np.int64]) -> ScalpRepulsion:
         """Return the same potential on a slice of the nodes (per-node charges sliced)."""
         out = ScalpRepulsion.__new__(ScalpRepulsion)
         out.head, out.min_distance = self.head, self.min_distance
@@ -94,7 +95,7 @@ def repulsion_law(
     return e, de
 
 
-class HeadBarrier:
+class HeadBarrier(NodeLoad):
     """Contact-like barrier that keeps fibers out of the head (a node potential).
 
     Parameters
@@ -138,7 +139,9 @@ class HeadBarrier:
         _check_size(self.stiffness, nodes, "stiffness")
         if self.exclude is not None:
             _check_size(self.exclude, nodes, "exclude")
-        d, g = self.head.signed_distance(nodes)
+        # the grid's interpolant, as in the compiled `barrier_fiber` (for an ellipsoid it
+        # is tabulated from the exact distance): both solvers see the same barrier
+        d, g = self.head.field(nodes)
         pen = np.maximum(self.thickness - d, 0.0)
         deep = np.maximum(-d, 0.0)
         k = np.broadcast_to(self.stiffness, d.shape)
@@ -149,7 +152,7 @@ class HeadBarrier:
         e = 0.5 * k * pen**2 + 0.5 * k_in * deep**2
         return float(e.sum()), (-(k * pen + k_in * deep))[:, None] * g
 
-    def restrict(self, nodes: slice) -> HeadBarrier:
+    def restrict(self, nodes: slice | NDArray[np.int64]) -> HeadBarrier:
         """Return the same barrier on a slice of the nodes (per-node arrays sliced)."""
         k = self.stiffness if self.stiffness.ndim == 0 else self.stiffness[nodes]
         ex = None if self.exclude is None else self.exclude[nodes]
@@ -166,7 +169,8 @@ class HeadBarrier:
             return None
         cached = getattr(self, "_grid", None)
         if cached is None:
-            cells = _barrier_cells(fld.values, self.thickness)
+            # the stencil's points beyond the grid are extrapolations (`ghost_padded`)
+            cells = _barrier_cells(ghost_padded(fld.values), self.thickness)
             cached = BarrierGrid(float(self.stiffness), self.thickness, self.inner_factor * float(self.stiffness),
                                  fld.origin, fld.spacing, fld.values, cells)
             self._grid = cached
@@ -204,27 +208,26 @@ class BarrierGrid:
 
 
 @numba.njit(cache=True, parallel=True)
-def _barrier_cells(values, delta):  # type: ignore[no-untyped-def]
+def _barrier_cells(padded, delta):  # type: ignore[no-untyped-def]
     """(nx-1, ny-1, nz-1) uint8: 1 where the tricubic interpolant may be below delta in the cell.
 
+    `padded` (nx+2, ny+2, nz+2) is the grid with its extrapolated ghost layer (`ghost_padded`).
     The Catmull-Rom weights of a cell's 4x4x4 stencil sum to one and their negative
     parts to at most (1.25^3 - 1) / 2 < 0.48, so the interpolant is at least
-    v_min - 0.48 (v_max - v_min) over the stencil; beyond the grid box the distance only
-    grows (d(c) + |x - c|). Cells whose bound (with 0.5) is >= delta cannot touch the barrier.
+    v_min - 0.48 (v_max - v_min) over the stencil. Cells whose bound (with 0.5) is >= delta
+    cannot touch the barrier. Beyond the box `barrier_fiber` does not skip.
     """
-    nx, ny, nz = values.shape
+    nx, ny, nz = padded.shape[0] - 2, padded.shape[1] - 2, padded.shape[2] - 2
     out = np.zeros((nx - 1, ny - 1, nz - 1), dtype=np.uint8)
     for i in numba.prange(nx - 1):
         for j in range(ny - 1):
             for k in range(nz - 1):
                 lo = np.inf
                 hi = -np.inf
-                for ii in range(-1, 3):
-                    xi = min(max(i + ii, 0), nx - 1)
-                    for jj in range(-1, 3):
-                        yj = min(max(j + jj, 0), ny - 1)
-                        for kk in range(-1, 3):
-                            v = values[xi, yj, min(max(k + kk, 0), nz - 1)]
+                for ii in range(4):
+                    for jj in range(4):
+                        for kk in range(4):
+                            v = padded[i + ii, j + jj, k + kk]
                             lo = min(lo, v)
                             hi = max(hi, v)
                 if lo - 0.5 * (hi - lo) < delta:
@@ -251,8 +254,10 @@ def barrier_fiber(nodes, forces, k, delta, k_in, origin, spacing, values, cells)
     work = 0.0
     for m in range(nodes.shape[0]):
         x = nodes[m]
-        clamp_to_cell(x, origin, spacing, (nx, ny, nz), c, idx, t, inside)
-        if cells[idx[0], idx[1], idx[2]] == 0:
+        for a in range(3):
+            inside[a] = True
+        ext2 = clamp_to_cell(x, origin, spacing, (nx, ny, nz), c, idx, t, inside)
+        if ext2 == 0.0 and cells[idx[0], idx[1], idx[2]] == 0:
             continue
         d, gx, gy, gz = tricubic_at(x, origin, spacing, values, c, idx, t, inside, w, dw)
         pen = delta - d

@@ -42,9 +42,9 @@ def head_potentials(scene: Scene, system: RodSystem, head: HeadModel) -> list[No
     """
     hs = scene.head
     assert hs is not None
-    # Scalars only: the chunked solver hands a separable potential a chunk's nodes without
-    # their indices, so per-node arrays cannot be used (see `_check_size`). The clamped
-    # roots need no exclusion: their forces do no work and their energy is a constant.
+    # The barrier's stiffness is a scalar (the compiled per-fiber solver needs one, see
+    # `HeadBarrier.grid_kernel`). The clamped roots need no exclusion: their forces do no
+    # work and their energy is a constant.
     if hs.contact_stiffness is not None:
         k = float(hs.contact_stiffness)
     else:
@@ -63,8 +63,10 @@ def head_potentials(scene: Scene, system: RodSystem, head: HeadModel) -> list[No
     pots: list[NodePotential] = [HeadBarrier(head, k, thickness=hs.contact_layer)]
     if scene.charged and hs.surface_charge != 0.0:
         assert scene.charge is not None
-        # charge per node lambda h (the tip node's half share is not resolved by a scalar)
-        q = scene.charge.line_density * float(system.segment_length.mean())
+        # the fiber charge lumped to the nodes for eq. (8): lambda h, half at the tip (the
+        # trapezoidal rule; a full share there made the bent fiber converge at first order,
+        # tip +3.2 % at 20 segments). Per-node charges are sliced by `restrict` in chunks.
+        q = node_charges(system, scene.charge.line_density)
         pots.append(ScalpRepulsion(head, q, hs.surface_charge, min_distance=hs.min_distance))
     return pots
 

@@ -45,6 +45,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from hairfield.loads.pairs import pair_factor
+from hairfield.loads.protocol import NodeLoad
 
 log = logging.getLogger(__name__)
 FloatArray = NDArray[np.float64]
@@ -442,7 +443,7 @@ CLUMP_MAX = 64
 CLUMP_SHARE = 0.05
 
 
-class Springs:
+class Springs(NodeLoad):
     """Proximal springs 1/2 sum_m k_m |x_m - a_m|^2 on the nodes (a separable potential).
 
     k (N,) N/m, anchors a (N, 3) m: the same term the compiled sweeps add (`solve_sweeps`).

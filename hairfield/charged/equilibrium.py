@@ -60,7 +60,7 @@ from numpy.typing import NDArray
 from hairfield.charged.nearfield import GroupNear, NearField
 from hairfield.coulomb.potential import CoulombPotential
 from hairfield.errors import ConvergenceWarning
-from hairfield.loads.protocol import NodePotential
+from hairfield.loads.protocol import NodePotential, as_load
 from hairfield.rod.statics import EquilibriumResult, fiber_residual, reference_torque, solve_equilibrium
 from hairfield.rod.system import RodSystem
 
@@ -1083,7 +1083,7 @@ def _sweep_loads(potentials):  # type: ignore[no-untyped-def]
     for p in potentials:
         if isinstance(p, HeadBarrier) and barrier is None and p.grid_kernel() is not None:
             barrier = p
-        elif getattr(p, "separable", False) and not isinstance(p, HeadBarrier):
+        elif as_load(p).separable and not isinstance(p, HeadBarrier):
             frozen.append(p)
         else:
             return None

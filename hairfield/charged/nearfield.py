@@ -8,6 +8,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from hairfield.loads.protocol import NodeLoad
+
 log = logging.getLogger(__name__)
 FloatArray = NDArray[np.float64]
 
@@ -33,7 +35,7 @@ def _gather(index: NDArray[np.int64], f: FloatArray, m: int) -> FloatArray:
     return np.stack([np.bincount(index, weights=f[:, c], minlength=m) for c in range(3)], axis=1)
 
 
-class NearField:
+class NearField(NodeLoad):
     """Exact Coulomb energy of a fixed list of close tracer pairs.
 
     E_near = k sum_(i<j in pairs) q_i q_j G_a(|p_i - p_j|), with the regularised kernel

@@ -10,6 +10,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from hairfield.coulomb.engine import evaluate
+from hairfield.loads.protocol import NodeLoad
 
 log = logging.getLogger(__name__)
 FloatArray = NDArray[np.float64]
@@ -19,7 +20,7 @@ FloatArray = NDArray[np.float64]
 
 
 
-class CoulombPotential:
+class CoulombPotential(NodeLoad):
     """The Coulomb energy of the tracers as a load on the rod nodes (`hairfield.loads.NodePotential`).
 
         U(nodes) = 1/2 sum_i q_i phi_i(W nodes),    dU/dnodes = -W^T (q E),
@@ -53,6 +54,8 @@ class CoulombPotential:
         self.evaluations = 0
         self.seconds = 0.0
         self.last: dict[str, FloatArray] = {}
+        #: what `evaluate` reported about the last evaluation (engine, close pairs, ...)
+        self.last_info: dict[str, Any] = {}
 
     @property
     def charges(self) -> FloatArray:
@@ -68,6 +71,7 @@ class CoulombPotential:
             kw["regularisation"] = self.regularisation
         info: dict[str, Any] = {}
         phi, e = evaluate(pos, self.charges, info=info, **kw)
+        self.last_info = info
         self.evaluations += 1
         self.seconds += time.perf_counter() - t
         self.last = {"positions": pos, "charges": self.charges, "potential": phi, "field": e,

@@ -42,7 +42,7 @@ from numpy.typing import NDArray
 from hairfield.errors import ConvergenceWarning
 from hairfield.loads.barrier import BarrierGrid, barrier_fiber
 from hairfield.loads.pairs import near_pairs_fiber, no_near_pairs
-from hairfield.loads.protocol import NodePotential
+from hairfield.loads.protocol import NodePotential, as_load
 from hairfield.rod.system import RodSubset, RodSystem, chain_fiber, grad_fiber
 
 log = logging.getLogger(__name__)
@@ -250,11 +250,12 @@ def solve_equilibrium(
         raise ValueError(f"method = {method!r}: must be 'auto', 'fibers' or 'chunks'")
     t_start = time.perf_counter()
     nf = system.n_fibers
-    coupled = any(not getattr(p, "separable", False) for p in potentials)
+    potentials = [as_load(p) for p in potentials]  # the protocol from here on (`hairfield.loads.protocol`)
+    coupled = any(not p.separable for p in potentials)
     if coupled:
         chunk = None  # coupled fibers: one problem
     step = nf if chunk is None else max(1, int(chunk))
-    grids = [p.grid_kernel() if hasattr(p, "grid_kernel") else None for p in potentials]
+    grids = [p.grid_kernel() for p in potentials]
     compiles = not coupled and len(potentials) <= 1 and all(g is not None for g in grids)
     if method == "fibers" and not compiles:
         raise ValueError("method = 'fibers' needs separable loads: dead loads and at most one HeadBarrier "
@@ -395,22 +396,11 @@ def _finish(residual: float, tolerance: float, messages: list[str], nit: int, nf
 
 
 def restricted(pot: NodePotential, ns: slice | NDArray[np.int64], n_total: int) -> NodePotential:
-    """A separable potential evaluated on a subset of the nodes (for chunked solves).
+    """A separable potential on a subset of the nodes (for chunked and subset solves): `NodePotential.restrict`.
 
-    A potential with per-node parameters offers ``restrict(ns)`` (a slice or an index
-    array); otherwise it acts node by node and the subset's nodes are enough.
+    n_total (the whole system's node count) is unused: a load's restriction needs only the subset.
     """
-    if hasattr(pot, "restrict"):
-        return pot.restrict(ns)  # type: ignore[no-any-return]
-
-    class _Sub:
-        separable = True
-
-        def __call__(self, nodes: FloatArray) -> tuple[float, FloatArray]:
-            # separable potentials act node by node: the chunk's nodes are enough
-            return pot(nodes)
-
-    return _Sub()
+    return as_load(pot).restrict(ns)
 
 
 def solve_subset(

@@ -1,0 +1,60 @@
+"""The load protocol (`hairfield.loads.protocol`): what every solver may call on a load."""
+
+import numpy as np
+import pytest
+
+from hairfield.loads.protocol import NodeLoad, NodePotential, as_load
+from hairfield.rod.statics import solve_equilibrium
+from hairfield.rod.system import make_system
+
+
+class Pull:
+    """A user's load: a constant force (0, 0, f) on every node, energy -f sum z (separable)."""
+
+    separable = True
+
+    def __init__(self, f: float) -> None:
+        self.f = f
+
+    def __call__(self, nodes):
+        grad = np.zeros_like(nodes)
+        grad[:, 2] = -self.f
+        return -self.f * float(nodes[:, 2].sum()), grad
+
+
+def test_a_plain_callable_gets_the_protocol_once():
+    load = as_load(Pull(1.0))
+    assert isinstance(load, NodeLoad) and isinstance(load, NodePotential)
+    assert load.separable and load.grid_kernel() is None
+    x = np.random.default_rng(0).normal(size=(5, 3))
+    np.testing.assert_array_equal(load.restrict(slice(1, 3))(x[1:3])[1], Pull(1.0)(x[1:3])[1])
+    assert as_load(load) is load  # ours pass through unchanged
+
+
+def test_a_coupled_load_refuses_a_subset_and_junk_is_refused():
+    class Coupled(NodeLoad):
+        def __call__(self, nodes):
+            return 0.0, np.zeros_like(nodes)
+
+    with pytest.raises(ValueError, match="couples all fibers"):
+        Coupled().restrict(slice(0, 2))
+    with pytest.raises(TypeError, match="callable"):
+        as_load(3.0)
+
+
+def test_a_users_load_acts_like_the_same_dead_load():
+    # the same force as a load object and as dead external forces: the same equilibrium
+    from .conftest import horizontal_frame
+
+    frame = horizontal_frame()
+    system = make_system(segments=np.array([10, 10]), segment_length=np.array([0.01, 0.01]),
+                         root_position=np.array([[0.0, 0, 0], [0.0, 0.01, 0]]), root_frame=np.stack([frame, frame]),
+                         stiffness=np.full((2, 3), 1e-9), linear_mass=np.full(2, 1e-5),
+                         gravity=np.array([0.0, 0.0, -9.81]))
+    f = 2e-6
+    dead = np.zeros((system.n_nodes, 3))
+    dead[:, 2] = f
+    by_load = solve_equilibrium(system, potentials=[Pull(f)], tolerance=1e-9, chunk=1)
+    by_dead = solve_equilibrium(system, external_forces=dead, tolerance=1e-9, chunk=1)
+    assert by_load.success and by_dead.success
+    np.testing.assert_allclose(by_load.nodes, by_dead.nodes, atol=1e-9)

@@ -648,8 +648,9 @@ def _dask(pending: Sequence[Point], root: Path, metrics: Sequence[str], schedule
     with ExitStack() as stack:
         if scheduler is None:
             cluster = stack.enter_context(distributed.LocalCluster(
-                n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None, env=ONE_THREAD_ENV))
+                n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0", env=ONE_THREAD_ENV))
             client = stack.enter_context(distributed.Client(cluster))
+            log.info("sweep: LocalCluster of %d workers, dashboard %s", n, cluster.dashboard_link)
         else:
             client = stack.enter_context(distributed.Client(scheduler))
         timings["cluster_start"] = time.perf_counter() - t
@@ -807,7 +808,7 @@ def plot_sweep(path: Path, sw: Sweep, rows: Sequence[Mapping[str, Any]]) -> Path
             ax.set_xscale("log")
         ax.set_xlabel(f"|{x_axis.key}| (SI)" if log_x else f"{x_axis.key} (SI)")
         ax.set_title(col, fontsize=9)
-        if others and ax is axs.flat[0]:
+        if others and ax is axs.flat[0] and ax.get_legend_handles_labels()[0]:
             ax.legend(fontsize=7)
     for ax in list(axs.flat)[len(metric_cols):]:
         ax.set_visible(False)

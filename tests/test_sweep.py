@@ -247,3 +247,12 @@ def test_without_dask_the_points_run_in_this_process_and_it_says_so(tmp_path, mo
         assert main(["sweep", str(p), "-o", str(tmp_path / "out")]) == 0
     assert "pip install 'hairfield[dist]'" in caplog.text and "one after another in this process" in caplog.text
     assert "this process, one point after another (Dask not installed)" in capsys.readouterr().out
+
+
+def test_an_unreachable_scheduler_fails_with_its_address(tmp_path, capsys):
+    dask = pytest.importorskip("dask")
+    axes = '[axes]\n"environment.humidity" = ["30 %"]\n'
+    p = _write(tmp_path, TINY_BASE + axes)
+    with dask.config.set({"distributed.comm.timeouts.connect": "1s"}):
+        assert main(["sweep", str(p), "-o", str(tmp_path / "out"), "--scheduler", "tcp://127.0.0.1:9"]) == 1
+    assert "cannot reach the Dask scheduler at 'tcp://127.0.0.1:9'" in capsys.readouterr().err

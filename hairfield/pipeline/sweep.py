@@ -50,7 +50,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from hairfield.errors import ConvergenceWarning, SceneError
+from hairfield.errors import ConvergenceWarning, SceneError, StageError
 from hairfield.scene import Scene, builtin_scene_path, load_scene
 from hairfield.version import __version__
 
@@ -652,7 +652,10 @@ def _dask(pending: Sequence[Point], root: Path, metrics: Sequence[str], schedule
             client = stack.enter_context(distributed.Client(cluster))
             log.info("sweep: LocalCluster of %d workers, dashboard %s", n, cluster.dashboard_link)
         else:
-            client = stack.enter_context(distributed.Client(scheduler))
+            try:
+                client = stack.enter_context(distributed.Client(scheduler))
+            except (OSError, ValueError) as err:  # no scheduler there (a timeout is an OSError)
+                raise StageError(f"cannot reach the Dask scheduler at {scheduler!r}: {err}") from err
         timings["cluster_start"] = time.perf_counter() - t
         futures = {client.submit(run_point, p.scene, root / "points" / p.key, tuple(metrics), threads=1,
                                  key=f"hairfield-point-{p.key}", pure=False): p for p in pending}
@@ -805,7 +808,10 @@ def plot_sweep(path: Path, sw: Sweep, rows: Sequence[Mapping[str, Any]]) -> Path
             label = ", ".join(f"{a.key.rsplit('.', 1)[-1]} = {json.loads(v)}" for a, v in zip(others, g, strict=True))
             ax.plot([x for x, _ in pts], [y for _, y in pts], "o-", label=label or None)
         if log_x:
+            from matplotlib.ticker import NullFormatter
+
             ax.set_xscale("log")
+            ax.xaxis.set_minor_formatter(NullFormatter())  # labels on the decades only
         ax.set_xlabel(f"|{x_axis.key}| (SI)" if log_x else f"{x_axis.key} (SI)")
         ax.set_title(col, fontsize=9)
         if others and ax is axs.flat[0] and ax.get_legend_handles_labels()[0]:

@@ -295,7 +295,8 @@ def evaluate(
         Engine (see the module docstring); ``"auto"`` picks by size and tolerance.
     tolerance : float
         Requested relative error of the field (> 0); the direct sum is exact to
-        rounding whatever the tolerance, the FMM uses eps = tolerance.
+        rounding whatever the tolerance, the FMM uses eps = `FMM_EPS_FACTOR` x tolerance
+        (FMM3D's eps is an L2 bound; the contract here is pointwise).
     regularisation : float
         Radius a (m, >= 0) of the uniformly charged ball every source stands for:
         exactly Coulomb beyond a, finite inside (default 50 um, about one fiber

@@ -13,10 +13,14 @@ from hairfield.optional import require
 log = logging.getLogger(__name__)
 FloatArray = NDArray[np.float64]
 
-#: tolerance -> FMM3D eps: FMM3D's eps bounds the error relative to the sum of |terms|,
-#: which for hair (charges of one sign) is close to the relative field error; measured
-#: field errors at eps = tolerance stay below the tolerance (tests/test_coulomb.py).
-FMM_EPS_FACTOR = 1.0
+#: tolerance -> FMM3D eps = FMM_EPS_FACTOR x tolerance. FMM3D's eps holds in the relative
+#: L2 sense; the contract of `hairfield.coulomb.evaluate` is pointwise (largest error over
+#: the RMS field). Measured on six clusters of 6,000 sources with 3,000 scattered targets
+#: (long-double direct reference, seeds 0-2, issue 21): at eps = tolerance the pointwise
+#: error reached 0.83x / 1.24x / 0.56x the tolerance at 1e-3 / 1e-6 / 1e-9; at 0.3 x it
+#: stays below 0.01x (FMM3D steps to its next expansion order), at about the same time.
+#: Pinned per engine in tests/test_coulomb_contract.py.
+FMM_EPS_FACTOR = 0.3
 
 
 # ----------------------------------------------------------------------------- FMM3D adapter

@@ -1,0 +1,62 @@
+"""The Coulomb tolerance contract, engine by engine (issue 21).
+
+`hairfield.coulomb.evaluate` promises that the largest pointwise field error, relative to
+the RMS field, stays below the tolerance. Checked on clustered sources (six tight
+clusters, like tresses) with separate scattered targets, against a long-double direct
+sum: FMM3D handed the tolerance unchanged kept it only in the L2 sense (1.24x at 1e-6).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from hairfield.constants import K_COULOMB
+from hairfield.coulomb import evaluate
+
+
+def clustered(seed: int, n: int = 3000, m: int = 1500):
+    rng = np.random.default_rng(seed)
+    centres = rng.uniform(-0.1, 0.1, (6, 3))
+    x = centres[rng.integers(0, 6, n)] + rng.normal(scale=0.004, size=(n, 3))
+    q = rng.uniform(0.5, 1.5, n) * 1e-12
+    y = rng.uniform(-0.15, 0.15, (m, 3))
+    return x, q, y
+
+
+def reference_field(x, q, y, exclude_self=False):
+    """Direct sum in long double (compensates the float64 sum's rounding), V/m."""
+    xs, qs = x.astype(np.longdouble), q.astype(np.longdouble)
+    e = np.zeros((len(y), 3), np.longdouble)
+    for i in range(0, len(y), 250):
+        d = y[i:i + 250, None, :].astype(np.longdouble) - xs[None]
+        r = np.sqrt((d * d).sum(-1))
+        if exclude_self:
+            r[r == 0] = np.inf
+        e[i:i + 250] = (qs[None, :, None] * d / r[..., None] ** 3).sum(1)
+    return (e * K_COULOMB).astype(np.float64)
+
+
+def pointwise_error(e, ref):
+    return float(np.abs(e - ref).max() / np.sqrt((ref**2).sum(1).mean()))
+
+
+@pytest.mark.parametrize("method", ["direct", "tree", "fmm"])
+@pytest.mark.parametrize("tolerance", [1e-3, 1e-6])
+def test_every_engine_keeps_the_pointwise_contract_at_separate_targets(method, tolerance):
+    if method == "fmm":
+        pytest.importorskip("fmm3dpy")
+    for seed in (0, 1):
+        x, q, y = clustered(seed)
+        _, e = evaluate(x, q, y, method=method, tolerance=tolerance, regularisation=0.0)
+        assert pointwise_error(e, reference_field(x, q, y)) <= tolerance, (method, seed)
+
+
+@pytest.mark.parametrize("method", ["direct", "tree", "fmm", "mixed"])
+def test_every_engine_keeps_the_pointwise_contract_at_the_sources(method):
+    if method == "fmm":
+        pytest.importorskip("fmm3dpy")
+    tolerance = 1e-3 if method == "mixed" else 1e-6  # mixed is offered from 1e-3 up
+    x, q, _ = clustered(2, n=2500)
+    _, e = evaluate(x, q, method=method, tolerance=tolerance, regularisation=0.0)
+    assert pointwise_error(e, reference_field(x, q, x, exclude_self=True)) <= tolerance

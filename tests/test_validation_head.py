@@ -41,3 +41,32 @@ def test_half_scalp_charged_small_run_and_the_charge_lifts_the_hair():
     assert 0.03 < hi["electric_to_gravity"] < 0.3
     assert hi["mean_node_radius_cm"] > lo["mean_node_radius_cm"] + 0.1
     assert hi["tip_spread_cm"][0] > 1.2 * lo["tip_spread_cm"][0]
+
+
+def test_lanczos_finds_the_ends_of_a_known_spectrum():
+    import numpy as np
+
+    lz = _load("charged_spectrum").lanczos
+    eig = np.concatenate([[-0.5, 0.01], np.linspace(0.3, 2.0, 200), [5.0]])
+    ritz, resid, steps = lz(lambda x: eig * x, eig.size, 40, seed=1)
+    assert steps == 40
+    # the isolated ends converge first: the negative one, the small one and the largest
+    assert ritz[0] == pytest.approx(-0.5, abs=1e-8) and ritz[1] == pytest.approx(0.01, abs=1e-6)
+    assert ritz[-1] == pytest.approx(5.0, abs=1e-8) and resid[0] < 1e-6
+    assert np.all((ritz > -0.5 - 1e-9) & (ritz < 5.0 + 1e-9))
+
+
+@pytest.mark.slow
+def test_charged_spectrum_tiny_noise_floor_and_a_positive_preconditioned_spectrum():
+    # the stand-in at its tiniest (48 fibers x 16 segments at 4x the paper's charge), measured
+    # 2026-12: at FMM 1e-3 the fiber residuals of one state differ by ~1e-7 between two
+    # octrees; the block-preconditioned Hessian has no negative Ritz value
+    r = _load("charged_spectrum").run("tiny")
+    rows = {row["evaluation"].split(" ")[0]: row for row in r["noise"]["rows"]}
+    assert rows["reference"]["largest |diff| vs reference"] == 0
+    # each evaluation's field error meets its engine's contract (relative to the RMS field)
+    assert rows["FMM"]["field error / RMS (max)"] < 1e-3 and rows["root"]["field error / RMS (max)"] < 1e-3
+    # the noise floor is real: two trees at the same tolerance give different residuals
+    assert rows["root"]["largest |diff| vs FMM 1e-3"] > 0
+    sp = r["spectrum"]
+    assert sp["steps"] == 12 and sp["negative"] == 0 and 0 < min(sp["ritz"]) < max(sp["ritz"]) < 10

@@ -5,6 +5,8 @@
     hairfield keys                   list every scene key with its default
     hairfield fem SCENE [-o OUT]     the FEM solve alone (mpirun -n 2 hairfield fem SCENE)
     hairfield sweep SWEEP -o OUT     a grid of runs over scene keys, on Dask (--check: validate, price)
+    hairfield calibrate SCENE --probe NAME --target "45 kV/m" [-o OUT]
+                                     the charge whose charged equilibrium gives that probe reading
     hairfield --version
 
 Exit status: 0 on success, 1 when a stage did not converge or failed at run time,
@@ -57,6 +59,18 @@ def _parser() -> argparse.ArgumentParser:
     w.add_argument("--workers", type=int, metavar="N",
                    help="LocalCluster worker processes (default: one per core; 0: in this process)")
     w.add_argument("-q", "--quiet", action="store_true", help="no progress display")
+    k = sub.add_parser("calibrate", help="the charge whose charged equilibrium gives a probe reading")
+    k.add_argument("scene", help="charged scene file (TOML) with the probe")
+    k.add_argument("--probe", required=True, metavar="NAME", help="the [[probe]] whose reading is given")
+    k.add_argument("--target", required=True, help='the reading: "45 kV/m" (field) or "-3 kV" (potential)')
+    k.add_argument("--quantity", choices=("field", "potential"), default="field", help="|E| (default) or potential")
+    k.add_argument("--probe-mode", choices=("fixed", "from_surface"), default="fixed",
+                   help="fixed in the room where the uncharged tress puts it (default), or re-placed every time")
+    k.add_argument("--max-line-density", metavar="LAMBDA", help='largest |charge| tried ("1 statC/cm")')
+    k.add_argument("--rtol", type=float, default=1e-3, help="reading within this of the target (default 1e-3)")
+    k.add_argument("--max-evaluations", type=int, default=12, help="charged equilibria at most (default 12)")
+    k.add_argument("-o", "--out", help="folder: calibration.json, calibration.png, equilibrium/ "
+                   "(default: [output] directory + '-calibration')")
     return p
 
 
@@ -203,12 +217,37 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     return EXIT_OK if result.success else EXIT_FAILED
 
 
+def _cmd_calibrate(args: argparse.Namespace) -> int:
+    from hairfield.pipeline.calibrate import STATC_PER_CM, CalibrationPoint, calibrate, check_inputs
+
+    setup = check_inputs(args.scene, probe=args.probe, target=args.target, quantity=args.quantity,
+                         probe_mode=args.probe_mode, max_line_density=args.max_line_density)  # exit 2 before work
+    out = Path(args.out) if args.out else Path(f"{setup.scene.output.directory}-calibration")
+    unit = "kV/m" if args.quantity == "field" else "kV"
+
+    def show(p: CalibrationPoint) -> None:
+        val = "failed" if p.reading is None else f"{p.reading / 1e3:.5g} {unit}"
+        print(f"  {p.line_density / STATC_PER_CM:11.5g} statC/cm: {val}, tip spread "
+              f"{p.tip_spread[0] * 100:.2f} x {p.tip_spread[1] * 100:.2f} cm, {p.seconds:.1f} s", flush=True)
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        res = calibrate(setup.scene, probe=args.probe, target=args.target, quantity=args.quantity,
+                        probe_mode=args.probe_mode, max_line_density=args.max_line_density, rtol=args.rtol,
+                        max_evaluations=args.max_evaluations, out=out, callback=show)
+    print(res.message)
+    print(f"  linear estimate {res.linear_estimate / STATC_PER_CM:.5g} statC/cm; {res.seconds:.1f} s; "
+          f"files in {out}/: {', '.join(sorted(p.name for p in out.iterdir()))}")
+    return EXIT_OK if res.success else EXIT_FAILED
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line; returns the exit status (never calls sys.exit)."""
     args = _parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")
-    handlers = {"run": _cmd_run, "check": _cmd_check, "keys": _cmd_keys, "fem": _cmd_fem, "sweep": _cmd_sweep}
+    handlers = {"run": _cmd_run, "check": _cmd_check, "keys": _cmd_keys, "fem": _cmd_fem, "sweep": _cmd_sweep,
+                "calibrate": _cmd_calibrate}
     try:
         with _signals_as_interrupts():
             return handlers[args.command](args)

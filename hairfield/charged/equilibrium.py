@@ -282,6 +282,7 @@ def solve_charged(
     group_size: int | None = None,
     anderson: int | None = None,
     inner: str = "auto",
+    theta0: FloatArray | None = None,
     progress: Callable[[int, int], None] | None = None,
 ) -> ChargedResult:
     """Equilibrium of charged fibers under gravity, Coulomb forces and extra potentials.
@@ -326,6 +327,10 @@ def solve_charged(
         (in groups of `group_size` fibers above that). ``"auto"``: sweeps where they
         apply and the scene has more than `group_size` fibers or its fibers touch few
         others (`SWEEP_COLOURS`), else coupled.
+    theta0 : (J, 3) float64, optional
+        Start from these joint rotations (an equilibrium at a nearby charge: continuation
+        in the charge, as `hairfield.pipeline.calibrate` does) instead of the uncharged
+        equilibrium (split) or the rest state.
     progress : callable, optional
         ``progress(done, total)`` over the charging steps and, within each, the outer
         iterations (split, staggered): total = steps x max_outer (steps for monolithic).
@@ -341,7 +346,11 @@ def solve_charged(
     coul = CoulombPotential(tracers, method=method, tolerance=coulomb_tolerance, regularisation=regularisation)
     grav = system.gravity_forces()
     theta = system.rest_theta.copy()
-    if coupling in ("split", "auto"):
+    if theta0 is not None:
+        theta = np.array(theta0, dtype=np.float64)
+        if theta.shape != (system.n_joints, 3):
+            raise ValueError(f"theta0 has shape {theta.shape}; expected ({system.n_joints}, 3)")
+    elif coupling in ("split", "auto"):
         # Start from the uncharged equilibrium: at the paper's charge the electric force is
         # ~1 % of the weight, and without Coulomb the loads are separable, so the fast
         # per-fiber solver of `hairfield.statics` does the large first move (hair falling

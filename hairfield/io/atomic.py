@@ -28,8 +28,9 @@ from hairfield.errors import SceneError
 log = logging.getLogger(__name__)
 
 #: files of which a folder must hold one to be replaced as a previous output folder
-#: (``summary.json`` of `run` and `fem`; ``potential.xdmf`` of the ``fem/`` of a run)
-OUTPUT_MARKERS = ("summary.json", "potential.xdmf")
+#: (``summary.json`` of `run` and `fem`; ``potential.xdmf`` of the ``fem/`` of a run;
+#: ``calibration.json`` of `calibrate`)
+OUTPUT_MARKERS = ("summary.json", "potential.xdmf", "calibration.json")
 #: temporaries of earlier versions (``air-KEY.PID.tmp.msh``, ``KEY.PID.tmp.npz``)
 _LEGACY_TEMP = re.compile(r"^(?P<name>[^.].*)\.(?P<pid>\d+)\.tmp\.(?:msh|npz|json)$")
 _TEMP = re.compile(r"^\.(?P<name>.+)\.(?P<kind>partial|old|tmp)-(?P<pid>\d+)-[a-z0-9_]+(?:\.[A-Za-z0-9]+)?$")

@@ -113,6 +113,7 @@ def run(
     out: str | Path | None = None,
     *,
     progress: Callable[[str, int, int], None] | None = None,
+    theta0: FloatArray | None = None,
 ) -> RunResult:
     """Run a scene: every stage it needs, then (if `out` is given) its files.
 
@@ -125,6 +126,9 @@ def run(
         Nothing is written when None. Files appear only once all are complete.
     progress : callable, optional
         ``progress(stage, done, total)`` on long stages.
+    theta0 : (J, 3) float64, optional
+        Warm start: the equilibrium solve begins at these joint rotations
+        (`RunResult.theta` of a run of the same fibers, e.g. at a nearby charge).
 
     Returns
     -------
@@ -178,7 +182,7 @@ def run(
                     max_iterations=sc.solver.max_iterations, max_outer=sc.solver.max_outer,
                     relaxation=sc.solver.relaxation, near_radius=sc.solver.near_radius, method=sc.coulomb.method,
                     coulomb_tolerance=sc.coulomb.tolerance, regularisation=sc.coulomb.regularisation,
-                    potentials=[*potentials, *extra],
+                    potentials=[*potentials, *extra], theta0=theta0,
                     progress=(lambda d, n: progress("charging", d, n)) if progress else None,
                 )
 
@@ -200,6 +204,7 @@ def run(
                 max_iterations=sc.solver.max_iterations,
                 progress=(lambda d, n: progress("equilibrium", d, n)) if progress else None,
                 potentials=potentials,
+                theta0=theta0,
             )
             success, message, residual = eq.success, eq.message, eq.residual
     timings["equilibrium"] = time.perf_counter() - t

@@ -15,6 +15,11 @@ without a head and with the tress at the back of a grounded parametric head. The
 is linear at the hanging shape; at those charges the fibers would spread (the charged
 equilibrium), so it is a lower bound on the shape change, not a prediction of it.
 
+At ``full`` resolution, the self-consistent answer beside it (issue 25): the charge whose
+*charged equilibrium* reads 20 and 120 kV/m at the fieldmeter fixed where the hanging
+tress puts it (`hairfield.pipeline.calibrate`, the built-in ``tress_charged`` scene, free
+standing, Coulomb direct/mixed engine; minutes per target on two cores).
+
     python validation/patent_fieldmeter.py [coarse|full]
 """
 
@@ -94,8 +99,32 @@ def run(resolution: str = "coarse") -> dict:
     return out
 
 
+def self_consistent(targets: tuple[float, ...] = PATENT) -> dict[str, dict]:
+    """`calibrate` the built-in charged tress to each target (V/m) at the fixed fieldmeter."""
+    from hairfield.pipeline.calibrate import calibrate
+
+    scene = Path(__file__).resolve().parents[1] / "hairfield" / "scenes" / "tress_charged.toml"
+    paper = PAPER_DENSITY * STATC_PER_CM
+    rows = {}
+    for e in targets:
+        t = time.perf_counter()
+        c = calibrate(scene, probe="fieldmeter", target=e, rtol=1e-2)
+        last = c.run.summary if c.run is not None else {}
+        best = max((p for p in c.points if p.reading is not None), key=lambda p: abs(p.line_density))
+        rows[f"{int(e / 1e3)} kV/m"] = {
+            "success": c.success, "message": c.message, "times_paper": c.line_density / paper,
+            "linear_times_paper": c.linear_estimate / paper, "reading": c.reading,
+            "tip_spread": last.get("tips", {}).get("spread", best.tip_spread),
+            "mean_field_tracers": last.get("mean_field_at_tracers", best.mean_field_at_tracers),
+            "evaluations": c.nfev, "seconds": time.perf_counter() - t,
+        }
+    return rows
+
+
 def main(resolution: str = "full") -> int:
     r = run(resolution)
+    if resolution == "full":
+        r["self_consistent"] = self_consistent()
     d = output_dir("patent_fieldmeter")
     free = r["cases"]["free (+y)"]
     gh = r["cases"]["grounded head (-y, behind)"]
@@ -142,6 +171,16 @@ def main(resolution: str = "full") -> int:
         "",
         md_table(["setting", "for 20 kV/m", "for 120 kV/m", "x the paper's"], inv),
     ]
+    if "self_consistent" in r:
+        rows = [[k, f"{v['times_paper']:.1f}x" if v["success"] else "not reached",
+                 f"{v['linear_times_paper']:.1f}x", f"{v['reading'] / 1e3:.2f} kV/m",
+                 f"{v['tip_spread'][0] * 100:.1f} x {v['tip_spread'][1] * 100:.1f} cm",
+                 f"{v['mean_field_tracers'] / 1e3:.0f} kV/m", str(v["evaluations"]), f"{v['seconds']:.0f} s"]
+                for k, v in r["self_consistent"].items()]
+        rep += ["", "Self-consistent (the charged equilibrium, fieldmeter fixed where the hanging tress puts it; "
+                "`hairfield calibrate`, free standing):", "",
+                md_table(["target", "charge (x the paper's)", "linear estimate", "reading", "tip spread",
+                          "mean |E| at tracers", "equilibria", "time"], rows)]
     (d / "report.md").write_text("\n".join(rep) + "\n")
     import matplotlib
 

@@ -692,6 +692,11 @@ def plot_calibration(path: Path, res: CalibrationResult) -> None:
                    color="C3", zorder=4, label="answer")
     ax.set_xscale("log")
     ax.set_yscale("log")
+    from matplotlib.ticker import LogFormatter
+
+    for axis in (ax.xaxis, ax.yaxis):
+        axis.set_major_formatter(LogFormatter(labelOnlyBase=False))
+        axis.set_minor_formatter(LogFormatter(labelOnlyBase=False, minor_thresholds=(2, 0.5)))
     ax.set_xlabel("|line charge density|, statC/cm")
     ax.set_ylabel(f"{'|E|' if res.quantity == 'field' else '|potential|'} at probe {res.probe!r}, {unit}")
     ax.set_title(f"{res.status}: {len(pts)} equilibria, probe {res.probe_mode}", fontsize=9)

@@ -17,6 +17,8 @@ from hairfield.pipeline import sweep as sweep_mod
 from hairfield.pipeline.sweep import collect, load_sweep, point_key, read_table, run_sweep
 from hairfield.scene import builtin_scene_path
 
+from .conftest import load_validation
+
 # a charged tress of 4 fibers of 10 segments: a point runs in a fraction of a second (once compiled)
 TINY_BASE = """
 [base.hair]
@@ -256,3 +258,13 @@ def test_an_unreachable_scheduler_fails_with_its_address(tmp_path, capsys):
     with dask.config.set({"distributed.comm.timeouts.connect": "1s"}):
         assert main(["sweep", str(p), "-o", str(tmp_path / "out"), "--scheduler", "tcp://127.0.0.1:9"]) == 1
     assert "cannot reach the Dask scheduler at 'tcp://127.0.0.1:9'" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_bench_sweep_coarse_runs_both_ways_and_agrees():
+    pytest.importorskip("distributed")
+    r = load_validation("bench_sweep").run("coarse")
+    assert r["points"] == 9 and r["converged"] == (9, 9)
+    # one thread per worker against numba on every core: the same equilibria to solver tolerance
+    assert r["max_metric_difference"] < 1e-2
+    assert r["cluster_start"] > 0 and r["overhead_per_point"] > 0

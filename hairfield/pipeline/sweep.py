@@ -585,7 +585,7 @@ def run_sweep(
         if progress:
             progress(done, n, r)
     timings: dict[str, float] = {}
-    executor = "none (every point complete)"
+    executor = "no worker (every point was complete)"
     if pending:
         executor, stream = _executor(pending, root, sw.metrics, scheduler, workers, timings)
         log.info("sweep: running %d points on %s", len(pending), executor)

@@ -524,7 +524,7 @@ def calibrate(
         or an equilibrium did not converge; invalid input raises SceneError before any
         work.
     """
-    from hairfield.pipeline.runner import run
+    from hairfield.pipeline.runner import resolve_probes, run
 
     setup = check_inputs(scene, probe=probe, target=target, quantity=quantity, probe_mode=probe_mode,
                          max_line_density=max_line_density)
@@ -536,8 +536,9 @@ def calibrate(
     r0, pr = _uncharged(setup)
     lam_lin, per = _linear_estimate(setup, pr, r0.nodes)
     log.info("linear estimate %.4g C/m (%.4g statC/cm)", lam_lin, lam_lin / STATC_PER_CM)
+    at0 = resolve_probes((pr,), _flat(r0.nodes))[0].position  # where the uncharged tress puts it
     points = [CalibrationPoint(line_density=0.0, reading=0.0, probe_field=[0.0, 0.0, 0.0], probe_potential=0.0,
-                               probe_position=list(pr.position), converged=r0.converged, message=r0.message,
+                               probe_position=list(at0), converged=r0.converged, message=r0.message,
                                tip_spread=r0.summary["tips"]["spread"], mean_field_at_tracers=0.0,
                                iterations=int(r0.summary["solver"]["iterations"]), seconds=r0.timings["total"],
                                warm_start=None)]

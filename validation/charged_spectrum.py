@@ -26,6 +26,7 @@ Usage: python validation/charged_spectrum.py [--resolution coarse|full] [--outer
 from __future__ import annotations
 
 import argparse
+import logging
 import sys
 import time
 import warnings
@@ -54,6 +55,7 @@ from hairfield.rod.statics import fiber_residual, reference_torque  # noqa: E402
 RESOLUTIONS = {"tiny": (48, 16, 4.0, 3, 12), "coarse": (256, 30, 4.0, 6, 20), "medium": (1024, 50, 4.0, 10, 25),
                "full": (4096, 100, 4.0, 12, 30)}
 COULOMB_TOLERANCE = 1e-3
+log = logging.getLogger("charged_spectrum")
 
 
 def _setup(nf: int, segments: int, multiple: float) -> dict[str, Any]:
@@ -255,7 +257,8 @@ def spectrum(s: dict[str, Any], theta: np.ndarray, steps: int, seed: int = 0) ->
             "seconds_lanczos": t_lanczos}
 
 
-def run(resolution: str = "coarse", outer: int | None = None, lanczos_steps: int | None = None) -> dict[str, Any]:
+def run(resolution: str = "coarse", outer: int | None = None, lanczos_steps: int | None = None,
+        keep_state: bool = False) -> dict[str, Any]:
     warnings.simplefilter("ignore")
     nf, segments, multiple, n_outer, n_lanczos = RESOLUTIONS[resolution]
     outer = outer or n_outer
@@ -263,17 +266,27 @@ def run(resolution: str = "coarse", outer: int | None = None, lanczos_steps: int
     t = time.perf_counter()
     s = _setup(nf, segments, multiple)
     sc = s["scene"]
-    cr = solve_charged(s["system"], s["tracers"], coupling="split", tolerance=1e-7, max_outer=outer,
-                       method=sc.coulomb.method, coulomb_tolerance=COULOMB_TOLERANCE,
-                       regularisation=sc.coulomb.regularisation, potentials=s["potentials"],
-                       max_iterations=sc.solver.max_iterations)
-    t_split = time.perf_counter() - t
-    theta = cr.equilibrium.theta
+    # the stalled state is kept (validation/output/charged_spectrum/state_<resolution>.npz): a
+    # rerun measures it again without the split's minutes
+    cache = output_dir("charged_spectrum") / f"state_{resolution}_{outer}.npz"
+    if keep_state and cache.exists():
+        z = np.load(cache)
+        theta, status, residual, t_split = z["theta"], str(z["status"]), float(z["residual"]), float(z["seconds"])
+    else:
+        cr = solve_charged(s["system"], s["tracers"], coupling="split", tolerance=1e-7, max_outer=outer,
+                           method=sc.coulomb.method, coulomb_tolerance=COULOMB_TOLERANCE,
+                           regularisation=sc.coulomb.regularisation, potentials=s["potentials"],
+                           max_iterations=sc.solver.max_iterations)
+        t_split = time.perf_counter() - t
+        theta, status, residual = cr.equilibrium.theta, cr.status, cr.residual
+        if keep_state:
+            np.savez(cache, theta=theta, status=status, residual=residual, seconds=t_split)
     out: dict[str, Any] = {"resolution": resolution, "fibers": nf, "segments": segments, "multiple": multiple,
-                           "outer": outer, "split_status": cr.status, "split_residual": cr.residual,
+                           "outer": outer, "split_status": status, "split_residual": residual,
                            "split_seconds": t_split, "coulomb_method": choose_method(len(s["tracers"].charges),
                                                                                     0, COULOMB_TOLERANCE)}
     out["noise"] = noise_floor(s, theta)
+    log.info("noise floor: %s", out["noise"]["rows"])
     out["spectrum"] = spectrum(s, theta, lanczos_steps)
     return out
 
@@ -284,7 +297,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--outer", type=int, default=None, help="outer iterations of the split before measuring")
     ap.add_argument("--lanczos", type=int, default=None, help="Lanczos steps")
     a = ap.parse_args(argv)
-    r = run(a.resolution, a.outer, a.lanczos)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    r = run(a.resolution, a.outer, a.lanczos, keep_state=True)
     d = output_dir("charged_spectrum")
     nz, sp = r["noise"], r["spectrum"]
     cols = list(nz["rows"][0])

@@ -1,6 +1,6 @@
 """The command line: a thin layer over the library (meshio's ``_cli`` pattern).
 
-    hairfield run [SCENE] [-o OUT]   run a scene (default: the paper's curly tress)
+    hairfield run [SCENE] [-o OUT]   run a scene (default: the paper's charged tress, fieldmeter, FEM)
     hairfield check SCENE            validate and print the plan
     hairfield keys                   list every scene key with its default
     hairfield fem SCENE [-o OUT]     the FEM solve alone (mpirun -n 2 hairfield fem SCENE)
@@ -25,24 +25,39 @@ import warnings
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
 from hairfield.errors import ConvergenceWarning, HairfieldError, SceneError
 from hairfield.version import __version__
 
 EXIT_OK, EXIT_FAILED, EXIT_INVALID = 0, 1, 2
 
+EPILOG = """examples:
+  hairfield run                          the paper's charged tress: |E| at the tracers and at the
+                                         fieldmeter (Coulomb and FEM), pictures, files in out/
+  hairfield run hairfield/scenes/tress_flyaway.toml -o out/flyaway
+                                         30x the paper's charge: the tress flies apart
+  hairfield check my_scene.toml          what a run would do, its cost and the files it writes
+  hairfield keys                         every scene key, its default and units
+  hairfield -q run scene.toml -o out/a   -v / -q before or after the subcommand
+
+exit status: 0 success, 1 a stage did not converge or failed, 2 invalid input (refused before
+any work), 130 SIGINT, 143 SIGTERM. The files of a run: docs/outputs.md.
+"""
+
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="hairfield", description="Static electricity on human hair.")
+    p = argparse.ArgumentParser(prog="hairfield", description="Static electricity on human hair.", epilog=EPILOG,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--version", action="version", version=f"hairfield {__version__}")
     p.add_argument("-v", "--verbose", action="store_true", help="log more")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress display")
     sub = p.add_subparsers(dest="command", required=True)
-    r = sub.add_parser("run", help="run a scene (default: the paper's curly tress)")
-    r.add_argument("scene", nargs="?", help="scene file (TOML); default: the built-in tress")
+    r = sub.add_parser("run", help="run a scene (default: the paper's charged tress with the fieldmeter and FEM)")
+    r.add_argument("scene", nargs="?", help="scene file (TOML); default: the built-in tress_charged")
     r.add_argument("-o", "--out", help="output folder (default: [output] directory)")
-    r.add_argument("-q", "--quiet", action="store_true", help="no progress display")
     c = sub.add_parser("check", help="validate a scene and print the plan")
-    c.add_argument("scene", nargs="?", help="scene file (TOML); default: the built-in tress")
+    c.add_argument("scene", nargs="?", help="scene file (TOML); default: the built-in tress_charged")
     for sp in (r, c):
         sp.add_argument("--max-memory", metavar="SIZE",
                         help='refuse a scene whose memory estimate exceeds SIZE ("4GB"; default: the machine\'s)')
@@ -58,7 +73,6 @@ def _parser() -> argparse.ArgumentParser:
     w.add_argument("--scheduler", metavar="ADDRESS", help="an existing Dask scheduler (default: a LocalCluster)")
     w.add_argument("--workers", type=int, metavar="N",
                    help="LocalCluster worker processes (default: one per core; 0: in this process)")
-    w.add_argument("-q", "--quiet", action="store_true", help="no progress display")
     k = sub.add_parser("calibrate", help="the charge whose charged equilibrium gives a probe reading")
     k.add_argument("scene", help="charged scene file (TOML) with the probe")
     k.add_argument("--probe", required=True, metavar="NAME", help="the [[probe]] whose reading is given")
@@ -71,6 +85,9 @@ def _parser() -> argparse.ArgumentParser:
     k.add_argument("--max-evaluations", type=int, default=12, help="charged equilibria at most (default 12)")
     k.add_argument("-o", "--out", help="folder: calibration.json, calibration.png, equilibrium/ "
                    "(default: [output] directory + '-calibration')")
+    for sp in sub.choices.values():  # -v / -q after the subcommand too (SUPPRESS keeps one given before)
+        sp.add_argument("-v", "--verbose", action="store_true", default=argparse.SUPPRESS, help="log more")
+        sp.add_argument("-q", "--quiet", action="store_true", default=argparse.SUPPRESS, help="no progress display")
     return p
 
 
@@ -126,24 +143,45 @@ def _cmd_run(args: argparse.Namespace) -> int:
                 result = run(pl.scene, out, progress=progress)
         else:
             result = run(pl.scene, out)
-    s = result.summary
+    for line in result_lines(result.summary, out):
+        print(line)
+    return EXIT_OK if result.converged else EXIT_FAILED
+
+
+def result_lines(s: dict[str, Any], out: Path) -> list[str]:
+    """What ``hairfield run`` prints from a run's summary.
+
+    Convergence, the field beside the paper's and the patent's, where the files are.
+    """
     tips = s["tips"]
-    print(result.message)
-    print(f"  fibers {s['counts']['fibers']:,}, nodes {s['counts']['nodes']:,}, "
-          f"iterations {s['solver']['iterations']}, residual {s['solver']['residual']:.2e}")
-    print(f"  mean tip at ({', '.join(f'{v * 100:.2f}' for v in tips['mean'])}) cm, "
-          f"spread {tips['spread'][0] * 100:.2f} x {tips['spread'][1] * 100:.2f} cm")
+    lines = [f"{s['status']}: {s['message']}",
+             f"  fibers {s['counts']['fibers']:,}, nodes {s['counts']['nodes']:,}, "
+             f"iterations {s['solver']['iterations']}, residual {s['solver']['residual']:.2e}",
+             f"  mean tip at ({', '.join(f'{v * 100:.2f}' for v in tips['mean'])}) cm, "
+             f"spread {tips['spread'][0] * 100:.2f} x {tips['spread'][1] * 100:.2f} cm"]
     if "mean_field_at_tracers" in s:
         ratio = s.get("electric_to_gravity")
-        print(f"  {s.get('tracers', 0):,} tracers, mean |E| {s['mean_field_at_tracers'] / 1e3:.2f} kV/m"
-              + (f", electric/gravity force {ratio:.3g}" if ratio is not None else "")
-              + f", {s['solver'].get('coulomb_evaluations', 0)} Coulomb evaluations")
+        lines.append(f"  mean |E| at the {s.get('tracers', 0):,} tracers {s['mean_field_at_tracers'] / 1e3:.1f} kV/m "
+                     "(the paper: 13 kV/m)" + (f"; electric/gravity force {ratio:.3g}" if ratio is not None else ""))
     for name, pr in s.get("probes", {}).items():
-        e = pr["field"]
-        print(f"  probe {name}: potential {pr['potential']:.4g} V, |E| {sum(v * v for v in e) ** 0.5 / 1e3:.3g} kV/m")
-    files = sorted(p.name for p in out.iterdir()) if out.is_dir() else []
-    print(f"  time {s['timings']['total']:.2f} s; files in {out}/: {', '.join(files)}")
-    return EXIT_OK if result.converged else EXIT_FAILED
+        e = sum(v * v for v in pr["field"]) ** 0.5
+        line = f"  probe {name}: |E| {e / 1e3:.3g} kV/m by the Coulomb sum"
+        if "fem" in pr:
+            e_fem = sum(v * v for v in pr["fem"]["field"]) ** 0.5
+            line += f", {e_fem / 1e3:.3g} kV/m by the FEM (they differ by {pr['fem_vs_coulomb']['field']:.1e})"
+        lines.append(line)
+    cmp = s.get("comparison", {})
+    if cmp.get("charge_factor"):
+        lo, hi = cmp["patent_fieldmeter_range"]
+        f_lo, f_hi = cmp["charge_factor"]
+        lines.append(f"  the patent's fieldmeter reads {lo / 1e3:.0f}-{hi / 1e3:.0f} kV/m at 12 cm: "
+                     f"{f_lo:.0f}-{f_hi:.0f}x this charge (at this shape)")
+    files = s.get("files") or (sorted(p.name for p in out.iterdir()) if out.is_dir() else [])
+    pictures = [f for f in files if f.endswith(".png")]
+    lines.append(f"  time {s['timings']['total']:.1f} s; {len(files)} files in {out}/"
+                 + (f"; pictures: {', '.join(pictures)}" if pictures else "")
+                 + " (docs/outputs.md)")
+    return lines
 
 
 def _cmd_fem(args: argparse.Namespace) -> int:

@@ -275,3 +275,39 @@ def test_the_memory_limit_names_the_keys_and_the_estimate(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "hair.count" in err and "GB" in err and "--max-memory" in err
     assert main(["check", str(p), "--max-memory", "lots"]) == 2
+
+
+@pytest.mark.parametrize("argv", [["-v", "-q", "check"], ["check", "-v", "-q"], ["-v", "check", "-q"]])
+def test_verbose_and_quiet_before_or_after_the_subcommand(argv):
+    from hairfield.cli import _parser
+
+    a = _parser().parse_args(argv)
+    assert a.verbose is True and a.quiet is True
+    b = _parser().parse_args(["check"])
+    assert b.verbose is False and b.quiet is False
+
+
+def test_help_has_examples_and_exit_codes(capsys):
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    out = capsys.readouterr().out
+    assert "examples:" in out and "tress_flyaway.toml" in out and "143 SIGTERM" in out
+
+
+def test_run_prints_the_field_beside_the_paper_and_the_patent(tmp_path):
+    from hairfield.cli import result_lines
+
+    s = {"status": "converged", "message": "torque residual 4e-08", "tracers": 29700,
+         "counts": {"fibers": 300, "nodes": 30300}, "solver": {"iterations": 6, "residual": 4e-8},
+         "tips": {"mean": [0, 0, -0.18], "spread": [0.007, 0.007]}, "mean_field_at_tracers": 21.3e3,
+         "electric_to_gravity": 0.011, "timings": {"total": 41.0},
+         "probes": {"fieldmeter": {"potential": -145.1, "field": [0.0, -958.1, -3.6],
+                                   "fem": {"potential": -145.06, "field": [0.0, -958.2, -3.7]},
+                                   "fem_vs_coulomb": {"potential": 1.3e-4, "field": 1.8e-4}}},
+         "comparison": {"patent_fieldmeter_range": [20e3, 120e3], "charge_factor": [20.87, 125.2]},
+         "files": ["fibers.png", "field_slice.png", "summary.json"]}
+    text = "\n".join(result_lines(s, tmp_path / "out"))
+    assert "mean |E| at the 29,700 tracers 21.3 kV/m (the paper: 13 kV/m)" in text
+    assert "0.958 kV/m by the Coulomb sum, 0.958 kV/m by the FEM (they differ by 1.8e-04)" in text
+    assert "20-120 kV/m at 12 cm: 21-125x this charge" in text
+    assert "pictures: fibers.png, field_slice.png" in text and str(tmp_path / "out") in text

@@ -53,28 +53,30 @@ def test_vti_round_trip(tmp_path):
     np.testing.assert_array_equal(back.spacing, fm.spacing)
     np.testing.assert_array_equal(back.potential, fm.potential)
     np.testing.assert_array_equal(back.field, fm.field)
-    text = p.read_text()
+    text = p.read_bytes()
     assert (
-        'type="ImageData"' in text
-        and 'WholeExtent="0 3 0 4 0 5"' in text
-        and 'Name="field_magnitude"' in text
+        b'type="ImageData"' in text
+        and b'WholeExtent="0 3 0 4 0 5"' in text
+        and b'Name="field_magnitude"' in text
+        and b'format="appended"' in text  # binary, one raw block
     )
 
 
 def test_vti_orders_points_x_fastest_as_vtk_expects(tmp_path):
-    import base64
+    import re
 
     shape = (3, 2, 2)
     pot = np.arange(12, dtype=float).reshape(shape)  # pot[i, j, k] = 4 i + 2 j + k
     fm = FieldMap(np.zeros(3), np.ones(3), shape, pot, np.zeros((*shape, 3)))
     p = tmp_path / "o.vti"
     write_vti(p, fm)
-    import xml.etree.ElementTree as ET
-
-    da = [d for d in ET.parse(p).getroot().iter("DataArray") if d.get("Name") == "potential"][0]
-    raw = base64.b64decode(da.text.strip())
-    flat = np.frombuffer(raw[8:], dtype="<f8")
-    # VTK point index = i + nx (j + ny k)
+    raw = p.read_bytes()
+    # read the raw appended block by hand: '_' then, per array, a UInt64 byte count and the data
+    offset = int(re.search(rb'Name="potential"[^>]*offset="(\d+)"', raw).group(1))
+    block = raw[raw.index(b'encoding="raw">_') + len(b'encoding="raw">_'):]
+    n = int(np.frombuffer(block[offset:offset + 8], dtype="<u8")[0])
+    flat = np.frombuffer(block[offset + 8:offset + 8 + n], dtype="<f8")
+    assert n == 12 * 8
     assert flat[1] == pot[1, 0, 0] and flat[3] == pot[0, 1, 0] and flat[6] == pot[0, 0, 1]
 
 

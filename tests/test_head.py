@@ -274,10 +274,17 @@ def test_distance_field_is_cached(tmp_path):
 def test_head_surface_written_for_paraview(tmp_path):
     h = hd.load("ellipsoid", resolution=16, cache_dir=tmp_path)
     p = h.write(tmp_path / "head.vtp")
-    text = p.read_text()
+    from hairfield.io.vtk import read_polydata
+
+    text = p.read_bytes()
     assert (
-        f'NumberOfPolys="{len(h.faces)}"' in text and f'NumberOfPoints="{len(h.vertices)}"' in text
+        f'NumberOfPolys="{len(h.faces)}"'.encode() in text and f'NumberOfPoints="{len(h.vertices)}"'.encode() in text
     )
+    back = read_polydata(p)  # the one VTK writer's round trip
+    np.testing.assert_array_equal(back["points"], h.vertices)
+    conn, offsets = back["polys"]
+    np.testing.assert_array_equal(conn.reshape(-1, 3), h.faces)
+    assert offsets[-1] == 3 * len(h.faces)
     q = meshio.read(h.write(tmp_path / "head.ply"))
     assert len(q.cells_dict["triangle"]) == len(h.faces)
 

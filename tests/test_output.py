@@ -209,3 +209,84 @@ def test_atomic_write_leaves_the_old_file_when_the_writer_fails(tmp_path):
     assert [x.name for x in tmp_path.iterdir()] == ["entry.npz"]
     atomic_write(p, lambda tmp: tmp.write_bytes(b"new"))
     assert p.read_bytes() == b"new" and [x.name for x in tmp_path.iterdir()] == ["entry.npz"]
+
+
+# --- the one VTK writer: binary, integers kept, no joined copy (issue 22) ---------------
+
+
+def test_vtp_is_binary_and_keeps_integer_arrays(tmp_path):
+    from hairfield.io.vtk import read_polydata
+
+    rng = np.random.default_rng(3)
+    fibers = [rng.normal(size=(n, 3)) for n in (4, 7)]
+    p = write_vtp(tmp_path / "f.vtp", fibers, {"fiber": np.repeat(np.arange(2, dtype=np.int32), [4, 7]),
+                                                "arc_length": [np.arange(4.0), np.arange(7.0)]},
+                  cell_data={"fiber": np.arange(2, dtype=np.int32)})
+    raw = p.read_bytes()
+    assert b'format="ascii"' not in raw and b'<AppendedData encoding="raw">_' in raw
+    assert b'Name="fiber" type="Int32"' in raw
+    d = read_polydata(p)
+    assert d["point_data"]["fiber"].dtype == np.int32
+    np.testing.assert_array_equal(d["point_data"]["fiber"], [0] * 4 + [1] * 7)
+    np.testing.assert_array_equal(d["cell_data"]["fiber"], [0, 1])
+    conn, offsets = d["lines"]
+    np.testing.assert_array_equal(offsets, [4, 11])
+    np.testing.assert_array_equal(d["points"], np.concatenate(fibers))
+
+
+def test_vtp_reader_reads_the_old_ascii_files(tmp_path):
+    p = tmp_path / "old.vtp"
+    p.write_text('<?xml version="1.0"?><VTKFile type="PolyData" version="1.0" byte_order="LittleEndian"><PolyData>'
+                 '<Piece NumberOfPoints="2" NumberOfLines="1"><PointData><DataArray type="Float64" Name="fiber" '
+                 'format="ascii">0 0</DataArray></PointData><Points><DataArray type="Float64" NumberOfComponents="3"'
+                 ' format="ascii">0 0 0 1 2 3</DataArray></Points><Lines><DataArray type="Int64" Name="connectivity"'
+                 ' format="ascii">0 1</DataArray><DataArray type="Int64" Name="offsets" format="ascii">2</DataArray>'
+                 '</Lines></Piece></PolyData></VTKFile>')
+    fibers, data = read_vtp(p)
+    np.testing.assert_array_equal(fibers[0], [[0, 0, 0], [1, 2, 3]])
+    np.testing.assert_array_equal(data["fiber"], [0, 0])
+
+
+def test_writing_many_fibers_makes_no_joined_copy_of_the_nodes(tmp_path):
+    import tracemalloc
+
+    nodes = np.random.default_rng(4).normal(size=(2000, 201, 3))
+    fibers = [nodes[f] for f in range(len(nodes))]  # views, as the run hands them over
+    fiber = np.repeat(np.arange(2000, dtype=np.int32), 201)
+    tracemalloc.start()
+    write_vtp(tmp_path / "big.vtp", fibers, {"fiber": fiber})
+    _, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    # measured 0.11 of the points (connectivity in 0.5 MB blocks, per-fiber views); a joined
+    # copy of the points alone would be 1.0, an int64 connectivity array 0.33
+    assert peak < 0.25 * nodes.nbytes, (peak, nodes.nbytes)
+    back, _ = read_vtp(tmp_path / "big.vtp")
+    np.testing.assert_array_equal(back[1234], nodes[1234])
+
+
+def test_npz_has_node_counts_and_documents_its_nan_padding(tmp_path):
+    nodes = np.full((2, 5, 3), np.nan)
+    nodes[0] = 1.0
+    nodes[1, :3] = 2.0
+    write_fibers_npz(tmp_path / "f.npz", nodes)
+    with np.load(tmp_path / "f.npz") as z:
+        assert z["node_counts"].tolist() == [5, 3] and z["node_counts"].dtype == np.int64
+    with pytest.raises(ValueError, match="node_counts"):
+        write_fibers_npz(tmp_path / "g.npz", nodes, node_counts=np.array([6, 3]))
+
+
+def test_surface_and_image_round_trip(tmp_path):
+    from hairfield.io.vtk import read_polydata, read_vti, write_surface_vtp, write_vti
+
+    v = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]])
+    f = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])
+    d = read_polydata(write_surface_vtp(tmp_path / "s.vtp", v, f))
+    np.testing.assert_array_equal(d["points"], v)
+    np.testing.assert_array_equal(d["polys"][0].reshape(-1, 3), f)
+    a = np.random.default_rng(5).normal(size=(3, 4, 5, 3))
+    r = read_vti(write_vti(tmp_path / "g.vti", origin=(1, 2, 3), spacing=(0.1, 0.2, 0.3), shape=(3, 4, 5),
+                           point_data={"e": a, "m": np.linalg.norm(a, axis=-1)}))
+    np.testing.assert_array_equal(r["point_data"]["e"], a)
+    np.testing.assert_array_equal(r["spacing"], [0.1, 0.2, 0.3])
+    with pytest.raises(ValueError, match="expected"):
+        write_vti(tmp_path / "h.vti", origin=(0, 0, 0), spacing=(1, 1, 1), shape=(3, 4, 4), point_data={"e": a})

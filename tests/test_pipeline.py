@@ -5,16 +5,49 @@ import hairfield
 from hairfield.pipeline.planning import plan
 
 
-def test_default_scene_plan_and_run_without_files():
-    p = plan(None)
+def test_the_uncharged_tress_runs_without_files():
+    from hairfield.scene import builtin_scene_path
+
+    p = plan(builtin_scene_path("tress"))
     assert p.sizes["fibers"] == 300 and p.sizes["segments per fiber"] == 100
     assert p.stage("equilibrium").runs and not p.stage("coulomb").runs and not p.stage("fem").runs
-    r = hairfield.run(None)
+    r = hairfield.run(builtin_scene_path("tress"))
     assert r.converged and r.out is None
     assert r.nodes.shape == (300, 101, 3)
     assert r.summary["solver"]["residual"] <= 1e-7
     # the tress hangs: every tip below its root, curls stretched by gravity beyond the rest height
     assert np.all(r.nodes[:, -1, 2] < r.nodes[:, 0, 2] - 0.1)
+    assert r.rest_nodes is None and r.tracers is None and r.fem is None
+
+
+def test_the_default_scene_is_the_charged_tress_with_the_fieldmeter_and_its_fem_check():
+    p = plan(None)
+    assert p.sizes["fibers"] == 300 and p.sizes["tracers"] == 29_700
+    for stage in ("coulomb", "probes", "field map", "fem"):
+        assert p.stage(stage).runs, stage
+    assert p.scene.probes[0].name == "fieldmeter" and p.scene.probes[0].from_surface == pytest.approx(0.12)
+    assert p.scene.charge.line_density == pytest.approx(-7.7e-4 * 3.33564e-10 / 1e-2, rel=1e-5)
+    files = p.stage("write").reason.split(", ")
+    assert {"fibers.png", "field_slice.png", "field.vti", "tracers.vtp", "fem/field.xdmf"} <= set(files)
+
+
+@pytest.mark.slow
+@pytest.mark.fem
+def test_the_default_run_shows_static_electricity(tmp_path):
+    r = hairfield.run(None, tmp_path / "out")
+    s = r.summary
+    assert r.converged
+    # the paper's 13 kV/m: ours 21 kV/m (docs/validation.md); the fieldmeter ~0.96 kV/m
+    assert 10e3 < s["mean_field_at_tracers"] < 40e3
+    fm = s["probes"]["fieldmeter"]
+    assert fm["fem_vs_coulomb"]["field"] < 1e-2
+    c = s["comparison"]
+    assert c["charge_factor"][0] == pytest.approx(20e3 / c["fieldmeter_field"])
+    assert 5 < c["charge_factor"][0] < 100
+    assert r.rest_nodes is not None and r.rest_nodes.shape == r.nodes.shape
+    assert r.fem is not None and r.tracers.positions.shape == (29_700, 3)
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == sorted({f.split("/")[0] for f in s["files"]})
+    assert s["files"] == plan(None).stage("write").reason.split(", ")
 
 
 def test_humidity_changes_the_shape():

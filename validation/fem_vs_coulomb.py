@@ -47,8 +47,9 @@ def tress_charges() -> tuple[np.ndarray, np.ndarray]:
     """Tracer positions (M, 3) and charges (M,) of the paper's tress."""
     from hairfield.pipeline.planning import resolve_scene
     from hairfield.pipeline.runner import run
+    from hairfield.scene import builtin_scene_path
 
-    sc = resolve_scene(None)
+    sc = resolve_scene(builtin_scene_path("tress"))  # the uncharged tress's hanging shape
     nodes = run(sc).nodes
     return tracers_of(sc, nodes, line_density=LINE_DENSITY)
 

@@ -9,19 +9,16 @@ the tracers; farther than its radius from every charge the map is the bare Coulo
 
 Files:
 
-- ``field.vti``: VTK ImageData (XML, base64-encoded binary data arrays), opened by
-  ParaView; point data ``potential`` (V), ``field`` (V/m, 3 components) and
-  ``field_magnitude`` (V/m). We write it ourselves (a few lines of XML) rather than
-  pull in a VTK dependency; `read_vti` reads it back for the round-trip test.
+- ``field.vti``: VTK ImageData (binary), written by the package's one VTK writer
+  (`hairfield.io.vtk`), opened by ParaView and pyvista; point data ``potential`` (V),
+  ``field`` (V/m, 3 components) and ``field_magnitude`` (V/m); `read_vti` reads it back.
 - ``field_slice.png``: the field magnitude (log scale) and potential contours on the
   mid-plane spanned by the two longest box axes (matplotlib).
 """
 
 from __future__ import annotations
 
-import base64
 import logging
-import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -198,84 +195,34 @@ def probe_values(
 
 
 # ----------------------------------------------------------------------------- VTI
-def _b64(a: FloatArray) -> str:
-    raw = np.ascontiguousarray(a, dtype="<f8").tobytes()
-    return base64.b64encode(np.uint64(len(raw)).tobytes() + raw).decode("ascii")
-
-
 def write_vti(path: Path, fmap: FieldMap) -> None:
-    """Write a field map as VTK ImageData (``.vti``) for ParaView.
+    """Write a field map as VTK ImageData (``.vti``, binary) for ParaView (`hairfield.io.vtk.write_vti`).
 
     Parameters
     ----------
     path : Path
         File to write.
     fmap : FieldMap
-        Point data ``potential``, ``field`` and ``field_magnitude``; VTK orders points
-        with x fastest, so the arrays are transposed from our C order (x slowest).
+        Point data ``potential`` (V), ``field`` (V/m, 3 components) and ``field_magnitude`` (V/m).
     """
-    nx, ny, nz = fmap.shape
-    root = ET.Element(
-        "VTKFile", type="ImageData", version="1.0", byte_order="LittleEndian", header_type="UInt64"
-    )
-    extent = f"0 {nx - 1} 0 {ny - 1} 0 {nz - 1}"
-    img = ET.SubElement(
-        root,
-        "ImageData",
-        WholeExtent=extent,
-        Origin=" ".join(f"{v:.17g}" for v in fmap.origin),
-        Spacing=" ".join(f"{v:.17g}" for v in fmap.spacing),
-    )
-    piece = ET.SubElement(img, "Piece", Extent=extent)
-    pd = ET.SubElement(piece, "PointData", Scalars="potential", Vectors="field")
-    arrays = {
-        "potential": (fmap.potential.transpose(2, 1, 0), 1),
-        "field": (fmap.field.transpose(2, 1, 0, 3), 3),
-        "field_magnitude": (np.linalg.norm(fmap.field, axis=-1).transpose(2, 1, 0), 1),
-    }
-    for name, (a, ncomp) in arrays.items():
-        da = ET.SubElement(
-            pd,
-            "DataArray",
-            type="Float64",
-            Name=name,
-            NumberOfComponents=str(ncomp),
-            format="binary",
-        )
-        da.text = _b64(a)
-    ET.ElementTree(root).write(path, xml_declaration=True, encoding="utf-8")
+    from hairfield.io.vtk import write_vti as _write
+
+    _write(path, origin=fmap.origin, spacing=fmap.spacing, shape=fmap.shape, scalars="potential", vectors="field",
+           point_data={"potential": fmap.potential, "field": fmap.field,
+                       "field_magnitude": np.linalg.norm(fmap.field, axis=-1)})
 
 
 def read_vti(path: Path) -> FieldMap:
     """Read a ``.vti`` written by `write_vti` back into a FieldMap."""
-    root = ET.parse(path).getroot()
-    img = root.find("ImageData")
-    piece = root.find("ImageData/Piece")
-    if img is None or piece is None or root.get("type") != "ImageData":
-        raise ValueError(f"{path}: not a VTK ImageData file")
-    ext = [int(v) for v in img.get("WholeExtent", "").split()]
-    shape = (ext[1] - ext[0] + 1, ext[3] - ext[2] + 1, ext[5] - ext[4] + 1)
-    origin = np.array(img.get("Origin", "0 0 0").split(), dtype=np.float64)
-    spacing = np.array(img.get("Spacing", "1 1 1").split(), dtype=np.float64)
-    data: dict[str, FloatArray] = {}
-    for da in piece.findall("PointData/DataArray"):
-        raw = base64.b64decode((da.text or "").strip())
-        nbytes = int(np.frombuffer(raw[:8], dtype="<u8")[0])
-        flat = np.frombuffer(raw[8 : 8 + nbytes], dtype="<f8")
-        ncomp = int(da.get("NumberOfComponents", "1"))
-        a = (
-            flat.reshape(shape[2], shape[1], shape[0], ncomp)
-            if ncomp > 1
-            else flat.reshape(shape[2], shape[1], shape[0])
-        )
-        data[da.get("Name", "")] = a.transpose(2, 1, 0, 3) if ncomp > 1 else a.transpose(2, 1, 0)
-    return FieldMap(
-        origin,
-        spacing,
-        shape,
-        np.ascontiguousarray(data["potential"]),
-        np.ascontiguousarray(data["field"]),
-    )
+    from hairfield.io.vtk import read_vti as _read
+
+    d = _read(path)
+    pd = d["point_data"]
+    if "potential" not in pd or "field" not in pd:
+        raise ValueError(f"{path}: no potential and field arrays")
+    return FieldMap(d["origin"], d["spacing"], tuple(d["shape"]),
+                    np.ascontiguousarray(pd["potential"], dtype=np.float64),
+                    np.ascontiguousarray(pd["field"], dtype=np.float64))
 
 
 __all__ = [

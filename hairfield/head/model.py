@@ -1203,31 +1203,13 @@ class HeadModel:
         """Write the surface for ParaView (format from the suffix: .vtp, .stl, .ply, ...)."""
         path = Path(path)
         if path.suffix == ".vtp":
-            _write_surface_vtp(path, self.vertices, self.faces)
+            from hairfield.io.vtk import write_surface_vtp  # the package's one VTK writer
+
+            write_surface_vtp(path, self.vertices, self.faces)
         else:
             meshio = require("meshio")
             meshio.write(path, meshio.Mesh(self.vertices, [("triangle", self.faces)]))
         return path
-
-
-def _write_surface_vtp(path: Path, vertices: FloatArray, faces: IntArray) -> None:
-    """Write a triangle surface as VTK XML PolyData (ASCII, no dependencies)."""
-    nv, nt = len(vertices), len(faces)
-    pts = " ".join(f"{x:.9g}" for x in vertices.ravel())
-    conn = " ".join(str(int(i)) for i in faces.ravel())
-    offs = " ".join(str(3 * (i + 1)) for i in range(nt))
-    text = (
-        '<?xml version="1.0"?>\n'
-        '<VTKFile type="PolyData" version="0.1" byte_order="LittleEndian">\n<PolyData>\n'
-        f'<Piece NumberOfPoints="{nv}" NumberOfVerts="0" NumberOfLines="0" NumberOfStrips="0" '
-        f'NumberOfPolys="{nt}">\n'
-        '<Points><DataArray type="Float64" NumberOfComponents="3" format="ascii">'
-        f"{pts}</DataArray></Points>\n"
-        f'<Polys><DataArray type="Int64" Name="connectivity" format="ascii">{conn}</DataArray>\n'
-        f'<DataArray type="Int64" Name="offsets" format="ascii">{offs}</DataArray></Polys>\n'
-        "</Piece>\n</PolyData>\n</VTKFile>\n"
-    )
-    path.write_text(text, encoding="ascii")
 
 
 def load(

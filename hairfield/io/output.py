@@ -1,13 +1,12 @@
-"""Output files: ``summary.json``, ``fibers.npz`` and ``fibers.vtp`` (ParaView).
+"""Output files: ``summary.json``, ``fibers.npz`` and the staged output folder.
+
+Every file a run writes, with its arrays (shape, dtype, units), is docs/outputs.md; the
+VTK files are `hairfield.io.vtk`'s.
 
 Files are written into a hidden folder next to the output folder, which replaces the
 output folder as a whole (by rename) only when every file is complete, so a failed run
 leaves nothing half-written and a new run never leaves an old run's files behind.
 
-We write VTP (VTK XML PolyData) ourselves: meshio stores polylines as separate
-two-node line cells, whereas one POLYLINE cell per fiber keeps a fiber one object in
-ParaView (colour by ``fiber``, ``arc_length``, field magnitudes). The format is plain
-XML with ASCII data arrays, and `read_vtp` reads it back for the round-trip test.
 """
 
 from __future__ import annotations
@@ -66,9 +65,21 @@ def write_summary(path: Path, summary: Mapping[str, Any]) -> None:
     Path(path).write_text(json.dumps(_jsonable(summary), indent=2, allow_nan=False) + "\n", encoding="utf-8")
 
 
-def write_fibers_npz(path: Path, nodes: FloatArray, **extra: Any) -> None:
-    """Write ``fibers.npz`` with ``nodes`` (F, n+1, 3) in metres, node 0 at the root."""
+def write_fibers_npz(path: Path, nodes: FloatArray, *, node_counts: NDArray[np.int64] | None = None,
+                     **extra: Any) -> None:
+    """Write ``fibers.npz``: ``nodes`` (F, n+1, 3) float64 m, node 0 at the root, and ``node_counts``.
+
+    Fibers of different lengths are padded with NaN after their last node:
+    ``nodes[f, :node_counts[f]]`` is fiber f. `node_counts` (F,) int64 defaults to the
+    rows without NaN. `extra` arrays are stored as given (``fiber_residual``, ``rest_nodes``).
+    """
     nodes = np.asarray(nodes, dtype=np.float64)
     if nodes.ndim != 3 or nodes.shape[2] != 3:
         raise ValueError(f"nodes has shape {nodes.shape}; expected (F, n+1, 3)")
-    np.savez_compressed(path, nodes=nodes, **extra)
+    if node_counts is None:
+        node_counts = np.isfinite(nodes).all(axis=2).sum(axis=1)
+    counts = np.asarray(node_counts, dtype=np.int64)
+    if counts.shape != (nodes.shape[0],) or np.any(counts > nodes.shape[1]) or np.any(counts < 0):
+        raise ValueError(f"node_counts has shape {counts.shape} or values beyond {nodes.shape[1]}; "
+                         f"expected ({nodes.shape[0]},) counts of at most {nodes.shape[1]}")
+    np.savez_compressed(path, nodes=nodes, node_counts=counts, **extra)

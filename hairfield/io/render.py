@@ -1,14 +1,21 @@
-"""Pictures of fibers (PNG, matplotlib): two orthographic views from a fixed camera.
+"""Pictures of a run (PNG, matplotlib): the fibers coloured by |E|, and the field slice.
 
-Fixed views (front: x-z, side: y-z, for a z-up scene) make runs comparable at a glance,
-as the paper's Fig. 4. matplotlib is imported only here.
+`render_fibers` draws fixed orthographic views, so runs compare at a glance as the paper's
+Fig. 4: front (x-z, camera at -y), side (y-z, camera at +x) and from below (x-y, camera
+at -z looking up at the tips, so x runs right to left), each cropped to the hair (and the
+head, drawn as a grey silhouette, where there is one), line segments drawn far to near.
+A charged run colours every segment by |E| (log colour scale, kV/m) and, when the run
+has it, draws the uncharged rest state in the first panel. `render_slice` draws |E| (log
+scale) and potential contours on a plane of the field map, with the tracers near it and
+the probes. matplotlib is imported only here.
 """
 
 from __future__ import annotations
 
 import logging
+from collections.abc import Mapping
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -19,11 +26,36 @@ if TYPE_CHECKING:
     from hairfield.coulomb.fieldmap import FieldMap
 
 FloatArray = NDArray[np.float64]
-
-
-
 log = logging.getLogger(__name__)
 
+#: (u axis, v axis, depth axis, depth sign: +1 when the camera is on the + side, title)
+VIEWS = {
+    "front": (0, 2, 1, -1, "front (x-z)"),
+    "side": (1, 2, 0, +1, "side (y-z)"),
+    "below": (0, 1, 2, -1, "from below (x-y), tips"),
+}
+HAIR_COLOUR = "#7a4a24"
+REST_COLOUR = "0.55"
+
+
+def _segments(nodes: FloatArray, values: FloatArray | None) -> tuple[FloatArray, FloatArray | None]:
+    """Line segments (S, 2, 3) of the fibers (F, n+1, 3), NaN padding dropped, and a value per segment."""
+    a, b = nodes[:, :-1], nodes[:, 1:]
+    ok = np.isfinite(a).all(axis=2) & np.isfinite(b).all(axis=2)
+    seg = np.stack([a[ok], b[ok]], axis=1)
+    val = None
+    if values is not None:
+        v = 0.5 * (values[:, :-1] + values[:, 1:])
+        val = v[ok]
+    return seg, val
+
+
+def _box(parts: list[FloatArray]) -> tuple[FloatArray, FloatArray]:
+    pts = np.concatenate([p.reshape(-1, 3) for p in parts])
+    pts = pts[np.isfinite(pts).all(axis=1)]
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    pad = 0.04 * float(np.max(hi - lo) or 1.0)
+    return lo - pad, hi + pad
 
 
 def render_fibers(
@@ -31,11 +63,15 @@ def render_fibers(
     nodes: FloatArray,
     *,
     title: str = "",
-    color: FloatArray | None = None,
+    values: FloatArray | None = None,
+    rest_nodes: FloatArray | None = None,
+    head: tuple[FloatArray, NDArray[np.int64]] | None = None,
     limits: tuple[FloatArray, FloatArray] | None = None,
     max_fibers: int = 3000,
+    max_segments: int = 40000,
+    color: FloatArray | None = None,
 ) -> None:
-    """Write a PNG with front (x-z) and side (y-z) views of the fibers.
+    """Write a PNG of the fibers: front, side and from-below views.
 
     Parameters
     ----------
@@ -44,63 +80,161 @@ def render_fibers(
     nodes : (F, n+1, 3) float64
         Node positions, m (NaN padding allowed).
     title : str
-        Figure title.
-    color : (F,) float64, optional
-        A scalar per fiber for the colour map (default: the fiber index).
+        Figure title (the run puts the charge, humidity and mean |E| here).
+    values : (F, n+1) float64, optional
+        |E| per node, V/m: segments coloured on a log scale with a colour bar in kV/m.
+        Without it the fibers are drawn in one hair colour.
+    rest_nodes : (F, n+1, 3) float64, optional
+        The uncharged rest state, drawn (grey) in its own front view before the others.
+    head : (vertices (V, 3) m, faces (T, 3)), optional
+        The head surface, drawn as a grey silhouette behind the hair.
     limits : ((3,), (3,)), optional
-        Fixed lower and upper corners of the view box, m.
+        Fixed lower and upper corners of the view box, m (default: the hair, rest state
+        and head, cropped with a 4 % margin).
     max_fibers : int
         At most this many fibers are drawn (evenly subsampled).
+    max_segments : int
+        At most about this many line segments per view (every k-th node kept).
+    color : (F,) float64, optional
+        A scalar per fiber instead of `values` (drawn with viridis, no colour bar).
     """
     mpl = require("matplotlib")
     mpl.use("Agg")
     import matplotlib.pyplot as plt
-    from matplotlib.collections import LineCollection
+    from matplotlib.collections import LineCollection, PolyCollection
+    from matplotlib.colors import LogNorm, Normalize
 
     nodes = np.asarray(nodes, dtype=np.float64)
     nf = nodes.shape[0]
     idx = np.linspace(0, nf - 1, min(nf, max_fibers)).astype(int) if nf else np.zeros(0, int)
-    c = np.asarray(color, dtype=float)[idx] if color is not None else idx.astype(float)
+    # at most `max_segments` coloured segments per view: every `stride`-th node (and its value)
+    stride = max(1, int(np.ceil(len(idx) * max(nodes.shape[1] - 1, 1) / max_segments)))
+    keep = np.unique(np.r_[np.arange(0, nodes.shape[1], stride), nodes.shape[1] - 1])
+    sub = nodes[idx][:, keep]
+    vals = None if values is None else np.asarray(values, dtype=np.float64)[idx][:, keep]
+    if color is not None and vals is None:
+        vals = np.repeat(np.asarray(color, dtype=float)[idx][:, None], nodes.shape[1], axis=1)
+    seg, sval = _segments(sub, vals)
+    rest = None if rest_nodes is None else np.asarray(rest_nodes, dtype=np.float64)[idx]
     if limits is None:
-        finite = nodes[np.isfinite(nodes).all(axis=2)]
-        lo, hi = finite.min(axis=0), finite.max(axis=0)
-        pad = 0.05 * float(np.max(hi - lo) or 1.0)
-        lo, hi = lo - pad, hi + pad
+        parts = [sub] + ([rest] if rest is not None else [])
+        if head is not None:  # the head, cropped to the height of the hair
+            hv = np.asarray(head[0])
+            parts.append(hv[hv[:, 2] >= np.nanmin(sub[..., 2]) - 0.02])
+        lo, hi = _box(parts)
     else:
         lo, hi = (np.asarray(v, dtype=float) for v in limits)
-    fig, axes = plt.subplots(1, 2, figsize=(10, 6), constrained_layout=True)
-    for ax, (i, j, name) in zip(axes, [(0, 2, "front (x-z)"), (1, 2, "side (y-z)")], strict=True):
-        segs = [nodes[f][:, [i, j]] * 100 for f in idx]
-        lc = LineCollection(segs, array=c, cmap="viridis", linewidths=0.6, alpha=0.8)
+    norm: Any = None
+    cmap = "viridis"
+    if sval is not None and values is not None:
+        pos = sval[np.isfinite(sval) & (sval > 0)] / 1e3
+        vmin, vmax = (np.percentile(pos, [1, 99.5]) if pos.size else (1.0, 10.0))
+        norm = LogNorm(vmin=max(vmin, vmax * 1e-4), vmax=max(vmax, vmin * 1.01))
+        cmap = "plasma"
+    elif sval is not None:
+        norm = Normalize(vmin=float(np.nanmin(sval)), vmax=float(np.nanmax(sval)) or 1.0)
+
+    panels = ([("rest", "front")] if rest is not None else []) + [("run", "front"), ("run", "side"),
+                                                                       ("run", "below")]
+    # panels placed by hand, in inches: every view at its true aspect, the tall ones (a
+    # hanging tress) at the full height, the view from below at most 2.6 in wide
+    hp, left, gap, bottom, top = 5.0, 0.75, 0.25, 0.6, 0.75
+    sizes = []
+    for _, v in panels:
+        du, dv = hi[VIEWS[v][0]] - lo[VIEWS[v][0]], hi[VIEWS[v][1]] - lo[VIEWS[v][1]]
+        w = min(hp * du / dv, 2.6 if v == "below" else 3.0 * hp)
+        sizes.append((w, min(w * dv / du, hp)))
+    cbar = 1.3 if values is not None else 0.2
+    width = sum(left + w + gap for w, _ in sizes) + cbar
+    height = hp + bottom + top
+    fig = plt.figure(figsize=(width, height))
+    axes = []
+    x = 0.0
+    for w, h in sizes:
+        x += left
+        axes.append(fig.add_axes((x / width, (bottom + 0.5 * (hp - h)) / height, w / width, h / height)))
+        x += w + gap
+    mappable = None
+    for ax, (which, view) in zip(axes, panels, strict=True):
+        i, j, d, sign, name = VIEWS[view]
+        if head is not None:
+            hv, hf = np.asarray(head[0]), np.asarray(head[1])
+            tri = hv[hf][:, :, [i, j]] * 100
+            ax.add_collection(PolyCollection(list(tri), facecolors="0.85", edgecolors="none", zorder=0))
+        if which == "rest":
+            assert rest is not None  # one grey polyline per fiber
+            rest_lines = [f[np.isfinite(f).all(axis=1)][:, [i, j]] * 100 for f in rest]
+            lc = LineCollection(rest_lines, colors=REST_COLOUR, linewidths=0.5, alpha=0.8, zorder=1)
+        else:
+            order = np.argsort(sign * seg[:, :, d].mean(axis=1))  # far to near
+            lines = list(seg[order][:, :, [i, j]] * 100)
+            if sval is not None:
+                c = sval[order] / (1e3 if values is not None else 1.0)
+                lc = LineCollection(lines, array=c, cmap=cmap, norm=norm, linewidths=0.6, zorder=1)
+                mappable = lc
+            else:
+                lc = LineCollection(lines, colors=HAIR_COLOUR, linewidths=0.5, alpha=0.8, zorder=1)
         ax.add_collection(lc)
         ax.set_xlim(lo[i] * 100, hi[i] * 100)
         ax.set_ylim(lo[j] * 100, hi[j] * 100)
-        ax.set_aspect("equal")
+        if view == "below":
+            ax.invert_xaxis()  # seen from below, +x is to the left
+        ax.set_aspect("equal", adjustable="datalim" if view == "below" else "box")
         ax.set_xlabel("xyz"[i] + " (cm)")
         ax.set_ylabel("xyz"[j] + " (cm)")
-        ax.set_title(name)
-        if nf:
-            ax.plot(nodes[idx, 0, i] * 100, nodes[idx, 0, j] * 100, "k.", ms=1.5)
+        ax.set_title(("uncharged rest state, " if which == "rest" else "") + name, fontsize=10)
+    if mappable is not None and values is not None:
+        cax = fig.add_axes(((x + 0.1) / width, (bottom + 0.1 * hp) / height, 0.18 / width, 0.8 * hp / height))
+        fig.colorbar(mappable, cax=cax, label="|E| at the fibers (kV/m, log scale)")
     if title:
-        fig.suptitle(title)
+        fig.suptitle(title, fontsize=10, wrap=True, y=1 - 0.15 / height, va="top")
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
 
-# ----------------------------------------------------------------------------- PNG
+# ----------------------------------------------------------------------------- field slice
+def slice_plane(fmap: FieldMap, probes: Mapping[str, FloatArray] | None = None) -> tuple[int, int]:
+    """The slice's normal axis and grid index.
+
+    Without probes: the mid-plane spanned by the two longest box axes. With probes: the
+    plane through the longest box axis and the direction to the first probe (a tress
+    along z with a fieldmeter along +y gives the y-z plane), at the probe.
+    """
+    ext = fmap.spacing * (np.array(fmap.shape) - 1)
+    if not probes:
+        normal = int(np.argmin(ext))
+        return normal, fmap.shape[normal] // 2
+    p = np.asarray(next(iter(probes.values())), dtype=float)
+    centre = np.asarray(fmap.origin) + 0.5 * ext
+    longest = int(np.argmax(ext))
+    others = [a for a in range(3) if a != longest]
+    off = np.abs(p - centre)
+    towards = max(others, key=lambda a: off[a])
+    normal = next(a for a in others if a != towards)
+    k = int(np.clip(round((p[normal] - fmap.origin[normal]) / fmap.spacing[normal]), 0, fmap.shape[normal] - 1))
+    return normal, k
+
+
 def render_slice(
-    path: Path, fmap: FieldMap, *, charges_at: FloatArray | None = None, title: str = ""
+    path: Path,
+    fmap: FieldMap,
+    *,
+    charges_at: FloatArray | None = None,
+    probes: Mapping[str, FloatArray] | None = None,
+    title: str = "",
 ) -> None:
-    """PNG of |E| (log scale) and potential contours on the grid's mid-plane.
+    """PNG of |E| (log scale, kV/m) and potential contours on a plane of the field map.
 
     Parameters
     ----------
     path : Path
         PNG file to write.
     fmap : FieldMap
-        The map; the plane is spanned by the two longest box axes.
+        The map; the plane is chosen by `slice_plane`.
     charges_at : (N, 3) float64, optional
         Charge positions, drawn as dots within half a grid cell of the plane.
+    probes : mapping name -> (3,) float64, optional
+        Probe points, m: drawn and labelled; the plane passes through the first.
     title : str
         Figure title.
     """
@@ -109,30 +243,42 @@ def render_slice(
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.colors import LogNorm
 
-    ext = fmap.spacing * (np.array(fmap.shape) - 1)
-    normal = int(np.argmin(ext))
+    normal, k = slice_plane(fmap, probes)
     u, v = [i for i in range(3) if i != normal]
-    k = fmap.shape[normal] // 2
-    mag = np.take(np.linalg.norm(fmap.field, axis=-1), k, axis=normal)
+    ext = fmap.spacing * (np.array(fmap.shape) - 1)
+    mag = np.take(np.linalg.norm(fmap.field, axis=-1), k, axis=normal) / 1e3
     pot = np.take(fmap.potential, k, axis=normal)
     ax_u, ax_v = fmap.axes()[u], fmap.axes()[v]
     names = "xyz"
-    fig, ax = plt.subplots(figsize=(5, 8) if ext[v] > ext[u] else (8, 5), dpi=110)
-    im = ax.pcolormesh(
-        ax_u * 100, ax_v * 100, np.log10(np.maximum(mag, 1e-30)).T, shading="auto", cmap="magma"
-    )
-    fig.colorbar(im, ax=ax, label="log10 |E| (V/m)")
+    aspect = ext[u] / ext[v] if ext[v] > 0 else 1.0
+    h = 7.0
+    fig, ax = plt.subplots(figsize=(min(max(h * aspect + 2.0, 4.5), 14), h), dpi=110, constrained_layout=True)
+    pos = mag[mag > 0]
+    lo_, hi_ = (np.percentile(pos, [0.5, 99.8]) if pos.size else (1e-3, 1.0))
+    im = ax.pcolormesh(ax_u * 100, ax_v * 100, np.maximum(mag, lo_).T, shading="auto", cmap="magma",
+                       norm=LogNorm(vmin=lo_, vmax=max(hi_, lo_ * 1.01)))
+    fig.colorbar(im, ax=ax, label="|E| (kV/m, log scale)", shrink=0.9)
     if np.ptp(pot) > 0:
-        ax.contour(ax_u * 100, ax_v * 100, pot.T, levels=12, colors="w", linewidths=0.5)
+        cs = ax.contour(ax_u * 100, ax_v * 100, pot.T, levels=10, colors="w", linewidths=0.5, alpha=0.7)
+        ax.clabel(cs, fontsize=6, fmt="%.0f V")
+    plane = fmap.axes()[normal][k]
     if charges_at is not None:
-        plane = fmap.axes()[normal][k]
         near = np.abs(charges_at[:, normal] - plane) <= 0.5 * fmap.spacing[normal]
-        ax.plot(charges_at[near, u] * 100, charges_at[near, v] * 100, ".", color="c", ms=1)
+        ax.plot(charges_at[near, u] * 100, charges_at[near, v] * 100, ".", color="c", ms=0.6, alpha=0.35,
+                label="tracers near the plane")
+    for name, p in (probes or {}).items():
+        p = np.asarray(p, dtype=float)
+        ax.plot(p[u] * 100, p[v] * 100, "o", mfc="none", mec="lime", ms=9, mew=1.5)
+        ax.annotate(name, (p[u] * 100, p[v] * 100), xytext=(-8, 10), textcoords="offset points", color="lime",
+                    fontsize=8, ha="right")
     ax.set_xlabel(f"{names[u]} (cm)")
     ax.set_ylabel(f"{names[v]} (cm)")
     ax.set_aspect("equal")
-    ax.set_title(title or f"field map, {names[normal]} = {fmap.axes()[normal][k] * 100:.2f} cm")
-    fig.tight_layout()
+    ax.set_xlim(ax_u[0] * 100, ax_u[-1] * 100)
+    ax.set_ylim(ax_v[0] * 100, ax_v[-1] * 100)
+    where = f"Coulomb field on the plane {names[normal]} = {plane * 100:.2f} cm"
+    ax.set_title(f"{title}\n{where}" if title else where, fontsize=9)
     fig.savefig(path)
     plt.close(fig)

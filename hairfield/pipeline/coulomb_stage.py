@@ -41,6 +41,10 @@ class CoulombStage:
         The grid, when ``[output] grid`` asks for one.
     seconds : dict
         Wall time per part, s.
+    fiber : (M,) int64
+        The fiber each tracer belongs to.
+    arc_length : (M,) float64
+        The tracer's arc length from its fiber's root, m.
     """
 
     positions: FloatArray
@@ -51,6 +55,8 @@ class CoulombStage:
     probes: dict[str, dict[str, Any]]
     fmap: FieldMap | None
     seconds: dict[str, float]
+    fiber: NDArray[np.int64]
+    arc_length: FloatArray
 
     def summary(self) -> dict[str, Any]:
         """Return the figures ``summary.json`` gains for a charged scene."""
@@ -116,20 +122,37 @@ def coulomb_stage(scene: Any, system: Any, nodes: FloatArray, *, reuse: dict[str
         t = time.perf_counter()
         fmap = field_map(x, tm.charges, resolution=grid.resolution, padding=grid.padding, **opts)
         sec["field_map"] = time.perf_counter() - t
-    return CoulombStage(x, tm.charges, pot, e, str(info["method"]), probes, fmap, sec)
+    return CoulombStage(x, tm.charges, pot, e, str(info["method"]), probes, fmap, sec,
+                        fiber=np.asarray(tm.fiber, dtype=np.int64), arc_length=np.asarray(tm.arc_length, dtype=float))
 
 
-def write_coulomb_files(out: Path, stage: CoulombStage, *, png: bool = True) -> None:
-    """Write ``tracers.npz`` and, with a grid, ``field.vti`` and ``field_slice.png`` into `out`."""
+def write_coulomb_files(out: Path, stage: CoulombStage, *, png: bool = True, vtp: bool = True,
+                        title: str = "") -> None:
+    """Write ``tracers.npz``, ``tracers.vtp`` and, with a grid, ``field.vti`` and ``field_slice.png``.
+
+    The contract of these files is docs/outputs.md.
+    """
+    from hairfield.io.vtk import write_points_vtp
+
     out = Path(out)
+    mag = np.linalg.norm(stage.field, axis=1)
     np.savez_compressed(
         out / "tracers.npz",
         positions=stage.positions,
         charges=stage.charges,
         potential=stage.potential,
         field=stage.field,
+        fiber=stage.fiber,
+        arc_length=stage.arc_length,
     )
+    if vtp:
+        write_points_vtp(out / "tracers.vtp", stage.positions, {
+            "fiber": stage.fiber.astype(np.int32), "arc_length": stage.arc_length, "charge": stage.charges,
+            "potential": stage.potential, "field": stage.field, "E_magnitude": mag})
     if stage.fmap is not None:
         write_vti(out / "field.vti", stage.fmap)
         if png:
-            render_slice(out / "field_slice.png", stage.fmap, charges_at=stage.positions)
+            probes = {f"{n}: |E| {np.linalg.norm(p['field']) / 1e3:.3g} kV/m": np.asarray(p["position"])
+                      for n, p in stage.probes.items()}
+            render_slice(out / "field_slice.png", stage.fmap, charges_at=stage.positions, probes=probes,
+                         title=title)

@@ -199,11 +199,48 @@ def check_memory(p: Plan, limit: float | None = None) -> None:
                      "available (machine memory, or --max-memory); make these smaller")
 
 
+#: the built-in scene of ``hairfield run`` with no SCENE (and ``make demo``): the paper's charged
+#: curly tress, the patent's fieldmeter probe 12 cm from it, its FEM cross-check and a field map
+DEFAULT_SCENE = "tress_charged"
+
+
 def resolve_scene(scene: Any = None) -> Scene:
-    """A Scene from None (the built-in default), a path, a mapping or a Scene."""
+    """A Scene from None (the built-in default, `DEFAULT_SCENE`), a path, a mapping or a Scene."""
     if scene is None:
-        return load_scene(builtin_scene_path("tress"))
+        return load_scene(builtin_scene_path(DEFAULT_SCENE))
     return load_scene(scene)
+
+
+def output_files(sc: Scene, *, head: bool = False, fem: bool = False, fem_vtx: bool = True) -> list[str]:
+    """The files a run of `sc` writes, relative to its output folder (docs/outputs.md).
+
+    `head`, `fem`: those stages run (``head.vtp``, ``fem/``); `fem_vtx`: DOLFINx has ADIOS2 (the FEM's
+    ``potential.bp`` at degree > 1). ``hairfield check`` lists these; the runner records
+    the files it wrote in ``summary.json`` ``files``, and a test holds the two equal.
+    """
+    files = ["summary.json", "fibers.npz"]
+    o = sc.output
+    if o.vtp:
+        files.append("fibers.vtp")
+        if head:
+            files.append("head.vtp")
+    if o.png:
+        files.append("fibers.png")
+    if sc.charged:
+        files.append("tracers.npz")
+        if o.vtp:
+            files.append("tracers.vtp")
+        if o.grid is not None:
+            files.append("field.vti")
+            if o.png:
+                files.append("field_slice.png")
+    if fem and sc.fem is not None:
+        files += ["fem/potential.xdmf", "fem/potential.h5", "fem/field.xdmf", "fem/field.h5"]
+        if fem_vtx and sc.fem.degree > 1:
+            files.append("fem/potential.bp")
+        if sc.fem.plane is not None:
+            files.append("fem/plane.npz")
+    return sorted(files)
 
 
 #: the caps of generated hair (scene.Hair.count, scene.Hair.segments), which groom files obey too
@@ -309,8 +346,9 @@ def plan(scene: Any = None, *, max_memory: float | None = None) -> Plan:
     from hairfield.pipeline.fem_stage import plan_stage as _fem_plan  # numpy only: no gmsh, no DOLFINx
 
     stages.append(Stage("fem", *_fem_plan(sc)))
-    stages.append(Stage("write", True, "summary.json, fibers.npz" + (", fibers.vtp" if sc.output.vtp else "")
-                        + (", fibers.png" if sc.output.png else ""), 0.01 * fibers * segs / 3e4))
+    runs = {s.name for s in stages if s.runs}
+    stages.append(Stage("write", True, ", ".join(output_files(sc, head="head" in runs, fem="fem" in runs)),
+                        0.01 * fibers * segs / 3e4))
     p = Plan(sc, mat, tuple(_with_memory(stages, sc, sizes)), sizes, tuple(notes))
     check_memory(p, max_memory)
     return p

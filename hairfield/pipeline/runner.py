@@ -29,6 +29,18 @@ from hairfield.version import __version__
 log = logging.getLogger(__name__)
 FloatArray = NDArray[np.float64]
 
+#: version of the summary.json layout (docs/outputs.md); bumped when a key changes meaning or goes
+SCHEMA_VERSION = 2
+#: the units of summary.json's quantities (SI throughout), written into its ``units`` block
+SUMMARY_UNITS = {
+    "length": "m", "position": "m", "field": "V/m", "potential": "V", "charge": "C", "line_density": "C/m",
+    "energy": "J", "time": "s", "modulus": "Pa", "density": "kg/m^3", "linear_mass": "kg/m",
+    "stiffness": "N m^2", "humidity": "1 (fraction)", "temperature": "K", "gravity": "m/s^2",
+}
+#: the paper's mean |E| at the tracers for its tress (Sobottka & Weber 2006, Sec. 4), V/m
+PAPER_MEAN_FIELD = 13e3
+#: the patent's fieldmeter readings, 12 cm from combed tresses (cited by the paper), V/m
+PATENT_FIELDMETER_RANGE = (20e3, 120e3)
 
 
 @dataclass
@@ -52,7 +64,16 @@ class RunResult:
         Seconds per stage.
     theta : (J, 3) float64 or None
         The equilibrium's joint rotation vectors (exponential map), the state a solver
-        can restart from (for example a polish with exact forces).
+        can restart from (``run(scene, theta0=result.theta)``, a polish with exact forces).
+    rest_nodes : (F, n+1, 3) float64 or None
+        The uncharged equilibrium a charged run started from (split/auto coupling), m.
+    tracers : CoulombStage or None
+        Tracer positions, charges, potential and field of a charged run
+        (`hairfield.pipeline.coulomb_stage.CoulombStage`).
+    probes : dict
+        The probe entries of ``summary.json`` (Coulomb, FEM, their difference).
+    fem : FemStageResult or None
+        The FEM solve, when the scene has ``[fem]``.
     """
 
     converged: bool
@@ -63,6 +84,10 @@ class RunResult:
     out: Path | None = None
     timings: dict[str, float] = field(default_factory=dict)
     theta: FloatArray | None = None
+    rest_nodes: FloatArray | None = None
+    tracers: Any = None
+    probes: dict[str, Any] = field(default_factory=dict)
+    fem: Any = None
 
     def __getitem__(self, key: str) -> Any:
         return self.summary[key]
@@ -120,10 +145,12 @@ def run(
     Parameters
     ----------
     scene : path, mapping, Scene or None
-        None runs the built-in default (the paper's curly tress, 300 fibers, 65 % RH).
+        None runs the built-in default (``tress_charged``: the paper's charged curly tress,
+        300 fibers, 65 % RH, the fieldmeter probe and its FEM cross-check).
     out : path, optional
-        Output folder for ``summary.json``, ``fibers.npz``, ``fibers.vtp``, ``fibers.png``.
-        Nothing is written when None. Files appear only once all are complete.
+        Output folder; its files are docs/outputs.md (``summary.json``, ``fibers.npz``,
+        ``fibers.vtp``, ``fibers.png``, tracers, field map, ``fem/``). Nothing is written
+        when None. Files appear only once all are complete.
     progress : callable, optional
         ``progress(stage, done, total)`` on long stages.
     theta0 : (J, 3) float64, optional
@@ -166,8 +193,12 @@ def run(
     t = time.perf_counter()
     charged_result = None
     fem_correction: dict[str, Any] | None = None
+    rest_nodes: FloatArray | None = None
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ConvergenceWarning)
+        if sc.charged and theta0 is None and sc.solver.coupling in ("split", "auto"):
+            theta0, rest_nodes = _uncharged_start(sc, system, potentials)
+            timings["uncharged"] = time.perf_counter() - t
         if sc.charged:
             from hairfield.charged.equilibrium import solve_charged
             from hairfield.charged.tracers import tracer_map_for_system
@@ -237,6 +268,7 @@ def run(
         message = f"{message}; FEM linear solve did not converge"
     status = "converged" if converged else "not converged"
     summary: dict[str, Any] = {
+        "schema_version": SCHEMA_VERSION,
         "hairfield_version": __version__,
         "converged": converged,
         "status": status,
@@ -271,6 +303,7 @@ def run(
         "tips": tip_statistics(nodes, np.asarray(sc.hair.direction)),
         "timings": timings,
         "machine": {"python": platform.python_version(), "platform": platform.platform()},
+        "units": SUMMARY_UNITS,
         "scene": scene_to_dict(sc),
     }
     if head_model is not None and sc.head is not None:
@@ -297,64 +330,163 @@ def run(
         merge_summary(summary, fem_stage)
     if fem_correction is not None:
         summary.setdefault("fem", {})["equilibrium_correction"] = fem_correction
+    if coulomb_stage is not None:
+        summary["comparison"] = comparison(summary)
     out_path: Path | None = None
     if out is not None:
-        from hairfield.io.output import staged_directory, write_fibers_npz, write_summary
-        from hairfield.io.vtk import write_vtp
+        from hairfield.io.output import staged_directory, write_summary
 
         t = time.perf_counter()
         out_path = Path(out)
         with staged_directory(out_path) as tmp:
-            write_fibers_npz(tmp / "fibers.npz", nodes, fiber_residual=eq.fiber_residual)
-            if sc.output.vtp:
-                counts = system.segments_per_fiber + 1
-                fibers = [nodes[f, : counts[f]] for f in range(system.n_fibers)]
-                arc = [np.arange(c) * h for c, h in zip(counts, system.segment_length, strict=True)]
-                fid = [np.full(c, float(f)) for f, c in enumerate(counts)]
-                fields = {"fiber": fid, "arc_length": arc}
-                if coulomb_stage is not None and charged_result is not None:
-                    # per node: the Coulomb force handed to it, and |E| averaged over its tracers
-                    cs = coulomb_stage
-                    w = tmap.matrix
-                    f_node = np.asarray(tmap.to_nodes(cs.charges[:, None] * cs.field))
-                    wsum = np.asarray(w.sum(axis=0)).ravel()
-                    e_node = np.asarray(w.T @ np.linalg.norm(cs.field, axis=1)) / np.where(wsum > 0, wsum, 1.0)
-                    off = system.node_offsets
-                    fields["coulomb_force"] = [f_node[off[f]:off[f + 1]] for f in range(system.n_fibers)]
-                    fields["E_magnitude"] = [e_node[off[f]:off[f + 1]] for f in range(system.n_fibers)]
-                write_vtp(tmp / "fibers.vtp", fibers, fields)
-                if coulomb_stage is not None:
-                    from hairfield.io.vtk import write_points_vtp
-
-                    cs = coulomb_stage
-                    write_points_vtp(tmp / "tracers.vtp", cs.positions, {
-                        "charge": cs.charges, "potential": cs.potential, "field": cs.field,
-                        "E_magnitude": np.linalg.norm(cs.field, axis=1)})
-            if sc.output.png:
-                from hairfield.io.render import render_fibers
-
-                render_fibers(tmp / "fibers.png", nodes, title=f"{Path(sc.source).name}: {status}, "
-                              f"{sc.environment.humidity * 100:.0f} % RH")
-            if head_model is not None and sc.output.vtp:
-                head_model.write(tmp / "head.vtp")
-            if coulomb_stage is not None:
-                from hairfield.pipeline.coulomb_stage import write_coulomb_files
-
-                write_coulomb_files(tmp, coulomb_stage, png=sc.output.png)
-            if fem_stage is not None:
-                from hairfield.fem.io import write_fem_files
-
-                fem_stage.files = write_fem_files(tmp / "fem", fem_stage.solution.phi, plane=fem_stage.patch,
-                                                  field_space=sc.fem.field_space if sc.fem else "P1")
+            write_run_files(tmp, sc, system, nodes, eq=eq, rest_nodes=rest_nodes, coulomb=coulomb_stage,
+                            tracer_map=tmap if coulomb_stage is not None else None, head=head_model,
+                            fem=fem_stage, summary=summary)
             timings["write"] = time.perf_counter() - t
             timings["total"] = time.perf_counter() - t0
+            summary["files"] = sorted({*folder_listing(tmp), "summary.json"})
             write_summary(tmp / "summary.json", summary)
     else:
         timings["total"] = time.perf_counter() - t0
     if not converged:
         warnings.warn(f"equilibrium {status}: {message}", ConvergenceWarning, stacklevel=2)
     return RunResult(converged=converged, status=status, message=message, summary=summary, nodes=nodes, out=out_path,
-                     timings=timings, theta=eq.theta)
+                     timings=timings, theta=eq.theta, rest_nodes=rest_nodes, tracers=coulomb_stage,
+                     probes=summary.get("probes", {}), fem=fem_stage)
+
+
+def _uncharged_start(sc: Any, system: Any, potentials: list[Any]) -> tuple[FloatArray, FloatArray | None]:
+    """The uncharged equilibrium a charged solve starts from, and its nodes (F, n+1, 3) m.
+
+    The split coupling's own warm start (`hairfield.charged.equilibrium.solve_charged`:
+    gravity and the head's contact barrier, tolerance 1e-4), made here so the run keeps
+    the rest state for its picture (``fibers.png``) and ``fibers.npz``.
+    """
+    from hairfield.loads.barrier import HeadBarrier
+    from hairfield.rod.statics import solve_equilibrium
+
+    eq0 = solve_equilibrium(system, tolerance=max(sc.solver.tolerance, 1e-4), max_iterations=sc.solver.max_iterations,
+                            potentials=[p for p in potentials if isinstance(p, HeadBarrier)])
+    if not np.all(np.isfinite(eq0.theta)):
+        return system.rest_theta.copy(), None
+    return eq0.theta, system.nodes_by_fiber(eq0.nodes)
+
+
+def comparison(summary: dict[str, Any]) -> dict[str, Any]:
+    """The run beside the paper and the patent (``summary.json`` ``comparison``).
+
+    ``mean_field_ratio`` is our mean |E| at the tracers over the paper's 13 kV/m. The
+    field is linear in the charge at a fixed shape, so the patent's 20-120 kV/m at the
+    fieldmeter (12 cm from the tress) imply ``charge_factor`` = reading / our probe |E|
+    times this run's charge (a lower bound on the shape change at that charge).
+    """
+    out: dict[str, Any] = {"paper_mean_field_at_tracers": PAPER_MEAN_FIELD,
+                           "mean_field_ratio": summary["mean_field_at_tracers"] / PAPER_MEAN_FIELD,
+                           "patent_fieldmeter_range": list(PATENT_FIELDMETER_RANGE)}
+    probe = summary.get("probes", {}).get("fieldmeter")
+    if probe is not None:
+        e = float(np.linalg.norm(probe["field"]))
+        out["fieldmeter_field"] = e
+        if "fem" in probe:
+            out["fieldmeter_field_fem"] = float(np.linalg.norm(probe["fem"]["field"]))
+        out["charge_factor"] = [r / e for r in PATENT_FIELDMETER_RANGE] if e > 0 else None
+    return out
+
+
+def write_run_files(
+    folder: Path, sc: Any, system: Any, nodes: FloatArray, *, eq: Any, rest_nodes: FloatArray | None,
+    coulomb: Any, tracer_map: Any, head: Any, fem: Any, summary: dict[str, Any],
+) -> None:
+    """Every file of a run but ``summary.json`` into `folder` (the contract: docs/outputs.md)."""
+    from hairfield.io.output import write_fibers_npz
+
+    counts = np.asarray(system.segments_per_fiber + 1, dtype=np.int64)
+    extra: dict[str, Any] = {"fiber_residual": eq.fiber_residual}
+    if rest_nodes is not None:
+        extra["rest_nodes"] = rest_nodes
+    write_fibers_npz(folder / "fibers.npz", nodes, node_counts=counts, **extra)
+    e_node = None
+    if coulomb is not None and tracer_map is not None:
+        # per node: |E| averaged over its tracers (weights of the tracer map), V/m
+        w = tracer_map.matrix
+        wsum = np.asarray(w.sum(axis=0)).ravel()
+        e_flat = np.asarray(w.T @ np.linalg.norm(coulomb.field, axis=1)) / np.where(wsum > 0, wsum, 1.0)
+        e_node = np.full(nodes.shape[:2], np.nan)
+        off = system.node_offsets
+        for f in range(system.n_fibers):
+            e_node[f, : counts[f]] = e_flat[off[f]:off[f + 1]]
+    if sc.output.vtp:
+        _write_fibers_vtp(folder / "fibers.vtp", system, nodes, counts, coulomb, tracer_map, e_node)
+        if head is not None:
+            head.write(folder / "head.vtp")
+    if sc.output.png:
+        from hairfield.io.render import render_fibers
+
+        render_fibers(folder / "fibers.png", nodes, title=picture_title(sc, summary), values=e_node,
+                      rest_nodes=rest_nodes, head=(head.vertices, head.faces) if head is not None else None)
+    if coulomb is not None:
+        from hairfield.pipeline.coulomb_stage import write_coulomb_files
+
+        write_coulomb_files(folder, coulomb, png=sc.output.png, vtp=sc.output.vtp,
+                            title=picture_title(sc, summary, short=True))
+    if fem is not None:
+        from hairfield.fem.io import write_fem_files
+
+        fem.files = write_fem_files(folder / "fem", fem.solution.phi, plane=fem.patch,
+                                    field_space=sc.fem.field_space if sc.fem else "P1")
+
+
+def _write_fibers_vtp(path: Path, system: Any, nodes: FloatArray, counts: NDArray[np.int64], coulomb: Any,
+                      tracer_map: Any, e_node: FloatArray | None) -> None:
+    """``fibers.vtp``: views into `nodes` per fiber, integer fiber index, arc length, |E| and force."""
+    from hairfield.io.vtk import write_vtp
+
+    nf = system.n_fibers
+    fibers = [nodes[f, : counts[f]] for f in range(nf)]
+    h = np.asarray(system.segment_length, dtype=float)
+    point_data: dict[str, Any] = {
+        "fiber": np.repeat(np.arange(nf, dtype=np.int32), counts),
+        "arc_length": [np.arange(c) * hf for c, hf in zip(counts, h, strict=True)],
+    }
+    if coulomb is not None and tracer_map is not None and e_node is not None:
+        point_data["E_magnitude"] = [e_node[f, : counts[f]] for f in range(nf)]
+        # the Coulomb force handed to each node, N
+        point_data["coulomb_force"] = np.asarray(tracer_map.to_nodes(coulomb.charges[:, None] * coulomb.field))
+    write_vtp(path, fibers, point_data, cell_data={"fiber": np.arange(nf, dtype=np.int32),
+                                                   "node_count": counts.astype(np.int32)})
+
+
+def folder_listing(folder: Path) -> list[str]:
+    """The files under `folder`, relative, ``/``-separated; an ADIOS2 ``*.bp`` folder counts as one file."""
+    out = set()
+    for p in Path(folder).rglob("*"):
+        parts = p.relative_to(folder).parts
+        bp = next((i for i, q in enumerate(parts) if q.endswith(".bp")), None)
+        if bp is not None:
+            out.add("/".join(parts[: bp + 1]))
+        elif p.is_file():
+            out.add("/".join(parts))
+    return sorted(out)
+
+
+def picture_title(sc: Any, summary: dict[str, Any], *, short: bool = False) -> str:
+    """The title of a run's pictures: scene, charge, humidity, mean |E| and the verdict (`short`: two lines)."""
+    from hairfield.units import STATCOULOMB
+
+    statc_per_cm = STATCOULOMB / 0.01  # C/m
+    parts = [Path(str(sc.source)).name if sc.source else "scene"]
+    lam = sc.charge.line_density if sc.charge is not None else 0.0
+    if lam:
+        parts.append(f"charge {lam / statc_per_cm:.1e} statC/cm per fiber")
+    else:
+        parts.append("uncharged")
+    parts.append(f"{sc.environment.humidity * 100:.0f} % RH")
+    if "mean_field_at_tracers" in summary:
+        parts.append(f"mean |E| at the tracers {summary['mean_field_at_tracers'] / 1e3:.1f} kV/m "
+                     f"(paper: {PAPER_MEAN_FIELD / 1e3:.0f})")
+    if short:
+        return f"{parts[0]}: {', '.join(parts[1:3])}\n" + ", ".join(parts[3:])
+    return ", ".join(parts) + f"; {summary['status']}"
 
 
 __all__ = [ "RunResult", "SceneError", "plan", "run"]

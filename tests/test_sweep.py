@@ -126,6 +126,7 @@ def test_importing_the_cli_and_the_sweep_imports_no_dask():
     assert r.stdout.strip() == "[]"
 
 
+@pytest.mark.slow  # 25-90 s: a cluster's start and stop and each worker's first-call imports
 def test_a_2x2_sweep_on_a_2_worker_local_cluster_equals_four_separate_runs(tmp_path):
     pytest.importorskip("distributed")  # the dist extra; make venv installs it
     sw = load_sweep(_write(tmp_path, TINY_BASE + GRID_2X2 + METRICS))

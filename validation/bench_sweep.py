@@ -42,6 +42,10 @@ def _sweep(count: int) -> Any:
     grid = tomllib.loads(builtin_scene_path("sweep_tress").read_text())
     base = tomllib.loads(builtin_scene_path("tress_charged").read_text())
     base["hair"]["count"] = count
+    # the charged equilibrium and its Coulomb fields only, as measured at 0003ef2: the scene's
+    # FEM cross-check and field map (added in 3a97df0) would be timed on every point
+    base.pop("fem", None)
+    base["output"].pop("grid", None)
     base["output"].update(vtp=False, png=False)
     return load_sweep({"base": base, "axes": grid["axes"], "collect": {"metrics": METRICS}})
 

@@ -179,6 +179,125 @@ def test_head_correction_is_the_image_field_even_at_the_charge(cache: Path) -> N
         solve(m, xq, Q1, head="transparent", correction=True)
 
 
+# --------------------------------------------------------------------------- conductor heads (issue 21)
+SPHERE_R = 0.06
+#: a short fiber (21 charges over 2 cm) 4 cm from a sphere of radius 6 cm centred at the origin
+FIBER = np.column_stack([np.full(21, 0.10), np.zeros(21), np.linspace(-0.01, 0.01, 21)])
+FIBER_Q = np.full(21, -1e-11 / 21)
+
+
+def kelvin(pts: np.ndarray, *, potential: float | None = None, charge: float | None = None):  # type: ignore[no-untyped-def]
+    """Field (n, 3) V/m, head charge C and head potential V of the fiber beside the sphere, by images.
+
+    q' = -q R/d at R^2/d from the centre (grounded); a sphere at potential V adds
+    4 pi eps0 R V at the centre; an isolated sphere of charge Q adds Q - sum q' there.
+    """
+    d = np.linalg.norm(FIBER, axis=1)
+    qi, xi = -FIBER_Q * SPHERE_R / d, FIBER * (SPHERE_R**2 / d**2)[:, None]
+    qc = 0.0
+    if potential is not None:
+        qc = potential * SPHERE_R / K
+    elif charge is not None:
+        qc = charge - qi.sum()
+    src = np.vstack([FIBER, xi, np.zeros((1, 3))])
+    _, e = direct_sum(src, np.concatenate([FIBER_Q, qi, [qc]]), pts)
+    return e, qi.sum() + qc, K * qc / SPHERE_R
+
+
+def sphere_probes(radius: float) -> np.ndarray:
+    """Probes in 26 directions (cube faces, edges, corners) about the sphere, >= 4 cm from the charges."""
+    dirs = np.array([[i, j, k] for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1) if i or j or k], float)
+    pts = radius * dirs / np.linalg.norm(dirs, axis=1)[:, None]
+    return pts[np.linalg.norm(pts[:, None] - FIBER[None], axis=2).min(axis=1) >= 0.04]
+
+
+@pytest.fixture(scope="module")
+def kelvin_mesh(cache: Path):  # type: ignore[no-untyped-def]
+    """The pipeline's default mesh and outer sphere for the fiber, the sphere and probes at 9 cm."""
+    from hairfield.pipeline.fem_stage import settings
+    from hairfield.scene import load_scene
+
+    scene = load_scene({
+        "hair": {"layout": "single", "length": "2 cm", "segments": 4, "root": ["10 cm", "0 cm", "-1 cm"]},
+        "head": {"shape": "ellipsoid", "semi_axes": ["6 cm", "6 cm", "6 cm"], "center": ["0 cm", "0 cm", "0 cm"]},
+        "charge": {"line_density": "-5e-10 C/m"},
+        "fem": {"head": "grounded"},
+    })
+    probes = sphere_probes(0.09)
+    spec = settings(scene, FIBER, probes).spec
+    assert spec.head_mesh_size == 0.01 and spec.probe_mesh_size == 0.0025  # the defaults
+    return build_mesh(spec, cache_dir=cache), probes
+
+
+def rel_pointwise(e: np.ndarray, ee: np.ndarray) -> tuple[float, float]:
+    """Worst error of |E| and of the vector E, each relative to |E| at the same probe."""
+    ne = np.linalg.norm(ee, axis=1)
+    mag = np.abs(np.linalg.norm(e, axis=1) - ne) / ne
+    return float(mag.max()), float((np.linalg.norm(e - ee, axis=1) / ne).max())
+
+
+def test_grounded_sphere_beside_a_fiber_matches_kelvin(kelvin_mesh) -> None:  # type: ignore[no-untyped-def]
+    m, probes = kelvin_mesh
+    s = solve(m, FIBER, FIBER_Q, degree=2, head="grounded")
+    ee, qh, _ = kelvin(probes)
+    mag, vec = rel_pointwise(s.evaluate(probes)[1], ee)
+    # measured 2.3e-2 behind the sphere before issue 21 (first-order Robin condition,
+    # flat facets); now 1.7-2.9e-3, the probes' own 2.5 mm cells (see docs/fem.md)
+    assert mag < 4e-3 and vec < 8e-3  # vector: 3.3-5.0e-3 (HXT meshes vary run to run)
+    assert s.head_charge == pytest.approx(qh, rel=1e-3)  # measured -4.5e-3 before, 2e-5..9e-5 now
+
+
+def test_sphere_at_a_potential_beside_a_fiber_matches_kelvin(kelvin_mesh) -> None:  # type: ignore[no-untyped-def]
+    m, probes = kelvin_mesh
+    s = solve(m, FIBER, FIBER_Q, degree=2, head="potential", head_potential=1000.0)
+    ee, qh, _ = kelvin(probes, potential=1000.0)
+    mag, vec = rel_pointwise(s.evaluate(probes)[1], ee)
+    assert mag < 2e-3 and vec < 3e-3  # measured 8.7e-3 before, 1.2e-3 now
+    assert s.head_charge == pytest.approx(qh, rel=1e-3)  # measured -5.1e-3 before, 4e-5 now
+
+
+def test_floating_sphere_beside_a_fiber_matches_kelvin(kelvin_mesh) -> None:  # type: ignore[no-untyped-def]
+    m, probes = kelvin_mesh
+    s = solve(m, FIBER, FIBER_Q, degree=2, head="floating", head_charge=0.0)
+    ee, _, vh = kelvin(probes, charge=0.0)
+    mag, vec = rel_pointwise(s.evaluate(probes)[1], ee)
+    assert mag < 5e-3 and vec < 8e-3  # measured 7.0e-3 before, 2.0-3.5e-3 now
+    assert s.head_potential == pytest.approx(vh, rel=1e-3)  # measured 6e-5..1.3e-4 now
+
+
+def test_flat_head_facets_shrink_the_conductor_without_the_boundary_value_correction(kelvin_mesh) -> None:  # type: ignore[no-untyped-def]
+    m, _ = kelvin_mesh
+    flat = solve(m, FIBER, FIBER_Q, degree=2, head="potential", head_potential=1000.0, boundary_correction=0)
+    _, qh, _ = kelvin(np.ones((1, 3)), potential=1000.0)
+    assert -6e-3 < flat.head_charge / qh - 1 < -2e-3  # measured -3.4e-3: the inscribed polyhedron
+
+
+def test_head_depth_is_the_distance_below_a_sphere() -> None:
+    head = HeadShape.ellipsoid((0.01, 0.0, 0.0), (SPHERE_R, SPHERE_R, SPHERE_R))
+    rng = np.random.default_rng(0)
+    u = rng.normal(size=(50, 3))
+    u /= np.linalg.norm(u, axis=1)[:, None]
+    r = rng.uniform(0.05, 0.07, 50)
+    depth, normal = head.depth(np.array([0.01, 0.0, 0.0]) + r[:, None] * u)
+    np.testing.assert_allclose(depth, SPHERE_R - r, atol=1e-15)
+    np.testing.assert_allclose(normal, u, atol=1e-12)
+
+
+def test_second_order_outer_condition_is_exact_for_a_dipole(cache: Path) -> None:
+    """An off-centre charge has a dipole about the centre: order 1 sees it as a uniform field."""
+    xq = np.array([[0.04, 0.0, 0.0]])
+    pts = np.array([[-0.06, 0.0, 0.0], [0.0, 0.08, 0.0], [0.0, 0.0, -0.07]])
+    spec = MeshSpec(center=(0.0, 0.0, 0.0), outer_radius=0.25, charge_points=xq, mesh_size=0.004,
+                    probe_points=pts, probe_mesh_size=0.004, grading=0.3, outer_size=0.04)
+    m = build_mesh(spec, cache_dir=cache)
+    pe, _ = direct_sum(xq, Q1, pts)
+    errs = [rel_max(solve(m, xq, Q1, degree=2, outer_order=k).evaluate(pts)[0], pe) for k in (1, 2)]
+    # the potential: order 1 also shifts it by the dipole's reflection; E is dominated by the 4 mm cells
+    assert errs[1] < 0.3 * errs[0], errs
+    with pytest.raises(ValueError, match="outer_order = 3"):
+        solve(m, xq, Q1, outer_order=3)
+
+
 @pytest.mark.parametrize("degree,min_rate", [(1, 1.5), (2, 1.8)])
 def test_potential_converges_in_mesh_size(cache: Path, degree: int, min_rate: float) -> None:
     rng = np.random.default_rng(0)

@@ -144,6 +144,44 @@ class HeadShape:
             hi.append(ends.max(axis=0) + e)
         return np.min(lo, axis=0), np.max(hi, axis=0)
 
+    def depth(self, points: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Depth below the surface (n,) m and the outward unit normal (n, 3) at points (n, 3).
+
+        For points near the surface: the distance to it, positive inside, to second order
+        in the depth (exact for a sphere), and the normal of the nearest primitive's
+        surface. Each primitive's depth is computed on its own and the largest kept
+        (the union's depth away from the seams where primitives meet). Used for the
+        boundary value correction of `hairfield.fem.solve` on the flat facets of the mesh.
+        """
+        p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        best = np.full(len(p), -np.inf)
+        normal = np.zeros((len(p), 3))
+        for c, ax in self.ellipsoids:
+            y = (p - np.asarray(c)) / np.asarray(ax)
+            s = np.sqrt((y**2).sum(axis=1))
+            grad_f = 2.0 * y / np.asarray(ax)  # f = |y|^2; the level set g = sqrt(f) - 1
+            gn = np.linalg.norm(grad_f, axis=1)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                d = (1.0 - s) * 2.0 * s / gn
+                n = grad_f / gn[:, None]
+            _keep_deepest(best, normal, np.nan_to_num(d, nan=-np.inf), n)
+        for b, a, r in self.cylinders:
+            a_ = np.asarray(a, dtype=np.float64)
+            length = float(np.linalg.norm(a_))
+            e = a_ / length
+            rel = p - np.asarray(b)
+            t = rel @ e
+            radial = rel - t[:, None] * e
+            rho = np.linalg.norm(radial, axis=1)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                n_side = radial / rho[:, None]
+            cands = ((r - rho, n_side), (t, np.broadcast_to(-e, p.shape)), (length - t, np.broadcast_to(e, p.shape)))
+            d = np.min([c[0] for c in cands], axis=0)  # a point is as deep as its nearest face
+            k = np.argmin([c[0] for c in cands], axis=0)
+            n = np.choose(k[:, None], [np.nan_to_num(c[1]) for c in cands])
+            _keep_deepest(best, normal, d, n)
+        return best, normal
+
     def contains(self, points: FloatArray) -> NDArray[np.bool_]:
         """Whether points (n, 3) lie inside the solid (exact for these primitives)."""
         p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
@@ -156,6 +194,13 @@ class HeadShape:
             radial = np.linalg.norm(p - np.asarray(b) - t[:, None] * a_, axis=1)
             inside |= (t > 0) & (t < 1) & (radial < r)
         return inside
+
+
+def _keep_deepest(best: FloatArray, normal: FloatArray, d: FloatArray, n: FloatArray) -> None:
+    """Where d > best: best = d and normal = n (in place)."""
+    upd = d > best
+    best[upd] = d[upd]
+    normal[upd] = n[upd]
 
 
 @dataclass(frozen=True, eq=False)
@@ -182,6 +227,11 @@ class HeadSurface:
         """Axis-aligned bounding box (lo, hi), m."""
         v = np.asarray(self.vertices, dtype=np.float64)
         return v.min(axis=0), v.max(axis=0)
+
+    def depth(self, points: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Zero depth (n,) and zero normals (n, 3): the triangles are the geometry, nothing to correct."""
+        n = len(np.asarray(points).reshape(-1, 3))
+        return np.zeros(n), np.zeros((n, 3))
 
     def contains(self, points: FloatArray) -> NDArray[np.bool_]:
         """Whether points (n, 3) lie inside (signed distance < 0, `hairfield.head.compute_sdf`)."""

@@ -11,20 +11,30 @@ side :math:`q_i/\varepsilon_0`).
 Outer boundary (``boundary=``):
 
 ``"robin"`` (default)
-    :math:`\partial\varphi/\partial n + \varphi/R = 0`, exact for a monopole at the
-    centre, so with the sphere centred on the charge centroid only the dipole and
-    higher moments see the truncation. On the faceted (polyhedral) sphere of the mesh it
-    is applied as :math:`\partial\varphi/\partial n + \varphi\,(n\cdot r)/|r|^2 = 0`
-    with r the vector from the centre, which is the same condition on the true sphere
-    and stays exact for the monopole on every facet (measured: removes a 1e-3 error of
-    the potential that the plain 1/R gives on a coarse outer surface).
+    The Dirichlet-to-Neumann map of the exterior, exact for the monopole and the dipole
+    about the centre c (``outer_order=2``): :math:`\partial_r\varphi = -\varphi/R +
+    (R/2)\,\Delta_S\varphi`, :math:`\Delta_S` the surface Laplacian of the sphere (a
+    harmonic of order l decays as :math:`r^{-l-1}`, and :math:`\Delta_S Y_l = -l(l+1)
+    Y_l/R^2`, so l = 0 and 1 are exact and l = 2 sees 1/R instead of 2/R of the
+    first-order condition). Weakly: :math:`\int_S u v\,(n\cdot r)/|r|^2 + \int_S
+    (n\cdot r)/2\;\nabla_S u\cdot\nabla_S v`, symmetric, local and as sparse as the
+    first-order term. Why: the charge a conductor head takes sits elsewhere than the
+    tracers, and its dipole about c came back from the first-order condition
+    :math:`\partial_n\varphi + \varphi/R = 0` (``outer_order=1``) as a spurious uniform
+    field (measured, a fiber 4 cm from a grounded 6 cm sphere, R = 0.57 m: worst
+    \|E\| error 2.3e-2 behind the sphere with order 1, 4.9e-3 with order 2, the same
+    as order 1 with R = 2 m). On the faceted (polyhedral) sphere of the mesh the
+    monopole term is applied as :math:`\varphi\,(n\cdot r)/|r|^2` with r the vector
+    from the centre, and :math:`\nabla_S` is the gradient less its part along r (not
+    along the facet normal), so that the monopole stays exact on every facet
+    (measured: the plain 1/R left a 1e-3 error of the potential on a coarse outer
+    surface).
 ``"coulomb"``
-    The same Robin operator with the data of the charges' own free-space potential
-    :math:`\varphi_0` (Coulomb sum at the outer boundary dofs):
-    :math:`\partial_n\varphi + \varphi\,(n\cdot r)/|r|^2 = \partial_n\varphi_0 +
-    \varphi_0\,(n\cdot r)/|r|^2`. Exact for any charge distribution in free space, so
+    The same operator B with the data of the charges' own free-space potential
+    :math:`\varphi_0` (Coulomb sum and field at the outer boundary dofs):
+    :math:`B\varphi = B\varphi_0`. Exact for any charge distribution in free space, so
     only the discretisation error remains (the path to 1e-4 on E); with a conductor head
-    the induced charges still see the plain Robin condition. Not independent of the
+    the induced charges still see the condition of ``"robin"``. Not independent of the
     Coulomb engine at the boundary: the cross-check uses ``"robin"``.
 ``"dirichlet"``
     :math:`\varphi = 0` on the sphere. This shifts the potential by about
@@ -46,6 +56,19 @@ Head (``head=``), when the mesh has a head surface:
     solution and the unit-potential (capacitance) solution; the head charge of each is
     the consistent flux :math:`\varepsilon_0 a(\varphi, w) - \sum_i q_i w(x_i)` with w
     the finite-element function that is 1 on the head and 0 elsewhere.
+
+The head's flat facets: gmsh puts the vertices of the head's triangles on the surface,
+so the P2 dofs at the edge midpoints lie a depth delta (the sagitta, about h^2/8R_head)
+inside it, and imposing the head's value there makes the conductor smaller (measured:
+the head charge 0.34 % low with 1 cm facets on a 6 cm sphere). With
+``boundary_correction`` = k >= 1 (default 1) the solve is repeated k times with the
+values of the exterior solution continued to those dofs,
+:math:`\varphi_{dof} = V - \delta\,\partial_n\varphi`, the normal derivative from the
+previous solve in the dof's cell (the boundary value correction of Bramble, Dupont and
+Thomee, 1972; `hairfield.fem.mesh.HeadShape.depth` gives delta and n). This keeps the
+mesh affine: DOLFINx 0.11 reads gmsh's second-order tetrahedra, but its XDMF writer then
+refuses the P1 output functions of `hairfield.fem.io`, and point location would need a
+Newton pull-back in every curved cell. Measured: head charge error -3.4e-3 -> 4e-5.
 
 Point sources are assembled vectorised: every charge is located in a cell by a
 barycentric test on the bounding-box-tree candidates (the most-inside candidate wins,
@@ -281,10 +304,8 @@ def locate(msh: Any, points: FloatArray, *, tree: Any = None) -> Located:
     pts = np.ascontiguousarray(np.asarray(points, dtype=np.float64).reshape(-1, 3))
     n = len(pts)
     comm = msh.comm
-    tdim = msh.topology.dim
     if tree is None:
-        ncl = msh.topology.index_map(tdim).size_local + msh.topology.index_map(tdim).num_ghosts
-        tree = geometry.bb_tree(msh, tdim, entities=np.arange(ncl, dtype=np.int32), padding=1e-12)
+        tree = _cell_tree(msh)
     if comm.size == 1:
         cells, _ = _best_cells(msh, tree, pts)
         found = cells >= 0
@@ -352,12 +373,8 @@ def evaluate(phi: Any, points: FloatArray, located: Located | None = None) -> tu
     pot = np.zeros(n)
     fld = np.zeros((n, 3))
     if len(loc.index):
-        tab = _tabulate(V, loc.ref, 1)  # (4, m, ndofs)
-        dofs = np.asarray(V.dofmap.list)[loc.cells]  # (m, ndofs)
-        coef = phi.x.array[dofs]
-        pot[loc.index] = np.einsum("md,md->m", tab[0], coef)
-        gref = np.einsum("kmd,md->mk", tab[1:4], coef)
-        fld[loc.index] = -np.einsum("mji,mj->mi", loc.jinv, gref)  # grad_x = J^-T grad_X
+        pot[loc.index], grad = _cell_values(phi, loc.cells, loc.ref, loc.jinv)
+        fld[loc.index] = -grad
     comm = msh.comm
     if comm.size > 1:
         from mpi4py import MPI
@@ -399,6 +416,8 @@ def solve(
     comm: Any = None,
     mesh_data: Any = None,
     correction: bool = False,
+    outer_order: int = 2,
+    boundary_correction: int = 1,
 ) -> FemSolution:
     """Solve for the potential of point charges on a meshed air volume.
 
@@ -437,6 +456,13 @@ def solve(
         the head and the Robin condition outside. ``FemSolution.phi`` is then psi, and
         -grad psi is the field the head adds to the free-space field (paper Sec. 2.5
         neglects it).
+    outer_order : {1, 2}
+        Order of the outer Robin condition (``boundary="robin"`` or ``"coulomb"``): 2
+        (default) is exact for the monopole and the dipole about the centre, 1 for the
+        monopole only (see the module docstring).
+    boundary_correction : int
+        Corrected re-solves of a conductor head's values on its flat facets (default 1;
+        0: the facets as meshed, a slightly smaller head). See the module docstring.
 
     Returns
     -------
@@ -446,6 +472,10 @@ def solve(
     pos = np.asarray(positions, dtype=np.float64)
     q = np.asarray(charges, dtype=np.float64).reshape(-1)
     _check_inputs(pos, q, degree, boundary, head, solver, head_potential, head_charge, mesh)
+    if outer_order not in (1, 2):
+        raise ValueError(f"outer_order = {outer_order!r}: must be 1 or 2")
+    if not (isinstance(boundary_correction, int) and boundary_correction >= 0):
+        raise ValueError(f"boundary_correction = {boundary_correction!r}: must be an integer >= 0")
     import_dolfinx()
     import dolfinx.fem.petsc
     import ufl
@@ -476,28 +506,42 @@ def solve(
         rr = x - c
         nrm = ufl.FacetNormal(msh)
         a = a + u * v * ufl.inner(nrm, rr) / ufl.inner(rr, rr) * ds(OUTER)
+        if outer_order == 2:
+            # exact for the dipole too: (|r| n.e_r / 2) grad_S u . grad_S v, see _surface_grad
+            w2 = ufl.inner(nrm, rr) / 2.0
+            a = a + w2 * ufl.inner(_surface_grad(ufl, ufl.grad(u), rr), _surface_grad(ufl, ufl.grad(v), rr)) * ds(OUTER)
         if boundary == "coulomb" and len(q):
             ps, gs = _free_space_on_outer(V, ft, pos, q)
             g = ufl.inner(gs, nrm) + ps * ufl.inner(nrm, rr) / ufl.inner(rr, rr)
-            g_form = dolfinx.fem.form(g * v * ds(OUTER))
+            g_v = g * v
+            if outer_order == 2:
+                g_v = g_v + ufl.inner(nrm, rr) / 2.0 * ufl.inner(
+                    _surface_grad(ufl, gs, rr), _surface_grad(ufl, ufl.grad(v), rr)
+                )
+            g_form = dolfinx.fem.form(g_v * ds(OUTER))
     else:
         odofs = dolfinx.fem.locate_dofs_topological(V, fdim, ft.find(OUTER))
         bcs.append(dolfinx.fem.dirichletbc(PETSc.ScalarType(0.0), odofs, V))  # type: ignore[operator]  # a scalar type, stubbed as a dtype
     head_dofs = dolfinx.fem.locate_dofs_topological(V, fdim, head_facets)
     head_bc_value = dolfinx.fem.Function(V)  # the head's Dirichlet values (at the head dofs)
     phi0_head = np.zeros(len(head_dofs))
+    tree = _cell_tree(msh)
+    rounds = boundary_correction if head != "transparent" else 0
+    bvc = _BoundaryValueCorrection.of(V, mesh, head_dofs, tree, rounds=rounds)
+    e0_head = np.zeros((len(bvc.index), 3))
     if correction and len(head_dofs) and len(q):
         from hairfield.coulomb.engine import evaluate as coulomb_evaluate
 
         xyz = V.tabulate_dof_coordinates()[head_dofs]
-        phi0_head = coulomb_evaluate(pos, q, xyz, method="auto", tolerance=1e-9, regularisation=0.0)[0]
+        phi0_head, e0 = coulomb_evaluate(pos, q, xyz, method="auto", tolerance=1e-9, regularisation=0.0)
+        e0_head = e0[bvc.index]
     if head != "transparent":
         bcs.append(dolfinx.fem.dirichletbc(head_bc_value, head_dofs))
     a_form = dolfinx.fem.form(a)
     A = dolfinx.fem.petsc.assemble_matrix(a_form, bcs=bcs)
     A.assemble()
 
-    loc = locate(msh, pos)
+    loc = locate(msh, pos, tree=tree)
     if len(loc.missing):
         bad = pos[loc.missing[0]]
         raise ValueError(
@@ -519,9 +563,27 @@ def solve(
     phi = dolfinx.fem.Function(V, name="potential")
 
     def run(rhs_local: FloatArray, bc_value: float, free: bool = True) -> tuple[int, float, int]:
-        # free: subtract the free-space potential on the head (correction solves)
-        head_bc_value.x.array[head_dofs] = bc_value - (phi0_head if (correction and free) else 0.0)
-        head_bc_value.x.scatter_forward()
+        # free: subtract the free-space potential on the head (correction solves), whose
+        # normal derivative then enters the boundary value correction as well
+        base = bc_value - (phi0_head if (correction and free) else 0.0)
+        shift = np.zeros(len(head_dofs))
+        total_its, worst_res, worst_reason = 0, 0.0, 1
+        xv = phi.x.petsc_vec
+        xv.set(0.0)
+        for k in range(bvc.rounds + 1):
+            if k:
+                # phi(x_dof) = phi(surface) - delta d(phi)/dn: the harmonic continuation of
+                # the exterior solution to the dofs on the flat facets, delta below the surface
+                shift[bvc.index] = bvc.depth * bvc.normal_derivative(phi, e0_head if (correction and free) else None)
+            head_bc_value.x.array[head_dofs] = base - shift
+            head_bc_value.x.scatter_forward()
+            its, res, reason = solve_once(rhs_local, xv)
+            total_its += its
+            worst_res = max(worst_res, res)
+            worst_reason = reason if reason <= 0 or worst_reason > 0 else worst_reason
+        return total_its, worst_res, worst_reason
+
+    def solve_once(rhs_local: FloatArray, xv: Any) -> tuple[int, float, int]:
         b = dolfinx.fem.petsc.create_vector(V)
         with b.localForm() as bl:
             bl.array[:] = rhs_local
@@ -529,9 +591,7 @@ def solve(
         b.ghostUpdate(addv=PETSc.InsertMode.ADD, mode=PETSc.ScatterMode.REVERSE)  # type: ignore[arg-type]
         for bc in bcs:
             bc.set(b.array_w)
-        xv = phi.x.petsc_vec
-        xv.set(0.0)
-        ksp.solve(b, xv)
+        ksp.solve(b, xv)  # from the previous round's solution (zero in the first)
         phi.x.scatter_forward()
         reason = ksp.getConvergedReason()
         bn = float(b.norm())  # type: ignore[arg-type]  # one norm here (the stub allows a pair)
@@ -603,6 +663,96 @@ def solve(
     )
 
 
+def _cell_tree(msh: Any) -> Any:
+    """Bounding-box tree of this rank's cells (owned and ghost)."""
+    geometry = require("dolfinx.geometry")
+    tdim = msh.topology.dim
+    ncl = msh.topology.index_map(tdim).size_local + msh.topology.index_map(tdim).num_ghosts
+    return geometry.bb_tree(msh, tdim, entities=np.arange(ncl, dtype=np.int32), padding=1e-12)
+
+
+@dataclass
+class _BoundaryValueCorrection:
+    """The head's dofs that lie below the true surface, and how to correct their values.
+
+    The mesh's head is made of flat facets whose vertices lie on the surface; the P2 dofs
+    at the edge midpoints lie a depth delta (sagitta, about h^2 / 8R) inside it. Imposing
+    the head's value there shrinks the conductor (measured: head charge 0.34 % low with
+    1 cm facets on a 6 cm sphere). The correction imposes instead the exterior solution
+    continued to the dof, phi - delta d(phi)/dn (Bramble, Dupont and Thomee's boundary value
+    correction), with d(phi)/dn from the previous solve's gradient in the dof's cell.
+
+    Attributes
+    ----------
+    index : (k,) int64
+        Positions in the head dof array of the dofs to correct (depth above 1e-9 x size).
+    depth : (k,) float64
+        Their depth below the surface, m.
+    normal : (k, 3) float64
+        Outward unit normal of the surface there.
+    cells, ref, jinv
+        The local cell of each, its reference coordinates and inverse Jacobian.
+    rounds : int
+        Number of corrected re-solves (0: the flat facets as meshed).
+    """
+
+    index: IntArray
+    depth: FloatArray
+    normal: FloatArray
+    cells: NDArray[np.int32]
+    ref: FloatArray
+    jinv: FloatArray
+    rounds: int
+
+    @staticmethod
+    def of(V: Any, mesh: MeshResult, head_dofs: Any, tree: Any, *, rounds: int) -> _BoundaryValueCorrection:
+        empty = _BoundaryValueCorrection(
+            np.zeros(0, np.int64), np.zeros(0), np.zeros((0, 3)), np.zeros(0, np.int32),
+            np.zeros((0, 3)), np.zeros((0, 3, 3)), 0,
+        )
+        shape = mesh.spec.head
+        if rounds <= 0 or shape is None or not len(head_dofs):
+            return empty
+        xyz = V.tabulate_dof_coordinates()[head_dofs]
+        depth, normal = shape.depth(xyz)
+        idx = np.flatnonzero(depth > 1e-9 * mesh.spec.head_mesh_size).astype(np.int64)
+        cells, _ = _best_cells(V.mesh, tree, xyz[idx])
+        idx, cells = idx[cells >= 0], cells[cells >= 0]
+        ref, jinv = _barycentric(xyz[idx], cells, V.mesh)
+        return _BoundaryValueCorrection(idx, depth[idx], normal[idx], cells, ref, jinv, int(rounds))
+
+    def normal_derivative(self, phi: Any, e0: FloatArray | None) -> FloatArray:
+        """d(phi)/dn (k,) V/m at the corrected dofs, phi from its cell; plus that of -E0 if given."""
+        if not len(self.index):
+            return np.zeros(0)
+        _, grad = _cell_values(phi, self.cells, self.ref, self.jinv)
+        if e0 is not None:
+            grad = grad - e0
+        return np.asarray(np.einsum("ki,ki->k", grad, self.normal))
+
+
+def _cell_values(
+    phi: Any, cells: NDArray[np.int32], ref: FloatArray, jinv: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """Values (m,) and gradients (m, 3) of a Lagrange function at points given in local cells."""
+    V = phi.function_space
+    tab = _tabulate(V, ref, 1)  # (4, m, ndofs)
+    coef = phi.x.array[np.asarray(V.dofmap.list)[cells]]  # (m, ndofs)
+    val = np.einsum("md,md->m", tab[0], coef)
+    gref = np.einsum("kmd,md->mk", tab[1:4], coef)
+    return val, np.einsum("mji,mj->mi", jinv, gref)  # grad_x = J^-T grad_X
+
+
+def _surface_grad(ufl: Any, g: Any, rr: Any) -> Any:
+    """The part of a gradient `g` tangential to the sphere about the centre: g - (g.e_r) e_r.
+
+    Projected on the radial direction e_r = r/|r|, not on the facet normal, so that it
+    vanishes for the monopole on every facet of the faceted sphere (as the Robin term's
+    (n.r)/|r|^2 keeps the monopole exact there).
+    """
+    return g - ufl.inner(g, rr) / ufl.inner(rr, rr) * rr
+
+
 def _free_space_on_outer(V: Any, ft: Any, pos: FloatArray, q: FloatArray) -> tuple[Any, Any]:
     """Free-space potential (scaled by 1/eps0) and its gradient at the outer boundary dofs.
 
@@ -663,6 +813,7 @@ def _ksp(comm: Any, A: Any, solver: str, rtol: float, max_iterations: int) -> An
         opts.setValue(f"{prefix}ksp_atol", 1e-50)
         opts.setValue(f"{prefix}ksp_max_it", max_iterations)
         opts.setValue(f"{prefix}ksp_norm_type", "unpreconditioned")
+        opts.setValue(f"{prefix}ksp_initial_guess_nonzero", True)
     else:
         opts.setValue(f"{prefix}ksp_type", "preonly")
         opts.setValue(f"{prefix}pc_type", "lu")

@@ -673,7 +673,9 @@ def plot_calibration(path: Path, res: CalibrationResult) -> None:
     scale = 1e3  # kV/m or kV
     unit = "kV/m" if res.quantity == "field" else "kV"
     pts = [p for p in res.points[1:] if p.reading is not None]
-    fig, (ax, bx) = plt.subplots(1, 2, figsize=(11, 4.6), gridspec_kw={"width_ratios": [1.3, 1]})
+    fig, (ax, bx, cx) = plt.subplots(1, 3, figsize=(14, 4.6), gridspec_kw={"width_ratios": [1.4, 1, 1]})
+    bx.sharex(cx)
+    bx.sharey(cx)
     x = np.array([abs(p.line_density) / STATC_PER_CM for p in pts])
     y = np.array([abs(p.reading) / scale for p in pts if p.reading is not None])
     order = np.argsort(x)
@@ -703,21 +705,20 @@ def plot_calibration(path: Path, res: CalibrationResult) -> None:
     ax.set_title(f"{res.status}: {len(pts)} equilibria, probe {res.probe_mode}", fontsize=9)
     ax.legend(fontsize=7, loc="upper left")
     ax.grid(True, which="both", alpha=0.2)
-    # the tress seen from the side (y-z: the probe along +y), uncharged and at the answer
-    if res.uncharged_nodes is not None:
-        for f in res.uncharged_nodes:
-            bx.plot(f[:, 1] * 100, f[:, 2] * 100, color="0.7", lw=0.4)
+    # the tress seen from the side (y-z: the probe along +y), uncharged beside the answer
     ans = res.run.nodes if res.run is not None else None
-    if ans is not None:
-        for f in ans:
-            bx.plot(f[:, 1] * 100, f[:, 2] * 100, color="C0", lw=0.4)
-    bx.plot([res.probe_position[1] * 100], [res.probe_position[2] * 100], "v", color="C3", ms=9)
-    bx.annotate("probe", (res.probe_position[1] * 100, res.probe_position[2] * 100), xytext=(6, 6),
-                textcoords="offset points", fontsize=8)
-    bx.set_aspect("equal")
-    bx.set_xlabel("y, cm")
+    for axis, nodes, colour, title in ((bx, res.uncharged_nodes, "0.45", "uncharged"),
+                                       (cx, ans, "C0", "at the answer")):
+        if nodes is not None:
+            for f in nodes:
+                axis.plot(f[:, 1] * 100, f[:, 2] * 100, color=colour, lw=0.3)
+        else:
+            axis.text(0.5, 0.5, "no answer", transform=axis.transAxes, ha="center")
+        axis.plot([res.probe_position[1] * 100], [res.probe_position[2] * 100], "v", color="C3", ms=8)
+        axis.set_aspect("equal", adjustable="box")
+        axis.set_xlabel("y, cm")
+        axis.set_title(f"side view, {title}", fontsize=9)
     bx.set_ylabel("z, cm")
-    bx.set_title("side view: uncharged (grey)" + (" and at the answer (blue)" if ans is not None else ""), fontsize=9)
     fig.suptitle(f"calibrate: {abs(res.line_density) / STATC_PER_CM:.4g} statC/cm "
                  f"(linear estimate {abs(res.linear_estimate) / STATC_PER_CM:.4g})", fontsize=10)
     fig.tight_layout()

@@ -12,7 +12,7 @@ Outer boundary (``boundary=``):
 
 ``"robin"`` (default)
     The Dirichlet-to-Neumann map of the exterior, exact for the monopole and the dipole
-    about the centre c (``outer_order=2``): :math:`\partial_r\varphi = -\varphi/R +
+    about the centre c (``outer_order=2``, the default with a conductor head): :math:`\partial_r\varphi = -\varphi/R +
     (R/2)\,\Delta_S\varphi`, :math:`\Delta_S` the surface Laplacian of the sphere (a
     harmonic of order l decays as :math:`r^{-l-1}`, and :math:`\Delta_S Y_l = -l(l+1)
     Y_l/R^2`, so l = 0 and 1 are exact and l = 2 sees 1/R instead of 2/R of the
@@ -416,7 +416,7 @@ def solve(
     comm: Any = None,
     mesh_data: Any = None,
     correction: bool = False,
-    outer_order: int = 2,
+    outer_order: int | None = None,
     boundary_correction: int = 1,
 ) -> FemSolution:
     """Solve for the potential of point charges on a meshed air volume.
@@ -456,10 +456,12 @@ def solve(
         the head and the Robin condition outside. ``FemSolution.phi`` is then psi, and
         -grad psi is the field the head adds to the free-space field (paper Sec. 2.5
         neglects it).
-    outer_order : {1, 2}
-        Order of the outer Robin condition (``boundary="robin"`` or ``"coulomb"``): 2
-        (default) is exact for the monopole and the dipole about the centre, 1 for the
-        monopole only (see the module docstring).
+    outer_order : {1, 2}, optional
+        Order of the outer Robin condition (``boundary="robin"`` or ``"coulomb"``): 2 is
+        exact for the monopole and the dipole about the centre, 1 for the monopole only
+        (see the module docstring). Default: 2 with a conductor head, 1 without
+        (measured: in free space order 2 gave 8.0e-4 on E at the tress patch of
+        ``validation/fem_vs_coulomb.py`` against 6.0e-4, while phi improved 1.3e-4 -> 4.3e-5).
     boundary_correction : int
         Corrected re-solves of a conductor head's values on its flat facets (default 1;
         0: the facets as meshed, a slightly smaller head). See the module docstring.
@@ -472,6 +474,10 @@ def solve(
     pos = np.asarray(positions, dtype=np.float64)
     q = np.asarray(charges, dtype=np.float64).reshape(-1)
     _check_inputs(pos, q, degree, boundary, head, solver, head_potential, head_charge, mesh)
+    if outer_order is None:
+        # measured: order 2 for conductor heads (their dipole about the centre), order 1
+        # in free space (validation/fem_vs_coulomb.py, E at the patch 6.0e-4 vs 8.0e-4)
+        outer_order = 1 if head == "transparent" else 2
     if outer_order not in (1, 2):
         raise ValueError(f"outer_order = {outer_order!r}: must be 1 or 2")
     if not (isinstance(boundary_correction, int) and boundary_correction >= 0):

@@ -302,12 +302,8 @@ def solve_equilibrium(
     # (measured on the half scalp: 29 of 2,048 fibers, 31 iterations, 1.6 s).
     failed = np.flatnonzero(fres > tolerance)
     if step < nf and 0 < failed.size < nf:
-        part = system.subset(failed)
-        r = solve_subset(part, theta0=theta[part.joints],
-                         external_forces=None if external_forces is None else external_forces[part.nodes],
-                         potentials=potentials, tolerance=tolerance, max_iterations=max_iterations)
-        theta[part.joints], nodes[part.nodes], frames[part.joints] = r.theta, r.nodes, r.frames
-        fres[failed] = r.fiber_residual
+        r = _retry_alone(system, failed, theta, nodes, frames, fres, external_forces, potentials, tolerance,
+                         max_iterations)
         nfev += r.nfev
         log.info("retried %d fibers alone: %s", failed.size, r.message)
         stops = [r.status]
@@ -316,6 +312,19 @@ def solve_equilibrium(
     residual = float(fres.max()) if nf else 0.0
     return _finish(residual, tolerance, messages, nit, nfev, energy, theta, nodes, frames, fres, t_start, history, 3,
                    stops=stops)
+
+
+def _retry_alone(system: RodSystem, failed: NDArray[np.int64], theta: FloatArray, nodes: FloatArray,
+                 frames: FloatArray, fres: FloatArray, external_forces: FloatArray | None,
+                 potentials: Sequence[NodePotential], tolerance: float, max_iterations: int) -> EquilibriumResult:
+    """Solve the fibers `failed` again on their own (scipy's L-BFGS-B) and write them back into the work arrays."""
+    part = system.subset(failed)
+    r = solve_subset(part, theta0=theta[part.joints],
+                     external_forces=None if external_forces is None else external_forces[part.nodes],
+                     potentials=potentials, tolerance=tolerance, max_iterations=max_iterations)
+    theta[part.joints], nodes[part.nodes], frames[part.joints] = r.theta, r.nodes, r.frames
+    fres[failed] = r.fiber_residual
+    return r
 
 
 def _equilibrium_per_fiber(
@@ -347,12 +356,8 @@ def _equilibrium_per_fiber(
         messages.append(f"{failed.size} of {nf} fibers missed the tolerance ({why})")
         stops = [_STATUS_STOP.get(int(c), "tolerance") for c in np.unique(status[failed])]
         # a second chance with scipy's L-BFGS-B on those fibers alone
-        part = system.subset(failed)
-        r = solve_subset(part, theta0=theta[part.joints],
-                         external_forces=None if external_forces is None else external_forces[part.nodes],
-                         potentials=potentials, tolerance=tolerance, max_iterations=max_iterations)
-        theta[part.joints], nodes[part.nodes], frames[part.joints] = r.theta, r.nodes, r.frames
-        fres[failed] = r.fiber_residual
+        r = _retry_alone(system, failed, theta, nodes, frames, fres, external_forces, potentials, tolerance,
+                         max_iterations)
         nfev += r.nfev
         log.info("retried %d fibers with L-BFGS-B: %s", failed.size, r.message)
         stops = [r.status]

@@ -154,7 +154,7 @@ def result_lines(s: dict[str, Any], out: Path) -> list[str]:
     Convergence, the field beside the paper's and the patent's, where the files are.
     """
     tips = s["tips"]
-    lines = [f"{s['status']}: {s['message']}",
+    lines = [str(s["message"]) if str(s["message"]).startswith(s["status"]) else f"{s['status']}: {s['message']}",
              f"  fibers {s['counts']['fibers']:,}, nodes {s['counts']['nodes']:,}, "
              f"iterations {s['solver']['iterations']}, residual {s['solver']['residual']:.2e}",
              f"  mean tip at ({', '.join(f'{v * 100:.2f}' for v in tips['mean'])}) cm, "

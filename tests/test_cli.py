@@ -307,6 +307,7 @@ def test_run_prints_the_field_beside_the_paper_and_the_patent(tmp_path):
          "comparison": {"patent_fieldmeter_range": [20e3, 120e3], "charge_factor": [20.87, 125.2]},
          "files": ["fibers.png", "field_slice.png", "summary.json"]}
     text = "\n".join(result_lines(s, tmp_path / "out"))
+    assert text.startswith("converged: torque residual 4e-08\n")
     assert "mean |E| at the 29,700 tracers 21.3 kV/m (the paper: 13 kV/m)" in text
     assert "0.958 kV/m by the Coulomb sum, 0.958 kV/m by the FEM (they differ by 1.8e-04)" in text
     assert "20-120 kV/m at 12 cm: 21-125x this charge" in text

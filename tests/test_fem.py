@@ -78,7 +78,7 @@ def test_numpy_scalar_sizes_mesh_like_floats(tmp_path: Path) -> None:
 def test_point_charge_matches_coulomb(cache: Path) -> None:
     m = point_charge_mesh(cache)
     s = solve(m, ORIGIN, Q1, degree=2)
-    assert s.solver.converged and s.solver.iterations > 0 and s.solver.residual < 1e-9
+    assert s.solver.success and s.solver.nit > 0 and s.solver.residual < 1e-9
     phi, e = s.evaluate(PROBES)
     pe, ee = direct_sum(ORIGIN, Q1, PROBES)
     assert rel_max(phi, pe) < 5e-3
@@ -695,11 +695,11 @@ def test_direct_solver_matches_cg_and_non_convergence_is_reported(cache: Path) -
     m = point_charge_mesh(cache, h=0.015)
     cg = solve(m, ORIGIN, Q1, degree=2)
     lu = solve(m, ORIGIN, Q1, degree=2, solver="direct")
-    assert lu.solver.converged and lu.solver.residual < 1e-10
+    assert lu.solver.success and lu.solver.residual < 1e-10
     np.testing.assert_allclose(lu.evaluate(PROBES)[0], cg.evaluate(PROBES)[0], rtol=1e-8)
     with pytest.warns(ConvergenceWarning, match="did not converge"):
         bad = solve(m, ORIGIN, Q1, degree=2, max_iterations=2)
-    assert not bad.solver.converged and bad.solver.reason < 0 and bad.summary()["converged"] is False
+    assert not bad.solver.success and bad.solver.status < 0 and bad.summary()["converged"] is False
 
 
 def test_triangle_mesh_head_matches_image_charge(cache: Path) -> None:

@@ -98,7 +98,7 @@ def run(resolution: str = "coarse") -> dict:
             "tracers_correction_mean": float(np.linalg.norm(ec_tr, axis=1).mean()),
             "head_potential": corr.head_potential,
             "head_charge": corr.head_charge,
-            "converged": corr.solver.converged and full.solver.converged,
+            "converged": corr.solver.success and full.solver.success,
         }
     base = rows["transparent"]
     return {

@@ -116,20 +116,20 @@ class SolverResult:
 
     Attributes
     ----------
-    converged : bool
-    iterations : int
+    success : bool
+    nit : int
         Krylov iterations (sum over solves; 1 per solve for the direct solver).
     residual : float
         Final relative residual norm (largest over solves).
-    reason : int
+    status : int
         PETSc converged reason of the last solve (> 0 converged).
     message : str
     """
 
-    converged: bool
-    iterations: int
+    success: bool
+    nit: int
     residual: float
-    reason: int
+    status: int
     message: str
 
 
@@ -209,9 +209,9 @@ class FemSolution:
             "degree": self.degree,
             "mesh_seconds": self.mesh_seconds,
             "solve_seconds": self.solve_seconds,
-            "iterations": self.solver.iterations,
+            "iterations": self.solver.nit,
             "residual": self.solver.residual,
-            "converged": self.solver.converged,
+            "converged": self.solver.success,
             "head_potential": self.head_potential,
             "head_charge": self.head_charge,
             **{k: v for k, v in self.settings.items() if k in ("boundary", "head", "outer_radius", "solver")},
@@ -639,7 +639,8 @@ def solve(
     ok = all(r > 0 for r in reasons)
     msg = (f"{solver}: {'converged' if ok else 'did not converge'} (reason {reasons[-1]}), "
            f"{iterations} iterations, residual {residual:.2e}")
-    result = SolverResult(ok, int(iterations), float(residual), int(reasons[-1]), msg)
+    result = SolverResult(success=ok, nit=int(iterations), residual=float(residual), status=int(reasons[-1]),
+                          message=msg)
     if not ok:
         warnings.warn(f"FEM linear solve {msg}", ConvergenceWarning, stacklevel=2)
     ncells = msh.topology.index_map(msh.topology.dim).size_global

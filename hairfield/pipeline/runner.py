@@ -22,7 +22,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from hairfield.errors import ConvergenceWarning, SceneError
-from hairfield.pipeline.planning import plan
+from hairfield.pipeline.planning import Plan, plan
 from hairfield.scene import scene_to_dict
 from hairfield.version import __version__
 
@@ -163,9 +163,6 @@ def run(
         ``converged`` is False when a stage did not converge (a ConvergenceWarning is
         also issued); invalid input raises SceneError before any work.
     """
-    from hairfield.pipeline.layouts import system_for_scene
-    from hairfield.rod.statics import solve_equilibrium
-
     p = plan(scene)  # validates everything first
     sc = p.scene
     if out is not None:
@@ -174,7 +171,80 @@ def run(
         check_output_folder(out)  # an unusable output location is refused before any work
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
-    mat = p.material
+    head_model, system, potentials = _fibers(p, timings)
+    eqs = _equilibrium(sc, system, potentials, theta0, progress, timings)
+    sc, coulomb_stage, fem_stage = _fields(p, sc, system, eqs, timings)
+    converged, message = eqs.success, eqs.message
+    if fem_stage is not None and not fem_stage.summary["converged"]:
+        converged = False
+        message = f"{message}; FEM linear solve did not converge"
+    status = "converged" if converged else "not converged"
+    nodes = system.nodes_by_fiber(eqs.equilibrium.nodes)
+    summary = _summary(p, sc, system, head_model, eqs, coulomb_stage, fem_stage, nodes, timings,
+                       converged=converged, status=status, message=message)
+    out_path: Path | None = None
+    if out is not None:
+        from hairfield.io.output import staged_directory, write_summary
+
+        t = time.perf_counter()
+        out_path = Path(out)
+        with staged_directory(out_path) as tmp:
+            write_run_files(tmp, sc, system, nodes, eq=eqs.equilibrium, rest_nodes=eqs.rest_nodes,
+                            coulomb=coulomb_stage, tracer_map=eqs.tracer_map if coulomb_stage is not None else None,
+                            head=head_model, fem=fem_stage, summary=summary)
+            timings["write"] = time.perf_counter() - t
+            timings["total"] = time.perf_counter() - t0
+            summary["files"] = sorted({*folder_listing(tmp), "summary.json"})
+            write_summary(tmp / "summary.json", summary)
+    else:
+        timings["total"] = time.perf_counter() - t0
+    if not converged:
+        warnings.warn(f"equilibrium {status}: {message}", ConvergenceWarning, stacklevel=2)
+    return RunResult(converged=converged, status=status, message=message, summary=summary, nodes=nodes, out=out_path,
+                     timings=timings, theta=eqs.equilibrium.theta, rest_nodes=eqs.rest_nodes, tracers=coulomb_stage,
+                     probes=summary.get("probes", {}), fem=fem_stage)
+
+
+@dataclass(frozen=True)
+class EquilibriumStage:
+    """The equilibrium step of a run: the rod solve, the charged solve's verdict where there is one.
+
+    Attributes
+    ----------
+    equilibrium : EquilibriumResult
+        The last rod solve (nodes, theta, method, iterations).
+    success, message, residual
+        The verdict: the charged solve's (fresh Coulomb forces) when charged, else the rod solve's;
+        never converged with non-finite nodes.
+    charged : ChargedResult or None
+    tracer_map : TracerMap or None
+    fem_correction : dict or None
+        ``[fem] correct_equilibrium``: the head's image-force rounds.
+    rest_nodes : (F, n+1, 3) float64 or None
+        The uncharged rest state the charged solve started from.
+    """
+
+    equilibrium: Any
+    success: bool
+    message: str
+    residual: float
+    charged: Any = None
+    tracer_map: Any = None
+    fem_correction: dict[str, Any] | None = None
+    rest_nodes: FloatArray | None = None
+
+    @property
+    def finite(self) -> bool:
+        """Whether every node position is finite (the later stages need it)."""
+        return bool(np.all(np.isfinite(self.equilibrium.nodes)))
+
+
+def _fibers(p: Plan, timings: dict[str, float]) -> tuple[Any, Any, list[Any]]:
+    """Step 1: the head (when the scene has one), the fibers' rod system, the head's loads on them."""
+    from hairfield.pipeline.layouts import system_for_scene
+
+    sc = p.scene
+    t0 = time.perf_counter()
     head_model = None
     if p.stage("head").runs:
         from hairfield.head.model import from_scene as _head_from_scene
@@ -182,18 +252,26 @@ def run(
         head_model = _head_from_scene(sc.head)
         timings["head"] = time.perf_counter() - t0
     t = time.perf_counter()
-    layout, system = system_for_scene(sc, mat, head=head_model)
+    _, system = system_for_scene(sc, p.material, head=head_model)
     timings["layout"] = time.perf_counter() - t
-    potentials = []
+    potentials: list[Any] = []
     if head_model is not None:
         from hairfield.pipeline.head_stage import head_potentials
 
         potentials = head_potentials(sc, system, head_model)
+    return head_model, system, potentials
+
+
+def _equilibrium(sc: Any, system: Any, potentials: list[Any], theta0: FloatArray | None,
+                 progress: Callable[[str, int, int], None] | None, timings: dict[str, float]) -> EquilibriumStage:
+    """Step 2: the equilibrium, charged (from the uncharged rest state) or not."""
+    from hairfield.rod.statics import solve_equilibrium
 
     t = time.perf_counter()
     charged_result = None
     fem_correction: dict[str, Any] | None = None
     rest_nodes: FloatArray | None = None
+    tmap = None
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ConvergenceWarning)
         if sc.charged and theta0 is None and sc.solver.coupling in ("split", "auto"):
@@ -206,8 +284,8 @@ def run(
             assert sc.charge is not None
             tmap = tracer_map_for_system(system, line_density=sc.charge.line_density,
                                          tracer_density=sc.charge.tracer_density)
+
             def _solve_charged(extra: list[Any]) -> Any:
-                assert sc.charge is not None
                 return solve_charged(
                     system, tmap, coupling=sc.solver.coupling, steps=sc.charge.steps, tolerance=sc.solver.tolerance,
                     max_iterations=sc.solver.max_iterations, max_outer=sc.solver.max_outer,
@@ -239,34 +317,45 @@ def run(
             )
             success, message, residual = eq.success, eq.message, eq.residual
     timings["equilibrium"] = time.perf_counter() - t
-    nodes = system.nodes_by_fiber(eq.nodes)
     if not np.all(np.isfinite(eq.nodes)):
         success, message = False, "non-finite node positions"
+    return EquilibriumStage(equilibrium=eq, success=success, message=message, residual=residual,
+                            charged=charged_result, tracer_map=tmap, fem_correction=fem_correction,
+                            rest_nodes=rest_nodes)
 
-    if any(pr.relative for pr in sc.probes) and np.all(np.isfinite(eq.nodes)):
-        sc = sc.replace(probes=resolve_probes(sc.probes, eq.nodes))
+
+def _fields(p: Plan, sc: Any, system: Any, eqs: EquilibriumStage,
+            timings: dict[str, float]) -> tuple[Any, Any, Any]:
+    """Step 3: probes placed on the settled fibers, the Coulomb stage and the FEM stage (finite states only).
+
+    Returns the scene with its probes resolved, the Coulomb stage and the FEM stage (None where they do not run).
+    """
+    nodes = eqs.equilibrium.nodes
+    if any(pr.relative for pr in sc.probes) and eqs.finite:
+        sc = sc.replace(probes=resolve_probes(sc.probes, nodes))
     coulomb_stage = None
-    if sc.charged and np.all(np.isfinite(eq.nodes)):
+    if sc.charged and eqs.finite:
         from hairfield.pipeline.coulomb_stage import coulomb_stage as _coulomb_stage
 
         t = time.perf_counter()
-        coulomb_stage = _coulomb_stage(sc, system, eq.nodes,
-                                       reuse=charged_result.fields if charged_result is not None else None)
+        coulomb_stage = _coulomb_stage(sc, system, nodes,
+                                       reuse=eqs.charged.fields if eqs.charged is not None else None)
         timings["coulomb"] = time.perf_counter() - t
-
     fem_stage = None
-    if p.stage("fem").runs and np.all(np.isfinite(eq.nodes)):
+    if p.stage("fem").runs and eqs.finite:
         from hairfield.pipeline.fem_stage import pipeline_stage
 
         t = time.perf_counter()
         fem_stage = pipeline_stage(sc, coulomb_stage)
         timings["fem"] = time.perf_counter() - t
+    return sc, coulomb_stage, fem_stage
 
-    converged = bool(success)
-    if fem_stage is not None and not fem_stage.summary["converged"]:
-        converged = False
-        message = f"{message}; FEM linear solve did not converge"
-    status = "converged" if converged else "not converged"
+
+def _summary(p: Plan, sc: Any, system: Any, head_model: Any, eqs: EquilibriumStage, coulomb_stage: Any,
+             fem_stage: Any, nodes: FloatArray, timings: dict[str, float], *, converged: bool, status: str,
+             message: str) -> dict[str, Any]:
+    """Step 4: what summary.json holds (docs/outputs.md)."""
+    eq, mat = eqs.equilibrium, p.material
     summary: dict[str, Any] = {
         "schema_version": SCHEMA_VERSION,
         "hairfield_version": __version__,
@@ -294,7 +383,7 @@ def run(
                        if eq.method == "fibers"
                        else "L-BFGS-B (scipy), scaled exponential-map coordinates"),
             "tolerance": sc.solver.tolerance,
-            "residual": residual,
+            "residual": eqs.residual,
             "iterations": eq.nit,
             "evaluations": eq.nfev,
             "criterion": "relative torque residual",
@@ -313,8 +402,8 @@ def run(
     if coulomb_stage is not None:
         summary.update(coulomb_stage.summary())
         summary["energies"]["coulomb"] = 0.5 * float(coulomb_stage.charges @ coulomb_stage.potential)
-    if charged_result is not None:
-        cr = charged_result
+    if eqs.charged is not None:
+        cr = eqs.charged
         summary["solver"].update({
             "coupling": sc.solver.coupling, "criterion": cr.status, "iterations": cr.nit,
             "coulomb_evaluations": cr.coulomb_evaluations, "coulomb_seconds": cr.coulomb_seconds,
@@ -328,31 +417,11 @@ def run(
         from hairfield.pipeline.fem_stage import merge_summary
 
         merge_summary(summary, fem_stage)
-    if fem_correction is not None:
-        summary.setdefault("fem", {})["equilibrium_correction"] = fem_correction
+    if eqs.fem_correction is not None:
+        summary.setdefault("fem", {})["equilibrium_correction"] = eqs.fem_correction
     if coulomb_stage is not None:
         summary["comparison"] = comparison(summary)
-    out_path: Path | None = None
-    if out is not None:
-        from hairfield.io.output import staged_directory, write_summary
-
-        t = time.perf_counter()
-        out_path = Path(out)
-        with staged_directory(out_path) as tmp:
-            write_run_files(tmp, sc, system, nodes, eq=eq, rest_nodes=rest_nodes, coulomb=coulomb_stage,
-                            tracer_map=tmap if coulomb_stage is not None else None, head=head_model,
-                            fem=fem_stage, summary=summary)
-            timings["write"] = time.perf_counter() - t
-            timings["total"] = time.perf_counter() - t0
-            summary["files"] = sorted({*folder_listing(tmp), "summary.json"})
-            write_summary(tmp / "summary.json", summary)
-    else:
-        timings["total"] = time.perf_counter() - t0
-    if not converged:
-        warnings.warn(f"equilibrium {status}: {message}", ConvergenceWarning, stacklevel=2)
-    return RunResult(converged=converged, status=status, message=message, summary=summary, nodes=nodes, out=out_path,
-                     timings=timings, theta=eq.theta, rest_nodes=rest_nodes, tracers=coulomb_stage,
-                     probes=summary.get("probes", {}), fem=fem_stage)
+    return summary
 
 
 def _uncharged_start(sc: Any, system: Any, potentials: list[Any]) -> tuple[FloatArray, FloatArray | None]:

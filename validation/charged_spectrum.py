@@ -43,7 +43,7 @@ import hairfield  # noqa: E402
 from hairfield.charged.equilibrium import solve_charged  # noqa: E402
 from hairfield.charged.tracers import tracer_map_for_system  # noqa: E402
 from hairfield.constants import K_COULOMB  # noqa: E402
-from hairfield.coulomb.engine import choose_method, evaluate  # noqa: E402
+from hairfield.coulomb.engine import evaluate  # noqa: E402
 from hairfield.coulomb.treecode import expansion_for_tolerance, tree_raw  # noqa: E402
 from hairfield.head.model import from_scene as head_from_scene  # noqa: E402
 from hairfield.pipeline.head_stage import head_potentials  # noqa: E402
@@ -272,6 +272,7 @@ def run(resolution: str = "coarse", outer: int | None = None, lanczos_steps: int
     if keep_state and cache.exists():
         z = np.load(cache)
         theta, status, residual, t_split = z["theta"], str(z["status"]), float(z["residual"]), float(z["seconds"])
+        method = str(z["method"])
     else:
         cr = solve_charged(s["system"], s["tracers"], coupling="split", tolerance=1e-7, max_outer=outer,
                            method=sc.coulomb.method, coulomb_tolerance=COULOMB_TOLERANCE,
@@ -279,12 +280,12 @@ def run(resolution: str = "coarse", outer: int | None = None, lanczos_steps: int
                            max_iterations=sc.solver.max_iterations)
         t_split = time.perf_counter() - t
         theta, status, residual = cr.equilibrium.theta, cr.status, cr.residual
+        method = str(cr.fields.get("method", sc.coulomb.method))  # the engine the solver's last evaluation used
         if keep_state:
-            np.savez(cache, theta=theta, status=status, residual=residual, seconds=t_split)
+            np.savez(cache, theta=theta, status=status, residual=residual, seconds=t_split, method=method)
     out: dict[str, Any] = {"resolution": resolution, "fibers": nf, "segments": segments, "multiple": multiple,
                            "outer": outer, "split_status": status, "split_residual": residual,
-                           "split_seconds": t_split, "coulomb_method": choose_method(len(s["tracers"].charges),
-                                                                                    0, COULOMB_TOLERANCE)}
+                           "split_seconds": t_split, "coulomb_method": method}
     out["noise"] = noise_floor(s, theta)
     log.info("noise floor: %s", out["noise"]["rows"])
     out["spectrum"] = spectrum(s, theta, lanczos_steps)

@@ -218,3 +218,14 @@ def test_unreachable_target_exits_1_with_the_curve(tmp_path, capsys):
     assert min(p["line_density_statC_per_cm"] for p in curve) == pytest.approx(-0.5)
     assert not (out / "equilibrium").exists()
     assert (out / "calibration.png").exists()
+
+
+def test_an_equilibrium_that_stops_converging_ends_the_search_with_its_state():
+    raw = tiny("-0.3 statC/cm", solver={"max_iterations": 3, "max_outer": 1})
+    with pytest.warns(hairfield.ConvergenceWarning, match="stopped converging"):
+        res = cal.calibrate(raw, probe="fieldmeter", target="5 kV/m")
+    assert not res.success and res.status == cal.NOT_CONVERGED
+    last = res.points[-1]
+    assert not last.converged and last.reading is not None and last.reading > 0
+    assert "its last state reads |E|" in res.message and "statC/cm" in res.message
+    assert res.run is None

@@ -250,7 +250,8 @@ class CalibrationPoint:
     line_density : float
         C/m.
     reading : float or None
-        |E| (V/m) or potential (V) at the probe; None where the equilibrium failed.
+        |E| (V/m) or potential (V) at the probe (of the last state where the equilibrium
+        did not converge: see `converged`); None where there was no finite state.
     probe_field : (3,) list of float
         V/m.
     probe_potential : float
@@ -555,7 +556,7 @@ def calibrate(
             warnings.simplefilter("ignore", ConvergenceWarning)
             r = run(sc, theta0=solved[near].theta)
         entry = r.summary.get("probes", {}).get(pr.name)
-        reading = _reading(setup.quantity, entry) if (r.converged and entry) else None
+        reading = _reading(setup.quantity, entry) if entry else None
         p = CalibrationPoint(
             line_density=lam, reading=reading, probe_field=list(entry["field"]) if entry else [],
             probe_potential=float(entry["potential"]) if entry else math.nan,
@@ -568,7 +569,7 @@ def calibrate(
         log.info("line density %.4g C/m: reading %s, %s (%.1f s)", lam, reading, r.message, p.seconds)
         if callback is not None:
             callback(p)
-        if reading is None:
+        if reading is None or not r.converged:
             return None
         solved[s] = r
         return reading / setup.target
@@ -592,7 +593,7 @@ def _finish(setup: _Setup, search: RootSearch, pr: Any, points: list[Calibration
     final = None
     fem = None
     reading = search.ratio * setup.target
-    best = min((p for p in points[1:] if p.reading is not None), default=None,
+    best = min((p for p in points[1:] if p.reading is not None and p.converged), default=None,
                key=lambda p: abs(p.line_density - lam))
     field_, potential = (best.probe_field, best.probe_potential) if best is not None else ([], math.nan)
     ctx = _staged(out)
@@ -615,7 +616,7 @@ def _finish(setup: _Setup, search: RootSearch, pr: Any, points: list[Calibration
                 fem = {"probe": entry["fem"], "fem_vs_coulomb": entry.get("fem_vs_coulomb")}
         else:
             pr_pos = tuple(best.probe_position) if best is not None and best.probe_position else pr.position
-        msg = _message(setup, search, lam, reading, unit)
+        msg = _message(setup, search, lam, reading, unit, points[-1] if len(points) > 1 else None)
         res = CalibrationResult(
             success=search.success, status=search.status, message=msg, line_density=lam, reading=reading,
             target=setup.target, quantity=setup.quantity, probe=pr.name, probe_mode=setup.probe_mode,
@@ -650,11 +651,20 @@ def _staged(out: str | Path | None) -> Any:
     return staged_directory(Path(out))
 
 
-def _message(setup: _Setup, search: RootSearch, lam: float, reading: float, unit: str) -> str:
+def _message(setup: _Setup, search: RootSearch, lam: float, reading: float, unit: str,
+             last: CalibrationPoint | None = None) -> str:
     what = "|E|" if setup.quantity == "field" else "potential"
     if search.success:
         return (f"{what} = {reading:.6g} {unit} at the probe (target {setup.target:.6g} {unit}) for line density "
                 f"{lam:.5g} C/m = {lam / STATC_PER_CM:.5g} statC/cm: {search.message}, {search.nfev} equilibria")
+    if search.status == NOT_CONVERGED and last is not None and not last.converged:
+        seen = "" if last.reading is None else (f"; its last state reads {what} = {last.reading:.6g} {unit}, tip "
+                                                f"spread {last.tip_spread[0] * 100:.1f} cm")
+        best = "" if search.nit == 0 else (f"; best converged: {what} {reading:.6g} {unit} at {lam:.5g} C/m = "
+                                           f"{lam / STATC_PER_CM:.5g} statC/cm")
+        return (f"the equilibrium stopped converging at {last.line_density:.5g} C/m = "
+                f"{last.line_density / STATC_PER_CM:.5g} statC/cm ({last.message}){seen}; target "
+                f"{setup.target:.6g} {unit}{best}; {search.nfev} equilibria")
     head = {UNREACHABLE: "the model cannot reach the target", NOT_CONVERGED: "the equilibrium stopped converging",
             MAX_EVALUATIONS: "not converged"}.get(search.status, search.status)
     return (f"{head}: {search.message}; target {setup.target:.6g} {unit}, best {what} {reading:.6g} {unit} at "
@@ -672,7 +682,7 @@ def plot_calibration(path: Path, res: CalibrationResult) -> None:
 
     scale = 1e3  # kV/m or kV
     unit = "kV/m" if res.quantity == "field" else "kV"
-    pts = [p for p in res.points[1:] if p.reading is not None]
+    pts = [p for p in res.points[1:] if p.reading is not None and p.converged]
     fig, (ax, bx, cx) = plt.subplots(1, 3, figsize=(14, 4.6), gridspec_kw={"width_ratios": [1.4, 1, 1]})
     bx.sharex(cx)
     bx.sharey(cx)

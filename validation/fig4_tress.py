@@ -5,18 +5,19 @@ cross-section) uncharged; charged with the paper's -7.7e-4 statC/cm at 25 degC a
 65 % RH; the same at 100 % RH; charged without gravity. For each: a PNG from a fixed
 camera and the numbers (tress spread, tip positions, mean field at the tracers, electric
 over gravitational force). Then the spread against the charge (multiples of the
-paper's density), and the paper's claim on charging in one step against n steps,
-tested with a symmetry metric: the ratio of the tip spreads along the two
-cross-section axes (against the same ratio uncharged), and the largest tip difference
-between the two end states.
+paper's density; a sweep over charge.line_density, hairfield.pipeline.sweep), and the
+paper's claim on charging in one step against n steps, tested with a symmetry metric:
+the ratio of the tip spreads along the two cross-section axes (against the same ratio
+uncharged), and the largest tip difference between the two end states.
 
-Usage: python validation/fig4_tress.py [--resolution coarse|medium|full]
+Usage: python validation/fig4_tress.py [--resolution coarse|medium|full] [--workers N]
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
+import tempfile
 import time
 import warnings
 from pathlib import Path
@@ -29,6 +30,7 @@ from _common import md_table, output_dir  # noqa: E402
 
 import hairfield  # noqa: E402
 from hairfield.io.render import render_fibers  # noqa: E402
+from hairfield.pipeline.sweep import complete_run, load_sweep, run_sweep  # noqa: E402
 
 PAPER_LINE_DENSITY = "-7.7e-4 statC/cm"
 PAPER_C_PER_M = -7.7e-4 * 3.3356409519815204e-10 / 0.01
@@ -52,9 +54,9 @@ def _scene(resolution: str, *, multiple: float = 0.0, humidity: str = "65 %", gr
     return raw
 
 
-def _metrics(res: hairfield.pipeline.RunResult) -> dict[str, Any]:
-    s = res.summary
-    nodes = res.nodes
+def _metrics(summary: dict[str, Any], nodes: np.ndarray) -> dict[str, Any]:
+    """The numbers of one run from its summary (summary.json) and its nodes (F, n+1, 3) m."""
+    s = summary
     tips = nodes[:, -1]
     out = {
         "converged": s["converged"], "seconds": s["timings"]["total"],
@@ -70,8 +72,36 @@ def _metrics(res: hairfield.pipeline.RunResult) -> dict[str, Any]:
     return out
 
 
-def run(resolution: str = "coarse", curve_resolution: str | None = None) -> dict[str, Any]:
-    """The four scenes at `resolution`; the charge curve and the steps test at `curve_resolution`."""
+def _charge_curve(resolution: str, multiples: list[int], out: Path, *, workers: int = 0) -> tuple[list, np.ndarray]:
+    """The spread against the charge as a sweep (hairfield.pipeline.sweep) over charge.line_density.
+
+    Each point is a run folder under ``out/points/``; its numbers come from its
+    summary.json and fibers.npz. Returns the curve (one dict per multiple, in order) and
+    the nodes of the strongest charge. ``workers=0`` runs the points one after another
+    in this process; more runs them on a Dask LocalCluster of that many workers.
+    """
+    base = _scene(resolution, multiple=multiples[0])
+    base["output"] = {"vtp": False, "png": False}  # fibers.npz and summary.json are all we read
+    sw = load_sweep({"base": base, "axes": {"charge.line_density": [PAPER_C_PER_M * m for m in multiples]}})
+    res = run_sweep(sw, out, workers=workers)
+    curve, nodes = [], np.empty((0, 0, 3))
+    for m, p, pr in zip(multiples, sw.points, res.points, strict=True):
+        folder = out / "points" / p.key
+        summary = complete_run(folder)
+        if summary is None:  # a failed point leaves no run folder (a non-converged one does)
+            raise RuntimeError(f"charge curve point {m}x the paper's charge failed: {pr.message}")
+        with np.load(folder / "fibers.npz") as f:
+            nodes = f["nodes"]
+        curve.append({"multiple": m, **_metrics(summary, nodes)})
+    return curve, nodes
+
+
+def run(resolution: str = "coarse", curve_resolution: str | None = None, *, workers: int = 0) -> dict[str, Any]:
+    """The four scenes at `resolution`; the charge curve (a sweep) and the steps test at `curve_resolution`.
+
+    ``workers`` is the charge curve's: 0 runs its points in this process, N > 0 on a
+    Dask LocalCluster of N single-threaded workers.
+    """
     warnings.simplefilter("ignore")
     curve_resolution = curve_resolution or resolution
     results: dict[str, Any] = {"resolution": resolution, "curve_resolution": curve_resolution}
@@ -86,23 +116,19 @@ def run(resolution: str = "coarse", curve_resolution: str | None = None) -> dict
         t = time.perf_counter()
         r = hairfield.run(raw)
         runs[name] = r
-        results[name] = _metrics(r)
+        results[name] = _metrics(r.summary, r.nodes)
         results[name]["wall"] = time.perf_counter() - t
     results["_runs"] = runs
     multiples = {"coarse": [1, 10, 30, 100], "medium": [1, 3, 10, 17, 30, 100],
                  "full": [1, 3, 10, 17, 30, 60, 100]}[curve_resolution]
-    curve = []
-    for m in multiples:
-        r = hairfield.run(_scene(curve_resolution, multiple=m))
-        met = _metrics(r)
-        curve.append({"multiple": m, **{k: v for k, v in met.items() if not k.startswith("_")}})
-        if m == max(multiples):
-            results["_strong"] = r
+    with tempfile.TemporaryDirectory(prefix="fig4_curve_") as tmp:
+        curve, results["_strong_nodes"] = _charge_curve(curve_resolution, multiples, Path(tmp), workers=workers)
     results["curve"] = curve
     strong = 30
     one = hairfield.run(_scene(curve_resolution, multiple=strong, steps=1))
     many = hairfield.run(_scene(curve_resolution, multiple=strong, steps=5))
-    results["steps"] = {"multiple": strong, "one": _metrics(one), "five": _metrics(many),
+    results["steps"] = {"multiple": strong, "one": _metrics(one.summary, one.nodes),
+                        "five": _metrics(many.summary, many.nodes),
                         "max_tip_difference_mm": float(np.abs(one.nodes[:, -1] - many.nodes[:, -1]).max() * 1e3)}
     return results
 
@@ -111,8 +137,10 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--resolution", default="full", choices=list(SIZES))
     ap.add_argument("--curve-resolution", default="medium", choices=list(SIZES))
+    ap.add_argument("--workers", type=int, default=0,
+                    help="the charge curve's sweep: 0 in this process (default), N on a Dask LocalCluster")
     a = ap.parse_args(argv)
-    r = run(a.resolution, a.curve_resolution)
+    r = run(a.resolution, a.curve_resolution, workers=a.workers)
     d = output_dir("fig4_tress")
     keys = ["converged", "spread_x_cm", "spread_y_cm", "tip_mean_z_cm", "mean_field_kV_m", "electric_to_gravity",
             "coulomb_evaluations", "wall"]
@@ -141,7 +169,7 @@ def main(argv: list[str] | None = None) -> int:
     hi = np.max([np.nanmax(n.reshape(-1, 3), axis=0) for n in allnodes], axis=0) + 0.01
     for i, (name, res) in enumerate(r["_runs"].items()):
         render_fibers(d / f"scene{i}.png", res.nodes, title=name, limits=(lo, hi))
-    render_fibers(d / "strong.png", r["_strong"].nodes, title=f"{r['curve'][-1]['multiple']}x the paper's charge")
+    render_fibers(d / "strong.png", r["_strong_nodes"], title=f"{r['curve'][-1]['multiple']}x the paper's charge")
     import matplotlib
 
     matplotlib.use("Agg")

@@ -145,6 +145,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
             result = run(pl.scene, out)
     for line in result_lines(result.summary, out):
         print(line)
+    for w in result.summary.get("warnings", []):
+        print(f"hairfield: warning: {w}", file=sys.stderr)
     return EXIT_OK if result.converged else EXIT_FAILED
 
 

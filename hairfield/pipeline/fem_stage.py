@@ -328,6 +328,43 @@ def _rough_charge_points(scene: Any) -> FloatArray:
     return np.concatenate(pts, axis=0)
 
 
+def _rough_roots(scene: Any) -> FloatArray:
+    """(5, 3) m: a tress's root centre and the ends of its cross-section's axes (single: the root)."""
+    hair = scene.hair
+    root = np.asarray(hair.root, dtype=np.float64)
+    if hair.layout == "single":
+        return root[None, :]
+    d = np.asarray(hair.direction, dtype=np.float64)
+    d = d / np.linalg.norm(d)
+    e1 = np.cross(d, [1.0, 0.0, 0.0] if abs(d[0]) < 0.9 else [0.0, 1.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(d, e1)
+    a, b = hair.cross_section
+    return np.array([root, root + a * e1, root - a * e1, root + b * e2, root - b * e2])
+
+
+def _refuse_roots_inside(scene: Any, st: FemSettings) -> None:
+    """Refuse a charged tress rooted inside the FEM's conductor head (the run would fail after the equilibrium).
+
+    The roots are clamped, so the barrier cannot move them out, and a charge inside a
+    conductor has no field to solve for. Scalp and groom roots are not checked here
+    (scalp roots lie on the surface by construction).
+    """
+    if st.head_shape is None or not scene.charged or scene.hair.layout not in ("tress", "single"):
+        return
+    roots = _rough_roots(scene)
+    inside = st.head_shape.contains(roots)
+    if inside.any():
+        from hairfield.errors import SceneError
+
+        where = "the root" if scene.hair.layout == "single" else (
+            f"{int(inside.sum())} of the tress's root centre and its 4 cross-section ends")
+        raise SceneError("hair.root", list(scene.hair.root),
+                         f"{where} lie inside the conductor head ([fem] head = {scene.fem.head!r}, "
+                         f"[head] {scene.head.mesh or scene.head.shape}): charges cannot sit inside a conductor; "
+                         "move hair.root or [head] center, or use [fem] head = \"transparent\"")
+
+
 def plan_stage(scene: Any) -> tuple[bool, str, float]:
     """(runs, reason, estimated seconds) of the FEM stage for ``hairfield check``."""
     fem = scene.fem
@@ -343,6 +380,7 @@ def plan_stage(scene: Any) -> tuple[bool, str, float]:
     pts = _rough_charge_points(scene) if scene.charged else np.zeros((0, 3))
     probes = np.array([p.position for p in scene.probes], dtype=np.float64).reshape(-1, 3)
     st = settings(scene, pts, probes, check_inside=False)
+    _refuse_roots_inside(scene, st)
     cells, sec = estimate(st)
     sp = st.spec
     why = (

@@ -65,6 +65,9 @@ class Plan:
     stages: tuple[Stage, ...]
     sizes: dict[str, int]
     notes: tuple[str, ...] = ()
+    #: what the plan found suspicious but not impossible (a head mesh at an implausible scale,
+    #: mesh defects); ``summary.json`` ``warnings`` and the terminal repeat them
+    warnings: tuple[str, ...] = ()
 
     @property
     def seconds(self) -> float:
@@ -107,6 +110,8 @@ class Plan:
                   f"memory ~{_fmt_bytes(self.memory)}"]
         for n in self.notes:
             lines.append(f"note: {n}")
+        for w in self.warnings:
+            lines.append(f"warning: {w}")
         return "\n".join(lines)
 
 
@@ -306,6 +311,7 @@ def plan(scene: Any = None, *, max_memory: float | None = None) -> Plan:
     from hairfield.pipeline.head_stage import plan_stage as _head_plan  # numpy only: no igl until the run
 
     stages.append(Stage("head", *_head_plan(sc)))
+    warns = check_head_mesh(sc) if stages[-1].runs else []
     if stages[-1].runs and sc.head is not None:
         sizes["distance grid points"] = sc.head.sdf_resolution**3
     if sc.charged:
@@ -349,9 +355,100 @@ def plan(scene: Any = None, *, max_memory: float | None = None) -> Plan:
     runs = {s.name for s in stages if s.runs}
     stages.append(Stage("write", True, ", ".join(output_files(sc, head="head" in runs, fem="fem" in runs)),
                         0.01 * fibers * segs / 3e4))
-    p = Plan(sc, mat, tuple(_with_memory(stages, sc, sizes)), sizes, tuple(notes))
+    p = Plan(sc, mat, tuple(_with_memory(stages, sc, sizes)), sizes, tuple(notes), tuple(warns))
     check_memory(p, max_memory)
+    if _bare_charges(sc) and hair.layout != "scalp":  # scalp roots need the head's field: checked in the run
+        from hairfield.pipeline.layouts import system_for_scene
+
+        check_coincident_tracers(sc, system_for_scene(sc, mat)[1])
     return p
+
+
+#: a head's largest extent outside this range (m) is implausible: a head is ~10-30 cm across
+HEAD_EXTENT = (0.08, 0.5)
+
+
+def check_head_mesh(sc: Scene) -> list[str]:
+    """Read and check ``[head] mesh`` before any work; the warnings it deserves.
+
+    Runs `hairfield.head.model.read_mesh` and `check_mesh` (milliseconds for a head mesh;
+    no distance field). A file that cannot be read, is empty, has no triangles, only
+    degenerate ones or encloses no volume is refused; a head whose largest extent is
+    outside `HEAD_EXTENT` (a mesh in millimetres read as metres is 1000x too large) and the
+    mesh's repaired or tolerated defects (`HeadMeshWarning`) are warnings.
+
+    Raises
+    ------
+    SceneError
+        On ``head.mesh``, naming the file and the problem.
+    """
+    import warnings
+
+    from hairfield.errors import SceneError
+    from hairfield.head.model import HeadMeshError, check_mesh, read_mesh
+
+    hs = sc.head
+    if hs is None or hs.mesh is None:
+        return []
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            v, f = read_mesh(hs.mesh, units=hs.units)
+            v, f, report = check_mesh(v, f, name=str(hs.mesh))
+        except HeadMeshError as err:
+            raise SceneError("head.mesh", str(hs.mesh), str(err)) from err
+    extent = float(np.ptp(v, axis=0).max())
+    if not report.volume > 1e-6 * extent**3:
+        raise SceneError("head.mesh", str(hs.mesh), f"the surface encloses no volume ({report.volume:.3g} m^3 "
+                         f"for {extent:.3g} m across): flat or degenerate, not a head")
+    out = [f"head.mesh: {w.message}" for w in caught if issubclass(w.category, UserWarning)]
+    lo, hi = HEAD_EXTENT
+    if not lo <= extent <= hi:
+        out.append(f"head.mesh: the head is {extent:.3g} m across (largest extent, head.units = {hs.units!r}); "
+                   f"a head is about 10-30 cm: are the file's units right?")
+    return out
+
+
+#: tracers closer than this (m) with bare 1/r (``[coulomb] regularisation = 0``) are refused
+COINCIDENT_DISTANCE = 1e-9
+
+
+def _bare_charges(sc: Scene) -> bool:
+    return sc.charged and sc.coulomb.regularisation == 0.0
+
+
+def check_coincident_tracers(sc: Scene, system: Any) -> None:
+    """Refuse bare 1/r charges that coincide: two tracers of the rest state closer than `COINCIDENT_DISTANCE`.
+
+    With ``[coulomb] regularisation = 0`` the pair's force is unbounded (1e-12 m apart:
+    a field of 1e12 V/m) and dominates every residual. Identical fibers, fibers a
+    nanometre apart, a groom file with a strand twice. The plan checks the rest state
+    of generated and groom hair; the run checks scalp hair once its roots are placed.
+
+    Raises
+    ------
+    SceneError
+        On ``coulomb.regularisation``, with the distance and the fibers.
+    """
+    if not _bare_charges(sc):
+        return
+    assert sc.charge is not None
+    from scipy.spatial import cKDTree
+
+    from hairfield.charged.tracers import tracer_map_for_system
+    from hairfield.errors import SceneError
+
+    nodes, _ = system.positions(system.rest_theta)
+    tm = tracer_map_for_system(system, line_density=sc.charge.line_density, tracer_density=sc.charge.tracer_density)
+    pos = tm.positions(nodes)
+    pairs = cKDTree(pos).query_pairs(COINCIDENT_DISTANCE, output_type="ndarray")
+    if len(pairs):
+        i, j = pairs[0]
+        d = float(np.linalg.norm(pos[i] - pos[j]))
+        raise SceneError("coulomb.regularisation", 0.0,
+                         f"{len(pairs):,} tracer pair(s) closer than {COINCIDENT_DISTANCE:g} m in the rest state "
+                         f"(fibers {int(tm.fiber[i])} and {int(tm.fiber[j])}: {d:.3g} m apart): bare 1/r is "
+                         "singular there; set a regularisation (default 5e-5 m) or separate the fibers")
 
 
 def _field_stages(sc: Scene, sizes: dict[str, int]) -> list[Stage]:

@@ -254,6 +254,10 @@ def _fibers(p: Plan, timings: dict[str, float]) -> tuple[Any, Any, list[Any]]:
     t = time.perf_counter()
     _, system = system_for_scene(sc, p.material, head=head_model)
     timings["layout"] = time.perf_counter() - t
+    if sc.hair.layout == "scalp":  # the plan checks the other layouts' rest state
+        from hairfield.pipeline.planning import check_coincident_tracers
+
+        check_coincident_tracers(sc, system)
     potentials: list[Any] = []
     if head_model is not None:
         from hairfield.pipeline.head_stage import head_potentials
@@ -399,6 +403,7 @@ def _summary(p: Plan, sc: Any, system: Any, head_model: Any, eqs: EquilibriumSta
         from hairfield.pipeline.head_stage import head_summary
 
         summary.update(head_summary(head_model, eq.nodes, system, sc.head.contact_layer))
+    summary["warnings"] = _warnings(p, summary)
     if coulomb_stage is not None:
         summary.update(coulomb_stage.summary())
         summary["energies"]["coulomb"] = 0.5 * float(coulomb_stage.charges @ coulomb_stage.potential)
@@ -422,6 +427,19 @@ def _summary(p: Plan, sc: Any, system: Any, head_model: Any, eqs: EquilibriumSta
     if coulomb_stage is not None:
         summary["comparison"] = comparison(summary)
     return summary
+
+
+def _warnings(p: Plan, summary: dict[str, Any]) -> list[str]:
+    """``summary.json`` ``warnings``: the plan's (head mesh scale and defects) and the run's (nodes inside the head)."""
+    out = list(p.warnings)
+    head = summary.get("head")
+    if head and head.get("nodes_inside"):
+        out.append(f"{head['nodes_inside']:,} free node(s) inside the head at equilibrium (deepest "
+                   f"{-head['min_node_distance'] * 1e3:.3g} mm): the contact barrier did not hold them out; "
+                   "check [head] contact_stiffness, the roots and the head's position")
+    for w in out:
+        log.warning("%s", w)
+    return out
 
 
 def _uncharged_start(sc: Any, system: Any, potentials: list[Any]) -> tuple[FloatArray, FloatArray | None]:

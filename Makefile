@@ -25,13 +25,13 @@ $(STAMP): pyproject.toml .python-version constraints.txt
 	if [ "$$ver" != "$(PYVER)" ]; then echo "error: $$py is Python $$ver, .python-version asks for $(PYVER)" >&2; exit 2; fi; \
 	if [ ! -x $(PY) ]; then echo "creating $(VENV) with $$py ($$ver)"; "$$py" -m venv $(VENV); fi
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e ".[fem,dev,usd,dist]" -c constraints.txt
+	$(PY) -m pip install --quiet -e ".[fem,dev,usd,dist,viz]" -c constraints.txt
 	@touch $(STAMP)
 
 # The newest versions the registry serves, written to constraints.txt; run `make test` next
 # and commit both only if it passes.
 constraints: $(STAMP)
-	$(PY) -m pip install --quiet --upgrade --upgrade-strategy eager -e ".[fem,dev,usd,dist]"
+	$(PY) -m pip install --quiet --upgrade --upgrade-strategy eager -e ".[fem,dev,usd,dist,viz]"
 	@{ sed -n '/^#/p' constraints.txt; $(PY) -m pip freeze --exclude-editable | grep -v '^setuptools=='; } > constraints.txt.new
 	@mv constraints.txt.new constraints.txt
 	@touch $(STAMP)

@@ -1,6 +1,7 @@
 """The VTK files open in the tools users have: pyvista (vtk) reads every file of `hairfield.io.vtk`.
 
-pyvista is optional for users (not in the default environment), so this test skips without it.
+pyvista is optional for users (the `viz` extra); `make venv` installs it, so the default test
+environment runs this test; elsewhere it skips.
 """
 
 import numpy as np

@@ -85,6 +85,12 @@ def _parser() -> argparse.ArgumentParser:
     k.add_argument("--max-evaluations", type=int, default=12, help="charged equilibria at most (default 12)")
     k.add_argument("-o", "--out", help="folder: calibration.json, calibration.png, equilibrium/ "
                    "(default: [output] directory + '-calibration')")
+    v = sub.add_parser("convert", help="convert a groom between .hair, .data, .ply and USD (.usda/.usdc/.usd)")
+    v.add_argument("input", help="strand file to read")
+    v.add_argument("output", help="strand file to write (format from its suffix; replaced whole)")
+    v.add_argument("--units-in", default="m", choices=("m", "cm", "mm", "um"),
+                   help="units of the input's coordinates (.hair/.data/.ply; USD gives its own)")
+    v.add_argument("--units-out", default="m", choices=("m", "cm", "mm", "um"), help="units to write")
     for sp in sub.choices.values():  # -v / -q after the subcommand too (SUPPRESS keeps one given before)
         sp.add_argument("-v", "--verbose", action="store_true", default=argparse.SUPPRESS, help="log more")
         sp.add_argument("-q", "--quiet", action="store_true", default=argparse.SUPPRESS, help="no progress display")
@@ -281,13 +287,38 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
     return EXIT_OK if res.success else EXIT_FAILED
 
 
+def _cmd_convert(args: argparse.Namespace) -> int:
+    """`hairfield convert IN OUT`: read any strand format, write another (via a temporary file, then rename)."""
+    import os
+
+    from hairfield.io.groom import FORMATS, HairFileError, read, write
+
+    out = Path(args.output)
+    if out.suffix.lower() not in FORMATS:
+        raise SceneError("output", str(out), f"unknown strand format {out.suffix!r}; known: {', '.join(FORMATS)}")
+    if out.is_dir() or not out.parent.is_dir():
+        raise SceneError("output", str(out), "must be a file in an existing folder")
+    try:
+        strands = read(args.input, units=args.units_in)
+    except HairFileError as e:
+        raise SceneError("input", str(args.input), str(e)) from e
+    tmp = out.with_name(f".{out.stem}.{os.getpid()}.tmp{out.suffix}")
+    try:
+        write(tmp, strands, units=args.units_out)
+        os.replace(tmp, out)
+    finally:
+        tmp.unlink(missing_ok=True)
+    print(f"{strands.n_strands:,} strands, {len(strands.points):,} points: {args.input} -> {out}")
+    return EXIT_OK
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line; returns the exit status (never calls sys.exit)."""
     args = _parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")
     handlers = {"run": _cmd_run, "check": _cmd_check, "keys": _cmd_keys, "fem": _cmd_fem, "sweep": _cmd_sweep,
-                "calibrate": _cmd_calibrate}
+                "calibrate": _cmd_calibrate, "convert": _cmd_convert}
     try:
         with _signals_as_interrupts():
             return handlers[args.command](args)

@@ -277,7 +277,8 @@ class Hair:
                       "tilt of scalp roots from the normal, e.g. \"60 deg\""),
     )
     path: Path | None = field(
-        default=None, metadata=spec(existing_path(), "strand file (layout = \"file\"): .hair, .data or .ply")
+        default=None,
+        metadata=spec(existing_path(), "strand file (layout = \"file\"): .hair, .data, .ply or USD (.usda/.usdc/.usd)")
     )
     units: str = field(default="m", metadata=spec(choice("m", "cm", "mm", "um"), "units of the strand file"))
 
@@ -645,7 +646,7 @@ def _cross_checks(scene: Scene, raw: Mapping[str, Any]) -> None:
                          "grows hair on the head: add a [head] section (an empty one gives the parametric head)")
     if hair.layout == "file" and hair.path is None:
         raise SceneError("hair.path", None,
-                         "required with layout = \"file\": a .hair, .data or .ply strand file")
+                         "required with layout = \"file\": a .hair, .data, .ply or USD strand file")
     if scene.charge is not None and scene.charge.tracer_density * hair.length < 1:
         raise SceneError(
             "charge.tracer_density", scene.charge.tracer_density,

@@ -47,7 +47,9 @@ IntArray = NDArray[np.int64]
 
 
 UNITS: dict[str, float] = {"m": 1.0, "cm": 1e-2, "mm": 1e-3, "um": 1e-6}
-FORMATS = (".hair", ".data", ".ply")
+#: strand formats read and written (USD: BasisCurves, needs usd-core; Alembic users go through USD)
+FORMATS = (".hair", ".data", ".ply", ".usd", ".usda", ".usdc")
+USD_SUFFIXES = (".usd", ".usda", ".usdc")
 
 
 class HairFileError(ValueError):
@@ -130,13 +132,14 @@ class Strands:
 
 # ----------------------------------------------------------------------------- readers
 def read(path: str | Path, *, units: str = "m") -> Strands:
-    """Read a strand file (``.hair``, ``.data`` or ``.ply``), coordinates scaled to metres.
+    """Read a strand file (``.hair``, ``.data``, ``.ply`` or USD), coordinates scaled to metres.
 
     Parameters
     ----------
     path : path
     units : {"m", "cm", "mm", "um"}
-        Units of the file's coordinates (real grooms are often in mm or cm).
+        Units of the file's coordinates (real grooms are often in mm or cm). USD files
+        carry their own (``metersPerUnit``): for them `units` must stay ``"m"``.
 
     Returns
     -------
@@ -146,16 +149,20 @@ def read(path: str | Path, *, units: str = "m") -> Strands:
         raise ValueError(f"units = {units!r}: must be one of {', '.join(UNITS)}")
     path = Path(path)
     suffix = path.suffix.lower()
-    readers = {".hair": read_hair, ".data": read_data, ".ply": read_ply}
+    readers = {".hair": read_hair, ".data": read_data, ".ply": read_ply, **{u: read_usd for u in USD_SUFFIXES}}
     if suffix not in readers:
         raise HairFileError(
             f"{path}: unknown strand format {suffix!r}; known: {', '.join(FORMATS)}"
         )
+    if suffix in USD_SUFFIXES and units != "m":
+        raise HairFileError(f"{path}: a USD file gives its own units (metersPerUnit); units = {units!r} "
+                            "applies to .hair, .data and .ply only")
     try:
         strands = readers[suffix](path)
     except HairFileError:
         raise
-    except (OSError, ValueError, IndexError, KeyError, struct.error, UnicodeError, MemoryError) as err:
+    except (OSError, ValueError, IndexError, KeyError, struct.error, UnicodeError, MemoryError,
+            RuntimeError) as err:  # RuntimeError: what usd-core raises on a broken layer
         # broken counts, indices, types or properties: one error naming the file (issue 23)
         raise HairFileError(f"{path}: not a readable {suffix} file ({type(err).__name__}: {err})") from err
     return check_strands(strands, path).scaled(UNITS[units])
@@ -383,8 +390,8 @@ def write(path: str | Path, strands: Strands, *, units: str = "m") -> Path:
         write_data(path, s)
     elif suffix == ".ply":
         write_ply(path, s)
-    elif suffix in (".usda", ".usdc", ".usd"):
-        write_usd(path, s)
+    elif suffix in USD_SUFFIXES:
+        write_usd(path, s, meters_per_unit=UNITS[units])
     else:
         raise HairFileError(f"{path}: unknown strand format {suffix!r}")
     return path
@@ -436,8 +443,11 @@ def write_ply(path: str | Path, strands: Strands) -> None:
         fh.write(edges.tobytes())
 
 
-def write_usd(path: str | Path, strands: Strands, *, width: float = 7e-5) -> None:
-    """Write USD BasisCurves (linear), metres, z up (needs usd-core)."""
+def write_usd(path: str | Path, strands: Strands, *, width: float = 7e-5, meters_per_unit: float = 1.0) -> None:
+    """Write USD BasisCurves (linear), z up, coordinates as given in units of `meters_per_unit` (needs usd-core).
+
+    `width` is the fibers' width in metres (written in the stage's units).
+    """
     from hairfield.optional import require
 
     usd = require("pxr.Usd")
@@ -445,12 +455,12 @@ def write_usd(path: str | Path, strands: Strands, *, width: float = 7e-5) -> Non
     vt = require("pxr.Vt")
     stage = usd.Stage.CreateNew(str(path))
     usdgeom.SetStageUpAxis(stage, usdgeom.Tokens.z)
-    usdgeom.SetStageMetersPerUnit(stage, 1.0)
+    usdgeom.SetStageMetersPerUnit(stage, meters_per_unit)
     curves = usdgeom.BasisCurves.Define(stage, "/hair")
     curves.CreateTypeAttr(usdgeom.Tokens.linear)
     curves.CreateCurveVertexCountsAttr(vt.IntArray([int(c) for c in strands.counts]))
     curves.CreatePointsAttr(vt.Vec3fArray.FromNumpy(strands.points.astype(np.float32)))
-    curves.CreateWidthsAttr(vt.FloatArray([width]))
+    curves.CreateWidthsAttr(vt.FloatArray([width / meters_per_unit]))
     curves.SetWidthsInterpolation(usdgeom.Tokens.constant)
     stage.SetDefaultPrim(curves.GetPrim())
     stage.GetRootLayer().Save()
@@ -592,6 +602,7 @@ def resample_strands(
 
 __all__ = [
     "FORMATS",
+    "USD_SUFFIXES",
     "HairFileError",
     "Strands",
     "read",

@@ -5,11 +5,7 @@ from __future__ import annotations
 import logging
 import math
 
-import numpy as np
-from numpy.typing import NDArray
-
 log = logging.getLogger(__name__)
-FloatArray = NDArray[np.float64]
 
 
 #: vacuum permittivity, F/m (CODATA 2018)

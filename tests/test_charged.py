@@ -100,7 +100,7 @@ def test_couplings_agree_with_the_monolithic_minimum(coupling):
 
 
 def test_split_with_sweeps_reaches_the_monolithic_minimum(caplog):
-    # the inner problem by coloured fiber-by-fiber sweeps (hairfield.closepairs), each fiber's
+    # the inner problem by coloured fiber-by-fiber sweeps (hairfield.charged.closepairs), each fiber's
     # own field exact: the outer iteration (fresh forces) must end at the same minimum
     s, tm, ref = _straight_tress_and_its_minimum(8)
     with caplog.at_level(logging.DEBUG, logger="hairfield.charged"):

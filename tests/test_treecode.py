@@ -1,4 +1,4 @@
-"""Our Cartesian FMM (`hairfield.treecode`, ``method="tree"``): expansions and accuracy."""
+"""Our Cartesian FMM (`hairfield.coulomb.treecode`, ``method="tree"``): expansions and accuracy."""
 
 import numpy as np
 import pytest

@@ -32,7 +32,7 @@ LINE_DENSITY = -7.7e-4 * 3.33564e-10 / 1e-2  # statC/cm -> C/m: -2.568e-11
 DISTANCE = 0.12
 WIDTH = 0.04
 NGRID = 21
-#: the default configuration of the FEM stage (hairfield.fem.stage)
+#: the default configuration of the FEM stage (hairfield.pipeline.fem_stage)
 DEFAULT = {
     "degree": 2,
     "mesh_size": 0.01,

@@ -2,7 +2,7 @@
 
 As the load grows the rod turns a quarter, then into a U, then an S (paper Sec. 3.4.1).
 A follower load has no potential, so each equilibrium is found by Newton's method on
-the residual with continuation in the load (`hairfield.statics.solve_follower`), and
+the residual with continuation in the load (`hairfield.rod.statics.solve_follower`), and
 checked against the closed-form elastica: the tip turns exactly 90 degrees at
 P L^2 / EI = K(1/2)^2 and 180 degrees at 4 K(1/2)^2.
 """

@@ -10,7 +10,7 @@ iterations of the whole set, 1-1.5 min per outer iteration, and 20 min projected
 
 Here the fibers are coloured so that no two fibers of one colour share a close pair
 (`fiber_colouring`, greedy). One sweep minimises the fibers colour after colour, each
-fiber on its own with the compiled per-fiber L-BFGS of `hairfield.statics` and its
+fiber on its own with the compiled per-fiber L-BFGS of `hairfield.rod.statics` and its
 partners on other fibers held at their latest positions:
 
     U_f(x_f) = U_rod,f + U_barrier,f - F_dead . x_f
@@ -27,7 +27,7 @@ is not touched again. Fibers coupled to each other along their length (two hangi
 side by side) converge slowly this way; the few left after `CLUMP_AFTER` sweeps are
 minimised together with scipy's L-BFGS (`_clump`).
 
-Why our own kernel: the per-fiber solver of `hairfield.statics` is compiled numba
+Why our own kernel: the per-fiber solver of `hairfield.rod.statics` is compiled numba
 code that runs without the GIL in threads; the pair sums have to live inside its
 energy evaluation, which no library offers.
 """
@@ -135,7 +135,7 @@ def _fiber_cross_energy(fibers, tr_off, p_off, p_idx, tr_fiber, pos, q, a, kc, o
 def tracer_segments(system: Any, tracers: Any) -> tuple[IntArray, FloatArray]:
     """Segment of every tracer: its first node (global, (M,) int64) and fraction t ((M,) float64).
 
-    The same arc-length rule as `hairfield.tracers.tracer_map` (x = (1 - t) x_k + t x_(k+1)).
+    The same arc-length rule as `hairfield.charged.tracers.tracer_map` (x = (1 - t) x_k + t x_(k+1)).
     """
     fiber = np.asarray(tracers.fiber)
     h = system.segment_length[fiber]
@@ -396,7 +396,7 @@ class SweepResult:
     colours : int
         Colours of the fiber graph.
     theta, nodes, frames, fiber_residual, energy
-        As `hairfield.statics.EquilibriumResult` (energy: the inner energy above, J).
+        As `hairfield.rod.statics.EquilibriumResult` (energy: the inner energy above, J).
     nit : int
         Most per-fiber iterations in one sweep.
     nfev : int
@@ -525,7 +525,7 @@ def solve_sweeps(
     Parameters
     ----------
     system : RodSystem
-    tracers : hairfield.tracers.TracerMap
+    tracers : hairfield.charged.tracers.TracerMap
     theta0 : (J, 3) float64
         Start (joint rotations).
     pairs : (P, 2) int or CloseList
@@ -534,7 +534,7 @@ def solve_sweeps(
     dead_loads : (N, 3) float64
         Dead loads at the nodes besides gravity (the frozen far field, without the
         listed pairs and without each fiber's own field: `self_forces`), N.
-    barrier : hairfield.scalp.HeadBarrier or None
+    barrier : hairfield.loads.barrier.HeadBarrier or None
         The head barrier (compiled through `HeadBarrier.grid_kernel`).
     regularisation : float
         Radius a of the pair kernel, m.

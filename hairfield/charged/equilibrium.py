@@ -5,7 +5,7 @@ The equilibrium minimises the total energy (paper eq. 11 with the Coulomb energy
     U = U_rod(theta) - sum_m m_m g . x_m + 1/2 sum_i q_i phi_i + U_scalp
 
 where phi_i is the potential at tracer i of all other tracers (`hairfield.coulomb`),
-and the tracers follow the nodes linearly (`hairfield.tracers`). Its gradient needs
+and the tracers follow the nodes linearly (`hairfield.charged.tracers`). Its gradient needs
 one Coulomb evaluation (potential and field at the tracers): the tracer forces q_i E_i
 go to the nodes through the tracer map's transpose and from there to the joint
 rotations through the rod's torque sums (`hairfield.rod`).
@@ -24,15 +24,15 @@ Couplings (`[solver] coupling`):
   minimisation, the far field frozen between outer iterations (`_split` says why).
   Scenes with more than `GROUP_FIBERS` fibers solve that inner problem fiber by fiber
   in coloured Gauss-Seidel sweeps with every fiber's own field exact
-  (`hairfield.closepairs`); smaller ones as one coupled L-BFGS problem. Between the
+  (`hairfield.charged.closepairs`); smaller ones as one coupled L-BFGS problem. Between the
   first sweeps the frozen far field of the lagging fibers follows the hair through the
-  change of a coarse particle-mesh field (`far_correction`, `hairfield.particlemesh`;
+  change of a coarse particle-mesh field (`far_correction`, `hairfield.coulomb.particlemesh`;
   measured at `FAR_MESH_CELL`).
 - ``auto`` (default): ``split`` while it contracts, then ``monolithic`` from there if
   the far field is too stiff (strong charge) for the split to converge.
 
 All stop on the same criterion: the relative torque residual of the *total* energy,
-evaluated with fresh Coulomb forces (`hairfield.statics`), and say which criterion
+evaluated with fresh Coulomb forces (`hairfield.rod.statics`), and say which criterion
 stopped them.
 
 Charging in steps (paper Sec. 4): the charge the configuration absorbs decays
@@ -254,6 +254,20 @@ def _ended(eq: EquilibriumResult, nit: int, residual: float, change: float, stat
                           success=success, energies=energies, close=close)
 
 
+def uncharged_start(system: RodSystem, potentials: Sequence[NodePotential], *, tolerance: float,
+                    max_iterations: int) -> EquilibriumResult:
+    """The uncharged equilibrium a charged solve starts from: gravity and the head's contact barrier.
+
+    Solved to max(tolerance, 1e-4) and without a ConvergenceWarning: it is only an initial guess.
+    """
+    from hairfield.loads.barrier import HeadBarrier
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)  # only an initial guess
+        return solve_equilibrium(system, tolerance=max(tolerance, 1e-4), max_iterations=max_iterations,
+                                 potentials=[p for p in potentials if isinstance(p, HeadBarrier)])
+
+
 def total_residual(
     system: RodSystem, theta: FloatArray, forces: FloatArray, t_ref: FloatArray
 ) -> tuple[float, FloatArray]:
@@ -290,7 +304,7 @@ def solve_charged(
     Parameters
     ----------
     system : RodSystem
-    tracers : hairfield.tracers.TracerMap
+    tracers : hairfield.charged.tracers.TracerMap
         Tracer charges (full charge) and their map from the nodes.
     coupling : {"monolithic", "staggered"}
     steps : int
@@ -322,7 +336,7 @@ def solve_charged(
     inner : {"auto", "sweeps", "coupled"}
         Split coupling: how the inner problem (rods + close pairs, far field frozen) is
         solved. ``"sweeps"``: fiber by fiber in coloured Gauss-Seidel sweeps with the
-        compiled per-fiber L-BFGS (`hairfield.closepairs`); needs the loads it compiles
+        compiled per-fiber L-BFGS (`hairfield.charged.closepairs`); needs the loads it compiles
         (a head barrier, soft separable potentials). ``"coupled"``: one L-BFGS problem
         (in groups of `group_size` fibers above that). ``"auto"``: sweeps where they
         apply and the scene has more than `group_size` fibers or its fibers touch few
@@ -353,16 +367,11 @@ def solve_charged(
     elif coupling in ("split", "auto"):
         # Start from the uncharged equilibrium: at the paper's charge the electric force is
         # ~1 % of the weight, and without Coulomb the loads are separable, so the fast
-        # per-fiber solver of `hairfield.statics` does the large first move (hair falling
+        # per-fiber solver of `hairfield.rod.statics` does the large first move (hair falling
         # onto the head) that the coupled inner solve would otherwise do (measured on a
         # 4,096-fiber half scalp: 300 coupled L-BFGS iterations in the first outer step)
-        from hairfield.loads.barrier import HeadBarrier
-
         t_w = time.perf_counter()
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", ConvergenceWarning)  # only an initial guess
-            eq0 = solve_equilibrium(system, tolerance=max(tolerance, 1e-4), max_iterations=max_iterations,
-                                    potentials=[p for p in potentials if isinstance(p, HeadBarrier)])
+        eq0 = uncharged_start(system, potentials, tolerance=tolerance, max_iterations=max_iterations)
         if np.all(np.isfinite(eq0.theta)):
             theta = eq0.theta
         log.info("warm start from the uncharged equilibrium: %d iterations, %.1f s", eq0.nit, time.perf_counter() - t_w)
@@ -982,7 +991,7 @@ def plasma_stiffness(tracers: Any, pos: FloatArray, charges: FloatArray, cell: f
 #: close-pair graph needs at most this share of the fibers as colours
 SWEEP_COLOURS = 0.1
 #: sweeps of the split coupling's coloured inner solve per outer iteration at most
-#: (`hairfield.closepairs.solve_sweeps`)
+#: (`hairfield.charged.closepairs.solve_sweeps`)
 MAX_SWEEPS = 10
 
 

@@ -19,7 +19,7 @@ def _pair_terms(d: FloatArray, qq: FloatArray, a: float) -> tuple[float, FloatAr
     """Energy (J) of pairs, and the force on the first of each pair from the second (P, 3), N.
 
     Pairs at separations d (P, 3) with charge products qq (P,), under the regularised kernel of
-    `hairfield.coulomb.regularised_kernel` (repulsive for like charges).
+    `hairfield.coulomb.kernels.regularised_kernel` (repulsive for like charges).
     """
     from hairfield.constants import K_COULOMB
     from hairfield.coulomb.engine import regularised_kernel
@@ -39,7 +39,7 @@ class NearField(NodeLoad):
     """Exact Coulomb energy of a fixed list of close tracer pairs.
 
     E_near = k sum_(i<j in pairs) q_i q_j G_a(|p_i - p_j|), with the regularised kernel
-    G_a of `hairfield.coulomb.regularised_kernel` (the same every engine applies), so
+    G_a of `hairfield.coulomb.kernels.regularised_kernel` (the same every engine applies), so
     near + far is the full Coulomb energy at the point where the far part was frozen.
     """
 

@@ -233,7 +233,7 @@ def tracer_map(
 def tracer_map_for_system(
     system: object, *, line_density: float, tracer_density: float
 ) -> TracerMap:
-    """`tracer_map` of a `hairfield.rod.RodSystem`.
+    """`tracer_map` of a `hairfield.rod.system.RodSystem`.
 
     Parameters
     ----------

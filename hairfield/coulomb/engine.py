@@ -19,7 +19,7 @@ themselves with the self term excluded. Engines (``method=``):
   (`_mixed_sym_raw`); at separate targets it is one-sided with a float64 KD-tree near
   list. On the tress 3.0-3.4 times faster than ``direct`` (1.9 times at targets);
   measured field error there about 1e-7 of the RMS field (validation/fig3_fmm_accuracy.py).
-- ``"tree"``: our Cartesian fast multipole method (`hairfield.treecode` says why we
+- ``"tree"``: our Cartesian fast multipole method (`hairfield.coulomb.treecode` says why we
   wrote one), parallel, expansion order and opening angle set from the tolerance.
 - ``"fmm"``: the fast multipole method of FMM3D (`fmm3dpy.lfmm3d`), wrapped in one
   adapter, `fmm_raw`, that handles its (3, n) layout, its 1/(4 pi r) kernel, the sign
@@ -167,7 +167,7 @@ PAIRS_PER_SECOND = {"direct": 7.1e8, "mixed": 2.5e9, "mixed_targets": 1.3e9}
 #: fixed and per-point overheads (thread launch, KD-tree ordering or near pairs, FMM tree set-up), s
 OVERHEAD_SECONDS = {"direct": 1e-4, "mixed": 2e-3, "tree": 2e-3, "fmm": 5e-3}
 OVERHEAD_SECONDS_PER_POINT = {"direct": 0.0, "mixed": 5e-7, "tree": 0.0, "fmm": 0.0}
-#: treecode (our FMM, `hairfield.treecode`) cost per point (sources + targets) at
+#: treecode (our FMM, `hairfield.coulomb.treecode`) cost per point (sources + targets) at
 #: tolerance 1e-3 (theta 0.5), 2 threads, s, from its 1e5 and 1e6 hair-like runs in
 #: validation/bench_coulomb.py (load average 4-5); the model's theta^-3 and
 #: (1 + log10(N / 6e4)) terms are kept

@@ -5,7 +5,7 @@ The package imports neither gmsh nor DOLFINx until a function needs them:
 * `hairfield.fem.mesh`: the air volume (`MeshSpec`, `build_mesh`, cached).
 * `hairfield.fem.solve`: the potential of point charges (`solve`, `FemSolution`).
 * `hairfield.fem.io`: XDMF/HDF5 and VTX files for ParaView.
-* `hairfield.fem.stage`: the pipeline's FEM stage (scene -> mesh -> solve -> probes).
+* `hairfield.pipeline.fem_stage`: the pipeline's FEM stage (scene -> mesh -> solve -> probes).
 * `hairfield.fem.coupling`: the head correction as a load on the charged equilibrium.
 """
 

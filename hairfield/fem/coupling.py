@@ -4,14 +4,14 @@ The paper (Sec. 2.5) neglects the head's influence on the field. With a conducto
 the charges induce charge on it, whose field at the tracers is E_corr = -grad psi,
 psi = phi - phi_0 the head correction of `hairfield.fem.solve.solve` (``correction=True``).
 `HeadCorrectionPotential` hands it to the equilibrium solver as a
-`hairfield.statics.NodePotential` with psi frozen: energy sum_i q_i psi(x_i), gradient
+`hairfield.loads.NodePotential` with psi frozen: energy sum_i q_i psi(x_i), gradient
 W^T (-q E_corr) through the tracer map W. At the configuration where psi was computed
 these are the exact image forces (reciprocity: d/dx_i of 1/2 sum q psi[x] is q_i E_corr);
 a staggered loop (recompute psi on the new equilibrium, solve again) converges to the
 coupled equilibrium, in a few rounds when the correction is a perturbation.
 
 Pass it as ``potentials=[HeadCorrectionPotential(psi, tracers)]`` to
-`hairfield.charged.solve_charged` or `hairfield.statics.solve_equilibrium`.
+`hairfield.charged.equilibrium.solve_charged` or `hairfield.rod.statics.solve_equilibrium`.
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ class HeadCorrectionPotential:
     ----------
     correction : FemSolution
         From ``solve(..., correction=True)``: psi in V.
-    tracers : hairfield.tracers.TracerMap
+    tracers : hairfield.charged.tracers.TracerMap
         Tracer charges and their map from the nodes.
     scale : float
         Charging fraction applied to the tracer charges (the correction itself is
@@ -96,9 +96,9 @@ def head_corrected_equilibrium(
     ----------
     solve_equilibrium : callable
         ``solve_equilibrium(potentials) -> ChargedResult`` (e.g. a closure over
-        `hairfield.charged.solve_charged` with the scene's settings), given the extra
+        `hairfield.charged.equilibrium.solve_charged` with the scene's settings), given the extra
         node potentials.
-    tracers : hairfield.tracers.TracerMap
+    tracers : hairfield.charged.tracers.TracerMap
     mesh_spec_of : callable
         ``mesh_spec_of(tracer_positions) -> MeshSpec`` with the conductor head.
     head, head_potential, head_charge, degree

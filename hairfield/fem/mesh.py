@@ -234,7 +234,7 @@ class HeadSurface:
         return np.zeros(n), np.zeros((n, 3))
 
     def contains(self, points: FloatArray) -> NDArray[np.bool_]:
-        """Whether points (n, 3) lie inside (signed distance < 0, `hairfield.head.compute_sdf`)."""
+        """Whether points (n, 3) lie inside (signed distance < 0, `hairfield.head.model.compute_sdf`)."""
         from hairfield.head.model import compute_sdf
 
         p = np.asarray(points, dtype=np.float64).reshape(-1, 3)

@@ -51,16 +51,12 @@ import logging
 import math
 import time
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import numba
 import numpy as np
 from numpy.typing import NDArray
 
 from hairfield.head.model import HeadModel
-
-if TYPE_CHECKING:
-    pass
 
 log = logging.getLogger(__name__)
 FloatArray = NDArray[np.float64]

@@ -32,14 +32,10 @@ import logging
 import struct
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numba
 import numpy as np
 from numpy.typing import NDArray
-
-if TYPE_CHECKING:
-    pass
 
 log = logging.getLogger(__name__)
 FloatArray = NDArray[np.float64]

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import numba
 import numpy as np
@@ -14,17 +13,13 @@ from hairfield.constants import K_COULOMB
 from hairfield.head.model import HeadModel, clamp_to_cell, ghost_padded, tricubic_at
 from hairfield.loads.protocol import NodeLoad
 
-if TYPE_CHECKING:
-    pass
-
 log = logging.getLogger(__name__)
 FloatArray = NDArray[np.float64]
-IntArray = NDArray[np.int64]
 
 #: stiffness of the head barrier inside the head, in units of its contact-layer stiffness
 INNER_FACTOR = 1e3
 #: typical energy evaluations of an equilibrium with the head barrier, in rod-evaluation
-#: equivalents: the per-fiber solver (`hairfield.statics`, method "fibers") takes about 42
+#: equivalents: the per-fiber solver (`hairfield.rod.statics`, method "fibers") takes about 42
 #: evaluations per half-scalp fiber, each costing about 3 rod evaluations of CPU (chain,
 #: tricubic distance field, gradient and the fiber's L-BFGS update: 4.6e-7 s per joint),
 #: on 2 cores (measured: 4,096 fibers 8 s of CPU; 65,000 fibers 119 s wall under load)
@@ -33,7 +28,7 @@ CONTACT_EVALS = 42 * 3 // 2
 
 # ----------------------------------------------------------------------------- potentials
 class ScalpRepulsion(NodeLoad):
-    """Scalp repulsion of paper eq. (8) as a node potential (`hairfield.statics.NodePotential`).
+    """Scalp repulsion of paper eq. (8) as a node potential (`hairfield.loads.NodePotential`).
 
     Parameters
     ----------
@@ -282,7 +277,7 @@ def _check_size(arr: NDArray[np.generic], nodes: FloatArray, what: str) -> None:
     if arr.ndim and arr.shape[0] != len(nodes):
         raise ValueError(
             f"{what} has {arr.shape[0]} entries for {len(nodes)} nodes: per-node parameters "
-            "need the whole set of nodes; hairfield.statics solves fibers in chunks and passes "
+            "need the whole set of nodes; hairfield.rod.statics solves fibers in chunks and passes "
             "a chunk's nodes only, so use a scalar (or solve_equilibrium(chunk=None))"
         )
 

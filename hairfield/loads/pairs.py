@@ -7,17 +7,14 @@ from typing import Any
 
 import numba
 import numpy as np
-from numpy.typing import NDArray
 
 log = logging.getLogger(__name__)
-FloatArray = NDArray[np.float64]
-IntArray = NDArray[np.int64]
 
 
 
 @numba.njit(cache=True, inline="always")
 def pair_factor(dx, dy, dz, a):  # type: ignore[no-untyped-def]
-    """(G_a(r), g_a(r)) of `hairfield.coulomb.regularised_kernel` at separation (dx, dy, dz)."""
+    """(G_a(r), g_a(r)) of `hairfield.coulomb.kernels.regularised_kernel` at separation (dx, dy, dz)."""
     r2 = dx * dx + dy * dy + dz * dz
     r = np.sqrt(r2)
     if r < a:
@@ -36,7 +33,7 @@ def near_pairs_fiber(f, n0, nodes, forces, near, tp):  # type: ignore[no-untyped
     indices, both directions stored), held at their positions pos. With self, every
     pair of the fiber's own tracers counts too (all of them, not only close ones).
     work = -sum_m F_m . (x_m - x_0) of these forces, as
-    `hairfield.scalp.barrier_fiber` returns it. tp (n_tracers_f, 6) receives the
+    `hairfield.loads.barrier.barrier_fiber` returns it. tp (n_tracers_f, 6) receives the
     fiber's tracer positions (columns 0-2) and the forces on them (3-5).
     """
     tr_off, tr_node, tr_t, tr_q, p_off, p_idx, pos, a, kc, with_self = (near[1], near[2], near[3], near[4], near[5],

@@ -18,7 +18,6 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 FloatArray = NDArray[np.float64]
-IntArray = NDArray[np.int64]
 
 
 

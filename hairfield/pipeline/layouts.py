@@ -41,7 +41,6 @@ FloatArray = NDArray[np.float64]
 
 
 log = logging.getLogger(__name__)
-IntArray = NDArray[np.int64]
 
 
 GOLDEN_ANGLE = np.pi * (3.0 - np.sqrt(5.0))
@@ -137,7 +136,7 @@ def generate(hair: Hair, *, head: HeadModel | None = None) -> Layout:
     Parameters
     ----------
     hair : hairfield.scene.Hair
-    head : hairfield.head.HeadModel, optional
+    head : hairfield.head.model.HeadModel, optional
         The head the ``scalp`` layout grows on (required for it).
 
     Returns
@@ -301,7 +300,7 @@ def _rotate(w: FloatArray) -> FloatArray:
 
 
 def to_layout(strands: Strands, spacing: float, *, segments: int | None = None) -> Layout:
-    """Make a `hairfield.layouts.Layout` whose rest shape is the strands' shape.
+    """Make a `hairfield.pipeline.layouts.Layout` whose rest shape is the strands' shape.
 
     Parameters
     ----------

@@ -7,13 +7,11 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 
 from hairfield.rod.material import FiberMaterial, from_scene
 from hairfield.scene import Scene, builtin_scene_path, load_scene
 
 log = logging.getLogger(__name__)
-FloatArray = NDArray[np.float64]
 
 
 #: measured cost of one rod energy+gradient evaluation per joint (s), see validation/bench_rod.py
@@ -103,10 +101,10 @@ class Plan:
         ]
         for s in self.stages:
             mark = "run " if s.runs else "skip"
-            cost = f"  ~{_fmt_seconds(s.seconds)}" if s.runs and s.seconds > 0 else ""
+            cost = f"  ~{format_seconds(s.seconds)}" if s.runs and s.seconds > 0 else ""
             cost += f", ~{_fmt_bytes(s.memory)}" if s.runs and s.memory > 0 else ""
             lines.append(f"  [{mark}] {s.name:<14} {s.reason}{cost}")
-        lines += ["", f"estimated cost: ~{_fmt_seconds(self.seconds)} (rough, 2 cores), "
+        lines += ["", f"estimated cost: ~{format_seconds(self.seconds)} (rough, 2 cores), "
                   f"memory ~{_fmt_bytes(self.memory)}"]
         for n in self.notes:
             lines.append(f"note: {n}")
@@ -115,12 +113,15 @@ class Plan:
         return "\n".join(lines)
 
 
-def _fmt_seconds(s: float) -> str:
+def format_seconds(s: float) -> str:
+    """A duration for people: ms below 1 s, s below 2 min, min below 2 h, else h."""
     if s < 1:
         return f"{s * 1000:.0f} ms"
     if s < 120:
         return f"{s:.1f} s"
-    return f"{s / 60:.1f} min"
+    if s < 7200:
+        return f"{s / 60:.1f} min"
+    return f"{s / 3600:.1f} h"
 
 
 def _fmt_bytes(b: float) -> str:

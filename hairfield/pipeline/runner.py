@@ -97,7 +97,7 @@ def tip_statistics(nodes: FloatArray, direction: FloatArray) -> dict[str, Any]:
     """Tip positions summary and the tress spread about its mean tip.
 
     ``spread`` is the RMS distance of the tips from their mean in the two directions
-    across `direction` (e1, e2 as in `hairfield.layouts.orthonormal_basis`), m.
+    across `direction` (e1, e2 as in `hairfield.pipeline.layouts.orthonormal_basis`), m.
     """
     from hairfield.pipeline.layouts import orthonormal_basis
 
@@ -232,11 +232,8 @@ class EquilibriumStage:
     tracer_map: Any = None
     fem_correction: dict[str, Any] | None = None
     rest_nodes: FloatArray | None = None
-
-    @property
-    def finite(self) -> bool:
-        """Whether every node position is finite (the later stages need it)."""
-        return bool(np.all(np.isfinite(self.equilibrium.nodes)))
+    #: whether every node position is finite (the later stages need it)
+    finite: bool = True
 
 
 def _fibers(p: Plan, timings: dict[str, float]) -> tuple[Any, Any, list[Any]]:
@@ -321,11 +318,12 @@ def _equilibrium(sc: Any, system: Any, potentials: list[Any], theta0: FloatArray
             )
             success, message, residual = eq.success, eq.message, eq.residual
     timings["equilibrium"] = time.perf_counter() - t
-    if not np.all(np.isfinite(eq.nodes)):
+    finite = bool(np.all(np.isfinite(eq.nodes)))
+    if not finite:
         success, message = False, "non-finite node positions"
     return EquilibriumStage(equilibrium=eq, success=success, message=message, residual=residual,
                             charged=charged_result, tracer_map=tmap, fem_correction=fem_correction,
-                            rest_nodes=rest_nodes)
+                            rest_nodes=rest_nodes, finite=finite)
 
 
 def _fields(p: Plan, sc: Any, system: Any, eqs: EquilibriumStage,
@@ -445,15 +443,13 @@ def _warnings(p: Plan, summary: dict[str, Any]) -> list[str]:
 def _uncharged_start(sc: Any, system: Any, potentials: list[Any]) -> tuple[FloatArray, FloatArray | None]:
     """The uncharged equilibrium a charged solve starts from, and its nodes (F, n+1, 3) m.
 
-    The split coupling's own warm start (`hairfield.charged.equilibrium.solve_charged`:
+    The split coupling's own warm start (`hairfield.charged.equilibrium.uncharged_start`:
     gravity and the head's contact barrier, tolerance 1e-4), made here so the run keeps
     the rest state for its picture (``fibers.png``) and ``fibers.npz``.
     """
-    from hairfield.loads.barrier import HeadBarrier
-    from hairfield.rod.statics import solve_equilibrium
+    from hairfield.charged.equilibrium import uncharged_start
 
-    eq0 = solve_equilibrium(system, tolerance=max(sc.solver.tolerance, 1e-4), max_iterations=sc.solver.max_iterations,
-                            potentials=[p for p in potentials if isinstance(p, HeadBarrier)])
+    eq0 = uncharged_start(system, potentials, tolerance=sc.solver.tolerance, max_iterations=sc.solver.max_iterations)
     if not np.all(np.isfinite(eq0.theta)):
         return system.rest_theta.copy(), None
     return eq0.theta, system.nodes_by_fiber(eq0.nodes)

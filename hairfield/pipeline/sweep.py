@@ -51,6 +51,7 @@ from pathlib import Path
 from typing import Any
 
 from hairfield.errors import ConvergenceWarning, SceneError, StageError
+from hairfield.pipeline.planning import format_seconds
 from hairfield.scene import Scene, builtin_scene_path, load_scene
 from hairfield.version import __version__
 
@@ -122,18 +123,11 @@ class Sweep:
         lines += [f"  {k:<22} {v:,}" for k, v in est["largest_sizes"].items()]
         lines += ["", "metrics: " + (", ".join(self.metrics) if self.metrics else "(none)"), ""]
         n = workers or os.cpu_count() or 1
-        lines.append(f"estimated cost: ~{_fmt_seconds(est['seconds'])} of point runs in all (rough, as "
-                     f"`hairfield check`), ~{_fmt_seconds(est['seconds'] / min(n, len(self.points)))} wall on "
-                     f"{n} single-threaded worker(s); the largest point ~{_fmt_seconds(est['largest_point_seconds'])}")
+        lines.append(f"estimated cost: ~{format_seconds(est['seconds'])} of point runs in all (rough, as "
+                     f"`hairfield check`), ~{format_seconds(est['seconds'] / min(n, len(self.points)))} wall on "
+                     f"{n} single-threaded worker(s); the largest point "
+                     f"~{format_seconds(est['largest_point_seconds'])}")
         return "\n".join(lines)
-
-
-def _fmt_seconds(s: float) -> str:
-    if s < 120:
-        return f"{s:.1f} s"
-    if s < 7200:
-        return f"{s / 60:.1f} min"
-    return f"{s / 3600:.1f} h"
 
 
 def load_sweep(source: str | Path | Mapping[str, Any]) -> Sweep:

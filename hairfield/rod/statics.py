@@ -400,14 +400,6 @@ def _finish(residual: float, tolerance: float, messages: list[str], nit: int, nf
     )
 
 
-def restricted(pot: NodePotential, ns: slice | NDArray[np.int64], n_total: int) -> NodePotential:
-    """A separable potential on a subset of the nodes (for chunked and subset solves): `NodePotential.restrict`.
-
-    n_total (the whole system's node count) is unused: a load's restriction needs only the subset.
-    """
-    return as_load(pot).restrict(ns)
-
-
 def solve_subset(
     part: RodSubset,
     *,
@@ -447,7 +439,7 @@ def solve_subset(
     EquilibriumResult
         Of the subset alone; the caller writes it back with ``part.joints`` / ``part.nodes``.
     """
-    pots = [*own_potentials, *(restricted(p, part.nodes, -1) for p in potentials)]
+    pots = [*own_potentials, *(as_load(p).restrict(part.nodes) for p in potentials)]
     if solver == "lbfgsb":
         return minimise(part.system, external_forces, theta0, tolerance, max_iterations, pots, t_ref=t_ref)
     if solver == "equilibrium":

@@ -63,7 +63,8 @@ def test_charged_spectrum_tiny_noise_floor_and_a_positive_preconditioned_spectru
     # octrees; the block-preconditioned Hessian has no negative Ritz value
     r = _load("charged_spectrum").run("tiny")
     rows = {row["evaluation"].split(" ")[0]: row for row in r["noise"]["rows"]}
-    assert rows["reference"]["largest |diff| vs reference"] == 0
+    # a higher expansion order is closer to the reference (the comparison is not vacuous)
+    assert rows["order"]["largest |diff| vs reference"] < rows["FMM"]["largest |diff| vs reference"]
     # each evaluation's field error meets its engine's contract (relative to the RMS field)
     assert rows["FMM"]["field error / RMS (max)"] < 1e-3 and rows["root"]["field error / RMS (max)"] < 1e-3
     # the noise floor is real: two trees at the same tolerance give different residuals

@@ -281,6 +281,14 @@ class Hair:
         metadata=spec(existing_path(), "strand file (layout = \"file\"): .hair, .data, .ply or USD (.usda/.usdc/.usd)")
     )
     units: str = field(default="m", metadata=spec(choice("m", "cm", "mm", "um"), "units of the strand file"))
+    up_axis: str = field(
+        default="z",
+        metadata=spec(choice("z", "y"), "up axis of the strand file; \"y\" (y-up tools) is rotated to z up"),
+    )
+    scale: float = field(
+        default=1.0,
+        metadata=spec(quantity("dimensionless", gt=0, le=1e6), "multiplies the strand file's positions (after units)"),
+    )
 
     @property
     def n_segments(self) -> int:
@@ -500,6 +508,9 @@ class Output:
     directory: str = field(default="out", metadata=spec(string(), "output folder (CLI -o overrides)"))
     vtp: bool = field(default=True, metadata=spec(boolean(), "write fibers.vtp for ParaView"))
     png: bool = field(default=True, metadata=spec(boolean(), "write a PNG picture of the fibers"))
+    usd: bool = field(
+        default=False, metadata=spec(boolean(), "write fibers.usd: USD BasisCurves with widths, arc length and |E|")
+    )
     grid: Grid | None = field(default=None, metadata=spec(table(Grid), "field map on a grid"))
 
 
@@ -647,6 +658,14 @@ def _cross_checks(scene: Scene, raw: Mapping[str, Any]) -> None:
     if hair.layout == "file" and hair.path is None:
         raise SceneError("hair.path", None,
                          "required with layout = \"file\": a .hair, .data, .ply or USD strand file")
+    for key in ("up_axis", "scale"):
+        if key in raw_hair and hair.layout != "file":
+            raise SceneError(f"hair.{key}", raw_hair[key],
+                             f"applies to the strand file of layout = \"file\" only (layout = {hair.layout!r})")
+    if hair.up_axis != "z" and hair.path is not None and hair.path.suffix.lower() in (".usd", ".usda", ".usdc"):
+        raise SceneError("hair.up_axis", hair.up_axis,
+                         "a USD file gives its own up axis (upAxis, honoured when read); allowed with USD: \"z\" "
+                         "(up_axis = \"y\" is for .hair, .data and .ply)")
     if scene.charge is not None and scene.charge.tracer_density * hair.length < 1:
         raise SceneError(
             "charge.tracer_density", scene.charge.tracer_density,

@@ -30,6 +30,28 @@ along = [0, 1, 0]
 [output]
 grid = { resolution = 10, padding = "2 cm" }
 """
+try:  # the USD file too where usd-core is installed (make venv installs it)
+    import pxr  # noqa: F401
+
+    SCENE += "usd = true\n"
+    HAS_USD = True
+except ImportError:
+    HAS_USD = False
+
+
+def _usd_arrays(path: Path) -> dict[tuple[str, str], np.ndarray]:
+    """The arrays of ``fibers.usd`` as stored (dtype of the USD attribute)."""
+    from pxr import Usd, UsdGeom
+
+    stage = Usd.Stage.Open(str(path))
+    c = UsdGeom.BasisCurves(stage.GetPrimAtPath("/hair"))
+    out = {(path.name, "points"): np.asarray(c.GetPointsAttr().Get()),
+           (path.name, "curveVertexCounts"): np.asarray(c.GetCurveVertexCountsAttr().Get()),
+           (path.name, "widths"): np.asarray(c.GetWidthsAttr().Get())}
+    for pv in UsdGeom.PrimvarsAPI(c.GetPrim()).GetPrimvarsWithValues():
+        if pv.GetPrimvarName() != "widths":
+            out[(path.name, f"primvars:{pv.GetPrimvarName()}")] = np.asarray(pv.Get())
+    return out
 
 
 def _tables() -> tuple[set[str], dict[tuple[str, str], tuple[str, str]], set[str]]:
@@ -98,6 +120,9 @@ def test_every_array_is_documented_with_its_shape_and_dtype(charged_run):
     found |= {("fibers.vtp", f"{k} (cell)"): v for k, v in d["cell_data"].items()}
     found |= {("tracers.vtp", k): v for k, v in read_polydata(out / "tracers.vtp")["point_data"].items()}
     found |= {("field.vti", k): v for k, v in read_vti(out / "field.vti")["point_data"].items()}
+    if HAS_USD:
+        found |= _usd_arrays(out / "fibers.usd")
+        assert (("fibers.usd", "primvars:E_magnitude")) in found
     missing = [k for k in found if k not in arrays]
     assert not missing, f"arrays not in docs/outputs.md: {missing}"
     for key, a in found.items():

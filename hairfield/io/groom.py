@@ -30,8 +30,10 @@ from __future__ import annotations
 
 import logging
 import struct
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numba
 import numpy as np
@@ -43,6 +45,8 @@ IntArray = NDArray[np.int64]
 
 
 UNITS: dict[str, float] = {"m": 1.0, "cm": 1e-2, "mm": 1e-3, "um": 1e-6}
+#: the up axes a groom file may have (``[hair] up_axis``); hairfield is z up
+UP_AXES = ("z", "y")
 #: strand formats read and written (USD: BasisCurves, needs usd-core; Alembic users go through USD)
 FORMATS = (".hair", ".data", ".ply", ".usd", ".usda", ".usdc")
 USD_SUFFIXES = (".usd", ".usda", ".usdc")
@@ -127,8 +131,8 @@ class Strands:
 
 
 # ----------------------------------------------------------------------------- readers
-def read(path: str | Path, *, units: str = "m") -> Strands:
-    """Read a strand file (``.hair``, ``.data``, ``.ply`` or USD), coordinates scaled to metres.
+def read(path: str | Path, *, units: str = "m", up_axis: str = "z", scale: float = 1.0) -> Strands:
+    """Read a strand file (``.hair``, ``.data``, ``.ply`` or USD): metres, z up.
 
     Parameters
     ----------
@@ -136,13 +140,24 @@ def read(path: str | Path, *, units: str = "m") -> Strands:
     units : {"m", "cm", "mm", "um"}
         Units of the file's coordinates (real grooms are often in mm or cm). USD files
         carry their own (``metersPerUnit``): for them `units` must stay ``"m"``.
+    up_axis : {"z", "y"}
+        The file's up axis: ``"y"`` (grooms from y-up tools: Maya, Houdini, most game
+        engines) is rotated to z up by `y_up_to_z_up`. USD files carry their own
+        (``upAxis``, honoured): for them `up_axis` must stay ``"z"``.
+    scale : float
+        Multiplies the positions (after `units`), > 0.
 
     Returns
     -------
     Strands
+        Points (P, 3) m, z up.
     """
     if units not in UNITS:
         raise ValueError(f"units = {units!r}: must be one of {', '.join(UNITS)}")
+    if up_axis not in UP_AXES:
+        raise ValueError(f"up_axis = {up_axis!r}: must be one of {', '.join(map(repr, UP_AXES))}")
+    if not (np.isfinite(scale) and scale > 0):
+        raise ValueError(f"scale = {scale!r}: must be a finite number > 0")
     path = Path(path)
     suffix = path.suffix.lower()
     readers = {".hair": read_hair, ".data": read_data, ".ply": read_ply, **{u: read_usd for u in USD_SUFFIXES}}
@@ -153,6 +168,9 @@ def read(path: str | Path, *, units: str = "m") -> Strands:
     if suffix in USD_SUFFIXES and units != "m":
         raise HairFileError(f"{path}: a USD file gives its own units (metersPerUnit); units = {units!r} "
                             "applies to .hair, .data and .ply only")
+    if suffix in USD_SUFFIXES and up_axis != "z":
+        raise HairFileError(f"{path}: a USD file gives its own up axis (upAxis, honoured); up_axis = {up_axis!r} "
+                            "applies to .hair, .data and .ply only")
     try:
         strands = readers[suffix](path)
     except HairFileError:
@@ -161,7 +179,19 @@ def read(path: str | Path, *, units: str = "m") -> Strands:
             RuntimeError) as err:  # RuntimeError: what usd-core raises on a broken layer
         # broken counts, indices, types or properties: one error naming the file (issue 23)
         raise HairFileError(f"{path}: not a readable {suffix} file ({type(err).__name__}: {err})") from err
-    return check_strands(strands, path).scaled(UNITS[units])
+    strands = check_strands(strands, path).scaled(UNITS[units] * scale)
+    return y_up_to_z_up(strands) if up_axis == "y" else strands
+
+
+def y_up_to_z_up(strands: Strands) -> Strands:
+    """Rotate y-up coordinates to z up: +90 deg about x, (x, y, z) -> (x, -z, y).
+
+    The y-up tools' up (+y) becomes +z and their front (+z, where a character faces)
+    becomes -y, where hairfield's front view (camera at -y) looks from. A rotation:
+    lengths, curvature and handedness are kept.
+    """
+    p = strands.points
+    return Strands(np.column_stack([p[:, 0], -p[:, 2], p[:, 1]]), strands.offsets)
 
 
 def check_strands(strands: Strands, path: str | Path) -> Strands:
@@ -439,31 +469,86 @@ def write_ply(path: str | Path, strands: Strands) -> None:
         fh.write(edges.tobytes())
 
 
-def write_usd(path: str | Path, strands: Strands, *, width: float = 7e-5, meters_per_unit: float = 1.0) -> None:
+def write_usd(
+    path: str | Path,
+    strands: Strands,
+    *,
+    width: float | FloatArray = 7e-5,
+    meters_per_unit: float = 1.0,
+    primvars: Mapping[str, FloatArray] | None = None,
+) -> None:
     """Write USD BasisCurves (linear), z up, coordinates as given in units of `meters_per_unit` (needs usd-core).
 
-    `width` is the fibers' width in metres (written in the stage's units).
+    Parameters
+    ----------
+    path : path
+        ``.usd`` / ``.usdc`` (binary crate) or ``.usda`` (text).
+    strands : Strands
+        Points (P, 3) in the stage's units.
+    width : float or (P,) float64
+        The fibers' width in metres (written in the stage's units): one constant width, or
+        one per point (``vertex`` interpolation).
+    meters_per_unit : float
+        The stage's ``metersPerUnit``.
+    primvars : mapping name -> (P,) float64, optional
+        Per-point values written as float primvars (``primvars:NAME``, ``vertex``
+        interpolation), e.g. ``arc_length`` (m) and ``E_magnitude`` (V/m), as given.
     """
     from hairfield.optional import require
 
     usd = require("pxr.Usd")
     usdgeom = require("pxr.UsdGeom")
+    sdf = require("pxr.Sdf")
     vt = require("pxr.Vt")
+    n = len(strands.points)
     stage = usd.Stage.CreateNew(str(path))
     usdgeom.SetStageUpAxis(stage, usdgeom.Tokens.z)
     usdgeom.SetStageMetersPerUnit(stage, meters_per_unit)
     curves = usdgeom.BasisCurves.Define(stage, "/hair")
     curves.CreateTypeAttr(usdgeom.Tokens.linear)
-    curves.CreateCurveVertexCountsAttr(vt.IntArray([int(c) for c in strands.counts]))
-    curves.CreatePointsAttr(vt.Vec3fArray.FromNumpy(strands.points.astype(np.float32)))
-    curves.CreateWidthsAttr(vt.FloatArray([width / meters_per_unit]))
-    curves.SetWidthsInterpolation(usdgeom.Tokens.constant)
+    curves.CreateCurveVertexCountsAttr(vt.IntArray.FromNumpy(np.asarray(strands.counts, dtype=np.int32)))
+    curves.CreatePointsAttr(vt.Vec3fArray.FromNumpy(np.ascontiguousarray(strands.points, dtype=np.float32)))
+    w = np.atleast_1d(np.asarray(width, dtype=np.float64)) / meters_per_unit
+    if w.shape not in ((1,), (n,)):
+        raise ValueError(f"width has shape {w.shape}; expected one width or ({n},), one per point")
+    curves.CreateWidthsAttr(vt.FloatArray.FromNumpy(w.astype(np.float32)))
+    curves.SetWidthsInterpolation(usdgeom.Tokens.constant if w.shape == (1,) else usdgeom.Tokens.vertex)
+    api = usdgeom.PrimvarsAPI(curves.GetPrim())
+    for name, values in (primvars or {}).items():
+        v = np.asarray(values, dtype=np.float32).reshape(-1)
+        if v.shape != (n,):
+            raise ValueError(f"primvars[{name!r}] has shape {np.shape(values)}; expected ({n},), one per point")
+        pv = api.CreatePrimvar(name, sdf.ValueTypeNames.FloatArray, usdgeom.Tokens.vertex)
+        pv.Set(vt.FloatArray.FromNumpy(v))
     stage.SetDefaultPrim(curves.GetPrim())
     stage.GetRootLayer().Save()
 
 
-def read_usd(path: str | Path) -> Strands:
-    """Read the first BasisCurves prim of a USD file (needs usd-core)."""
+@dataclass(frozen=True)
+class UsdCurves:
+    """The first BasisCurves prim of a USD file, in metres, z up.
+
+    Attributes
+    ----------
+    strands : Strands
+        Points (P, 3) m, scaled by the stage's ``metersPerUnit``; a y-up stage is
+        rotated to z up (`y_up_to_z_up`).
+    widths : (1,) or (P,) float64
+        m; empty when the prim has none.
+    primvars : dict name -> (P,) or (k,) array
+        Every authored primvar as stored (no unit conversion).
+    up_axis : {"y", "z"}
+        The stage's up axis as written.
+    """
+
+    strands: Strands
+    widths: FloatArray
+    primvars: dict[str, NDArray[Any]]
+    up_axis: str
+
+
+def read_usd_curves(path: str | Path) -> UsdCurves:
+    """Read the first BasisCurves prim of a USD file with its widths and primvars (needs usd-core)."""
     from hairfield.optional import require
 
     usd = require("pxr.Usd")
@@ -472,11 +557,27 @@ def read_usd(path: str | Path) -> Strands:
     for prim in stage.Traverse():
         if prim.IsA(usdgeom.BasisCurves):
             c = usdgeom.BasisCurves(prim)
-            pts = np.asarray(c.GetPointsAttr().Get(), dtype=np.float64)
+            pts = np.asarray(c.GetPointsAttr().Get(), dtype=np.float64).reshape(-1, 3)
             counts = np.asarray(c.GetCurveVertexCountsAttr().Get(), dtype=np.int64)
             scale = float(usdgeom.GetStageMetersPerUnit(stage))
-            return Strands(pts * scale, np.concatenate([[0], np.cumsum(counts)]).astype(np.int64))
+            up = "y" if usdgeom.GetStageUpAxis(stage) == usdgeom.Tokens.y else "z"
+            strands = Strands(pts * scale, np.concatenate([[0], np.cumsum(counts)]).astype(np.int64))
+            if up == "y":
+                strands = y_up_to_z_up(strands)
+            raw_w = c.GetWidthsAttr().Get()
+            widths = np.asarray(raw_w if raw_w is not None else [], dtype=np.float64) * scale
+            prims = {}
+            for pv in usdgeom.PrimvarsAPI(prim).GetPrimvarsWithValues():
+                val = pv.Get()
+                if val is not None and pv.GetPrimvarName() not in ("widths", "normals"):
+                    prims[str(pv.GetPrimvarName())] = np.asarray(val)
+            return UsdCurves(strands, widths, prims, up)
     raise HairFileError(f"{path}: no BasisCurves prim")
+
+
+def read_usd(path: str | Path) -> Strands:
+    """Read the first BasisCurves prim of a USD file: points in metres, z up (needs usd-core)."""
+    return read_usd_curves(path).strands
 
 
 # ----------------------------------------------------------------------------- rest shape

@@ -205,7 +205,7 @@ def _file_layout(hair: Hair) -> Layout:
 
     if hair.path is None:
         raise ValueError("layout = 'file' needs hair.path")
-    strands = read(hair.path, units=hair.units)
+    strands = read(hair.path, units=hair.units, up_axis=hair.up_axis, scale=hair.scale)
     spacing = hair.node_spacing if hair.node_spacing is not None else 1.0 / 300.0
     return to_layout(strands, spacing, segments=hair.segments)
 

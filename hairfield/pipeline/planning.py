@@ -232,6 +232,8 @@ def output_files(sc: Scene, *, head: bool = False, fem: bool = False, fem_vtx: b
             files.append("head.vtp")
     if o.png:
         files.append("fibers.png")
+    if o.usd:
+        files.append("fibers.usd")
     if sc.charged:
         files.append("tracers.npz")
         if o.vtp:
@@ -249,6 +251,23 @@ def output_files(sc: Scene, *, head: bool = False, fem: bool = False, fem_vtx: b
     return sorted(files)
 
 
+def check_optional_outputs(sc: Scene) -> None:
+    """Refuse, before any work, an output whose optional package is missing (``[output] usd``: usd-core).
+
+    Raises
+    ------
+    SceneError
+        Naming the key, its value and what to install or set.
+    """
+    import importlib.util
+
+    from hairfield.errors import SceneError
+
+    if sc.output.usd and importlib.util.find_spec("pxr") is None:
+        raise SceneError("output.usd", True, "needs usd-core, which is not installed: pip install 'hairfield[usd]', "
+                         "or set usd = false")
+
+
 #: the caps of generated hair (scene.Hair.count, scene.Hair.segments), which groom files obey too
 MAX_FIBERS, MAX_SEGMENTS = 10_000_000, 100_000
 
@@ -259,7 +278,7 @@ def _groom_sizes(hair: Any) -> tuple[int, int]:
     from hairfield.io.groom import HairFileError, read
 
     try:
-        strands = read(hair.path, units=hair.units)
+        strands = read(hair.path, units=hair.units, up_axis=hair.up_axis, scale=hair.scale)
     except HairFileError as err:
         raise SceneError("hair.path", str(hair.path), str(err)) from err
     longest = float(strands.lengths().max())
@@ -288,6 +307,7 @@ def plan(scene: Any = None, *, max_memory: float | None = None) -> Plan:
         whose estimate exceeds it is refused with a SceneError (`check_memory`).
     """
     sc = resolve_scene(scene)
+    check_optional_outputs(sc)
     mat = from_scene(sc.environment.humidity, sc.material)
     hair = sc.hair
     fibers = 1 if hair.layout == "single" else hair.count

@@ -502,6 +502,9 @@ def write_run_files(
         _write_fibers_vtp(folder / "fibers.vtp", system, nodes, counts, coulomb, tracer_map, e_node)
         if head is not None:
             head.write(folder / "head.vtp")
+    if sc.output.usd:
+        _write_fibers_usd(folder / "fibers.usd", system, nodes, counts, e_node,
+                          width=float(summary["material"]["diameter"]))
     if sc.output.png:
         from hairfield.io.render import render_fibers
 
@@ -537,6 +540,24 @@ def _write_fibers_vtp(path: Path, system: Any, nodes: FloatArray, counts: NDArra
         point_data["coulomb_force"] = np.asarray(tracer_map.to_nodes(coulomb.charges[:, None] * coulomb.field))
     write_vtp(path, fibers, point_data, cell_data={"fiber": np.arange(nf, dtype=np.int32),
                                                    "node_count": counts.astype(np.int32)})
+
+
+def _write_fibers_usd(path: Path, system: Any, nodes: FloatArray, counts: NDArray[np.int64],
+                      e_node: FloatArray | None, *, width: float) -> None:
+    """``fibers.usd``: USD BasisCurves (m, z up), the fiber diameter as width, arc length and |E| as primvars.
+
+    `nodes` (F, n+1, 3) m, NaN-padded after ``counts[f]`` nodes; `e_node` (F, n+1) V/m or None.
+    """
+    from hairfield.io.groom import Strands, write_usd
+
+    ok = np.arange(nodes.shape[1])[None, :] < counts[:, None]  # (F, n+1): the real nodes, fiber by fiber
+    offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    h = np.asarray(system.segment_length, dtype=float)
+    arc = np.arange(nodes.shape[1], dtype=np.float64)[None, :] * h[:, None]  # (F, n+1), m
+    primvars: dict[str, FloatArray] = {"arc_length": arc[ok]}
+    if e_node is not None:
+        primvars["E_magnitude"] = e_node[ok]
+    write_usd(path, Strands(nodes[ok], offsets), width=width, primvars=primvars)
 
 
 def folder_listing(folder: Path) -> list[str]:

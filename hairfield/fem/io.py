@@ -5,6 +5,9 @@
   vertices) or DG0 (one vector per cell, the gradient at the cell midpoint), V/m.
 * ``potential.bp`` (VTX, ADIOS2) when the potential is of degree > 1: the P2/P3
   function as it is, for ParaView's ADIOS2VTXReader.
+* ``fields.vtu``: the same potential (P1, point data) and field (P1 point data, or DG0
+  cell data) on the linear tetrahedra, as VTK UnstructuredGrid (`hairfield.io.vtk`, the
+  package's one VTK writer), for vtk and pyvista, whose XDMF reader fails on these files.
 
 One function per XDMF file: meshio's ``xdmf.TimeSeriesReader`` reads only the first
 function of a file, and ParaView's Xdmf3 reader handles one file per field best. Open
@@ -72,6 +75,69 @@ def write_xdmf(path: Path | str, function: Any, *, name: str | None = None) -> P
     return path
 
 
+def vtu_arrays(potential: Any, field: Any) -> dict[str, Any]:
+    """The local rank's part of ``fields.vtu``: its owned cells on the P1 nodes, the potential and the field.
+
+    Parameters
+    ----------
+    potential : dolfinx.fem.Function
+        P1 scalar, V.
+    field : dolfinx.fem.Function
+        P1 or DG0 vector (3 components), V/m.
+
+    Returns
+    -------
+    dict
+        ``points`` (n, 3) m (the P1 nodes, ghosts included), ``cells`` (c, 4) int64 (the
+        owned cells, indices into ``points``), ``potential`` (n,) V, and ``field``: (n, 3)
+        V/m at the nodes (P1) or (c, 3) per cell (DG0), with ``field_on`` = ``"points"`` /
+        ``"cells"``.
+    """
+    dolfinx = import_dolfinx()
+    V = potential.function_space
+    msh = V.mesh
+    top, _types, x = dolfinx.plot.vtk_mesh(V)
+    top = np.asarray(top, dtype=np.int64)
+    k = int(top[0]) if len(top) else msh.topology.cell_type.value  # nodes per cell (VTK's count prefix)
+    cells = top.reshape(-1, k + 1)[:, 1:]
+    n_owned = len(cells)
+    W = field.function_space
+    values = np.asarray(field.x.array).reshape(-1, 3)
+    if W.ufl_element().basix_element.degree == 0:  # DG0: one vector per cell
+        on, fv = "cells", values[np.asarray(W.dofmap.list)[:n_owned, 0]]
+    else:  # P1: the vector dofs of each cell in the order of the scalar ones (same element, same local order)
+        to_w = np.empty(len(x), dtype=np.int64)
+        to_w[np.asarray(V.dofmap.list).ravel()] = np.asarray(W.dofmap.list).ravel()
+        on, fv = "points", values[to_w]
+    return {"points": np.asarray(x, dtype=np.float64).reshape(-1, 3), "cells": cells,
+            "potential": np.asarray(potential.x.array, dtype=np.float64)[: len(x)], "field": fv, "field_on": on}
+
+
+def write_vtu(path: Path | str, potential: Any, field: Any) -> Path:
+    """Write ``fields.vtu`` (potential and field on the linear tetrahedra); collective, rank 0 writes.
+
+    Each rank's owned cells are gathered on rank 0 (`vtu_arrays`); the nodes on a partition
+    boundary appear once per rank (same values), as in a parallel VTK file read whole.
+    """
+    from hairfield.io.vtk import write_vtu as _write
+
+    path = Path(path)
+    comm = potential.function_space.mesh.comm
+    parts = comm.gather(vtu_arrays(potential, field), root=0)
+    if comm.rank == 0:
+        assert parts is not None
+        shift = np.cumsum([0] + [len(q["points"]) for q in parts[:-1]])
+        pts = np.concatenate([q["points"] for q in parts])
+        cells = np.concatenate([q["cells"] + s for q, s in zip(parts, shift, strict=True)])
+        pot = np.concatenate([q["potential"] for q in parts])
+        fld = np.concatenate([q["field"] for q in parts])
+        on_points = parts[0]["field_on"] == "points"
+        _write(path, pts, cells, point_data={"potential": pot, **({"field": fld} if on_points else {})},
+               cell_data={} if on_points else {"field": fld})
+    comm.Barrier()
+    return path
+
+
 def write_fem_files(
     folder: Path | str,
     phi: Any,
@@ -80,7 +146,7 @@ def write_fem_files(
     vtx: bool = True,
     plane: dict[str, FloatArray] | None = None,
 ) -> dict[str, Path]:
-    """Write ``potential.xdmf``, ``field.xdmf`` and (P2/P3) ``potential.bp`` into `folder`.
+    """Write ``potential.xdmf``, ``field.xdmf``, ``fields.vtu`` and (P2/P3) ``potential.bp`` into `folder`.
 
     Parameters
     ----------
@@ -98,13 +164,15 @@ def write_fem_files(
     Returns
     -------
     dict
-        ``{"potential": path, "field": path[, "potential_vtx": path]}``.
+        ``{"potential": path, "field": path, "vtu": path[, "potential_vtx": path][, "plane": path]}``.
     """
     dolfinx = import_dolfinx()
     folder = Path(folder)
+    p1, e = potential_p1(phi), field_function(phi, field_space)
     out = {
-        "potential": write_xdmf(folder / "potential.xdmf", potential_p1(phi), name="potential"),
-        "field": write_xdmf(folder / "field.xdmf", field_function(phi, field_space), name="field"),
+        "potential": write_xdmf(folder / "potential.xdmf", p1, name="potential"),
+        "field": write_xdmf(folder / "field.xdmf", e, name="field"),
+        "vtu": write_vtu(folder / "fields.vtu", p1, e),
     }
     deg = phi.function_space.ufl_element().basix_element.degree
     if vtx and deg > 1 and dolfinx.common.has_adios2:

@@ -11,6 +11,8 @@ are written as integers.
   polyline into two-node line cells; one cell keeps a fiber one object in ParaView).
 - `write_points_vtp` / `read_points_vtp`: points (tracers) as VERTS cells.
 - `write_surface_vtp`: a triangle surface (the head).
+- `write_vtu` / `read_vtu`: a linear cell mesh (the FEM's tetrahedra with the potential
+  and the field), which vtk and pyvista read (their XDMF reader fails on DOLFINx's files).
 - `write_vti` / `read_vti`: a regular grid (the field map), arrays in C order
   (x slowest), transposed to VTK's x-fastest order here.
 
@@ -56,6 +58,8 @@ def _as_written(c: NDArray[Any]) -> NDArray[Any]:
     c = np.asarray(c)
     if c.dtype == np.bool_:
         c = c.astype(np.uint8)
+    elif c.dtype == np.uint8:  # VTK cell types
+        pass
     elif np.issubdtype(c.dtype, np.integer):
         c = c.astype("<i4" if c.dtype.itemsize <= 4 and c.dtype != np.uint32 else "<i8", copy=False)
     else:
@@ -309,6 +313,90 @@ def read_points_vtp(path: Path | str) -> tuple[FloatArray, dict[str, NDArray[Any
     return d["points"], d["point_data"]
 
 
+# ----------------------------------------------------------------------------- unstructured grid
+#: VTK cell types of `write_vtu` by nodes per cell (linear cells)
+VTK_CELL_TYPES = {2: 3, 3: 5, 4: 10}  # VTK_LINE, VTK_TRIANGLE, VTK_TETRA
+
+
+def write_vtu(
+    path: Path | str,
+    points: FloatArray,
+    cells: IntArray,
+    *,
+    point_data: Mapping[str, Chunks] | None = None,
+    cell_data: Mapping[str, Chunks] | None = None,
+) -> Path:
+    """Write a linear cell mesh as VTK UnstructuredGrid (``.vtu``, binary appended).
+
+    Parameters
+    ----------
+    path : Path
+    points : (N, 3) float64
+        m.
+    cells : (C, k) int64
+        Node indices of each cell, k = 4 (tetrahedra), 3 (triangles) or 2 (lines), in
+        VTK's node order.
+    point_data, cell_data : mapping name -> (N[, m]) / (C[, m]) array, optional
+
+    Returns
+    -------
+    Path
+    """
+    path = Path(path)
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    c = np.asarray(cells, dtype=np.int64)
+    if c.ndim != 2 or c.shape[1] not in VTK_CELL_TYPES:
+        raise ValueError(f"cells has shape {c.shape}; expected (C, k) with k in {sorted(VTK_CELL_TYPES)}")
+    if c.size and (c.min() < 0 or c.max() >= len(pts)):
+        raise ValueError(f"cells index points outside 0..{len(pts) - 1}")
+    for kind, data, n in (("point_data", point_data, len(pts)), ("cell_data", cell_data, len(c))):
+        for name, a in (data or {}).items():
+            m = sum(len(x) for x in _chunks(a)) if not isinstance(a, range) else len(a)
+            if m != n:
+                raise ValueError(f"{kind}[{name!r}] has {m} rows; expected {n}")
+    root = _vtkfile("UnstructuredGrid")
+    piece = ET.SubElement(ET.SubElement(root, "UnstructuredGrid"), "Piece", NumberOfPoints=str(len(pts)),
+                          NumberOfCells=str(len(c)))
+    app = _Appended()
+    pd = ET.SubElement(piece, "PointData")
+    for name, a in (point_data or {}).items():
+        app.add(pd, a, name=name)
+    cd = ET.SubElement(piece, "CellData")
+    for name, a in (cell_data or {}).items():
+        app.add(cd, a, name=name)
+    app.add(ET.SubElement(piece, "Points"), pts, ncomp=3)
+    ce = ET.SubElement(piece, "Cells")
+    app.add(ce, c.ravel(), name="connectivity")
+    app.add(ce, c.shape[1] * np.arange(1, len(c) + 1, dtype=np.int64), name="offsets")
+    app.add(ce, np.full(len(c), VTK_CELL_TYPES[c.shape[1]], dtype=np.uint8), name="types")
+    app.write(path, root)
+    return path
+
+
+def read_vtu(path: Path | str) -> dict[str, Any]:
+    """Read a ``.vtu`` of `write_vtu`: ``points`` (N, 3), ``cells`` (C, k), ``types`` (C,), point and cell data.
+
+    Cells of one size only (as `write_vtu` writes); a mixed mesh raises ValueError.
+    """
+    root, appended = _read(path)
+    piece = root.find("UnstructuredGrid/Piece")
+    if root.get("type") != "UnstructuredGrid" or piece is None:
+        raise ValueError(f"{path}: not a VTK UnstructuredGrid file")
+    header = np.dtype("<u8") if root.get("header_type", "UInt32") == "UInt64" else np.dtype("<u4")
+    pts_el = piece.find("Points/DataArray")
+    pts = _array(pts_el, appended, header).reshape(-1, 3) if pts_el is not None else np.zeros((0, 3))
+    cells = _fields(piece.find("Cells"), appended, header)
+    conn, offsets = cells["connectivity"].astype(np.int64), cells["offsets"].astype(np.int64)
+    sizes = np.diff(np.concatenate([[0], offsets]))
+    if len(sizes) and np.any(sizes != sizes[0]):
+        raise ValueError(f"{path}: cells of different sizes; read it with vtk or meshio")
+    k = int(sizes[0]) if len(sizes) else 4
+    return {"points": pts.astype(np.float64, copy=False), "cells": conn.reshape(-1, k),
+            "types": cells["types"].astype(np.int64),
+            "point_data": _fields(piece.find("PointData"), appended, header),
+            "cell_data": _fields(piece.find("CellData"), appended, header)}
+
+
 # ----------------------------------------------------------------------------- image data
 def write_vti(
     path: Path | str,
@@ -377,6 +465,6 @@ def read_vti(path: Path | str) -> dict[str, Any]:
 
 
 __all__ = [
-    "read_points_vtp", "read_polydata", "read_vti", "read_vtp", "write_points_vtp", "write_polydata",
-    "write_surface_vtp", "write_vti", "write_vtp",
+    "read_points_vtp", "read_polydata", "read_vti", "read_vtp", "read_vtu", "write_points_vtp", "write_polydata",
+    "write_surface_vtp", "write_vti", "write_vtp", "write_vtu",
 ]

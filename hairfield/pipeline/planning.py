@@ -243,7 +243,7 @@ def output_files(sc: Scene, *, head: bool = False, fem: bool = False, fem_vtx: b
             if o.png:
                 files.append("field_slice.png")
     if fem and sc.fem is not None:
-        files += ["fem/potential.xdmf", "fem/potential.h5", "fem/field.xdmf", "fem/field.h5"]
+        files += ["fem/potential.xdmf", "fem/potential.h5", "fem/field.xdmf", "fem/field.h5", "fem/fields.vtu"]
         if fem_vtx and sc.fem.degree > 1:
             files.append("fem/potential.bp")
         if sc.fem.plane is not None:

@@ -61,7 +61,7 @@ def _parser() -> argparse.ArgumentParser:
     for sp in (r, c):
         sp.add_argument("--max-memory", metavar="SIZE",
                         help='refuse a scene whose memory estimate exceeds SIZE ("4GB"; default: the machine\'s)')
-    sub.add_parser("keys", help="list every scene key with its default")
+    sub.add_parser("keys", help="list every scene key with its default and units (\"25 degC\", \"60 deg\")")
     f = sub.add_parser("fem", help="the FEM field solve of a scene (MPI-parallel under mpirun)")
     f.add_argument("scene", help="scene file (TOML) with a [fem] section")
     f.add_argument("-o", "--out", help="output folder: OUT/fem/{summary.json, potential.xdmf, field.xdmf}")
@@ -120,8 +120,9 @@ def _cmd_check(args: argparse.Namespace) -> int:
 def _cmd_keys(args: argparse.Namespace) -> int:
     from hairfield.scene import schema_rows
 
+    print(f"{'key':<28} {'default (as written in a scene)':<34} meaning")
     for key, default, doc in schema_rows():
-        print(f"{key:<28} {default:<28} {doc}")
+        print(f"{key:<28} {default:<34} {doc}")
     return EXIT_OK
 
 

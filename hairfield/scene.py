@@ -36,6 +36,8 @@ class _Context:
 
 
 # --------------------------------------------------------------------------- parsers
+#: the dimension of each quantity and vector parser (`hairfield.units.DIMENSIONS`), for `schema_rows`
+PARSER_DIMENSIONS: dict[Parser, str] = {}
 def quantity(
     dimension: str,
     *,
@@ -51,6 +53,7 @@ def quantity(
         _check_bounds(x, value, key, gt=gt, ge=ge, lt=lt, le=le)
         return x
 
+    PARSER_DIMENSIONS[parse] = dimension
     return parse
 
 
@@ -175,6 +178,7 @@ def vector(dimension: str, n: int = 3, *, nonzero: bool = False, positive: bool 
             raise SceneError(key, value, "every entry must be > 0")
         return out
 
+    PARSER_DIMENSIONS[parse] = dimension
     return parse
 
 
@@ -192,6 +196,7 @@ def gravity_parser() -> Parser:
                              "a magnitude must be >= 0 (it acts along -z); give a vector for other directions")
         return (0.0, 0.0, -mag)
 
+    PARSER_DIMENSIONS[parse] = "acceleration"
     return parse
 
 
@@ -694,8 +699,67 @@ def scene_to_dict(scene: Scene) -> dict[str, Any]:
     return out
 
 
+#: the unit a default is shown in (`hairfield keys`), by dimension: SI factor and name, or None to
+#: pick the length unit by size
+DISPLAY_UNITS: dict[str, tuple[float, str] | None] = {
+    "length": None,
+    "inverse_length": (1.0, "/m"),
+    "pressure": (1e9, "GPa"),
+    "density": (1.0, "kg/m^3"),
+    "acceleration": (1.0, "m/s^2"),
+    "charge": (1.0, "C"),
+    "line_charge": (3.33564095198152e-10 / 1e-2, "statC/cm"),
+    "potential": (1.0, "V"),
+    "stiffness": (1.0, "N/m"),
+}
+#: dimensionless keys shown in a unit of their own
+KEY_UNITS: dict[str, tuple[float, str]] = {
+    "environment.humidity": (0.01, "%"),
+    "hair.comb_angle": (math.pi / 180.0, "deg"),
+}
+_LENGTHS = ((1.0, "m"), (1e-2, "cm"), (1e-3, "mm"), (1e-6, "um"))
+
+
+def _number(x: float) -> str:
+    return f"{x:.6g}".replace("e-0", "e-").replace("e+0", "e+")
+
+
+def default_text(key: str, value: object, dimension: str | None) -> str:
+    """A default as a person writes it in a scene: ``"25 degC"``, ``"60 deg"``, ``"30 cm"``, ``absent``.
+
+    `value` is the SI default; `dimension` the parser's (None for strings, integers, booleans).
+    Lengths are shown in m, cm, mm or um by the largest entry; a scalar's text parses back to the
+    default (vectors are written ``[x, y, z] unit``, one unit for all entries).
+    """
+    if value is None:
+        return "absent"
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return f'"{value}"'
+    if isinstance(value, int) or dimension is None:
+        return str(value)
+    vals = [float(v) for v in value] if isinstance(value, tuple | list) else [float(value)]  # type: ignore[arg-type]
+    if dimension == "temperature":
+        scale, unit = 1.0, "degC"
+        vals = [v - 273.15 for v in vals]
+    elif key in KEY_UNITS:
+        scale, unit = KEY_UNITS[key]
+    elif dimension == "length":
+        big = max(abs(v) for v in vals)
+        scale, unit = next(((f, u) for f, u in _LENGTHS if big >= f * (1 - 1e-12)), _LENGTHS[-1]) if big else (1.0, "m")
+    elif dimension in DISPLAY_UNITS:
+        scale, unit = DISPLAY_UNITS[dimension] or (1.0, "")
+    else:
+        scale, unit = 1.0, ""
+    text = ", ".join(_number(v / scale + 0.0) for v in vals)
+    if isinstance(value, tuple | list):
+        text = f"[{text}]"
+    return f"{text} {unit}" if unit else text
+
+
 def schema_rows() -> list[tuple[str, str, str]]:
-    """(key, default, description) for every scene key, for documentation."""
+    """(key, default with its unit, description) for every scene key, for documentation and `hairfield keys`."""
     rows: list[tuple[str, str, str]] = []
 
     def walk(cls: type, prefix: str) -> None:
@@ -703,7 +767,9 @@ def schema_rows() -> list[tuple[str, str, str]]:
             if "parse" not in f.metadata:
                 continue
             default = f.default if f.default is not dataclasses.MISSING else None
-            rows.append((f"{prefix}.{f.name}", repr(default), f.metadata["doc"]))
+            key = f"{prefix}.{f.name}"
+            rows.append((key, default_text(key, default, PARSER_DIMENSIONS.get(f.metadata["parse"])),
+                         f.metadata["doc"]))
 
     for name, cls in _SECTIONS.items():
         walk(cls, name)

@@ -114,3 +114,36 @@ def test_every_scene_key_is_documented():
     words = set(re.findall(r"`([a-z_]+)`", doc)) | set(re.findall(r"\b([a-z_]+) =", doc))
     missing = [k for k, _, _ in schema_rows() if k.split(".")[-1] not in words]
     assert not missing, f"keys missing from docs/scene.md: {missing}"
+
+
+def test_keys_show_defaults_with_units_that_parse_back(capsys):
+    import dataclasses
+    import math
+
+    from hairfield.cli import main
+    from hairfield.scene import _SECTIONS, PARSER_DIMENSIONS, Curl, FemPlane, Grid, Probe, _Context
+
+    rows = {k: d for k, d, _ in schema_rows()}
+    assert rows["environment.temperature"] == "25 degC"
+    assert rows["hair.comb_angle"] == "60 deg"
+    assert rows["environment.humidity"] == "65 %"
+    assert rows["hair.length"] == "30 cm" and rows["coulomb.regularisation"] == "50 um"
+    assert rows["head.semi_axes"] == "[7.5, 9.5, 11.5] cm"
+    assert rows["environment.gravity"] == "[0, 0, -9.81] m/s^2"
+    assert rows["charge.line_density"] == "0 statC/cm" and rows["charge.tracer_density"] == "330 /m"
+    assert rows["hair.segments"] == "absent" and rows["output.vtp"] == "true" and rows["hair.layout"] == '"tress"'
+    # every scalar quantity's text parses back to its default
+    ctx = _Context(Path.cwd())
+    classes = {**_SECTIONS, "probe": Probe, "hair.curl": Curl, "output.grid": Grid, "fem.plane": FemPlane}
+    checked = 0
+    for prefix, cls in classes.items():
+        for f in dataclasses.fields(cls):
+            parse = f.metadata.get("parse")
+            if parse in PARSER_DIMENSIONS and isinstance(f.default, float):
+                text = rows[f"{prefix}.{f.name}"]
+                assert math.isclose(parse(text, f.name, ctx), f.default, rel_tol=1e-6, abs_tol=1e-300), (f.name, text)
+                checked += 1
+    assert checked > 20
+    assert main(["keys"]) == 0
+    out = capsys.readouterr().out
+    assert "25 degC" in out and "60 deg" in out and "default" in out.splitlines()[0]

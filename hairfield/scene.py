@@ -516,6 +516,11 @@ class Output:
     usd: bool = field(
         default=False, metadata=spec(boolean(), "write fibers.usd: USD BasisCurves with widths, arc length and |E|")
     )
+    render_3d: bool = field(
+        default=False,
+        metadata=spec(boolean(), "with png: also fibers_3d.png, a pyvista off-screen render (about 2-3.5 s; "
+                      "skipped, and logged, without pyvista or an off-screen OpenGL)"),
+    )
     grid: Grid | None = field(default=None, metadata=spec(table(Grid), "field map on a grid"))
 
 

@@ -111,7 +111,7 @@ def test_every_scene_key_is_documented():
     import re
 
     doc = (Path(__file__).resolve().parents[1] / "docs" / "scene.md").read_text()
-    words = set(re.findall(r"`([a-z_]+)`", doc)) | set(re.findall(r"\b([a-z_]+) =", doc))
+    words = set(re.findall(r"`([a-z0-9_]+)`", doc)) | set(re.findall(r"\b([a-z0-9_]+) =", doc))
     missing = [k for k, _, _ in schema_rows() if k.split(".")[-1] not in words]
     assert not missing, f"keys missing from docs/scene.md: {missing}"
 

@@ -232,6 +232,11 @@ def output_files(sc: Scene, *, head: bool = False, fem: bool = False, fem_vtx: b
             files.append("head.vtp")
     if o.png:
         files.append("fibers.png")
+        if o.render_3d:
+            from hairfield.io.render3d import offscreen_available  # pyvista only when it runs
+
+            if offscreen_available()[0]:  # probed once per process; else the run skips it (logged)
+                files.append("fibers_3d.png")
     if o.usd:
         files.append("fibers.usd")
     if sc.charged:

@@ -510,6 +510,11 @@ def write_run_files(
 
         render_fibers(folder / "fibers.png", nodes, title=picture_title(sc, summary), values=e_node,
                       rest_nodes=rest_nodes, head=(head.vertices, head.faces) if head is not None else None)
+        if sc.output.render_3d:
+            from hairfield.io.render3d import render_fibers_3d
+
+            render_fibers_3d(folder / "fibers_3d.png", nodes, values=e_node, title=picture_title(sc, summary),
+                             head=(head.vertices, head.faces) if head is not None else None)
     if coulomb is not None:
         from hairfield.pipeline.coulomb_stage import write_coulomb_files
 

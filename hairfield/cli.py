@@ -97,10 +97,85 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
-def _console(stderr: bool = False):  # type: ignore[no-untyped-def]
-    from rich.console import Console
+_CONSOLES: dict[bool, Any] = {}
 
-    return Console(stderr=stderr, highlight=False, soft_wrap=True)
+
+def _console(stderr: bool = False) -> Any:
+    """The rich Console of stdout or stderr, one each: log lines and progress bars share stderr's.
+
+    A Console given ``stderr=True`` writes to whatever ``sys.stderr`` is at the time.
+    """
+    if stderr not in _CONSOLES:
+        from rich.console import Console
+
+        _CONSOLES[stderr] = Console(stderr=stderr, highlight=False, soft_wrap=True)
+    return _CONSOLES[stderr]
+
+
+#: what the progress display says for each stage of `hairfield.pipeline.runner.run`
+STAGE_LABELS = {
+    "rest state": "uncharged rest state",
+    "equilibrium": "equilibrium (fibers)",
+    "charging": "charged equilibrium (outer iterations)",
+    "coulomb": "field at the tracers and probes",
+    "fem": "FEM field solve",
+    "write": "writing files",
+}
+
+
+def _setup_logging(verbose: bool) -> None:
+    """Log lines on stderr: rich's RichHandler on a terminal, plain one-line records otherwise.
+
+    The RichHandler shares the Console of the progress display, so a log line never tears
+    a bar. Like `logging.basicConfig`, nothing changes when the root logger already has handlers.
+    """
+    level = logging.INFO if verbose else logging.WARNING
+    handler: logging.Handler
+    if sys.stderr.isatty():
+        from rich.highlighter import NullHighlighter
+        from rich.logging import RichHandler
+
+        handler = RichHandler(console=_console(stderr=True), show_path=False, show_time=False, markup=False,
+                              rich_tracebacks=False, highlighter=NullHighlighter())
+        handler.setFormatter(logging.Formatter("%(name)s: %(message)s"))
+    else:
+        handler = logging.StreamHandler()
+        handler.setFormatter(logging.Formatter("%(levelname)s %(name)s: %(message)s"))
+    logging.basicConfig(level=level, handlers=[handler])
+
+
+@contextmanager
+def _progress_display(show: bool) -> Iterator[Any]:
+    """A progress callback ``(stage, done, total)`` drawing one rich bar per stage, or None when not shown.
+
+    Each line has a spinner and the elapsed time, so it moves while a stage without a count
+    of its own (the uncharged rest state, the FEM) runs; a stage's bar goes when it is done.
+    """
+    if not show:
+        yield None
+        return
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        SpinnerColumn,
+        TaskID,
+        TextColumn,
+        TimeElapsedColumn,
+    )
+
+    with Progress(SpinnerColumn(), TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                  TimeElapsedColumn(), console=_console(stderr=True), transient=True) as prog:
+        tasks: dict[str, TaskID] = {}
+
+        def progress(stage: str, done: int, total: int) -> None:
+            if stage not in tasks:
+                tasks[stage] = prog.add_task(STAGE_LABELS.get(stage, stage), total=total)
+            prog.update(tasks[stage], completed=done, total=total)
+            if done >= total:
+                prog.update(tasks[stage], visible=False)
+
+        yield progress
 
 
 def _max_memory(args: argparse.Namespace) -> float | None:
@@ -132,24 +207,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
     pl = plan(args.scene, max_memory=_max_memory(args))  # invalid input fails here, before any work or file
     out = Path(args.out) if args.out else Path(pl.scene.output.directory)
-    err = _console(stderr=True)
     show = not args.quiet and sys.stderr.isatty()
-    with warnings.catch_warnings():
+    with warnings.catch_warnings(), _progress_display(show) as progress:
         warnings.simplefilter("ignore", ConvergenceWarning)
-        if show:
-            from rich.progress import Progress, TaskID
-
-            with Progress(console=err, transient=True) as prog:
-                tasks: dict[str, TaskID] = {}
-
-                def progress(stage: str, done: int, total: int) -> None:
-                    if stage not in tasks:
-                        tasks[stage] = prog.add_task(stage, total=total)
-                    prog.update(tasks[stage], completed=done)
-
-                result = run(pl.scene, out, progress=progress)
-        else:
-            result = run(pl.scene, out)
+        result = run(pl.scene, out, progress=progress)
     for line in result_lines(result.summary, out):
         print(line)
     for w in result.summary.get("warnings", []):
@@ -316,8 +377,7 @@ def _cmd_convert(args: argparse.Namespace) -> int:
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line; returns the exit status (never calls sys.exit)."""
     args = _parser().parse_args(argv)
-    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
-                        format="%(levelname)s %(name)s: %(message)s")
+    _setup_logging(args.verbose)
     handlers = {"run": _cmd_run, "check": _cmd_check, "keys": _cmd_keys, "fem": _cmd_fem, "sweep": _cmd_sweep,
                 "calibrate": _cmd_calibrate, "convert": _cmd_convert}
     try:

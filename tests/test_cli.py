@@ -312,3 +312,66 @@ def test_run_prints_the_field_beside_the_paper_and_the_patent(tmp_path):
     assert "0.958 kV/m by the Coulomb sum, 0.958 kV/m by the FEM (they differ by 1.8e-04)" in text
     assert "20-120 kV/m at 12 cm: 21-125x this charge" in text
     assert "pictures: fibers.png, field_slice.png" in text and str(tmp_path / "out") in text
+
+
+CHARGED = SMALL.replace("[output]", '[charge]\nline_density = "-7.7e-4 statC/cm"\n[output]')
+
+
+def test_progress_moves_through_every_step_of_a_charged_run(tmp_path):
+    from hairfield.pipeline.runner import run
+
+    (tmp_path / "s.toml").write_text(CHARGED)
+    calls = []
+    r = run(tmp_path / "s.toml", tmp_path / "out", progress=lambda s, d, n: calls.append((s, d, n)))
+    assert r.converged
+    stages = list(dict.fromkeys(s for s, _, _ in calls))
+    assert stages == ["rest state", "charging", "coulomb", "write"]
+    charging = [(d, n) for s, d, n in calls if s == "charging"]
+    assert charging[0] == (0, 50) and charging[-1] == (50, 50)  # shown from the start, full at the end
+    assert [d for d, _ in charging] == sorted(d for d, _ in charging) and len(charging) >= 3
+    for s in ("rest state", "coulomb", "write"):
+        assert [(d, n) for t, d, n in calls if t == s] == [(0, 1), (1, 1)]
+
+
+class _Tty:
+    """A stand-in stderr that says it is a terminal."""
+
+    def __init__(self):
+        import io
+
+        self.buf = io.StringIO()
+
+    def isatty(self):
+        return True
+
+    def write(self, s):
+        return self.buf.write(s)
+
+    def flush(self):
+        pass
+
+
+@pytest.mark.parametrize("tty", [True, False])
+def test_log_lines_go_through_rich_on_a_terminal_and_plain_otherwise(monkeypatch, tty):
+    import logging
+
+    from hairfield import cli
+
+    root = logging.getLogger()
+    monkeypatch.setattr(root, "handlers", [])
+    monkeypatch.setattr(root, "level", root.level)
+    stream = _Tty() if tty else __import__("io").StringIO()
+    monkeypatch.setattr(sys, "stderr", stream)
+    cli._setup_logging(verbose=True)
+    (handler,) = root.handlers
+    assert root.level == logging.INFO
+    if tty:
+        from rich.logging import RichHandler
+
+        assert isinstance(handler, RichHandler)
+        assert handler.console is cli._console(stderr=True)  # the Console the progress bars draw on
+    else:
+        assert type(handler) is logging.StreamHandler
+    logging.getLogger("hairfield.test").info("charging step %d/%d", 1, 1)
+    text = (stream.buf if tty else stream).getvalue()
+    assert "INFO" in text and "hairfield.test: charging step 1/1" in text

@@ -152,7 +152,12 @@ def run(
         ``fibers.vtp``, ``fibers.png``, tracers, field map, ``fem/``). Nothing is written
         when None. Files appear only once all are complete.
     progress : callable, optional
-        ``progress(stage, done, total)`` on long stages.
+        ``progress(stage, done, total)`` as the run goes: ``"equilibrium"`` (fibers solved
+        of all), ``"charging"`` (outer iterations of the charged solve, of at most
+        ``max_outer`` per charging step; a step that converges sooner jumps to its end), and
+        ``(0, 1)`` then ``(1, 1)`` around the steps without a count of their own:
+        ``"rest state"`` (the uncharged start of a charged run), ``"coulomb"``, ``"fem"``,
+        ``"write"``. Called from the run's thread; it must not raise.
     theta0 : (J, 3) float64, optional
         Warm start: the equilibrium solve begins at these joint rotations
         (`RunResult.theta` of a run of the same fibers, e.g. at a nearby charge).
@@ -173,7 +178,7 @@ def run(
     t0 = time.perf_counter()
     head_model, system, potentials = _fibers(p, timings)
     eqs = _equilibrium(sc, system, potentials, theta0, progress, timings)
-    sc, coulomb_stage, fem_stage = _fields(p, sc, system, eqs, timings)
+    sc, coulomb_stage, fem_stage = _fields(p, sc, system, eqs, timings, progress)
     converged, message = eqs.success, eqs.message
     if fem_stage is not None and not fem_stage.summary["converged"]:
         converged = False
@@ -188,7 +193,7 @@ def run(
 
         t = time.perf_counter()
         out_path = Path(out)
-        with staged_directory(out_path) as tmp:
+        with staged_directory(out_path) as tmp, _stage(progress, "write"):
             write_run_files(tmp, sc, system, nodes, eq=eqs.equilibrium, rest_nodes=eqs.rest_nodes,
                             coulomb=coulomb_stage, tracer_map=eqs.tracer_map if coulomb_stage is not None else None,
                             head=head_model, fem=fem_stage, summary=summary)
@@ -276,7 +281,8 @@ def _equilibrium(sc: Any, system: Any, potentials: list[Any], theta0: FloatArray
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ConvergenceWarning)
         if sc.charged and theta0 is None and sc.solver.coupling in ("split", "auto"):
-            theta0, rest_nodes = _uncharged_start(sc, system, potentials)
+            with _stage(progress, "rest state"):
+                theta0, rest_nodes = _uncharged_start(sc, system, potentials)
             timings["uncharged"] = time.perf_counter() - t
         if sc.charged:
             from hairfield.charged.equilibrium import solve_charged
@@ -296,6 +302,9 @@ def _equilibrium(sc: Any, system: Any, potentials: list[Any], theta0: FloatArray
                     progress=(lambda d, n: progress("charging", d, n)) if progress else None,
                 )
 
+            if progress is not None:  # the charging bar from the start (solve_charged ticks after each outer iteration)
+                per_step = 1 if sc.solver.coupling == "monolithic" else sc.solver.max_outer
+                progress("charging", 0, sc.charge.steps * per_step)
             if sc.fem is not None and sc.fem.correct_equilibrium:
                 from hairfield.pipeline.fem_stage import (
                     corrected_charged,  # [fem] correct_equilibrium: the head's image forces
@@ -326,8 +335,18 @@ def _equilibrium(sc: Any, system: Any, potentials: list[Any], theta0: FloatArray
                             rest_nodes=rest_nodes, finite=finite)
 
 
-def _fields(p: Plan, sc: Any, system: Any, eqs: EquilibriumStage,
-            timings: dict[str, float]) -> tuple[Any, Any, Any]:
+@contextmanager
+def _stage(progress: Callable[[str, int, int], None] | None, name: str) -> Iterator[None]:
+    """``progress(name, 0, 1)`` before a step without a count of its own and ``(name, 1, 1)`` after it."""
+    if progress is not None:
+        progress(name, 0, 1)
+    yield
+    if progress is not None:
+        progress(name, 1, 1)
+
+
+def _fields(p: Plan, sc: Any, system: Any, eqs: EquilibriumStage, timings: dict[str, float],
+            progress: Callable[[str, int, int], None] | None = None) -> tuple[Any, Any, Any]:
     """Step 3: probes placed on the settled fibers, the Coulomb stage and the FEM stage (finite states only).
 
     Returns the scene with its probes resolved, the Coulomb stage and the FEM stage (None where they do not run).
@@ -340,15 +359,17 @@ def _fields(p: Plan, sc: Any, system: Any, eqs: EquilibriumStage,
         from hairfield.pipeline.coulomb_stage import coulomb_stage as _coulomb_stage
 
         t = time.perf_counter()
-        coulomb_stage = _coulomb_stage(sc, system, nodes,
-                                       reuse=eqs.charged.fields if eqs.charged is not None else None)
+        with _stage(progress, "coulomb"):
+            coulomb_stage = _coulomb_stage(sc, system, nodes,
+                                           reuse=eqs.charged.fields if eqs.charged is not None else None)
         timings["coulomb"] = time.perf_counter() - t
     fem_stage = None
     if p.stage("fem").runs and eqs.finite:
         from hairfield.pipeline.fem_stage import pipeline_stage
 
         t = time.perf_counter()
-        fem_stage = pipeline_stage(sc, coulomb_stage)
+        with _stage(progress, "fem"):
+            fem_stage = pipeline_stage(sc, coulomb_stage)
         timings["fem"] = time.perf_counter() - t
     return sc, coulomb_stage, fem_stage
 

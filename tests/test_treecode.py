@@ -134,7 +134,7 @@ def test_error_falls_with_the_order_on_hair(hair):
     for p in (2, 4, 6, 8):
         pot, e, regularised = treecode.tree_raw(x, q, None, 1e-5, coulomb.DEFAULT_REGULARISATION, order=p, theta=0.5)
         assert not regularised
-        coulomb._close_pair_correction(x, q, None, coulomb.DEFAULT_REGULARISATION, pot, e)
+        coulomb.close_pair_correction(x, q, None, coulomb.DEFAULT_REGULARISATION, pot, e)
         errs.append(field_error(e * constants.K_COULOMB, e0))
     assert all(b < 0.5 * a for a, b in zip(errs, errs[1:], strict=False))
 

@@ -55,7 +55,7 @@ points, so forces obey Newton's third law and derive from the energy
 1/2 sum_i q_i phi_i (what the coupled equilibrium needs).
 
 The engines compute the plain 1/r sum (pairs at zero distance skipped, which is how
-the self term is excluded); `_close_pair_correction` then replaces 1/r by G for the
+the self term is excluded); `close_pair_correction` then replaces 1/r by G for the
 few pairs closer than a, found with scipy's cKDTree (the same formula for every
 engine; ``mixed`` applies it in its float64 near blocks, or near list at targets).
 ``regularisation=0`` gives the bare Coulomb sum. Near-coincident pairs cost the FMM
@@ -96,7 +96,7 @@ DEFAULT_REGULARISATION = 5.0e-5
 METHODS = ("auto", "direct", "mixed", "tree", "fmm")
 
 
-def _close_pair_correction(
+def close_pair_correction(
     sources: FloatArray,
     charges: FloatArray,
     targets: FloatArray | None,
@@ -354,7 +354,7 @@ def evaluate(
         pot, e = fmm_raw(x, q, y, FMM_EPS_FACTOR * tolerance)
     t1 = time.perf_counter()
     if chosen not in ("mixed", "tree") or ncorr < 0:
-        ncorr = _close_pair_correction(x, q, y, regularisation, pot, e)
+        ncorr = close_pair_correction(x, q, y, regularisation, pot, e)
     t2 = time.perf_counter()
     log.debug(
         "coulomb %s: %d sources, %d targets, %.3f s + %d close pairs in %.3f s",
@@ -375,6 +375,7 @@ __all__ = [
     "K_COULOMB",
     "METHODS",
     "choose_method",
+    "close_pair_correction",
     "estimate_seconds",
     "evaluate",
     "regularised_kernel",

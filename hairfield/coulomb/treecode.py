@@ -986,6 +986,41 @@ def _far_field(
     return pot, field
 
 
+def _moments(src: _Tree, tab: _Tables) -> FloatArray:
+    """Multipole moments (boxes, nc) of the source tree: P2M at the leaves, M2M up."""
+    mom = np.zeros((len(src.start), tab.nc))
+    _p2m(src.x, src.w, src.start, src.end, src.leaves, src.cen, tab.up, tab.updim, tab.upinv, mom)
+    _m2m(src.child0, src.nchild, src.cen, tab.up, tab.updim, tab.upinv, tab.shift, mom)
+    return mom
+
+
+def _walk(src: _Tree, tgt: _Tree, mom: FloatArray, tab: _Tables, th: float, same: bool, regularisation: float,
+          near32: bool, size: float, qscale: float, tasks_per_thread: int | None,
+          tasks: IntArray | None = None) -> tuple[FloatArray, IntArray, int]:
+    """The dual tree walk (`_fmm`): raw sums out (4, M) in target-tree order, the counts per kind, the tasks."""
+    loc = np.zeros((len(tgt.start), tab.nc))
+    out = np.zeros((4, tgt.x.shape[0]))
+    s = src.xt
+    t = tgt.xt
+    if tasks is None:
+        tasks = tgt.tasks(numba.get_num_threads(), TASKS_PER_THREAD if tasks_per_thread is None else tasks_per_thread)
+    counts = np.zeros((len(tasks), 3), dtype=np.int64)
+    # tasks are handed out one at a time, not split into one static block per thread
+    old_chunk = numba.set_parallel_chunksize(1)
+    try:
+        _fmm(
+        tasks,
+        s[0], s[1], s[2], src.w, src.start, src.end, src.child0, src.nchild, src.cen, src.rad, mom,
+        t[0], t[1], t[2], tgt.w, tgt.start, tgt.end, tgt.child0, tgt.nchild, tgt.cen, tgt.rad, loc,
+        tab.order, tab.minus1z, tab.minus2z, tab.plus1, tab.fact, tab.up, tab.updim, tab.upinv, tab.shift,
+        tab.m2l, tab.kptr, th, 1.0 if same else TARGET_RADIUS_WEIGHT, regularisation, near32,
+        same, 1.0 / size, qscale, regularisation / size if near32 else 0.0, out, counts,
+        )  # fmt: skip
+    finally:
+        numba.set_parallel_chunksize(old_chunk)
+    return out, counts.sum(axis=0), len(tasks)
+
+
 def tree_raw(
     sources: FloatArray,
     charges: FloatArray,
@@ -1048,36 +1083,15 @@ def tree_raw(
     src = _Tree(sources, charges, lo, size, leaf)
     tgt = src if targets is None else _Tree(targets, np.zeros(len(targets)), lo, size, leaf)
     lap("trees")
-    mom = np.zeros((len(src.start), tab.nc))
-    _p2m(src.x, src.w, src.start, src.end, src.leaves, src.cen, tab.up, tab.updim, tab.upinv, mom)
-    _m2m(src.child0, src.nchild, src.cen, tab.up, tab.updim, tab.upinv, tab.shift, mom)
+    mom = _moments(src, tab)
     lap("moments")
-    loc = np.zeros((len(tgt.start), tab.nc))
     near32 = tolerance >= NEAR32_MIN_TOLERANCE
-    qscale = float(np.max(np.abs(charges))) or 1.0
-    out = np.zeros((4, y.shape[0]))
-    s = src.xt
-    t = tgt.xt
-    tasks = tgt.tasks(numba.get_num_threads(), TASKS_PER_THREAD if tasks_per_thread is None else tasks_per_thread)
-    counts = np.zeros((len(tasks), 3), dtype=np.int64)
-    # tasks are handed out one at a time, not split into one static block per thread
-    old_chunk = numba.set_parallel_chunksize(1)
-    try:
-        _fmm(
-        tasks,
-        s[0], s[1], s[2], src.w, src.start, src.end, src.child0, src.nchild, src.cen, src.rad, mom,
-        t[0], t[1], t[2], tgt.w, tgt.start, tgt.end, tgt.child0, tgt.nchild, tgt.cen, tgt.rad, loc,
-        tab.order, tab.minus1z, tab.minus2z, tab.plus1, tab.fact, tab.up, tab.updim, tab.upinv, tab.shift,
-        tab.m2l, tab.kptr, th, 1.0 if targets is None else TARGET_RADIUS_WEIGHT, regularisation, near32,
-        targets is None, 1.0 / size, qscale, regularisation / size if near32 else 0.0, out, counts,
-        )  # fmt: skip
-    finally:
-        numba.set_parallel_chunksize(old_chunk)
+    out, c, ntasks = _walk(src, tgt, mom, tab, th, targets is None, regularisation, near32, size,
+                   float(np.max(np.abs(charges))) or 1.0, tasks_per_thread)
     lap("walk")
-    c = counts.sum(axis=0)
     log.debug(
         "tree: p %d, theta %.2f, %d boxes, %d leaves, %d tasks, %d M2L, %d near leaf pairs, %.3g near pairs per target",
-        p, th, len(tgt.start), len(tgt.leaves), len(tasks), c[0], c[1], c[2] / y.shape[0],
+        p, th, len(tgt.start), len(tgt.leaves), ntasks, c[0], c[1], c[2] / y.shape[0],
     )  # fmt: skip
     pot = np.empty(y.shape[0])
     field = np.empty((y.shape[0], 3))
@@ -1086,9 +1100,107 @@ def tree_raw(
     lap("unsort")
     if stats is not None:
         stats.update(stages, order=p, theta=th, m2l=int(c[0]), near_leaf_pairs=int(c[1]), near_pairs=int(c[2]))
-        stats.update(leaves=len(tgt.leaves), boxes=len(tgt.start), tasks=len(tasks))
+        stats.update(leaves=len(tgt.leaves), boxes=len(tgt.start), tasks=ntasks)
     log.debug("tree stages (s): %s", ", ".join(f"{k} {v:.3f}" for k, v in stages.items()))
     return pot, field, near32
 
 
-__all__ = ["LEAF_SIZE", "NEAR32_MIN_TOLERANCE", "expansion_for_tolerance", "theta_for_tolerance", "tree_raw"]
+class FixedTree:
+    """One octree kept for many evaluations at nearby positions: a consistent FMM energy.
+
+    The octree, its box centres and radii (grown by `skin`) and so the interaction lists
+    of the walk (which pairs of boxes are far, which near) are fixed when the tree is
+    built; an evaluation at moved sources recomputes only the moments (P2M, M2M about
+    the fixed centres), the walk's M2L/L2P and the near field. The approximate energy is
+    then one smooth function of the positions as long as no source has moved more than
+    `skin` from where the tree was built (every box still encloses its sources in its
+    grown radius, so the expansions stay valid): its gradient is its exact gradient and
+    directional differences of it are Hessian-vector products (issue 20, step 2). A tree
+    rebuilt from the positions at every evaluation (`tree_raw`) changes its lists, and so
+    its error pattern, whenever the points move (measured: 2.8e-6 of the largest fiber
+    residual on the 4,096 x 100 stand-in at 1e-3, docs/notes/charged-half-scalp.md).
+
+    Parameters
+    ----------
+    sources : (N, 3) float64
+        m.
+    charges : (N,) float64
+        C, fixed for the tree's life.
+    tolerance : float
+        Relative field error (sets p, theta, near-field precision as in `tree_raw`).
+    regularisation : float
+        Ball radius a, m.
+    skin : float
+        How far (m) a source may move from its position at the build; the box radii grow
+        by it.
+    box : ((3,) float64, float), optional
+        Root box corner and edge length, m (default: the sources' bounding cube). A box
+        fixed by the scene (head and hair reach) gives every solve the same tree root.
+    """
+
+    def __init__(self, sources: FloatArray, charges: FloatArray, tolerance: float, regularisation: float = 0.0,
+                 *, skin: float, box: tuple[FloatArray, float] | None = None, order: int | None = None,
+                 theta: float | None = None, leaf_size: int | None = None) -> None:
+        if not (math.isfinite(skin) and skin >= 0):
+            raise ValueError(f"skin = {skin!r}: must be a distance >= 0 in metres")
+        x = np.ascontiguousarray(sources, dtype=np.float64)
+        q = np.ascontiguousarray(charges, dtype=np.float64)
+        if box is None:
+            lo = x.min(axis=0)
+            size = float(np.max(x.max(axis=0) - lo)) * (1.0 + 1e-9) or 1.0
+        else:
+            lo = np.asarray(box[0], dtype=np.float64)
+            size = float(box[1])
+            if not (np.all(x >= lo) and np.all(x < lo + size)):
+                raise ValueError("box does not enclose the sources")
+        p, th = expansion_for_tolerance(tolerance)
+        self.order = p if order is None else order
+        self.theta = th if theta is None else theta
+        self.tolerance = tolerance
+        self.regularisation = float(regularisation)
+        self.skin = float(skin)
+        self.near32 = tolerance >= NEAR32_MIN_TOLERANCE
+        self.lo, self.size = lo, size
+        self._tab = _tables(self.order)
+        self._tree = _Tree(x, q, lo, size, LEAF_SIZE if leaf_size is None else leaf_size)
+        self._tree.rad = self._tree.rad + self.skin
+        self._qscale = float(np.max(np.abs(q))) or 1.0
+        self._tasks = self._tree.tasks(numba.get_num_threads(), TASKS_PER_THREAD)
+        self.reference = x.copy()
+        self.evaluations = 0
+
+    def displacement(self, sources: FloatArray) -> float:
+        """Largest distance (m) of a source from its position at the build."""
+        return float(np.sqrt(np.max(np.sum((sources - self.reference) ** 2, axis=1))))
+
+    def holds(self, sources: FloatArray) -> bool:
+        """Whether the tree is valid for `sources` (N, 3): no source moved beyond `skin`."""
+        return self.displacement(sources) <= self.skin
+
+    def evaluate(self, sources: FloatArray) -> tuple[FloatArray, FloatArray, bool]:
+        """Raw sums (pot (N,), field (N, 3), regularised) at the sources (self excluded), as `tree_raw`.
+
+        Raises ValueError when a source has moved beyond the skin (build a new tree).
+        """
+        x = np.asarray(sources, dtype=np.float64)
+        if x.shape != self.reference.shape:
+            raise ValueError(f"sources has shape {x.shape}; the tree was built for {self.reference.shape}")
+        d = self.displacement(x)
+        if not d <= self.skin:
+            raise ValueError(f"a source moved {d:.3g} m from the tree's build, beyond its skin {self.skin:.3g} m")
+        t = self._tree
+        t.x = np.ascontiguousarray(x[t.order])
+        t.xt = np.ascontiguousarray(t.x.T)
+        mom = _moments(t, self._tab)
+        out, _, _ = _walk(t, t, mom, self._tab, self.theta, True, self.regularisation, self.near32, self.size,
+                          self._qscale, None, self._tasks)
+        self.evaluations += 1
+        pot = np.empty(x.shape[0])
+        field = np.empty((x.shape[0], 3))
+        pot[t.order] = out[0]
+        field[t.order] = out[1:].T
+        return pot, field, self.near32
+
+
+__all__ = ["FixedTree", "LEAF_SIZE", "NEAR32_MIN_TOLERANCE", "expansion_for_tolerance", "theta_for_tolerance",
+           "tree_raw"]

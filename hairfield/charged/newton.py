@@ -1,0 +1,626 @@
+"""A coupled trust-region Newton-CG solver for the charged equilibrium (issue 20).
+
+The split coupling (`hairfield.charged.equilibrium`) freezes the far field between outer
+iterations; on the charged half scalp it stalls (contraction 0.75-0.9 per outer
+iteration). The spectrum measured at its stalled state (docs/notes/charged-half-scalp.md,
+"Noise floor and spectrum") says why and what works instead: preconditioned by the
+per-fiber blocks (rod, gravity, head loads, the Coulomb forces frozen as dead loads) the
+Hessian of the total energy has its eigenvalues between about 0.08 and 6.4 with one or
+two negative or small ones (the collective Coulomb modes no frozen field sees). So:
+
+- **A consistent energy** (issue step 2): the Coulomb field comes from one octree kept
+  fixed (`hairfield.coulomb.treecode.FixedTree`) while the positions stay within its
+  skin, so the approximate energy is one smooth function whose gradient is exact and
+  whose directional differences are Hessian-vector products; the float64 direct sum
+  for scenes of up to `DIRECT_MAX` tracers.
+- **Newton-CG in a trust region** (Steihaug 1983; Toint 1981): the Newton system
+  H s = -g solved by preconditioned CG, stopped at the trust region's edge or along a
+  direction of negative curvature, with Eisenstat & Walker's (1996, choice 2) forcing
+  terms. The trust region is measured in the preconditioner's norm ||s||_P, so a
+  fiber whose block is soft (a crown fiber far from its minimum) may take a long step
+  while the stiff ones stay put: in that norm a trust-region step is a pseudo-transient
+  step of the kind Kelley & Keyes (1998) describe, (H + M / dt) s = -g with M = P.
+- **Matrix-free Hessian-vector products** (Knoll & Keyes 2004): a forward directional
+  difference of the total gradient at fixed tree, (g(theta + eps v) - g(theta)) / eps,
+  with eps such that no joint turns by more than `HVP_ROTATION`. It contains everything
+  the gradient does: rods, gravity, head barrier and eq. 8, own and collective Coulomb
+  terms, and the curvature of the map from joint rotations to tracer positions under the
+  current forces. (The issue proposed a dipole FMM for the Coulomb part; the directional
+  difference of the fixed-tree gradient is the Hessian of the same approximate energy
+  to O(eps), costs one field evaluation as the dipole FMM would, and needs no new
+  kernels; tests/test_newton.py checks it against the direct-sum Hessian.)
+- **Preconditioner**: the per-fiber Hessian blocks of the separable part (rod, gravity,
+  head loads, the current Coulomb forces as dead loads), by directional differences
+  of the per-fiber gradient (all fibers at once, one joint component at a time), made
+  positive definite by |lambda| (floored) and inverted per fiber.
+- **Acceptance** by the ratio of the actual to the predicted decrease, the actual one
+  from the trapezoidal rule on the gradients, 1/2 (g(theta) + g(theta + s)) . s, which
+  is exact to O(|s|^3) and, unlike differences of FMM potentials, not swamped by the
+  engine's rounding near the minimum.
+
+Convergence: the largest per-fiber relative torque residual (`hairfield.rod.statics`)
+at most `tolerance`, judged on a fresh tree; at the end the noise floor of that
+residual is measured (the same state with the tree's root box moved) and a tolerance
+below it is reported as not met.
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from hairfield.constants import K_COULOMB
+from hairfield.coulomb.engine import DEFAULT_REGULARISATION, close_pair_correction, evaluate
+from hairfield.coulomb.treecode import FixedTree
+from hairfield.loads.protocol import NodePotential
+from hairfield.rod.statics import fiber_residual, reference_torque
+from hairfield.rod.system import RodSystem
+
+log = logging.getLogger(__name__)
+FloatArray = NDArray[np.float64]
+
+#: tracers up to which the Coulomb field is the float64 direct sum (exact, smooth)
+DIRECT_MAX = 40_000
+#: how far (m) a tracer may move before the fixed tree is rebuilt
+TREE_SKIN = 1e-4
+#: largest joint rotation (rad) of a Hessian-vector product's directional difference
+HVP_ROTATION = 1e-6
+#: CG iterations per Newton step at most
+CG_MAX = 40
+#: trust-region ratios: shrink below, grow above (at the edge)
+RATIO_SHRINK = 0.25
+RATIO_GROW = 0.75
+#: a step is taken when the actual decrease is at least this share of the predicted one
+RATIO_ACCEPT = 0.05
+#: Eisenstat-Walker choice 2: eta_k = gamma (|g_k| / |g_k-1|)^alpha, capped at ETA_MAX
+EW_GAMMA = 0.9
+EW_ALPHA = 2.0
+ETA_MAX = 0.5
+ETA_MIN = 1e-4
+#: how many times a state converged on a kept tree is judged again on a fresh one before
+#: the solver says that the tolerance lies below the engine's noise floor
+FRESH_CHECKS = 3
+#: the blocks are computed again after this many Newton steps (they cost about 3 n
+#: gradient evaluations of the separable part; measured to dominate a step otherwise)
+BLOCK_REFRESH = 4
+#: node displacement (m) of the central differences giving the potentials' Hessian
+NODE_STEP = 1e-7
+#: block eigenvalues are floored at this share of the block's largest |lambda|
+BLOCK_FLOOR = 1e-8
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """The total gradient at one state.
+
+    Attributes
+    ----------
+    theta : (J, 3) float64
+    grad : (J, 3) float64
+        dU/dtheta of the total energy, N m.
+    nodes : (N, 3) float64
+    coulomb_node_forces : (N, 3) float64
+    forces : (N, 3) float64
+        Total node forces (gravity, Coulomb, minus the potentials' gradients), N.
+    field : (M, 3) float64
+        Electric field at the tracers, V/m.
+    potential : (M,) float64
+        Potential at the tracers, V.
+    t_ref : (F,) float64
+        Torque references, N m.
+    fiber_residual : (F,) float64
+    separable_energy : float
+        Rod + gravity + potentials energy, J (the Coulomb energy is not in it: see
+        `CoupledEnergy.change`).
+    """
+
+    theta: FloatArray
+    grad: FloatArray
+    nodes: FloatArray
+    coulomb_node_forces: FloatArray
+    forces: FloatArray
+    field: FloatArray
+    potential: FloatArray
+    t_ref: FloatArray
+    fiber_residual: FloatArray
+    separable_energy: float = math.nan
+
+    @property
+    def residual(self) -> float:
+        """Largest fiber residual."""
+        return float(self.fiber_residual.max())
+
+
+class CoupledEnergy:
+    """The total energy's gradient (rods, gravity, potentials, Coulomb) at a consistent Coulomb engine.
+
+    Parameters
+    ----------
+    system : RodSystem
+    tracers : hairfield.charged.tracers.TracerMap
+    potentials : sequence of NodePotential
+        Separable loads (head barrier, eq. 8).
+    scale : float
+        Charging fraction (tracer charges ``scale * tracers.charges``).
+    tolerance : float
+        The FMM's relative field tolerance.
+    regularisation : float, optional
+        Ball radius, m (default `DEFAULT_REGULARISATION`).
+    method : {"auto", "direct", "tree"}
+        ``auto``: direct up to `DIRECT_MAX` tracers, else the fixed tree.
+    skin : float
+        `FixedTree` skin, m.
+    """
+
+    def __init__(self, system: RodSystem, tracers: Any, potentials: Sequence[NodePotential] = (), *,
+                 scale: float = 1.0, tolerance: float = 1e-3, regularisation: float | None = None,
+                 method: str = "auto", skin: float = TREE_SKIN) -> None:
+        if method not in ("auto", "direct", "tree"):
+            raise ValueError(f"method = {method!r}: must be 'auto', 'direct' or 'tree'")
+        self.system = system
+        self.tracers = tracers
+        self.potentials = list(potentials)
+        self.charges = np.asarray(tracers.charges, dtype=np.float64) * float(scale)
+        self.tolerance = float(tolerance)
+        self.regularisation = DEFAULT_REGULARISATION if regularisation is None else float(regularisation)
+        self.method = ("direct" if len(self.charges) <= DIRECT_MAX else "tree") if method == "auto" else method
+        self.skin = float(skin)
+        self.gravity = system.gravity_forces()
+        self.tree: FixedTree | None = None
+        self.box: tuple[FloatArray, float] | None = None
+        self.evaluations = 0
+        self.rebuilds = 0
+        self.seconds = 0.0
+
+    def field(self, pos: FloatArray, *, rebuild: bool = False) -> tuple[FloatArray, FloatArray]:
+        """Potential (M,) and field (M, 3) at the tracers (self excluded), SI."""
+        t = time.perf_counter()
+        self.evaluations += 1
+        if self.method == "direct":
+            phi, e = evaluate(pos, self.charges, method="direct", regularisation=self.regularisation)
+            self.seconds += time.perf_counter() - t
+            return phi, e
+        if rebuild or self.tree is None or not self.tree.holds(pos):
+            self.tree = FixedTree(pos, self.charges, self.tolerance, self.regularisation, skin=self.skin,
+                                  box=self._box_for(pos))
+            self.rebuilds += 1
+        pot, fld, regularised = self.tree.evaluate(pos)
+        if not regularised:
+            close_pair_correction(pos, self.charges, None, self.regularisation, pot, fld)
+        self.seconds += time.perf_counter() - t
+        return pot * K_COULOMB, fld * K_COULOMB
+
+    def _box_for(self, pos: FloatArray) -> tuple[FloatArray, float] | None:
+        """The root box: kept while it encloses the tracers (one tree root for the solve)."""
+        lo, hi = pos.min(axis=0), pos.max(axis=0)
+        if self.box is not None and np.all(lo >= self.box[0]) and np.all(hi < self.box[0] + self.box[1]):
+            return self.box
+        size = float(np.max(hi - lo))
+        margin = 0.1 * size + 2 * self.skin
+        self.box = (lo - margin, size + 2 * margin)
+        return self.box
+
+    def separable_forces(self, nodes: FloatArray, frozen: FloatArray,
+                         potentials: Sequence[NodePotential] | None = None) -> FloatArray:
+        """Node forces (N, 3): `frozen` dead loads minus the potentials' gradients."""
+        return self._separable(nodes, frozen, potentials)[0]
+
+    def _separable(self, nodes: FloatArray, frozen: FloatArray,
+                   potentials: Sequence[NodePotential] | None = None) -> tuple[FloatArray, float]:
+        f = frozen.copy()
+        energy = 0.0
+        for p in self.potentials if potentials is None else potentials:
+            e, g = p(nodes)
+            f -= g
+            energy += float(e)
+        return f, energy
+
+    @staticmethod
+    def change(a: Evaluation, b: Evaluation) -> float:
+        """Energy change U(b) - U(a), J: the separable part exactly, the Coulomb part by the trapezoidal rule.
+
+        The Coulomb energy from the FMM's potentials carries the engine's error (about
+        the tolerance times the energy), far larger than the changes near a minimum; the
+        trapezoidal rule on its forces, -1/2 (F_a + F_b) . (x_b - x_a), is exact to
+        O(|x_b - x_a|^3) and carries the error of the forces only.
+        """
+        work = 0.5 * float(np.vdot(a.coulomb_node_forces + b.coulomb_node_forces, b.nodes - a.nodes))
+        return b.separable_energy - a.separable_energy - work
+
+    def gradient(self, theta: FloatArray, *, rebuild: bool = False) -> Evaluation:
+        """The total gradient at theta (J, 3); `rebuild` builds a new tree first."""
+        system = self.system
+        nodes, frames = system.positions(theta)
+        pos = self.tracers.positions(nodes)
+        phi, e = self.field(pos, rebuild=rebuild)
+        fc = np.asarray(self.tracers.to_nodes(self.charges[:, None] * e))
+        forces, e_pot = self._separable(nodes, self.gravity + fc)
+        _, grad = system.energy_gradient_at(theta, nodes, frames, forces)
+        e_rod = float(system.energy_gradient_at(theta, nodes, frames, self.gravity)[0].sum())  # elastic + gravity
+        t_ref = reference_torque(system, forces)
+        return Evaluation(theta=theta, grad=grad, nodes=nodes, coulomb_node_forces=fc, forces=forces, field=e,
+                          potential=phi, t_ref=t_ref, fiber_residual=fiber_residual(system, grad, t_ref),
+                          separable_energy=e_rod + e_pot)
+
+    def hvp(self, ev: Evaluation, v: FloatArray, rotation: float = HVP_ROTATION) -> FloatArray:
+        """Hessian-vector product H v (J, 3) at `ev` by a forward difference of the gradient at a fixed tree."""
+        vmax = float(np.abs(v).max())
+        if vmax == 0.0:
+            return np.zeros_like(v)
+        eps = rotation / vmax
+        g1 = self.gradient(ev.theta + eps * v).grad
+        return (g1 - ev.grad) / eps
+
+
+class BlockPreconditioner:
+    """Per-fiber Hessian blocks of the separable energy, made positive definite and inverted.
+
+    The blocks (3 n, 3 n) of rod + gravity + potentials with the Coulomb node forces of
+    `ev` as dead loads (their geometric stiffness is in the blocks), by forward
+    differences of the gradient: column k of every fiber's block at once (the blocks are
+    separable). The separable potentials enter linearised, -grad V(x0) - K (x - x0) with
+    K their per-node Hessian (six evaluations in all, instead of two per column: they
+    cost 4x the rod's gradient). Fibers shorter than the longest are padded with the
+    identity.
+    """
+
+    def __init__(self, energy: CoupledEnergy, ev: Evaluation, rotation: float = 1e-6) -> None:
+        system = energy.system
+        jo = system.joint_offsets
+        nj = np.diff(jo)
+        n = 3 * int(nj.max())
+        nf = system.n_fibers
+        frozen = energy.gravity + ev.coulomb_node_forces
+        theta = ev.theta
+
+        nodes0, frames0 = system.positions(theta)
+        zero = np.zeros_like(nodes0)
+        f_pot = energy.separable_forces(nodes0, zero)  # -grad V of the (separable) potentials
+        # their Hessian, one (3, 3) block per node: separable, so one coordinate of every node
+        # is perturbed at once (central differences, 6 evaluations)
+        hx = NODE_STEP
+        k_nodes = np.empty((system.n_nodes, 3, 3))
+        for c in range(3):
+            dx = np.zeros_like(nodes0)
+            dx[:, c] = hx
+            k_nodes[:, :, c] = -(energy.separable_forces(nodes0 + dx, zero)
+                                 - energy.separable_forces(nodes0 - dx, zero)) / (2 * hx)
+        k_nodes = 0.5 * (k_nodes + k_nodes.transpose(0, 2, 1))
+        f0 = frozen + f_pot
+
+        def grad(th: FloatArray) -> FloatArray:
+            # the potentials linearised about the nodes at theta: -grad V(x0) - K (x - x0)
+            nodes, frames = system.positions(th)
+            f = f0 - np.einsum("nij,nj->ni", k_nodes, nodes - nodes0)
+            return system.energy_gradient_at(th, nodes, frames, f)[1]
+
+        g0 = system.energy_gradient_at(theta, nodes0, frames0, f0)[1]
+        blocks = np.zeros((nf, n, n))
+        # the flat index of (fiber f, local unknown k) in theta.ravel(), -1 where the fiber is shorter
+        self.index = np.full((nf, n), -1, dtype=np.int64)
+        for k in range(n):
+            j, c = divmod(k, 3)
+            has = nj > j
+            idx = 3 * (jo[:-1][has] + j) + c
+            self.index[has, k] = idx
+            dv = np.zeros(theta.size)
+            dv[idx] = rotation
+            col = ((grad(theta + dv.reshape(theta.shape)) - g0) / rotation).ravel()
+            for f in np.flatnonzero(has):
+                a, b = 3 * jo[f], 3 * jo[f + 1]
+                blocks[f, : b - a, k] = col[a:b]
+        blocks = 0.5 * (blocks + blocks.transpose(0, 2, 1))
+        pad = self.index < 0
+        for f in np.flatnonzero(pad.any(axis=1)):
+            d = np.flatnonzero(pad[f])
+            blocks[f, d, d] = 1.0
+        w, vecs = np.linalg.eigh(blocks)
+        self.negative = int((w < 0).sum())
+        aw = np.abs(w)
+        aw = np.maximum(aw, BLOCK_FLOOR * aw.max(axis=1, keepdims=True))
+        self.inverse = np.einsum("fij,fj,fkj->fik", vecs, 1.0 / aw, vecs, optimize=True)
+        self.shape = theta.shape
+        self.valid = ~pad
+
+    def apply(self, r: FloatArray) -> FloatArray:
+        """P^-1 r for r (J, 3)."""
+        flat = r.ravel()
+        loc = np.where(self.valid, flat[np.maximum(self.index, 0)], 0.0)
+        z = np.einsum("fij,fj->fi", self.inverse, loc)
+        out = np.zeros(flat.size)
+        out[self.index[self.valid]] = z[self.valid]
+        return out.reshape(self.shape)
+
+
+@dataclass(frozen=True)
+class CGStep:
+    """One Steihaug-Toint CG solve: the step (J, 3), its model decrease and why it stopped."""
+
+    step: FloatArray
+    predicted: float
+    iterations: int
+    stop: str
+    norm_p: float
+
+
+def steihaug(g: FloatArray, hvp: Callable[[FloatArray], FloatArray], precond: Callable[[FloatArray], FloatArray],
+             radius: float, eta: float, max_iterations: int = CG_MAX) -> CGStep:
+    """Preconditioned CG on H s = -g inside ||s||_P <= radius (Steihaug 1983; Nocedal & Wright Alg. 7.2).
+
+    Stops at the edge, on negative curvature (then at the edge along it), or when
+    ||r||_{P^-1} <= eta ||g||_{P^-1}. The norms ||.||_P follow from the CG recurrences
+    (Gould, Lucidi, Roma & Toint 1999), so P itself is never applied. The model value
+    m(s) = g.s + 1/2 s.H s is returned as `predicted` (negative: a decrease).
+    """
+    z = np.zeros_like(g)
+    r = g.copy()
+    y = precond(r)
+    d = -y
+    ry = float(np.vdot(r, y))
+    g_norm = math.sqrt(max(ry, 0.0))
+    zz = 0.0  # ||z||_P^2
+    zd = 0.0  # z . P d
+    dd = ry  # ||d||_P^2
+    hz_r = r.copy()  # g + H z
+    stop = "max_iterations"
+    it = 0
+    while it < max_iterations:
+        it += 1
+        hd = hvp(d)
+        kappa = float(np.vdot(d, hd))
+        if kappa <= 0.0:
+            tau = _to_edge(zz, zd, dd, radius)
+            z = z + tau * d
+            hz_r = hz_r + tau * hd
+            stop = "negative curvature"
+            break
+        alpha = ry / kappa
+        zz_next = zz + 2 * alpha * zd + alpha * alpha * dd
+        if zz_next >= radius * radius:
+            tau = _to_edge(zz, zd, dd, radius)
+            z = z + tau * d
+            hz_r = hz_r + tau * hd
+            stop = "trust region"
+            break
+        z = z + alpha * d
+        r = r + alpha * hd
+        hz_r = r
+        zz = zz_next
+        zd_ = zd + alpha * dd
+        y = precond(r)
+        ry_next = float(np.vdot(r, y))
+        if math.sqrt(max(ry_next, 0.0)) <= eta * g_norm:
+            stop = "forcing"
+            break
+        beta = ry_next / ry
+        ry = ry_next
+        d = -y + beta * d
+        zd = beta * zd_
+        dd = ry + beta * beta * dd
+    predicted = 0.5 * float(np.vdot(z, g + hz_r))
+    zz_final = zz if stop in ("forcing", "max_iterations") else radius * radius
+    return CGStep(step=z, predicted=predicted, iterations=it, stop=stop, norm_p=math.sqrt(max(zz_final, 0.0)))
+
+
+def _to_edge(zz: float, zd: float, dd: float, radius: float) -> float:
+    """The step length tau >= 0 with ||z + tau d||_P = radius."""
+    disc = zd * zd + dd * (radius * radius - zz)
+    return (-zd + math.sqrt(max(disc, 0.0))) / dd
+
+
+def _hvp_at(energy: CoupledEnergy, ev: Evaluation, v: FloatArray) -> FloatArray:
+    return energy.hvp(ev, v)
+
+
+@dataclass(frozen=True)
+class NewtonResult:
+    """Result of `solve_newton` (SciPy vocabulary).
+
+    Attributes
+    ----------
+    success : bool
+    status : str
+        ``"converged"``, ``"max_iterations"``, ``"trust region collapsed"``, ``"not finite"``,
+        ``"below noise floor"`` (the residual met the tolerance on each tree but never on
+        a fresh one `FRESH_CHECKS` times, or the tolerance lies below the noise floor
+        measured at the end).
+    message : str
+    nit : int
+        Newton steps taken (accepted or not).
+    nfev : int
+        Gradient evaluations (each one Coulomb field evaluation), HVPs included.
+    cg_iterations : int
+    theta : (J, 3) float64
+    evaluation : Evaluation
+        The final state's gradient.
+    residual : float
+        Largest fiber residual.
+    percentiles : dict
+        ``p50``, ``p99``, ``p100`` of the fiber residuals.
+    noise_floor : float
+        Largest change of a fiber residual when the tree's root box moves (NaN: direct sum, no noise).
+    history : list of dict
+        Per Newton step: residual, median, CG iterations, stop, ratio, radius, accepted, seconds.
+    """
+
+    success: bool
+    status: str
+    message: str
+    nit: int
+    nfev: int
+    cg_iterations: int
+    theta: FloatArray
+    evaluation: Evaluation
+    residual: float
+    percentiles: dict[str, float]
+    noise_floor: float
+    seconds: float
+    history: list[dict[str, Any]] = field(default_factory=list)
+
+
+def percentiles(fr: FloatArray) -> dict[str, float]:
+    """The 50th, 99th and 100th percentiles of fiber residuals (F,)."""
+    return {"p50": float(np.percentile(fr, 50)), "p99": float(np.percentile(fr, 99)), "p100": float(fr.max())}
+
+
+def noise_floor(energy: CoupledEnergy, ev: Evaluation) -> float:
+    """Largest change of a fiber residual at `ev` when the tree's root box grows by 13.7 % and moves.
+
+    0-like for the direct sum (returned as NaN: nothing to measure).
+    """
+    if energy.method == "direct":
+        return math.nan
+    pos = energy.tracers.positions(ev.nodes)
+    lo, hi = pos.min(axis=0), pos.max(axis=0)
+    size = float(np.max(hi - lo))
+    box = (lo - 0.137 * size - 2 * energy.skin, 1.3 * size + 4 * energy.skin)
+    tree = FixedTree(pos, energy.charges, energy.tolerance, energy.regularisation, skin=energy.skin, box=box)
+    pot, fld, regularised = tree.evaluate(pos)
+    if not regularised:
+        close_pair_correction(pos, energy.charges, None, energy.regularisation, pot, fld)
+    e = fld * K_COULOMB
+    system = energy.system
+    fc = np.asarray(energy.tracers.to_nodes(energy.charges[:, None] * e))
+    forces = energy.separable_forces(ev.nodes, energy.gravity + fc)
+    g = system.energy_gradient(ev.theta, forces).grad
+    return float(np.abs(fiber_residual(system, g, ev.t_ref) - ev.fiber_residual).max())
+
+
+def solve_newton(energy: CoupledEnergy, theta0: FloatArray, *, tolerance: float = 1e-7, max_iterations: int = 100,
+                 radius: float | None = None, check_noise: bool = True,
+                 progress: Callable[[int, int], None] | None = None) -> NewtonResult:
+    """Minimise the total energy from theta0 (J, 3) by trust-region Newton-CG (module docstring).
+
+    Parameters
+    ----------
+    energy : CoupledEnergy
+    theta0 : (J, 3) float64
+        Start (the uncharged equilibrium, or an equilibrium at a nearby charge).
+    tolerance : float
+        Largest relative fiber torque residual at convergence (> 0).
+    max_iterations : int
+        Newton steps at most.
+    radius : float, optional
+        Initial trust radius in the preconditioner's norm (default: the first
+        preconditioned gradient's norm, i.e. about one Newton step of the blocks).
+    check_noise : bool
+        Measure the noise floor at the end (one more field evaluation).
+    progress : callable, optional
+        ``progress(step, max_iterations)`` after every Newton step.
+    """
+    if not (math.isfinite(tolerance) and tolerance > 0):
+        raise ValueError(f"tolerance = {tolerance!r}: must be a finite number > 0")
+    if max_iterations < 1:
+        raise ValueError(f"max_iterations = {max_iterations!r}: must be >= 1")
+    t_start = time.perf_counter()
+    theta = np.array(theta0, dtype=np.float64)
+    if theta.shape != (energy.system.n_joints, 3):
+        raise ValueError(f"theta0 has shape {theta.shape}; expected ({energy.system.n_joints}, 3)")
+    ev = energy.gradient(theta, rebuild=True)
+    history: list[dict[str, Any]] = []
+    cg_total = 0
+    status = "max_iterations"
+    eta = ETA_MAX
+    g_prev: float | None = None
+    delta = radius
+    nit = 0
+    fresh_checks = 0
+    fresh_ok = False
+    pre: BlockPreconditioner | None = None
+    since_blocks = 0
+    for nit in range(1, max_iterations + 1):
+        if not np.all(np.isfinite(ev.grad)):
+            status = "not finite"
+            break
+        if ev.residual <= tolerance:
+            if energy.method == "direct" or fresh_checks >= FRESH_CHECKS:
+                status = "converged" if energy.method == "direct" or fresh_ok else "below noise floor"
+                nit -= 1
+                break
+            # judged again on a tree built at this state: a tree kept from earlier states is
+            # another (equally accurate) approximation, whose minimum may lie elsewhere
+            ev = energy.gradient(ev.theta, rebuild=True)
+            fresh_checks += 1
+            fresh_ok = ev.residual <= tolerance
+            if fresh_ok:
+                status = "converged"
+                nit -= 1
+                break
+            log.info("newton: residual %.2e on a fresh tree, going on", ev.residual)
+        t0 = time.perf_counter()
+        if pre is None or since_blocks >= BLOCK_REFRESH:
+            pre = BlockPreconditioner(energy, ev)
+            since_blocks = 0
+        since_blocks += 1
+        t_pre = time.perf_counter() - t0
+        g_norm = math.sqrt(max(float(np.vdot(ev.grad, pre.apply(ev.grad))), 0.0))
+        if delta is None:
+            delta = g_norm
+        if g_prev is not None:  # Eisenstat-Walker choice 2 with its safeguard
+            e_new = EW_GAMMA * (g_norm / g_prev) ** EW_ALPHA
+            safe = EW_GAMMA * eta**EW_ALPHA
+            eta = min(ETA_MAX, max(e_new, safe if safe > 0.1 else 0.0, ETA_MIN))
+        cg = steihaug(ev.grad, functools.partial(_hvp_at, energy, ev), pre.apply, delta, eta)
+        cg_total += cg.iterations
+        trial = energy.gradient(theta + cg.step)
+        actual = energy.change(ev, trial)
+        ratio = actual / cg.predicted if cg.predicted < 0 else -math.inf
+        accepted = bool(np.all(np.isfinite(trial.grad)) and ratio >= RATIO_ACCEPT)
+        if ratio < RATIO_SHRINK or not np.isfinite(ratio):
+            delta = 0.25 * (cg.norm_p if cg.norm_p > 0 else delta)
+        elif ratio > RATIO_GROW and cg.stop in ("trust region", "negative curvature"):
+            delta = 2.0 * delta
+        row = {"step": nit, "residual": ev.residual, "median": float(np.median(ev.fiber_residual)),
+               "cg": cg.iterations, "stop": cg.stop, "eta": eta, "ratio": ratio, "radius": delta,
+               "accepted": accepted, "block_negative": pre.negative, "seconds_blocks": t_pre,
+               "seconds": time.perf_counter() - t0}
+        history.append(row)
+        log.info("newton %d: residual %.2e (median %.2e), CG %d (%s, eta %.2g), ratio %.3f, radius %.3g, %s, "
+                 "%.1f s (blocks %.1f s)", nit, ev.residual, row["median"], cg.iterations, cg.stop, eta, ratio, delta,
+                 "accepted" if accepted else "rejected", row["seconds"], t_pre)
+        if accepted:
+            theta = theta + cg.step
+            ev = trial
+            g_prev = g_norm
+        if progress is not None:
+            progress(nit, max_iterations)
+        if delta < 1e-14 * max(1.0, g_norm):
+            status = "trust region collapsed"
+            break
+    else:
+        if ev.residual <= tolerance:
+            # judged on a tree built at the final state
+            if energy.method != "direct":
+                ev = energy.gradient(ev.theta, rebuild=True)
+            status = "converged" if ev.residual <= tolerance else "max_iterations"
+    floor = noise_floor(energy, ev) if check_noise else math.nan
+    success = status == "converged"
+    if success and math.isfinite(floor) and floor > tolerance:
+        success = False
+        status = "below noise floor"
+    pct = percentiles(ev.fiber_residual)
+    if success:
+        message = f"converged: largest fiber residual {ev.residual:.2e} <= {tolerance:.1e} after {nit} Newton steps"
+    elif status == "below noise floor":
+        message = (f"not converged: the tolerance {tolerance:.1e} is below the Coulomb engine's noise floor "
+                   f"{floor:.1e} at tolerance {energy.tolerance:g} (tighten [coulomb] tolerance)")
+    else:
+        message = f"not converged ({status}): largest fiber residual {ev.residual:.2e} > {tolerance:.1e}"
+        if math.isfinite(floor) and floor > tolerance:
+            message += (f"; the tolerance is below the Coulomb engine's noise floor {floor:.1e} at tolerance "
+                        f"{energy.tolerance:g} (tighten [coulomb] tolerance)")
+    return NewtonResult(success=success, status=status, message=message, nit=nit, nfev=energy.evaluations,
+                        cg_iterations=cg_total, theta=ev.theta, evaluation=ev, residual=ev.residual,
+                        percentiles=pct, noise_floor=floor, seconds=time.perf_counter() - t_start, history=history)
+
+
+__all__ = ["BlockPreconditioner", "CGStep", "CoupledEnergy", "Evaluation", "NewtonResult", "noise_floor",
+           "percentiles", "solve_newton", "steihaug"]

@@ -242,9 +242,10 @@ def test_grounded_sphere_beside_a_fiber_matches_kelvin(kelvin_mesh) -> None:  # 
     ee, qh, _ = kelvin(probes)
     mag, vec = rel_pointwise(s.evaluate(probes)[1], ee)
     # measured 2.3e-2 behind the sphere before issue 21 (first-order Robin condition,
-    # flat facets); now 1.7-2.9e-3, the probes' own 2.5 mm cells (see docs/fem.md)
-    assert mag < 4e-3 and vec < 8e-3  # vector: 3.3-5.0e-3 (HXT meshes vary run to run)
-    assert s.head_charge == pytest.approx(qh, rel=1e-3)  # measured -4.5e-3 before, 2e-5..9e-5 now
+    # flat facets), 2.8e-3 with order 2 (point sources, the probe's cell); now 3.7e-4
+    # (split phi = phi_0 + psi, ball recovery)
+    assert mag < 1e-3 and vec < 1e-3  # measured 3.7e-4 / 3.9e-4
+    assert s.head_charge == pytest.approx(qh, rel=1e-3)  # measured -4.5e-3 before, 4e-5 now
 
 
 def test_sphere_at_a_potential_beside_a_fiber_matches_kelvin(kelvin_mesh) -> None:  # type: ignore[no-untyped-def]
@@ -252,7 +253,7 @@ def test_sphere_at_a_potential_beside_a_fiber_matches_kelvin(kelvin_mesh) -> Non
     s = solve(m, FIBER, FIBER_Q, degree=2, head="potential", head_potential=1000.0)
     ee, qh, _ = kelvin(probes, potential=1000.0)
     mag, vec = rel_pointwise(s.evaluate(probes)[1], ee)
-    assert mag < 2e-3 and vec < 3e-3  # measured 8.7e-3 before, 1.2e-3 now
+    assert mag < 1e-3 and vec < 1e-3  # measured 8.7e-3 before issue 21, 1.7e-3 in the cell, 1.7e-4 now
     assert s.head_charge == pytest.approx(qh, rel=1e-3)  # measured -5.1e-3 before, 4e-5 now
 
 
@@ -261,8 +262,55 @@ def test_floating_sphere_beside_a_fiber_matches_kelvin(kelvin_mesh) -> None:  # 
     s = solve(m, FIBER, FIBER_Q, degree=2, head="floating", head_charge=0.0)
     ee, _, vh = kelvin(probes, charge=0.0)
     mag, vec = rel_pointwise(s.evaluate(probes)[1], ee)
-    assert mag < 5e-3 and vec < 8e-3  # measured 7.0e-3 before, 2.0-3.5e-3 now
-    assert s.head_potential == pytest.approx(vh, rel=1e-3)  # measured 6e-5..1.3e-4 now
+    assert mag < 1e-3 and vec < 1e-3  # measured 7.0e-3 before issue 21, 3.7e-3 in the cell, 3.9e-4 now
+    assert s.head_potential == pytest.approx(vh, rel=1e-3)  # measured -2.6e-4 unsplit, 1e-6 now
+
+
+def test_the_split_and_the_ball_recovery_each_remove_an_error_above_the_goal(kelvin_mesh) -> None:  # type: ignore[no-untyped-def]
+    """The two errors measured on the grounded sphere: the point sources' and the probe's own cell."""
+    m, probes = kelvin_mesh
+    ee, _, _ = kelvin(probes)
+    unsplit = solve(m, FIBER, FIBER_Q, degree=2, head="grounded", split=False)
+    split = solve(m, FIBER, FIBER_Q, degree=2, head="grounded")
+    assert split.psi is not None and split.free is not None and unsplit.psi is None
+    errs = {
+        "unsplit, ball": rel_pointwise(unsplit.evaluate(probes)[1], ee)[0],  # measured 1.8e-3
+        "split, cell": rel_pointwise(split.evaluate(probes, recover=False)[1], ee)[0],  # measured 2.2e-3
+        "split, ball": rel_pointwise(split.evaluate(probes)[1], ee)[0],  # measured 3.7e-4
+    }
+    assert errs["unsplit, ball"] > 1e-3 and errs["split, cell"] > 1e-3 and errs["split, ball"] < 1e-3, errs
+    # the files' potential is psi + phi_0 at the dofs: off the charges as the split's own values
+    far = probes[:3]
+    np.testing.assert_allclose(
+        _fn_values(split.phi, far), _fn_values(split.psi, far) + direct_sum(FIBER, FIBER_Q, far)[0], rtol=1e-5
+    )
+    with pytest.raises(ValueError, match="split=True"):
+        solve(m, FIBER, FIBER_Q, head="grounded", boundary="dirichlet", split=True)
+
+
+def _fn_values(fn, pts: np.ndarray) -> np.ndarray:  # type: ignore[no-untyped-def]
+    from hairfield.fem.solve import evaluate
+
+    return evaluate(fn, pts)[0]
+
+
+def test_the_ball_recovery_is_exact_for_harmonic_fields_and_keeps_away_from_charges() -> None:
+    """The sphere rule integrates low harmonics exactly; the ball shrinks near charges, the head and R."""
+    from hairfield.fem.solve import BallRecovery, sphere_rule
+
+    x, w = sphere_rule()
+    assert w.sum() == pytest.approx(1.0, abs=1e-14)
+    np.testing.assert_allclose(np.einsum("k,ki,kj->ij", w, x, x), np.eye(3) / 3, atol=1e-14)
+    # E = -(3/rho) <phi n> for the harmonic phi = 1/|y - x_s| about any centre, off the source
+    src, c, rho = np.array([0.3, -0.2, 0.1]), np.array([0.01, 0.02, -0.03]), 0.05
+    phi = 1.0 / np.linalg.norm(c + rho * x - src, axis=1)
+    d = c - src
+    np.testing.assert_allclose(-(3.0 / rho) * (w * phi) @ x, d / np.linalg.norm(d) ** 3, rtol=1e-8)
+    rec = BallRecovery(radius=0.01, min_radius=0.0025, center=np.zeros(3), outer_radius=0.5,
+                       singular=np.array([[0.1, 0.0, 0.0]]), boundary=np.array([[0.0, 0.06, 0.0]]),
+                       boundary_gap=0.005)
+    pts = np.array([[0.2, 0.0, 0.0], [0.112, 0.0, 0.0], [0.101, 0.0, 0.0], [0.0, 0.08, 0.0], [0.496, 0.0, 0.0]])
+    np.testing.assert_allclose(rec.radii(pts), [0.01, 0.006, 0.0, 0.0075, 0.0], atol=1e-15)
 
 
 def test_flat_head_facets_shrink_the_conductor_without_the_boundary_value_correction(kelvin_mesh) -> None:  # type: ignore[no-untyped-def]
@@ -394,7 +442,7 @@ def test_xdmf_round_trip(cache: Path, tmp_path: Path) -> None:
     np.testing.assert_allclose(vals.ravel(), _by_coordinates(pts, potential_p1(s.phi)).ravel(), rtol=1e-12)
     # the P1 potential is the P2 one at the vertices
     far = np.linalg.norm(pts, axis=1) > 0.05
-    phi, _ = s.evaluate(pts[far])
+    phi, _ = s.evaluate(pts[far], recover=False)  # the function itself, not the ball means
     np.testing.assert_allclose(vals.ravel()[far], phi, rtol=1e-9)
     pts_e, edata, _ = read_xdmf(files["field"])
     fvals = edata["field"]
@@ -588,10 +636,12 @@ def test_validation_fem_vs_coulomb_meets_the_goal() -> None:
     r = _validation("fem_vs_coulomb").run("coarse")
     d = r["default"]
     assert d["converged"] and d["degree"] == 2
-    assert d["E_err"] < 1e-3  # issue 6 goal; measured 5.6e-4
+    # issue 6 goal; measured 5.6-8.7e-4 in the probe's cell, 1.4e-4 from the ball means (issue 21)
+    assert d["E_err"] < 5e-4
     assert d["phi_err"] < 5e-4  # measured 1.4e-4
     p3 = r["rows"][1]
-    assert p3["degree"] == 3 and p3["E_err"] < d["E_err"]  # P3 is the path to 1e-4
+    # P3 on 6 mm cells: 2.8e-4 in the cell, 1.8e-4 from the balls (no longer ahead of P2's 1.4e-4)
+    assert p3["degree"] == 3 and p3["E_err"] < 5e-4
     assert 900 < r["E_probe_coulomb"] < 1060  # about 0.98 kV/m 12 cm from the tress
 
 

@@ -239,6 +239,9 @@ def main(resolution: str = "full") -> int:
         f"{df['E_err']:.2e}, phi error {df['phi_err']:.2e}, {df['total_s']:.1f} s including meshing "
         f"({df['cells']:,} cells). Goal (E <= 1e-3 in <= 10 s): {'met' if r['goal_met'] else 'NOT met'}.",
         "",
+        "E is the mean of the finite-element field over a ball about each point (radius 4 probe cells, "
+        "`hairfield.fem.solve.BallRecovery`, exact for harmonic fields by the mean-value property): "
+        "measured 8.7e-4 in the point's own cell, 1.4e-4 from the ball (P2 default, issue 21). "
         "What limits the error: with the Robin condition (exact for the monopole; the dipole vanishes "
         "about the charge centroid) the tress's quadrupole and higher moments see the truncation, so P3 "
         "saturates at about 2e-4 on E and 7e-5 on phi at R = 0.5 m (R = 1 m: phi 3e-6). The path to 1e-4: "

@@ -88,8 +88,8 @@ def run(resolution: str = "coarse") -> dict:
         kw = {"head": case, "head_potential": HEAD_POTENTIAL, "head_charge": 0.0, "degree": 2}
         corr = solve(m, pos, q, correction=True, **kw)
         _, ec_probe = corr.evaluate(pp)
-        _, ec_tr = corr.evaluate(pos)
-        full = solve(m, pos, q, **kw)
+        _, ec_tr = corr.evaluate(pos, recover=False)  # the cells' values: a ball per tracer costs 73 locations
+        full = solve(m, pos, q, split=False, **kw)  # the point-source route, as a check of the split
         _, ef_probe = full.evaluate(pp)
         rows[case] = {
             "probes": np.linalg.norm(e_free_probe + ec_probe, axis=1),

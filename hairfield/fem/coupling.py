@@ -54,7 +54,8 @@ class HeadCorrectionPotential:
         pos = np.asarray(self.tracers.positions(nodes))
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
-            psi, e = self.correction.evaluate(pos)
+            # the cell values: a ball per tracer (`BallRecovery`) would cost ~70 evaluations each
+            psi, e = self.correction.evaluate(pos, recover=False)
         bad = ~np.isfinite(psi)
         if bad.any():
             log.warning("%d tracer(s) outside the FEM mesh: no head correction there", int(bad.sum()))

@@ -76,9 +76,23 @@ so points on faces and edges are placed consistently), the basis is tabulated at
 reference coordinates and the values are scatter-added, O(N) memory. In parallel the
 owning rank of each point comes from DOLFINx's `determine_point_ownership`.
 
-Probe values: :math:`\varphi` and :math:`E = -\nabla\varphi` evaluated in the
-containing cell. For P2 this is as accurate on E as an L2 projection at a fraction of
-the cost; P1 gives a piecewise-constant field and does not get below about 1 % on E.
+The split (``split=True``, the default with a conductor head): the solve is the
+``correction`` one, for the harmonic :math:`\psi = \varphi - \varphi_0` with
+:math:`\psi = V - \varphi_0` on the head (:math:`\varphi_0` the charges' Coulomb
+potential), and `FemSolution.evaluate` adds :math:`\varphi_0` and :math:`E_0` exactly
+(the Coulomb engine at 1e-9). P2 then has no point sources to resolve, whose error on
+1 cm cells reached probes 5 cm away (measured, a fiber 4 cm from a grounded 6 cm sphere:
+worst |E| 1.8e-3 unsplit, 3.7e-4 split, both with the ball means below). In free space
+the point-source solve stays: there the FEM is the independent check of the Coulomb sum.
+
+Probe values: :math:`\varphi` and :math:`E = -\nabla\varphi` as means over a ball
+about the point (`BallRecovery`, exact for harmonic fields by the mean-value property;
+radius 4 probe cells, smaller near charges, the head and the outer sphere), else in the
+containing cell (``evaluate(..., recover=False)``). The ball cancels the cell-to-cell
+part of the P2 gradient's error: measured 2.2e-3 in the probe's 2.5 mm cell, 4.3e-4 from
+the ball (the fiber beside the grounded sphere, split); in free space on the tress's
+patch 8.7e-4 -> 1.4e-4. P1 gives a piecewise-constant field and does not get below about
+1 % on E in the cell.
 """
 
 from __future__ import annotations
@@ -168,7 +182,9 @@ class FemSolution:
     Attributes
     ----------
     phi : dolfinx.fem.Function
-        Potential, V.
+        Potential, V (for the files: with the split, the harmonic part plus the
+        interpolated free-space potential, as singular at the charges as a point-source
+        solve; `evaluate` does not use it then).
     solver : SolverResult
     cells, dofs : int
         Global number of cells and of degrees of freedom.
@@ -180,6 +196,13 @@ class FemSolution:
     head_charge : float or None
         Charge on a conductor head (induced, or given for ``floating``), C.
     settings : dict
+    psi : dolfinx.fem.Function or None
+        With the split (``split=True``): the harmonic part psi = phi - phi_0, the
+        potential of the head's induced charge (see `solve`).
+    free : (positions, charges) or None
+        With the split: the charges whose Coulomb potential phi_0 `evaluate` adds to psi.
+    recovery : BallRecovery or None
+        Where and how `evaluate` recovers the field by the mean-value property.
     """
 
     phi: Any
@@ -192,14 +215,33 @@ class FemSolution:
     head_potential: float | None = None
     head_charge: float | None = None
     settings: dict[str, Any] = field(default_factory=dict)
+    psi: Any = None
+    free: tuple[FloatArray, FloatArray] | None = None
+    recovery: BallRecovery | None = None
 
-    def evaluate(self, points: FloatArray) -> tuple[FloatArray, FloatArray]:
+    def evaluate(self, points: FloatArray, *, recover: bool = True) -> tuple[FloatArray, FloatArray]:
         """Potential (n,) V and field E = -grad phi (n, 3) V/m at `points` (n, 3) m.
 
-        Collective in parallel; every rank gets all values. Points outside the mesh
-        give NaN (with a warning).
+        With `recover` (default) phi and E at points whose ball of `BallRecovery`
+        radius lies in the charge-free air are the ball's means (`BallRecovery`; the
+        others, and all with ``recover=False``, from the containing cell). With the
+        split the charges' Coulomb potential and field are added (direct or FMM sum at
+        1e-9, bare 1/r). Collective in parallel; every rank gets all values. Points
+        outside the mesh give NaN (with a warning).
         """
-        return evaluate(self.phi, points)
+        pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        fn = self.psi if self.free is not None else self.phi
+        if recover and self.recovery is not None:
+            pot, fld = self.recovery.evaluate(fn, pts)
+        else:
+            pot, fld = evaluate(fn, pts)
+        if self.free is not None and len(pts) and len(self.free[1]):
+            from hairfield.coulomb.engine import evaluate as coulomb_evaluate
+
+            p0, e0 = coulomb_evaluate(self.free[0], self.free[1], pts, method="auto", tolerance=1e-9,
+                                      regularisation=0.0)
+            pot, fld = pot + p0, fld + e0
+        return pot, fld
 
     def summary(self) -> dict[str, Any]:
         """The ``fem`` entry of ``summary.json``."""
@@ -255,10 +297,15 @@ def _geometry(msh: Any) -> tuple[FloatArray, NDArray[np.int32]]:
 def _barycentric(x: FloatArray, cells: NDArray[np.int32], msh: Any) -> tuple[FloatArray, FloatArray]:
     """Reference coordinates (m, 3) of points x (m, 3) in affine tets `cells`, and J^-1."""
     gx, dm = _geometry(msh)
-    v = gx[dm[cells]]  # (m, 4, 3)
-    jac = np.transpose(v[:, 1:] - v[:, :1], (0, 2, 1))  # columns x_i - x_0
-    jinv = np.linalg.inv(jac)
-    ref = np.einsum("mij,mj->mi", jinv, x - v[:, 0])
+    # each distinct cell once (the points of a recovery ball share their cells)
+    uc, back = np.unique(cells, return_inverse=True)
+    v = gx[dm[uc]][:, :4]  # (u, 4, 3)
+    e1, e2, e3 = (v[:, i] - v[:, 0] for i in (1, 2, 3))  # J = [e1 e2 e3] (columns)
+    # J^-1 by the adjugate: its rows are (e2 x e3, e3 x e1, e1 x e2) / det J
+    rows = np.stack([np.cross(e2, e3), np.cross(e3, e1), np.cross(e1, e2)], axis=1)
+    det = np.einsum("ui,ui->u", e1, rows[:, 0])
+    jinv = (rows / det[:, None, None])[back]
+    ref = np.einsum("mij,mj->mi", jinv, x - v[back, 0])
     return ref, jinv
 
 
@@ -388,6 +435,141 @@ def evaluate(phi: Any, points: FloatArray, located: Located | None = None) -> tu
     return pot, fld
 
 
+#: the recovery ball's radius in probe mesh sizes (`BallRecovery`; measured on the fiber
+#: beside a 6 cm sphere, split solve, 2.5 mm probe cells: worst |E| error 2.2e-3 in the
+#: cell, 5.7e-4 at 2 sizes, 4.3e-4 at 4, 3.1e-4 at 8)
+RECOVERY_CELLS = 4.0
+#: the rule on the unit sphere: Gauss-Legendre nodes in cos(theta) x equispaced azimuths,
+#: exact for spherical harmonics up to degree 11 (measured: a degree-7 rule gave the same
+#: error to 10 %, degree 17 and 23 no better)
+RECOVERY_RULE = (6, 12)
+
+
+def sphere_rule(n_theta: int = RECOVERY_RULE[0], n_phi: int = RECOVERY_RULE[1]) -> tuple[FloatArray, FloatArray]:
+    """Nodes (k, 3) on the unit sphere and weights (k,) summing to 1 (the mean over the sphere).
+
+    Gauss-Legendre in cos(theta) times the trapezoidal rule in the azimuth: exact for
+    spherical harmonics of degree < min(2 n_theta, n_phi).
+    """
+    t, wt = np.polynomial.legendre.leggauss(n_theta)
+    az = 2.0 * np.pi * (np.arange(n_phi) + 0.5) / n_phi
+    st = np.sqrt(1.0 - t**2)
+    x = np.stack([np.outer(st, np.cos(az)), np.outer(st, np.sin(az)), np.outer(t, np.ones(n_phi))], axis=-1)
+    w = np.outer(wt / 2.0, np.full(n_phi, 1.0 / n_phi))
+    return x.reshape(-1, 3), w.ravel()
+
+
+@dataclass(frozen=True)
+class BallRecovery:
+    r"""Potential and field at a point from the means over a sphere about it.
+
+    Where phi is harmonic in the ball B of radius rho about x (no charges, all air),
+    the mean-value property gives phi(x) as the mean of phi over the sphere S = dB, and,
+    since E is harmonic too and :math:`\int_B \nabla\varphi\,dV = \oint_S \varphi\,n\,dS`,
+
+    .. math:: E(x) = -\frac{3}{\rho}\,\langle \varphi\,n \rangle_S ,
+
+    exactly, with no truncation error (Evans, *Partial Differential Equations*, 2.2.2).
+    Applied to the finite-element phi, the cell-to-cell part of its gradient error,
+    O(h^2) in the probe's own cell, averages out over the sphere's many cells, and the
+    field error is that of phi, O(h^3)/rho. Measured (fiber beside a 6 cm sphere, split
+    solve, 2.5 mm probe cells): worst |E| error 2.2e-3 in the cell, 4.3e-4 from the ball.
+
+    The ball's radius is ``radius``, or half the clearance where that is smaller: the
+    distance to the nearest point where phi is singular (the charges of a point-source
+    solve), to the head (to its facets' centroids, less the largest distance from a
+    centroid to its facet's vertices) and to the outer sphere. Below ``min_radius`` the
+    point keeps its cell's value and gradient.
+
+    Attributes
+    ----------
+    radius, min_radius : float
+        m (`RECOVERY_CELLS` and one probe mesh size).
+    center : (3,) float64
+        Centre of the outer sphere, m.
+    outer_radius : float
+        m.
+    singular : (k, 3) float64
+        Where phi is singular, m.
+    boundary : (b, 3) float64
+        Centroids of the head's facets (all ranks), m.
+    boundary_gap : float
+        Largest distance from a head facet's centroid to its vertices, m.
+    """
+
+    radius: float
+    min_radius: float
+    center: FloatArray
+    outer_radius: float
+    singular: FloatArray
+    boundary: FloatArray
+    boundary_gap: float
+
+    @staticmethod
+    def of(msh: Any, ft: Any, mesh: MeshResult, singular: FloatArray) -> BallRecovery:
+        """The recovery of a solve on `msh` (facet tags `ft`) from `mesh`'s spec; collective."""
+        dmesh = require("dolfinx.mesh")
+        spec = mesh.spec
+        fdim = msh.topology.dim - 1
+        facets = ft.find(HEAD)
+        verts = np.zeros((0, 3))
+        gap = 0.0
+        if len(facets):
+            msh.topology.create_connectivity(fdim, 0)
+            nodes = np.asarray(dmesh.entities_to_geometry(msh, fdim, facets))[:, :3]
+            tri = msh.geometry.x[nodes]  # (f, 3, 3)
+            verts = tri.mean(axis=1)  # centroids: a facet lies within `gap` of its own
+            gap = float(np.linalg.norm(tri - verts[:, None], axis=2).max())
+        comm = msh.comm
+        if comm.size > 1:
+            verts = np.concatenate(comm.allgather(verts), axis=0)
+            gap = max(comm.allgather(gap))
+        return BallRecovery(
+            radius=RECOVERY_CELLS * spec.probe_mesh_size,
+            min_radius=spec.probe_mesh_size,
+            center=np.asarray(spec.center, dtype=np.float64),
+            outer_radius=float(spec.outer_radius),
+            singular=np.asarray(singular, dtype=np.float64).reshape(-1, 3),
+            boundary=verts,
+            boundary_gap=gap,
+        )
+
+    def radii(self, points: FloatArray) -> FloatArray:
+        """The ball radius (n,) m at points (n, 3); 0 where the point keeps its cell's values."""
+        from scipy.spatial import cKDTree
+
+        p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        clear = self.outer_radius - np.linalg.norm(p - self.center, axis=1)
+        for pts, less in ((self.singular, 0.0), (self.boundary, self.boundary_gap)):
+            if len(pts) and len(p):
+                d, _ = cKDTree(pts).query(p)
+                clear = np.minimum(clear, d - less)
+        rho = np.minimum(self.radius, 0.5 * clear)
+        return np.where(rho >= self.min_radius, rho, 0.0)
+
+    def evaluate(self, phi: Any, points: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Potential (n,) V and field (n, 3) V/m of the finite-element `phi` at points (n, 3); collective."""
+        p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        rho = self.radii(p)
+        ball = np.flatnonzero(rho > 0)
+        x, w = sphere_rule()
+        quad = (p[ball, None, :] + rho[ball, None, None] * x[None]).reshape(-1, 3)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            pot_all, fld_all = evaluate(phi, np.concatenate([p, quad], axis=0))
+        pot, fld = pot_all[: len(p)], fld_all[: len(p)]
+        if len(ball):
+            ps = pot_all[len(p):].reshape(len(ball), len(w))
+            ok = np.isfinite(ps).all(axis=1)  # a ball that leaves the mesh keeps the cell's values
+            b = ball[ok]
+            pot[b] = ps[ok] @ w
+            fld[b] = -(3.0 / rho[b, None]) * np.einsum("bk,k,ki->bi", ps[ok], w, x)
+        missing = int((~np.isfinite(pot)).sum())
+        if missing:
+            warnings.warn(f"{missing} point(s) outside the FEM mesh: NaN", RuntimeWarning, stacklevel=2)
+        return pot, fld
+
+
 def point_source_vector(V: Any, loc: Located, weights: FloatArray) -> FloatArray:
     """Local (owned + ghost) array of sum_i w_i N_j(x_i) for the located points."""
     im = V.dofmap.index_map
@@ -418,6 +600,7 @@ def solve(
     correction: bool = False,
     outer_order: int | None = None,
     boundary_correction: int = 1,
+    split: bool | None = None,
 ) -> FemSolution:
     """Solve for the potential of point charges on a meshed air volume.
 
@@ -465,6 +648,12 @@ def solve(
     boundary_correction : int
         Corrected re-solves of a conductor head's values on its flat facets (default 1;
         0: the facets as meshed, a slightly smaller head). See the module docstring.
+    split : bool, optional
+        Solve a conductor head as phi = phi_0 + psi: the charges' Coulomb potential
+        phi_0, exact, plus the harmonic psi of the ``correction`` solve, which has no
+        point sources to resolve (see the module docstring). Default: True with a
+        conductor head (``boundary="coulomb"`` is then the same as ``"robin"``), False
+        in free space, where the FEM is the check of the Coulomb sum.
 
     Returns
     -------
@@ -482,6 +671,16 @@ def solve(
         raise ValueError(f"outer_order = {outer_order!r}: must be 1 or 2")
     if not (isinstance(boundary_correction, int) and boundary_correction >= 0):
         raise ValueError(f"boundary_correction = {boundary_correction!r}: must be an integer >= 0")
+    if split is None:
+        split = head != "transparent" and not correction and boundary != "dirichlet"
+    if split and (head == "transparent" or correction or boundary == "dirichlet"):
+        raise ValueError(
+            "split=True needs a conductor head, correction=False and boundary 'robin' or 'coulomb'"
+        )
+    if split:
+        # B(phi) = B(phi_0) on the outer sphere is B(psi) = 0: the Robin condition on psi
+        boundary = "robin"
+    harmonic = correction or split  # solve for psi = phi - phi_0 (no point sources)
     import_dolfinx()
     import dolfinx.fem.petsc
     import ufl
@@ -535,7 +734,7 @@ def solve(
     rounds = boundary_correction if head != "transparent" else 0
     bvc = _BoundaryValueCorrection.of(V, mesh, head_dofs, tree, rounds=rounds)
     e0_head = np.zeros((len(bvc.index), 3))
-    if correction and len(head_dofs) and len(q):
+    if harmonic and len(head_dofs) and len(q):
         from hairfield.coulomb.engine import evaluate as coulomb_evaluate
 
         xyz = V.tabulate_dof_coordinates()[head_dofs]
@@ -556,7 +755,7 @@ def solve(
         )
     src = (
         point_source_vector(V, loc, q / EPS0)
-        if not correction
+        if not harmonic
         else np.zeros((V.dofmap.index_map.size_local + V.dofmap.index_map.num_ghosts) * V.dofmap.index_map_bs)
     )
     if g_form is not None:
@@ -571,7 +770,7 @@ def solve(
     def run(rhs_local: FloatArray, bc_value: float, free: bool = True) -> tuple[int, float, int]:
         # free: subtract the free-space potential on the head (correction solves), whose
         # normal derivative then enters the boundary value correction as well
-        base = bc_value - (phi0_head if (correction and free) else 0.0)
+        base = bc_value - (phi0_head if (harmonic and free) else 0.0)
         shift = np.zeros(len(head_dofs))
         total_its, worst_res, worst_reason = 0, 0.0, 1
         xv = phi.x.petsc_vec
@@ -580,7 +779,7 @@ def solve(
             if k:
                 # phi(x_dof) = phi(surface) - delta d(phi)/dn: the harmonic continuation of
                 # the exterior solution to the dofs on the flat facets, delta below the surface
-                shift[bvc.index] = bvc.depth * bvc.normal_derivative(phi, e0_head if (correction and free) else None)
+                shift[bvc.index] = bvc.depth * bvc.normal_derivative(phi, e0_head if (harmonic and free) else None)
             head_bc_value.x.array[head_dofs] = base - shift
             head_bc_value.x.scatter_forward()
             its, res, reason = solve_once(rhs_local, xv)
@@ -613,7 +812,7 @@ def solve(
         w = dolfinx.fem.Function(V)
         w.x.array[head_dofs] = 1.0
         w.x.scatter_forward()
-        wsrc = 0.0 if correction else float(msh.comm.allreduce(_weighted(V, loc, q, w)))
+        wsrc = 0.0 if harmonic else float(msh.comm.allreduce(_weighted(V, loc, q, w)))
         flux_form = dolfinx.fem.form(ufl.inner(ufl.grad(phi), ufl.grad(w)) * ufl.dx)
 
         def head_q_of() -> float:
@@ -655,7 +854,13 @@ def solve(
         "solver": solver,
         "rtol": rtol,
         "correction": correction,
+        "split": split,
     }
+    recovery = BallRecovery.of(msh, ft, mesh, pos if not harmonic else np.zeros((0, 3)))
+    psi = None
+    if split:
+        psi, phi = phi, _with_free_space(phi, pos, q)
+    solve_seconds = time.perf_counter() - t0
     return FemSolution(
         phi,
         result,
@@ -667,7 +872,32 @@ def solve(
         head_v,
         head_q,
         settings,
+        psi=psi,
+        free=(pos.copy(), q.copy()) if split else None,
+        recovery=recovery,
     )
+
+
+def _with_free_space(psi: Any, pos: FloatArray, q: FloatArray) -> Any:
+    """The split solution's potential for the files: psi + phi_0 interpolated at the dofs of psi's space.
+
+    phi_0 by `hairfield.coulomb.evaluate` at 1e-6 with its default regularisation (a
+    dof on a charge stays finite); near the charges this is as coarse as a point-source
+    solve, which the files showed before the split.
+    """
+    dolfinx = import_dolfinx()
+    from hairfield.coulomb.engine import evaluate as coulomb_evaluate
+
+    V = psi.function_space
+    full = dolfinx.fem.Function(V, name="potential")
+    full.x.array[:] = psi.x.array
+    if len(q):
+        xyz = V.tabulate_dof_coordinates()
+        phi0, _ = coulomb_evaluate(pos, q, xyz, method="auto", tolerance=1e-6)
+        full.x.array[: len(xyz)] += phi0
+    full.x.scatter_forward()
+    psi.name = "psi"
+    return full
 
 
 def _cell_tree(msh: Any) -> Any:

@@ -110,6 +110,29 @@ def test_a_corrupt_distance_field_cache_is_recomputed(tmp_path, caplog, damage):
     np.testing.assert_array_equal(c.values, a.values)
 
 
+def test_an_ellipsoid_grid_is_cached_like_a_mesh_grid(tmp_path, caplog):
+    """Issue 21: the exact ellipsoid grid was tabulated on every run (~6 s at 128^3 under load)."""
+    kw = {"semi_axes": (0.07, 0.09, 0.1), "center": (0.0, 0.01, 0.0), "resolution": 24, "cache_dir": tmp_path}
+    a = hd.load("ellipsoid", **kw).field
+    assert a.seconds > 0 and a.cache_file is not None and a.cache_file.parent == tmp_path / "sdf"
+    b = hd.load("ellipsoid", **kw).field  # the second build is a cache hit, with the same values
+    assert b.seconds == 0.0 and b.cache_file == a.cache_file
+    np.testing.assert_array_equal(b.values, a.values)
+    np.testing.assert_array_equal(b.origin, a.origin)
+    np.testing.assert_array_equal(b.spacing, a.spacing)
+    # another ellipsoid, centre or grid is another entry
+    for other in ({"semi_axes": (0.07, 0.09, 0.11)}, {"center": (0.0, 0.0, 0.0)}, {"resolution": 25}):
+        c = hd.load("ellipsoid", **{**kw, **other}).field
+        assert c.seconds > 0 and c.cache_file != a.cache_file
+    assert hd.load("ellipsoid", **kw, use_cache=False).field.cache_file is None
+    _truncate(a.cache_file)  # a damaged entry heals as the mesh grids' do
+    with caplog.at_level(logging.WARNING):
+        d = hd.load("ellipsoid", **kw).field
+    assert d.seconds > 0 and "discarding cache entry" in caplog.text
+    np.testing.assert_array_equal(d.values, a.values)
+    assert hd.load("ellipsoid", **kw).field.seconds == 0.0
+
+
 # --- the FEM mesh cache (fem/mesh.py) ---------------------------------------------------
 
 

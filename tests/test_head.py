@@ -130,6 +130,42 @@ def test_ellipsoid_head_distance_is_exact_everywhere():
     assert np.abs(h.field(near)[0] - h.signed_distance(near)[0]).max() < 2e-3
 
 
+def test_mesh_head_distance_is_exact_with_unit_gradient_everywhere(tmp_path):
+    """Issue 21 sec. 2: no gradient longer than 1 + 1e-3 anywhere. The parametric head's
+    grid interpolant reached 1.22 at 64^3 (30 % of the box over 1 + 1e-3; 1.18 at 128^3):
+    `signed_distance` of a mesh head is now the triangles' own distance (`MeshDistance`)."""
+    h = hd.load(resolution=32, cache_dir=tmp_path)
+    assert isinstance(h.exact, hd.MeshDistance)
+    lo, hi = h.field.origin, h.field.origin + h.field.spacing * (np.array(h.field.shape) - 1)
+    rng = np.random.default_rng(21)
+    inside_box = rng.uniform(lo, hi, (4000, 3))
+    beyond = rng.uniform(lo - 0.3, hi + 0.3, (1000, 3))  # 30 cm hair reaches beyond the box
+    p = np.vstack([inside_box, beyond])
+    d, g = h.signed_distance(p)
+    assert np.abs(np.linalg.norm(g, axis=1) - 1.0).max() < 1e-9
+    np.testing.assert_allclose(d, hd.compute_sdf(h.vertices, h.faces, p, workers=1), rtol=0, atol=1e-12)
+    # the grid's interpolant at the same points: why the grid is not used for it
+    grid_len = np.linalg.norm(h.field(inside_box)[1], axis=1)
+    assert grid_len.max() > 1.01 and (grid_len > 1 + 1e-3).mean() > 0.1
+    # the gradient is the derivative of the distance (central differences, off the medial axis)
+    eps = 1e-6
+    x = p[np.abs(d) > 0.01][:300]
+    _, gx = h.signed_distance(x)
+    fd = np.column_stack([
+        (h.signed_distance(x + eps * e)[0] - h.signed_distance(x - eps * e)[0]) / (2 * eps) for e in np.eye(3)
+    ])
+    ok = np.linalg.norm(fd - gx, axis=1) < 1e-5
+    assert ok.mean() > 0.97, ok.mean()  # the rest lie within eps of a medial axis
+    # on the surface: the face normal, outward
+    v0 = h.vertices[h.faces[:50]].mean(axis=1)
+    d0, g0 = h.signed_distance(v0)
+    assert np.abs(d0).max() < 1e-12 and np.all(np.einsum("ij,ij->i", g0, h.face_normals()[:50]) > 0.999)
+    import pickle
+
+    back = pickle.loads(pickle.dumps(h.exact))  # sweeps send heads to other processes
+    np.testing.assert_array_equal(back(p[:10])[0], d[:10])
+
+
 @pytest.mark.parametrize("order", [1, 3])
 def test_gradient_is_the_derivative_of_the_interpolant(tmp_path, order):
     _, _, fld = sphere(tmp_path, resolution=24, order=order, subdivisions=3)

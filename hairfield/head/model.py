@@ -24,9 +24,11 @@ the grid box the distance is continued by the Hopf-Lax formula
 d(x) = min over the box boundary of d(y) + |x - y| (`_beyond_box`: continuous, unit
 gradient). Grids are cached on disk (`cache_dir`), keyed by the mesh content and the grid.
 
-An ellipsoid head is exact: `Ellipsoid` gives its signed distance by a 1-D root find,
-`HeadModel.signed_distance` uses it everywhere, and its grid (for the compiled barrier)
-is tabulated from it.
+`HeadModel.signed_distance` is exact for every head: an ellipsoid's by a 1-D root find
+(`Ellipsoid`; its grid, for the compiled barrier, is tabulated from it and cached as the
+mesh grids are), a mesh head's from its triangles (`MeshDistance`: libigl's closest
+point and winding number, unit gradient; the grid's interpolant reached gradients 1.22
+long). The grid serves the compiled contact barrier.
 """
 
 from __future__ import annotations
@@ -1130,6 +1132,111 @@ class Ellipsoid:
         return d, g
 
 
+class MeshDistance:
+    """A mesh head's exact signed distance and its gradient (the triangles themselves, not a grid).
+
+    The unsigned distance and the closest point c by libigl's AABB tree (built once per
+    head, on first use), the sign by its fast winding number (inside where it exceeds
+    1/2, as `compute_sdf`); the gradient is (x - c)/|x - c| times the sign, of length
+    one wherever the closest point is unique (the distance to a closed set is C^1 off
+    its medial axis), the closest face's normal on the surface itself. Why not the grid:
+    its tricubic interpolant's gradient is 1 + O(h^2) long, and no C^1 interpolant of a
+    distance stays at 1 across the kinks of the medial axis (1D: data |x| at the nodes
+    gives a Catmull-Rom slope of 4/3); measured on the parametric head, 400,000 points
+    uniform over the grid box: longest gradient 1.22 at 64^3 (30.6 % of the points over
+    1 + 1e-3) and 1.18 at 128^3 (17.0 %), values off by up to 1.3 and 0.56 mm.
+    Cost: about 8-12 us per point on one core (the grid: under 1 us), paid by eq. (8)
+    (`hairfield.loads.barrier.ScalpRepulsion`) and the head's summaries; the compiled
+    contact barrier keeps the grid.
+    """
+
+    def __init__(self, vertices: FloatArray, faces: IntArray) -> None:
+        self.vertices = np.ascontiguousarray(vertices, dtype=np.float64)
+        self.faces = np.ascontiguousarray(faces, dtype=np.int64)
+        self._tree: Any = None
+
+    def __getstate__(self) -> dict[str, Any]:
+        # the libigl tree does not pickle (sweeps send heads to other processes): rebuilt there
+        return {"vertices": self.vertices, "faces": self.faces}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__init__(state["vertices"], state["faces"])  # type: ignore[misc]
+
+    def __call__(self, points: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Signed distance (n,), m, and its gradient (n, 3) (unit) at (n, 3) points, m."""
+        p = np.ascontiguousarray(np.asarray(points, dtype=np.float64).reshape(-1, 3))
+        if not len(p):
+            return np.zeros(0), np.zeros((0, 3))
+        igl = require("igl")
+        if self._tree is None:
+            tree = igl.AABB()
+            tree.init(self.vertices, self.faces)
+            self._tree = tree
+        d2, face, closest = self._tree.squared_distance(self.vertices, self.faces, p)
+        sign = np.where(igl.fast_winding_number(self.vertices, self.faces, p) > 0.5, -1.0, 1.0)
+        d = np.sqrt(np.maximum(d2, 0.0))
+        v = self.vertices[self.faces[face]]
+        normal = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
+        normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-300)
+        tiny = d <= 1e-12 * (1.0 + np.abs(p).max())
+        with np.errstate(invalid="ignore", divide="ignore"):
+            g = np.where(tiny[:, None], normal, sign[:, None] * (p - closest) / d[:, None])
+        return sign * d, np.ascontiguousarray(g)
+
+
+#: version of the ellipsoid grids' cache entries (bump when `_ellipsoid_distance` changes)
+ELLIPSOID_CACHE_VERSION = 1
+
+
+def ellipsoid_field(
+    exact: Ellipsoid,
+    vertices: FloatArray,
+    *,
+    resolution: int = 128,
+    padding: float = DEFAULT_PADDING,
+    cache_dir: str | Path | None = None,
+    use_cache: bool = True,
+    order: int = 3,
+) -> DistanceField:
+    """The grid of an ellipsoid's exact signed distance about its mesh `vertices`, cached on disk.
+
+    Tabulated from `Ellipsoid` (a root find per grid point: 128^3 took 2.6 s on a quiet
+    2-core machine, about 6 s under load, every run before the cache) and cached like
+    `build_field`'s mesh grids, in the same ``sdf`` folder, keyed by the semi-axes, the
+    centre and the grid.
+    """
+    origin, spacing, shape = default_grid(vertices, resolution, padding)
+    h = hashlib.sha256()
+    h.update(f"ellipsoid-sdf-v{ELLIPSOID_CACHE_VERSION}".encode())
+    for a in (exact.semi_axes, exact.center, origin, spacing, np.asarray(shape, dtype=np.int64)):
+        arr = np.ascontiguousarray(a)
+        h.update(str(arr.dtype).encode() + str(arr.shape).encode() + arr.tobytes())
+    version = f"ellipsoid-sdf-v{ELLIPSOID_CACHE_VERSION}"
+    folder = (Path(cache_dir) if cache_dir is not None else default_cache_dir()) / "sdf"
+    path = folder / f"ellipsoid-{h.hexdigest()[:32]}.npz"
+    if use_cache:
+        from hairfield.io.cache import discard, read_arrays
+
+        entry = read_arrays(path, version=version)
+        if entry is not None:
+            values = entry.get("values")
+            if values is not None and values.shape == shape and values.dtype == np.float64:
+                log.info("ellipsoid distance grid %s read from the cache %s", shape, path)
+                return DistanceField(origin, spacing, np.ascontiguousarray(values), 0.0, path, order)
+            discard(path, f"values of shape {None if values is None else values.shape}, expected {shape}")
+    t0 = time.perf_counter()
+    values = np.ascontiguousarray(exact(grid_points(origin, spacing, shape))[0].reshape(shape))
+    seconds = time.perf_counter() - t0
+    log.info("ellipsoid distance grid %s computed in %.1f s", shape, seconds)
+    cached: Path | None = None
+    if use_cache:
+        from hairfield.io.cache import write_arrays
+
+        if write_arrays(path, {"values": values, "origin": origin, "spacing": spacing}, version=version):
+            cached = path
+    return DistanceField(origin, spacing, values, seconds, cached, order)
+
+
 # ----------------------------------------------------------------------------- head
 @dataclass(frozen=True)
 class HeadModel:
@@ -1145,9 +1252,10 @@ class HeadModel:
     field : DistanceField
     name : str
         Where it came from (``"parametric"``, ``"ellipsoid"`` or the file name).
-    exact : Ellipsoid or None
-        The analytic surface of an ellipsoid head: `signed_distance` is then exact
-        everywhere (the grid `field`, tabulated from it, serves the compiled barrier).
+    exact : Ellipsoid or MeshDistance or None
+        What `signed_distance` evaluates, exact everywhere: the analytic surface of an
+        ellipsoid head, the triangles of a mesh head (the grid `field` serves the
+        compiled barrier).
     """
 
     vertices: FloatArray
@@ -1157,7 +1265,7 @@ class HeadModel:
     name: str = "head"
     # dataclasses.field spelt out: the attribute `field` above shadows it in this class body
     meta: dict[str, Any] = dataclasses.field(default_factory=dict)
-    exact: Ellipsoid | None = None
+    exact: Ellipsoid | MeshDistance | None = None
 
     def signed_distance(self, points: FloatArray) -> tuple[FloatArray, FloatArray]:
         """Signed distance to the head surface and its gradient.
@@ -1172,8 +1280,9 @@ class HeadModel:
         distance : (n,) float64
             m, negative inside the head.
         gradient : (n, 3) float64
-            d distance / d x: the unit normal of the closest point for an ellipsoid
-            (`exact`), else the exact gradient of the grid's interpolant (about unit).
+            d distance / d x: the unit vector from the closest point (`exact`: an
+            ellipsoid's or a mesh's), else the exact gradient of the grid's interpolant
+            (about unit).
         """
         if self.exact is not None:
             return self.exact(points)
@@ -1277,16 +1386,13 @@ def load(
             f"shape = {shape!r}: must be 'parametric' or 'ellipsoid', or give mesh=path"
         )
     v, f, report = check_mesh(v, f, name=name)
-    exact = None
+    exact: Ellipsoid | MeshDistance | None = MeshDistance(v, f)
     if mesh is None and shape == "ellipsoid":
         # the grid from the analytic surface, not from its 5,120-triangle mesh (whose
-        # distances were 27-87 um too large, gradients 1.9 deg off radial): 2 M exact
-        # distances take about a second, no cache needed
+        # distances were 27-87 um too large, gradients 1.9 deg off radial)
         exact = Ellipsoid(np.asarray(semi_axes, dtype=np.float64), c)
-        t0 = time.perf_counter()
-        origin, spacing, gshape = default_grid(v, resolution, padding)
-        values = exact(grid_points(origin, spacing, gshape))[0].reshape(gshape)
-        fld = DistanceField(origin, spacing, np.ascontiguousarray(values), time.perf_counter() - t0, None, order)
+        fld = ellipsoid_field(exact, v, resolution=resolution, padding=padding, cache_dir=cache_dir,
+                              use_cache=use_cache, order=order)
     else:
         fld = build_field(
             v,
@@ -1329,10 +1435,12 @@ __all__ = [
     "HeadMeshError",
     "HeadMeshWarning",
     "HeadModel",
+    "MeshDistance",
     "MeshReport",
     "build_field",
     "check_mesh",
     "compute_sdf",
+    "ellipsoid_field",
     "ellipsoid_mesh",
     "from_scene",
     "ghost_padded",

@@ -56,6 +56,7 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+from threadpoolctl import threadpool_limits
 
 from hairfield.constants import K_COULOMB
 from hairfield.coulomb.engine import DEFAULT_REGULARISATION, close_pair_correction, evaluate
@@ -93,6 +94,8 @@ FRESH_CHECKS = 3
 BLOCK_REFRESH = 4
 #: node displacement (m) of the central differences giving the potentials' Hessian
 NODE_STEP = 1e-7
+#: the largest per-fiber weight of the trust region's norm (`_fiber_weights`)
+WEIGHT_MAX = 1e6
 #: block eigenvalues are floored at this share of the block's largest |lambda|
 BLOCK_FLOOR = 1e-8
 
@@ -285,14 +288,13 @@ class BlockPreconditioner:
         zero = np.zeros_like(nodes0)
         f_pot = energy.separable_forces(nodes0, zero)  # -grad V of the (separable) potentials
         # their Hessian, one (3, 3) block per node: separable, so one coordinate of every node
-        # is perturbed at once (central differences, 6 evaluations)
+        # is perturbed at once (3 evaluations)
         hx = NODE_STEP
         k_nodes = np.empty((system.n_nodes, 3, 3))
-        for c in range(3):
+        for c in range(3):  # forward differences: the distance field costs 4x the rod gradient (measured)
             dx = np.zeros_like(nodes0)
             dx[:, c] = hx
-            k_nodes[:, :, c] = -(energy.separable_forces(nodes0 + dx, zero)
-                                 - energy.separable_forces(nodes0 - dx, zero)) / (2 * hx)
+            k_nodes[:, :, c] = -(energy.separable_forces(nodes0 + dx, zero) - f_pot) / hx
         k_nodes = 0.5 * (k_nodes + k_nodes.transpose(0, 2, 1))
         f0 = frozen + f_pot
 
@@ -305,36 +307,62 @@ class BlockPreconditioner:
         g0 = system.energy_gradient_at(theta, nodes0, frames0, f0)[1]
         blocks = np.zeros((nf, n, n))
         # the flat index of (fiber f, local unknown k) in theta.ravel(), -1 where the fiber is shorter
-        self.index = np.full((nf, n), -1, dtype=np.int64)
+        kk = np.arange(n)
+        local_index = np.where(kk[None, :] < 3 * nj[:, None], 3 * jo[:-1, None] + kk[None, :], -1)
+        valid = local_index >= 0
+        self.index = local_index
         for k in range(n):
             j, c = divmod(k, 3)
             has = nj > j
             idx = 3 * (jo[:-1][has] + j) + c
-            self.index[has, k] = idx
             dv = np.zeros(theta.size)
             dv[idx] = rotation
             col = ((grad(theta + dv.reshape(theta.shape)) - g0) / rotation).ravel()
-            for f in np.flatnonzero(has):
-                a, b = 3 * jo[f], 3 * jo[f + 1]
-                blocks[f, : b - a, k] = col[a:b]
+            blocks[:, :, k] = np.where(valid, col[np.maximum(local_index, 0)], 0.0)
         blocks = 0.5 * (blocks + blocks.transpose(0, 2, 1))
         pad = self.index < 0
         for f in np.flatnonzero(pad.any(axis=1)):
             d = np.flatnonzero(pad[f])
             blocks[f, d, d] = 1.0
-        w, vecs = np.linalg.eigh(blocks)
-        self.negative = int((w < 0).sum())
-        aw = np.abs(w)
-        aw = np.maximum(aw, BLOCK_FLOOR * aw.max(axis=1, keepdims=True))
-        self.inverse = np.einsum("fij,fj,fkj->fik", vecs, 1.0 / aw, vecs, optimize=True)
+        # positive definite blocks (nearly all) are inverted directly, the others through
+        # their eigenvalues, |lambda| floored at BLOCK_FLOOR of the largest. On one BLAS
+        # thread: 1,024 blocks of 150 x 150 take 0.7 s to invert (73 s with OpenBLAS's
+        # threads beside numba's on 2 cores)
         self.shape = theta.shape
         self.valid = ~pad
+        with threadpool_limits(1):  # many small LAPACK calls: measured 100x faster on one BLAS thread
+            self._invert(blocks, nf)
 
-    def apply(self, r: FloatArray) -> FloatArray:
-        """P^-1 r for r (J, 3)."""
+    def _invert(self, blocks: FloatArray, nf: int) -> None:
+        definite = np.ones(nf, dtype=bool)
+        try:
+            np.linalg.cholesky(blocks)  # all at once; block by block only when one fails
+        except np.linalg.LinAlgError:
+            for f in range(nf):
+                try:
+                    np.linalg.cholesky(blocks[f])
+                except np.linalg.LinAlgError:
+                    definite[f] = False
+        self.inverse = np.empty_like(blocks)
+        if definite.any():
+            self.inverse[definite] = np.linalg.inv(blocks[definite])
+        self.negative = 0
+        indefinite = np.flatnonzero(~definite)
+        if indefinite.size:
+            w, vecs = np.linalg.eigh(blocks[indefinite])
+            self.negative = int((w < 0).sum())
+            aw = np.abs(w)
+            aw = np.maximum(aw, BLOCK_FLOOR * aw.max(axis=1, keepdims=True))
+            self.inverse[indefinite] = np.matmul(vecs / aw[:, None, :], vecs.transpose(0, 2, 1))
+        self.indefinite = int(indefinite.size)
+
+    def apply(self, r: FloatArray, weights: FloatArray | None = None) -> FloatArray:
+        """(W P)^-1 r for r (J, 3), W = diag(weights) (F,) by fiber (default 1)."""
         flat = r.ravel()
         loc = np.where(self.valid, flat[np.maximum(self.index, 0)], 0.0)
-        z = np.einsum("fij,fj->fi", self.inverse, loc)
+        z = np.matmul(self.inverse, loc[:, :, None])[:, :, 0]
+        if weights is not None:
+            z = z / weights[:, None]
         out = np.zeros(flat.size)
         out[self.index[self.valid]] = z[self.valid]
         return out.reshape(self.shape)
@@ -342,13 +370,14 @@ class BlockPreconditioner:
 
 @dataclass(frozen=True)
 class CGStep:
-    """One Steihaug-Toint CG solve: the step (J, 3), its model decrease and why it stopped."""
+    """One Steihaug-Toint CG solve: the step (J, 3), its model decrease, why it stopped, H step (J, 3)."""
 
     step: FloatArray
     predicted: float
     iterations: int
     stop: str
     norm_p: float
+    hs: FloatArray
 
 
 def steihaug(g: FloatArray, hvp: Callable[[FloatArray], FloatArray], precond: Callable[[FloatArray], FloatArray],
@@ -407,13 +436,42 @@ def steihaug(g: FloatArray, hvp: Callable[[FloatArray], FloatArray], precond: Ca
         dd = ry + beta * beta * dd
     predicted = 0.5 * float(np.vdot(z, g + hz_r))
     zz_final = zz if stop in ("forcing", "max_iterations") else radius * radius
-    return CGStep(step=z, predicted=predicted, iterations=it, stop=stop, norm_p=math.sqrt(max(zz_final, 0.0)))
+    return CGStep(step=z, predicted=predicted, iterations=it, stop=stop, norm_p=math.sqrt(max(zz_final, 0.0)),
+                  hs=hz_r - g)
 
 
 def _to_edge(zz: float, zd: float, dd: float, radius: float) -> float:
     """The step length tau >= 0 with ||z + tau d||_P = radius."""
     disc = zd * zd + dd * (radius * radius - zz)
     return (-zd + math.sqrt(max(disc, 0.0))) / dd
+
+
+def _fiber_weights(system: RodSystem, weights: FloatArray, ev: Evaluation, trial: Evaluation,
+                   cg: CGStep) -> FloatArray:
+    """Per-fiber weights of the trust region's norm, from each fiber's own ratio of actual to predicted decrease.
+
+    A fiber whose quadratic model failed (its ratio below `RATIO_SHRINK`: a node that
+    entered or left the head's contact layer, a large rotation) gets 4x the weight, so
+    the next steps shrink there and not everywhere; one whose model held (ratio above
+    `RATIO_GROW`) halves it, down to 1. The actual change per fiber is the trapezoidal
+    rule on its own gradient, 1/2 (g + g_trial) . s; the predicted g . s + 1/2 s . H s.
+    """
+    jf = system.joint_fiber
+    s = cg.step
+    pred = np.zeros(system.n_fibers)
+    act = np.zeros(system.n_fibers)
+    np.add.at(pred, jf, np.sum(ev.grad * s + 0.5 * s * cg.hs, axis=1))
+    np.add.at(act, jf, np.sum(0.5 * (ev.grad + trial.grad) * s, axis=1))
+    scale = np.abs(pred).max()
+    meaningful = (pred < 0) & (np.abs(pred) > 1e-3 * scale)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        rho = np.where(meaningful, act / pred, 1.0)
+    bad = meaningful & ~(rho >= RATIO_SHRINK)
+    good = meaningful & (rho > RATIO_GROW)
+    out = weights.copy()
+    out[bad] *= 4.0
+    out[good] = np.maximum(1.0, out[good] / 2.0)
+    return np.minimum(out, WEIGHT_MAX)
 
 
 def _hvp_at(energy: CoupledEnergy, ev: Evaluation, v: FloatArray) -> FloatArray:
@@ -536,6 +594,7 @@ def solve_newton(energy: CoupledEnergy, theta0: FloatArray, *, tolerance: float 
     fresh_ok = False
     pre: BlockPreconditioner | None = None
     since_blocks = 0
+    weights = np.ones(energy.system.n_fibers)
     for nit in range(1, max_iterations + 1):
         if not np.all(np.isfinite(ev.grad)):
             status = "not finite"
@@ -568,23 +627,27 @@ def solve_newton(energy: CoupledEnergy, theta0: FloatArray, *, tolerance: float 
             e_new = EW_GAMMA * (g_norm / g_prev) ** EW_ALPHA
             safe = EW_GAMMA * eta**EW_ALPHA
             eta = min(ETA_MAX, max(e_new, safe if safe > 0.1 else 0.0, ETA_MIN))
-        cg = steihaug(ev.grad, functools.partial(_hvp_at, energy, ev), pre.apply, delta, eta)
+        cg = steihaug(ev.grad, functools.partial(_hvp_at, energy, ev), functools.partial(pre.apply, weights=weights),
+                      delta, eta)
         cg_total += cg.iterations
         trial = energy.gradient(theta + cg.step)
         actual = energy.change(ev, trial)
         ratio = actual / cg.predicted if cg.predicted < 0 else -math.inf
         accepted = bool(np.all(np.isfinite(trial.grad)) and ratio >= RATIO_ACCEPT)
+        weights = _fiber_weights(energy.system, weights, ev, trial, cg)
         if ratio < RATIO_SHRINK or not np.isfinite(ratio):
             delta = 0.25 * (cg.norm_p if cg.norm_p > 0 else delta)
         elif ratio > RATIO_GROW and cg.stop in ("trust region", "negative curvature"):
             delta = 2.0 * delta
-        row = {"step": nit, "residual": ev.residual, "median": float(np.median(ev.fiber_residual)),
+        row = {"step": nit, "weighted": int((weights > 1).sum()),
+               "residual": ev.residual, "median": float(np.median(ev.fiber_residual)),
                "cg": cg.iterations, "stop": cg.stop, "eta": eta, "ratio": ratio, "radius": delta,
                "accepted": accepted, "block_negative": pre.negative, "seconds_blocks": t_pre,
                "seconds": time.perf_counter() - t0}
         history.append(row)
-        log.info("newton %d: residual %.2e (median %.2e), CG %d (%s, eta %.2g), ratio %.3f, radius %.3g, %s, "
-                 "%.1f s (blocks %.1f s)", nit, ev.residual, row["median"], cg.iterations, cg.stop, eta, ratio, delta,
+        log.info("newton %d: residual %.2e (median %.2e), CG %d (%s, eta %.2g), ratio %.3f, radius %.3g "
+                 "(|g|_P %.3g, %d fibers weighted), %s, %.1f s (blocks %.1f s)", nit, ev.residual, row["median"],
+                 cg.iterations, cg.stop, eta, ratio, delta, g_norm, row["weighted"],
                  "accepted" if accepted else "rejected", row["seconds"], t_pre)
         if accepted:
             theta = theta + cg.step

@@ -405,7 +405,8 @@ class Solver:
     max_iterations: int = field(default=2000, metadata=spec(integer(ge=1, le=10_000_000), "iteration limit"))
     method: str = field(default="lbfgs", metadata=spec(choice("lbfgs"), "minimiser"))
     coupling: str = field(
-        default="auto", metadata=spec(choice("auto", "monolithic", "staggered", "split"), "Coulomb-rod coupling")
+        default="auto",
+        metadata=spec(choice("auto", "monolithic", "staggered", "split", "newton"), "Coulomb-rod coupling"),
     )
     near_radius: float = field(
         default=2e-3,

@@ -171,3 +171,21 @@ def test_bad_arguments_are_named():
         solve_newton(en, s.rest_theta, tolerance=0.0)
     with pytest.raises(ValueError, match="theta0"):
         solve_newton(en, s.rest_theta[:-1])
+
+
+def test_newton_coupling_of_solve_charged_reaches_the_monolithic_minimum_and_reports_its_figures(monkeypatch):
+    import hairfield.charged.equilibrium as ce
+
+    monkeypatch.setattr(ce, "NEWTON_SPLIT_OUTER", 1)  # one split iteration cannot converge it: Newton finishes
+    s, tm = _fibers(8, 30, multiple=30.0)
+    ref = solve_charged(s, tm, coupling="monolithic", method="direct", tolerance=1e-8)
+    r = solve_charged(s, tm, coupling="newton", method="direct", tolerance=1e-9, max_outer=50)
+    assert r.success, r.message
+    assert r.residual <= 1e-9
+    np.testing.assert_allclose(r.equilibrium.nodes, ref.equilibrium.nodes, atol=1e-6)
+    info = r.newton
+    assert info["split_outer"] == 1 and info["nit"] >= 1
+    assert info["percentiles"]["p100"] == pytest.approx(r.residual)
+    assert r.status == "torque residual (split, then Newton-CG)"
+    # the field handed to the output stage is the one at the final nodes
+    np.testing.assert_allclose(r.fields["positions"], tm.positions(r.equilibrium.nodes))

@@ -28,6 +28,10 @@ Couplings (`[solver] coupling`):
   first sweeps the frozen far field of the lagging fibers follows the hair through the
   change of a coarse particle-mesh field (`far_correction`, `hairfield.coulomb.particlemesh`;
   measured at `FAR_MESH_CELL`).
+- ``newton``: ``split`` for at most `NEWTON_SPLIT_OUTER` outer iterations (the far
+  phase: fibers falling onto the head, crown fibers swinging out, each fiber solved
+  nonlinearly), then the coupled trust-region Newton-CG of `hairfield.charged.newton`
+  from where it stands (the collective modes no frozen far field resolves).
 - ``auto`` (default): ``split`` while it contracts, then ``monolithic`` from there if
   the far field is too stiff (strong charge) for the split to converge.
 
@@ -70,7 +74,7 @@ FloatArray = NDArray[np.float64]
 
 
 #: couplings of `solve_charged`
-COUPLINGS = ("auto", "monolithic", "staggered", "split")
+COUPLINGS = ("auto", "monolithic", "staggered", "split", "newton")
 #: inner solves of the split coupling
 INNER_SOLVES = ("auto", "sweeps", "coupled")
 #: `auto` leaves the split scheme when the residual shrinks by less than this per outer
@@ -144,6 +148,10 @@ class ChargedResult:
         The last Coulomb evaluation: ``positions`` (M, 3), ``charges`` (M,),
         ``potential`` (M,), ``field`` (M, 3), ``method``; at the final nodes when the
         solve ended on a fresh-force criterion, so the output stage can reuse it.
+    newton : dict
+        ``newton`` coupling: the Newton-CG's ``nit``, ``cg_iterations``, ``nfev``,
+        ``percentiles`` (p50, p99, p100 of the fiber residuals), ``noise_floor``,
+        ``status``, ``seconds``, ``split_outer`` (empty for the other couplings).
     """
 
     success: bool
@@ -159,6 +167,7 @@ class ChargedResult:
     energy_history: list[float] = field(default_factory=list)
     minimisations: list[list[float]] = field(default_factory=list)
     fields: dict[str, Any] = field(default_factory=dict)
+    newton: dict[str, Any] = field(default_factory=dict)
 
     @property
     def energy_monotone(self) -> bool:
@@ -364,7 +373,7 @@ def solve_charged(
         theta = np.array(theta0, dtype=np.float64)
         if theta.shape != (system.n_joints, 3):
             raise ValueError(f"theta0 has shape {theta.shape}; expected ({system.n_joints}, 3)")
-    elif coupling in ("split", "auto"):
+    elif coupling in ("split", "auto", "newton"):
         # Start from the uncharged equilibrium: at the paper's charge the electric force is
         # ~1 % of the weight, and without Coulomb the loads are separable, so the fast
         # per-fiber solver of `hairfield.rod.statics` does the large first move (hair falling
@@ -383,6 +392,7 @@ def solve_charged(
     force_change = math.nan
     eq: EquilibriumResult | None = None
     residual = math.inf
+    newton_info: dict[str, Any] = {}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ConvergenceWarning)
         # progress over the charging steps and, within each, the outer iterations (at most
@@ -444,6 +454,32 @@ def solve_charged(
                     energies.append(eq.energy)
                     ok = eq.success
                     crit = "torque residual (split, then monolithic)" if ok else _lbfgs_stop(eq, max_iterations)
+            elif coupling == "newton":
+                cr = _split(  # type: ignore[no-untyped-call]
+                    system, coul, theta, grav, tolerance, max_iterations, min(max_outer, NEWTON_SPLIT_OUTER),
+                    near_radius, potentials, histories, stall_exit=True, stall_limit=2, group_size=group_size,
+                    anderson=anderson, inner=inner, on_outer=tick)
+                eq, outer, residual, force_change, crit, ok = (cr.equilibrium, cr.nit, cr.residual, cr.force_change,
+                                                               cr.status, cr.success)
+                theta = eq.theta
+                nit += outer
+                energies.extend(cr.energies)
+                newton_info = {"split_outer": outer, "split_residual": residual}
+                if not ok and np.all(np.isfinite(theta)):
+                    eq, nr, engine = _newton_finish(system, tracers, potentials, theta, float(frac), tolerance,
+                                                    method, coulomb_tolerance, regularisation, max_outer)
+                    coul.evaluations += nr.nfev
+                    theta, residual, ok, crit = eq.theta, nr.residual, nr.success, nr.status
+                    crit = "torque residual (split, then Newton-CG)" if ok else f"newton: {nr.status}"
+                    outer += nr.nit
+                    nit += nr.nit
+                    newton_info.update(nit=nr.nit, cg_iterations=nr.cg_iterations, nfev=nr.nfev,
+                                       percentiles=nr.percentiles, noise_floor=nr.noise_floor, status=nr.status,
+                                       seconds=nr.seconds, message=nr.message)
+                    coul.last = cast(dict[str, FloatArray], {"positions": tracers.positions(eq.nodes),
+                                 "charges": np.asarray(tracers.charges) * float(frac),
+                                 "potential": nr.evaluation.potential, "field": nr.evaluation.field,
+                                 "method": engine})
             else:
                 cr = _staggered(  # type: ignore[no-untyped-call]
                     system, coul, theta, grav, tolerance, max_iterations, max_outer, relaxation, force_tolerance,
@@ -480,7 +516,30 @@ def solve_charged(
     return ChargedResult(success=success, message=message, status=criterion, nit=nit,
                          coulomb_evaluations=coul.evaluations, coulomb_seconds=coul.seconds, residual=residual,
                          force_change=force_change, equilibrium=eq, steps=step_log, energy_history=energies,
-                         minimisations=[list(h) for h in histories], fields=dict(coul.last))
+                         minimisations=[list(h) for h in histories], fields=dict(coul.last), newton=newton_info)
+
+
+#: ``newton`` coupling: split outer iterations before the Newton-CG takes over
+NEWTON_SPLIT_OUTER = 6
+
+
+def _newton_finish(system: RodSystem, tracers: Any, potentials: Sequence[NodePotential], theta: FloatArray,
+                   scale: float, tolerance: float, method: str, coulomb_tolerance: float,
+                   regularisation: float | None, max_outer: int) -> tuple[EquilibriumResult, Any, str]:
+    """The coupled Newton-CG (`hairfield.charged.newton`) from theta: as an `EquilibriumResult`, itself, its engine."""
+    from hairfield.charged.newton import CoupledEnergy, solve_newton
+
+    engine = "direct" if method == "direct" else "auto"
+    energy = CoupledEnergy(system, tracers, potentials, scale=scale, tolerance=coulomb_tolerance,
+                           regularisation=regularisation, method=engine)
+    nr = solve_newton(energy, theta, tolerance=tolerance, max_iterations=max(max_outer, 20))
+    ev = nr.evaluation
+    _, frames = system.positions(ev.theta)
+    eq = EquilibriumResult(success=nr.success, message=nr.message, nit=nr.nit, nfev=nr.nfev, residual=nr.residual,
+                           energy=ev.separable_energy, theta=ev.theta, nodes=ev.nodes, frames=frames,
+                           fiber_residual=ev.fiber_residual, seconds=nr.seconds, method="newton",
+                           status="converged" if nr.success else "tolerance")
+    return eq, nr, energy.method
 
 
 def _staggered(system, coul, theta, grav, tolerance, max_iterations, max_outer, relaxation,  # type: ignore[no-untyped-def]

@@ -96,6 +96,10 @@ BLOCK_REFRESH = 4
 NODE_STEP = 1e-7
 #: the largest per-fiber weight of the trust region's norm (`_fiber_weights`)
 WEIGHT_MAX = 1e6
+#: below this share of the energies' size a predicted change is compared with the gradient's trapezoid
+ENERGY_ROUNDING = 1e-10
+#: fibers whose blocks are inverted together
+INVERT_CHUNK = 256
 #: block eigenvalues are floored at this share of the block's largest |lambda|
 BLOCK_FLOOR = 1e-8
 
@@ -238,6 +242,19 @@ class CoupledEnergy:
         work = 0.5 * float(np.vdot(a.coulomb_node_forces + b.coulomb_node_forces, b.nodes - a.nodes))
         return b.separable_energy - a.separable_energy - work
 
+    @staticmethod
+    def model_change(a: Evaluation, b: Evaluation, predicted: float) -> float:
+        """The energy change to compare with a predicted one: `change`, or near a minimum the trapezoid.
+
+        When the predicted change is within `ENERGY_ROUNDING` of the energies' size, their
+        difference is rounding; the trapezoidal rule on the whole gradient,
+        1/2 (g_a + g_b) . (theta_b - theta_a), has no such cancellation (exact to O(|s|^3)).
+        """
+        size = abs(a.separable_energy) + abs(b.separable_energy)
+        if abs(predicted) > ENERGY_ROUNDING * size:
+            return CoupledEnergy.change(a, b)
+        return 0.5 * float(np.vdot(a.grad + b.grad, b.theta - a.theta))
+
     def gradient(self, theta: FloatArray, *, rebuild: bool = False) -> Evaluation:
         """The total gradient at theta (J, 3); `rebuild` builds a new tree first."""
         system = self.system
@@ -334,27 +351,31 @@ class BlockPreconditioner:
             self._invert(blocks, nf)
 
     def _invert(self, blocks: FloatArray, nf: int) -> None:
-        definite = np.ones(nf, dtype=bool)
-        try:
-            np.linalg.cholesky(blocks)  # all at once; block by block only when one fails
-        except np.linalg.LinAlgError:
-            for f in range(nf):
-                try:
-                    np.linalg.cholesky(blocks[f])
-                except np.linalg.LinAlgError:
-                    definite[f] = False
-        self.inverse = np.empty_like(blocks)
-        if definite.any():
-            self.inverse[definite] = np.linalg.inv(blocks[definite])
+        """Invert the blocks in place, `INVERT_CHUNK` fibers at a time (peak memory: the blocks once)."""
         self.negative = 0
-        indefinite = np.flatnonzero(~definite)
-        if indefinite.size:
-            w, vecs = np.linalg.eigh(blocks[indefinite])
-            self.negative = int((w < 0).sum())
-            aw = np.abs(w)
-            aw = np.maximum(aw, BLOCK_FLOOR * aw.max(axis=1, keepdims=True))
-            self.inverse[indefinite] = np.matmul(vecs / aw[:, None, :], vecs.transpose(0, 2, 1))
-        self.indefinite = int(indefinite.size)
+        self.indefinite = 0
+        for a in range(0, nf, INVERT_CHUNK):
+            chunk = blocks[a : a + INVERT_CHUNK]
+            definite = np.ones(len(chunk), dtype=bool)
+            try:
+                np.linalg.cholesky(chunk)  # all at once; block by block only when one fails
+            except np.linalg.LinAlgError:
+                for f in range(len(chunk)):
+                    try:
+                        np.linalg.cholesky(chunk[f])
+                    except np.linalg.LinAlgError:
+                        definite[f] = False
+            indefinite = np.flatnonzero(~definite)
+            if indefinite.size:
+                w, vecs = np.linalg.eigh(chunk[indefinite])
+                self.negative += int((w < 0).sum())
+                aw = np.abs(w)
+                aw = np.maximum(aw, BLOCK_FLOOR * aw.max(axis=1, keepdims=True))
+                chunk[indefinite] = np.matmul(vecs / aw[:, None, :], vecs.transpose(0, 2, 1))
+            if definite.any():
+                chunk[definite] = np.linalg.inv(chunk[definite])
+            self.indefinite += int(indefinite.size)
+        self.inverse = blocks
 
     def apply(self, r: FloatArray, weights: FloatArray | None = None) -> FloatArray:
         """(W P)^-1 r for r (J, 3), W = diag(weights) (F,) by fiber (default 1)."""
@@ -631,7 +652,7 @@ def solve_newton(energy: CoupledEnergy, theta0: FloatArray, *, tolerance: float 
                       delta, eta)
         cg_total += cg.iterations
         trial = energy.gradient(theta + cg.step)
-        actual = energy.change(ev, trial)
+        actual = energy.model_change(ev, trial, cg.predicted)
         ratio = actual / cg.predicted if cg.predicted < 0 else -math.inf
         accepted = bool(np.all(np.isfinite(trial.grad)) and ratio >= RATIO_ACCEPT)
         weights = _fiber_weights(energy.system, weights, ev, trial, cg)

@@ -145,6 +145,9 @@ def test_newton_reaches_the_monolithic_minimum_of_a_strongly_charged_tress():
     assert set(r.percentiles) == {"p50", "p99", "p100"} and r.percentiles["p100"] == r.residual
     np.testing.assert_allclose(r.evaluation.nodes, ref.equilibrium.nodes, atol=1e-6)
     assert r.nit <= 40
+    # its state is the exact minimum's: polishing the worst fibers with exact forces moves no tip
+    assert r.polish is not None and len(r.polish.fibers) == 8
+    assert r.polish.largest_tip_move < 1e-7
     # the residual it reports is the total gradient's, recomputed independently
     again = CoupledEnergy(s, tm, method="direct").gradient(r.theta)
     assert again.residual == pytest.approx(r.residual, rel=1e-6)
@@ -189,3 +192,14 @@ def test_newton_coupling_of_solve_charged_reaches_the_monolithic_minimum_and_rep
     assert r.status == "torque residual (split, then Newton-CG)"
     # the field handed to the output stage is the one at the final nodes
     np.testing.assert_allclose(r.fields["positions"], tm.positions(r.equilibrium.nodes))
+
+
+def test_polish_of_an_unconverged_state_moves_the_tips():
+    s, tm = _fibers(8, 30, multiple=30.0)
+    en = CoupledEnergy(s, tm, method="direct")
+    r = solve_newton(en, s.rest_theta, tolerance=1e-9, max_iterations=1, polish=3)
+    assert not r.success and r.status == "max_iterations"
+    assert len(r.polish.fibers) == 3
+    # the worst fibers first, their residual before the polish measured with the exact field
+    np.testing.assert_allclose(r.polish.residual_before[0], r.evaluation.fiber_residual.max(), rtol=1e-6)
+    assert r.polish.largest_tip_move > 1e-4  # hanging straight, 30x the charge: far from the spread minimum

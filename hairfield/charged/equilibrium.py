@@ -151,7 +151,8 @@ class ChargedResult:
     newton : dict
         ``newton`` coupling: the Newton-CG's ``nit``, ``cg_iterations``, ``nfev``,
         ``percentiles`` (p50, p99, p100 of the fiber residuals), ``noise_floor``,
-        ``status``, ``seconds``, ``split_outer`` (empty for the other couplings).
+        ``status``, ``seconds``, ``split_outer``, ``polish_tip_move`` (m: the largest tip
+        move of an exact-force polish of the 20 worst fibers) (empty for the other couplings).
     """
 
     success: bool
@@ -475,7 +476,8 @@ def solve_charged(
                     nit += nr.nit
                     newton_info.update(nit=nr.nit, cg_iterations=nr.cg_iterations, nfev=nr.nfev,
                                        percentiles=nr.percentiles, noise_floor=nr.noise_floor, status=nr.status,
-                                       seconds=nr.seconds, message=nr.message)
+                                       seconds=nr.seconds, message=nr.message,
+                                       polish_tip_move=None if nr.polish is None else nr.polish.largest_tip_move)
                     coul.last = cast(dict[str, FloatArray], {"positions": tracers.positions(eq.nodes),
                                  "charges": np.asarray(tracers.charges) * float(frac),
                                  "potential": nr.evaluation.potential, "field": nr.evaluation.field,

@@ -50,6 +50,7 @@ import functools
 import logging
 import math
 import time
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -61,6 +62,7 @@ from threadpoolctl import threadpool_limits
 from hairfield.constants import K_COULOMB
 from hairfield.coulomb.engine import DEFAULT_REGULARISATION, close_pair_correction, evaluate
 from hairfield.coulomb.treecode import FixedTree
+from hairfield.errors import ConvergenceWarning
 from hairfield.loads.protocol import NodePotential
 from hairfield.rod.statics import fiber_residual, reference_torque
 from hairfield.rod.system import RodSystem
@@ -98,6 +100,9 @@ NODE_STEP = 1e-7
 WEIGHT_MAX = 1e6
 #: below this share of the energies' size a predicted change is compared with the gradient's trapezoid
 ENERGY_ROUNDING = 1e-10
+#: the polish at the end (`polish_worst`): this many fibers, to this residual
+POLISH_FIBERS = 20
+POLISH_TOLERANCE = 1e-9
 #: fibers whose blocks are inverted together
 INVERT_CHUNK = 256
 #: block eigenvalues are floored at this share of the block's largest |lambda|
@@ -175,7 +180,8 @@ class CoupledEnergy:
         self.system = system
         self.tracers = tracers
         self.potentials = list(potentials)
-        self.charges = np.asarray(tracers.charges, dtype=np.float64) * float(scale)
+        self.scale = float(scale)
+        self.charges = np.asarray(tracers.charges, dtype=np.float64) * self.scale
         self.tolerance = float(tolerance)
         self.regularisation = DEFAULT_REGULARISATION if regularisation is None else float(regularisation)
         self.method = ("direct" if len(self.charges) <= DIRECT_MAX else "tree") if method == "auto" else method
@@ -528,6 +534,8 @@ class NewtonResult:
         Largest change of a fiber residual when the tree's root box moves (NaN: direct sum, no noise).
     history : list of dict
         Per Newton step: residual, median, CG iterations, stop, ratio, radius, accepted, seconds.
+    polish : Polish or None
+        The exact-force polish of the worst fibers at the end (`polish_worst`), when asked for.
     """
 
     success: bool
@@ -543,6 +551,7 @@ class NewtonResult:
     noise_floor: float
     seconds: float
     history: list[dict[str, Any]] = field(default_factory=list)
+    polish: Polish | None = None
 
 
 def percentiles(fr: FloatArray) -> dict[str, float]:
@@ -573,8 +582,77 @@ def noise_floor(energy: CoupledEnergy, ev: Evaluation) -> float:
     return float(np.abs(fiber_residual(system, g, ev.t_ref) - ev.fiber_residual).max())
 
 
+@dataclass(frozen=True)
+class Polish:
+    """An exact-force polish of the worst fibers, each alone with the rest held (`polish_worst`).
+
+    Attributes
+    ----------
+    fibers : (K,) int64
+        The fibers polished (the K largest residuals).
+    tip_moves : (K,) float64
+        How far each one's tip moved, m.
+    largest_tip_move : float
+        m.
+    residual_before : (K,) float64
+        Their residuals with the exact (direct-sum) field before the polish.
+    seconds : float
+    """
+
+    fibers: NDArray[np.int64]
+    tip_moves: FloatArray
+    largest_tip_move: float
+    residual_before: FloatArray
+    seconds: float
+
+
+def polish_worst(energy: CoupledEnergy, ev: Evaluation, count: int = POLISH_FIBERS,
+                 tolerance: float = POLISH_TOLERANCE) -> Polish:
+    """Re-solve the `count` worst fibers of `ev` one at a time with exact forces, the rest held.
+
+    Each fiber's own Coulomb energy is exact (float64 direct sum over its tracers), the
+    field of all other tracers at its tracers is the float64 direct sum at the state
+    (frozen as dead loads: the rest are held), and rod, gravity and the potentials are
+    those of the solve. How far its tip moves says how far the state the solver
+    returned is from the exact minimum (issue 20: at most 0.1 mm).
+    """
+    from hairfield.coulomb.potential import CoulombPotential
+    from hairfield.rod.statics import solve_subset
+
+    t0 = time.perf_counter()
+    system, tm = energy.system, energy.tracers
+    count = min(int(count), system.n_fibers)
+    worst = np.argsort(ev.fiber_residual)[::-1][:count].astype(np.int64)
+    pos = tm.positions(ev.nodes)
+    q = energy.charges
+    moves = np.zeros(count)
+    before = np.zeros(count)
+    for k, f in enumerate(worst):
+        part = system.subset(np.array([f], dtype=np.int64))
+        js, ns = part.joints, part.nodes
+        sub_map, tr = tm.subset(np.array([f], dtype=np.int64), np.arange(system.n_nodes)[ns])
+        others = np.ones(len(q), dtype=bool)
+        others[tr] = False
+        e_ext = evaluate(pos[others], q[others], pos[tr], method="direct", regularisation=energy.regularisation)[1]
+        f_ext = np.asarray(sub_map.to_nodes(q[tr][:, None] * e_ext))
+        own = CoulombPotential(sub_map, scale=energy.scale, method="direct", regularisation=energy.regularisation)
+        sub_nodes = ev.nodes[ns]
+        forces = part.system.gravity_forces() + f_ext - own(sub_nodes)[1]
+        for p in energy.potentials:
+            forces = forces - p.restrict(ns)(sub_nodes)[1]
+        g = part.system.energy_gradient(ev.theta[js], forces).grad
+        before[k] = float(fiber_residual(part.system, g, reference_torque(part.system, forces)).max())
+        with warnings.catch_warnings():  # a measurement: a polish that ends on its line search still says how far
+            warnings.simplefilter("ignore", ConvergenceWarning)
+            r = solve_subset(part, theta0=ev.theta[js], external_forces=f_ext, potentials=energy.potentials,
+                             own_potentials=[own], tolerance=tolerance, max_iterations=2000, solver="equilibrium")
+        moves[k] = float(np.linalg.norm(r.nodes[-1] - sub_nodes[-1]))
+    return Polish(fibers=worst, tip_moves=moves, largest_tip_move=float(moves.max()) if count else 0.0,
+                  residual_before=before, seconds=time.perf_counter() - t0)
+
+
 def solve_newton(energy: CoupledEnergy, theta0: FloatArray, *, tolerance: float = 1e-7, max_iterations: int = 100,
-                 radius: float | None = None, check_noise: bool = True,
+                 radius: float | None = None, check_noise: bool = True, polish: int = POLISH_FIBERS,
                  progress: Callable[[int, int], None] | None = None) -> NewtonResult:
     """Minimise the total energy from theta0 (J, 3) by trust-region Newton-CG (module docstring).
 
@@ -592,6 +670,10 @@ def solve_newton(energy: CoupledEnergy, theta0: FloatArray, *, tolerance: float 
         preconditioned gradient's norm, i.e. about one Newton step of the blocks).
     check_noise : bool
         Measure the noise floor at the end (one more field evaluation).
+    polish : int
+        Polish this many of the worst fibers with exact forces at the end and report
+        their largest tip move (`polish_worst`; 0: none). The state returned is the
+        solver's, not the polished one.
     progress : callable, optional
         ``progress(step, max_iterations)`` after every Newton step.
     """
@@ -691,6 +773,10 @@ def solve_newton(energy: CoupledEnergy, theta0: FloatArray, *, tolerance: float 
         success = False
         status = "below noise floor"
     pct = percentiles(ev.fiber_residual)
+    pol = polish_worst(energy, ev, polish) if polish > 0 and np.all(np.isfinite(ev.nodes)) else None
+    if pol is not None:
+        log.info("newton: exact-force polish of the %d worst fibers moves a tip by at most %.3g mm (%.1f s)",
+                 len(pol.fibers), 1e3 * pol.largest_tip_move, pol.seconds)
     if success:
         message = f"converged: largest fiber residual {ev.residual:.2e} <= {tolerance:.1e} after {nit} Newton steps"
     elif status == "below noise floor":
@@ -703,7 +789,8 @@ def solve_newton(energy: CoupledEnergy, theta0: FloatArray, *, tolerance: float 
                         f"{energy.tolerance:g} (tighten [coulomb] tolerance)")
     return NewtonResult(success=success, status=status, message=message, nit=nit, nfev=energy.evaluations,
                         cg_iterations=cg_total, theta=ev.theta, evaluation=ev, residual=ev.residual,
-                        percentiles=pct, noise_floor=floor, seconds=time.perf_counter() - t_start, history=history)
+                        percentiles=pct, noise_floor=floor, seconds=time.perf_counter() - t_start, history=history,
+                        polish=pol)
 
 
 __all__ = ["BlockPreconditioner", "CGStep", "CoupledEnergy", "Evaluation", "NewtonResult", "noise_floor",

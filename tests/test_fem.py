@@ -244,7 +244,7 @@ def test_grounded_sphere_beside_a_fiber_matches_kelvin(kelvin_mesh) -> None:  # 
     # measured 2.3e-2 behind the sphere before issue 21 (first-order Robin condition,
     # flat facets), 2.8e-3 with order 2 (point sources, the probe's cell); now 3.7e-4
     # (split phi = phi_0 + psi, ball recovery)
-    assert mag < 1e-3 and vec < 1e-3  # measured 3.7e-4 / 3.9e-4
+    assert mag < 1e-3 and vec < 1e-3  # measured 3.7-4.0e-4 / 3.9-4.1e-4
     assert s.head_charge == pytest.approx(qh, rel=1e-3)  # measured -4.5e-3 before, 4e-5 now
 
 
@@ -253,7 +253,7 @@ def test_sphere_at_a_potential_beside_a_fiber_matches_kelvin(kelvin_mesh) -> Non
     s = solve(m, FIBER, FIBER_Q, degree=2, head="potential", head_potential=1000.0)
     ee, qh, _ = kelvin(probes, potential=1000.0)
     mag, vec = rel_pointwise(s.evaluate(probes)[1], ee)
-    assert mag < 1e-3 and vec < 1e-3  # measured 8.7e-3 before issue 21, 1.7e-3 in the cell, 1.7e-4 now
+    assert mag < 1e-3 and vec < 1e-3  # measured 8.7e-3 before issue 21, 1.7e-3 in the cell, 1.5-1.7e-4 now
     assert s.head_charge == pytest.approx(qh, rel=1e-3)  # measured -5.1e-3 before, 4e-5 now
 
 
@@ -262,7 +262,7 @@ def test_floating_sphere_beside_a_fiber_matches_kelvin(kelvin_mesh) -> None:  # 
     s = solve(m, FIBER, FIBER_Q, degree=2, head="floating", head_charge=0.0)
     ee, _, vh = kelvin(probes, charge=0.0)
     mag, vec = rel_pointwise(s.evaluate(probes)[1], ee)
-    assert mag < 1e-3 and vec < 1e-3  # measured 7.0e-3 before issue 21, 3.7e-3 in the cell, 3.9e-4 now
+    assert mag < 1e-3 and vec < 1e-3  # measured 7.0e-3 before issue 21, 3.7e-3 in the cell, 3.9-4.5e-4 now
     assert s.head_potential == pytest.approx(vh, rel=1e-3)  # measured -2.6e-4 unsplit, 1e-6 now
 
 

@@ -840,3 +840,23 @@ def test_pipeline_correct_equilibrium_on_a_grounded_head(tmp_path: Path, monkeyp
     c = r.summary["fem"]["equilibrium_correction"]
     assert c["rounds"] == 2 and c["head_charge"] > 0
     assert 0 < c["node_shift"][1] < c["node_shift"][0]
+
+
+def test_fem_command_places_from_surface_probes_at_the_equilibrium(tmp_path: Path,
+                                                                  monkeypatch: pytest.MonkeyPatch) -> None:
+    # `hairfield fem` used the probe's position before it was placed: [0, 0, 0] for from_surface
+    from hairfield.pipeline.runner import run, run_scene
+    from hairfield.scene import load_scene
+
+    monkeypatch.setenv("HAIRFIELD_CACHE", str(tmp_path / "cache"))
+    text = _fem_scene(tmp_path).read_text(encoding="utf-8").replace(
+        'position = ["0 cm", "8 cm", "-5 cm"]', 'from_surface = "6 cm"\nalong = [0, 1, 0]')
+    path = tmp_path / "from_surface.toml"
+    path.write_text(text, encoding="utf-8")
+    sc = load_scene(path)
+    out = run_scene(sc)
+    pr = out["probes"]["side"]
+    ref = run(sc).summary["probes"]["side"]
+    np.testing.assert_allclose(pr["position"], ref["position"], atol=1e-12)
+    assert np.linalg.norm(pr["position"]) > 0.03
+    assert pr["fem_vs_coulomb"]["field"] < 1e-2 and pr["fem_vs_coulomb"]["potential"] < 1e-2

@@ -659,6 +659,9 @@ def run_scene(scene: Any, out: Path | None = None, *, comm: Any = None) -> dict[
         check_output_folder(fem_out)  # before any work
     base = run(sc.replace(fem=None))
     pos, q = tracers_of(sc, base.nodes)
+    # probes placed relative to the hair (from_surface) are placed at its equilibrium, as `run` does
+    flat = base.nodes.reshape(-1, 3)
+    sc = sc.replace(probes=resolve_probes(sc.probes, flat[np.all(np.isfinite(flat), axis=1)]))
     probes = {pr.name: np.asarray(pr.position, dtype=np.float64) for pr in sc.probes}
     with _staged_on_rank0(fem_out, comm) as tmp:
         res = run_stage(sc, pos, q, probes, out=tmp, comm=comm)

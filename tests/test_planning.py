@@ -128,3 +128,23 @@ def test_coincident_tracers_under_bare_coulomb_are_refused_up_front(warm):
     # the same fibers with a regularisation, or bare 1/r at ordinary spacing, are planned
     assert plan(_charged(2, ["1e-12 m", "1e-12 m"], "50 um")).stage("coulomb").runs
     assert plan(_charged(12, ["5 mm", "2.5 mm"], 0)).stage("coulomb").runs
+
+
+def test_newton_coupling_counts_its_hessian_blocks_and_the_charged_half_scalp_is_refused_before_work():
+    from hairfield.scene import builtin_scene_path, load_scene
+
+    sc = load_scene(builtin_scene_path("half_scalp_charged"))
+    assert sc.charged and sc.solver.coupling == "newton" and sc.hair.count == 65_000
+    with pytest.raises(SceneError, match="solver.coupling") as e:
+        plan(sc, max_memory=24e9)
+    assert "GB" in str(e.value) and "equilibrium" in str(e.value)
+    p = plan(sc, max_memory=1e12)
+    blocks = 8 * 65_000 * 300**2  # (3 n)^2 float64 per fiber
+    assert p.stage("equilibrium").memory >= blocks
+    # the same scene with the split coupling holds no blocks
+    import tomllib
+
+    raw = tomllib.loads(builtin_scene_path("half_scalp_charged").read_text(encoding="utf-8"))
+    raw["solver"]["coupling"] = "split"
+    split = plan(load_scene(raw), max_memory=1e12)
+    assert split.stage("equilibrium").memory < p.stage("equilibrium").memory - 0.9 * blocks

@@ -534,7 +534,7 @@ def _newton_finish(system: RodSystem, tracers: Any, potentials: Sequence[NodePot
     engine = "direct" if method == "direct" else "auto"
     energy = CoupledEnergy(system, tracers, potentials, scale=scale, tolerance=coulomb_tolerance,
                            regularisation=regularisation, method=engine)
-    nr = solve_newton(energy, theta, tolerance=tolerance, max_iterations=max(max_outer, 20))
+    nr = solve_newton(energy, theta, tolerance=tolerance, max_iterations=max_outer)
     ev = nr.evaluation
     _, frames = system.positions(ev.theta)
     eq = EquilibriumResult(success=nr.success, message=nr.message, nit=nr.nit, nfev=nr.nfev, residual=nr.residual,

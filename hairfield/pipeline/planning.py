@@ -35,7 +35,7 @@ GRID_BYTES_PER_POINT = 56
 FEM_BYTES_PER_CELL = 4000
 #: the scene keys that set each stage's size, named when a scene is refused for memory
 MEMORY_KEYS = {
-    "equilibrium": "hair.count, hair.segments or hair.node_spacing (or the groom file)",
+    "equilibrium": "hair.count, hair.segments or hair.node_spacing (or the groom file); solver.coupling",
     "head": "head.sdf_resolution",
     "coulomb": "hair.count, charge.tracer_density",
     "field map": "output.grid.resolution",
@@ -167,8 +167,13 @@ def _with_memory(stages: list[Stage], sc: Scene, sizes: dict[str, int]) -> list[
     import dataclasses
     import re
 
+    blocks = 0
+    if sc.charged and sc.solver.coupling == "newton":
+        # the Newton-CG's per-fiber Hessian blocks, (3 n)^2 float64 a fiber (hairfield.charged.newton)
+        blocks = 8 * sizes["fibers"] * (3 * sizes["segments per fiber"]) ** 2
+        sizes["Newton block entries"] = blocks // 8
     mem = {
-        "equilibrium": ROD_BYTES_PER_NODE * sizes["nodes"],
+        "equilibrium": ROD_BYTES_PER_NODE * sizes["nodes"] + blocks,
         "head": SDF_BYTES_PER_POINT * sizes.get("distance grid points", 0),
         "coulomb": COULOMB_BYTES_PER_TRACER * sizes.get("tracers", 0),
         "field map": GRID_BYTES_PER_POINT * sizes.get("grid points", 0),

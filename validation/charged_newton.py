@@ -1,0 +1,131 @@
+"""The coupled Newton-CG on the charged half scalp's stand-in (issue 20): does it converge, how fast, how exactly.
+
+Runs `hairfield.charged.equilibrium.solve_charged` with ``coupling = "newton"`` (the split
+coupling for at most 6 outer iterations, then the trust-region Newton-CG of
+`hairfield.charged.newton` on one fixed FMM tree) on the scene of
+`validation/charged_spectrum.py`: a half scalp at 4x the paper's charge, the scalp
+charged, our FMM at 1e-3, from the uncharged equilibrium. Reports the split's and the
+Newton's share, the residual percentiles, the noise floor measured at the end (the
+same state on a tree with another root box), the largest tip move of an exact-force
+polish of the 20 worst fibers, the Coulomb evaluations and the time; the figure shows
+the largest and median fiber residual after every Newton step.
+
+Usage: python validation/charged_newton.py [--resolution tiny|coarse|medium|full] [--newton N]
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import time
+import warnings
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import md_table, output_dir  # noqa: E402
+from charged_spectrum import COULOMB_TOLERANCE, RESOLUTIONS, _setup  # noqa: E402
+
+import hairfield.charged.equilibrium as ce  # noqa: E402
+from hairfield.charged.equilibrium import solve_charged  # noqa: E402
+
+#: the stand-in's goal (issue 20): largest fiber residual
+TOLERANCE = 1e-6
+log = logging.getLogger("charged_newton")
+
+
+def run(resolution: str = "coarse", newton: int | None = None) -> dict[str, Any]:
+    """One solve at `resolution` (`charged_spectrum.RESOLUTIONS`); `newton` caps the Newton steps."""
+    nf, segments, multiple, _, _ = RESOLUTIONS[resolution]
+    t = time.perf_counter()
+    s = _setup(nf, segments, multiple)
+    t_setup = time.perf_counter() - t
+    sc = s["scene"]
+    steps: list[dict[str, Any]] = []
+
+    class Record(logging.Handler):
+        def emit(self, record: logging.LogRecord) -> None:
+            if record.name == "hairfield.charged.newton" and record.msg.startswith("newton %d:"):
+                steps.append({"step": record.args[0], "residual": record.args[1], "median": record.args[2]})
+
+    handler = Record()
+    logging.getLogger("hairfield.charged.newton").addHandler(handler)
+    t = time.perf_counter()
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            cr = solve_charged(s["system"], s["tracers"], coupling="newton", tolerance=TOLERANCE,
+                               max_outer=newton or 50, method=sc.coulomb.method,
+                               coulomb_tolerance=COULOMB_TOLERANCE, regularisation=sc.coulomb.regularisation,
+                               potentials=s["potentials"], max_iterations=sc.solver.max_iterations)
+    finally:
+        logging.getLogger("hairfield.charged.newton").removeHandler(handler)
+    seconds = time.perf_counter() - t
+    nw = cr.newton
+    return {"resolution": resolution, "fibers": nf, "segments": segments, "multiple": multiple,
+            "tracers": len(s["tracers"].charges), "success": cr.success, "status": cr.status,
+            "residual": cr.residual, "split_outer": nw.get("split_outer"), "split_residual": nw.get("split_residual"),
+            "newton_steps": nw.get("nit", 0), "cg_iterations": nw.get("cg_iterations", 0),
+            "percentiles": nw.get("percentiles"), "noise_floor": nw.get("noise_floor"),
+            "polish_tip_move": nw.get("polish_tip_move"), "coulomb_evaluations": cr.coulomb_evaluations,
+            "newton_seconds": nw.get("seconds"), "seconds": seconds, "setup_seconds": t_setup, "history": steps,
+            "newton_cap": newton or 50, "split_cap": ce.NEWTON_SPLIT_OUTER}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--resolution", choices=list(RESOLUTIONS), default="coarse")
+    ap.add_argument("--newton", type=int, default=None, help="Newton steps at most (default 50)")
+    a = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    for name in ("numba", "hairfield.rod.statics"):
+        logging.getLogger(name).setLevel(logging.WARNING)
+    r = run(a.resolution, a.newton)
+    d = output_dir("charged_newton")
+    pct = r["percentiles"] or {}
+    cols = ["size", "tracers", "split outer (residual)", "Newton steps (CG)", "largest residual", "p50 / p99",
+            "noise floor", "polish tip move (mm)", "Coulomb evaluations", "converged", "time (s)"]
+    row = [f"{r['fibers']:,} x {r['segments']}", r["tracers"], f"{r['split_outer']} ({r['split_residual']:.2e})",
+           f"{r['newton_steps']} ({r['cg_iterations']})", f"{r['residual']:.2e}",
+           f"{pct.get('p50', float('nan')):.1e} / {pct.get('p99', float('nan')):.1e}",
+           "-" if r["noise_floor"] is None else f"{r['noise_floor']:.1e}",
+           "-" if r["polish_tip_move"] is None else f"{1e3 * r['polish_tip_move']:.2g}",
+           r["coulomb_evaluations"], "yes" if r["success"] else f"no ({r['status']})", f"{r['seconds']:.0f}"]
+    lines = [f"# Newton-CG on the charged half scalp ({r['fibers']:,} x {r['segments']} at {r['multiple']:g}x the "
+             f"paper's charge, {r['resolution']})", "",
+             f"Command: `python validation/charged_newton.py --resolution {r['resolution']}"
+             + (f" --newton {a.newton}" if a.newton else "") + f"`. Goal: largest fiber residual <= {TOLERANCE:g} "
+             f"(FMM {COULOMB_TOLERANCE:g}); split for at most {r['split_cap']} outer iterations, then Newton-CG "
+             f"(at most {r['newton_cap']} steps). Setup (head, scalp, uncharged start) {r['setup_seconds']:.0f} s, "
+             "not in the time below.", "", md_table(cols, [row])]
+    (d / f"report_{r['resolution']}.md").write_text("\n".join(lines) + "\n")
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    h = r["history"]
+    fig, ax = plt.subplots(figsize=(6, 3.2))
+    if h:
+        k = [x["step"] for x in h]
+        ax.semilogy(k, [x["residual"] for x in h], "o-", ms=3, label="largest fiber residual")
+        ax.semilogy(k, [x["median"] for x in h], "s-", ms=3, label="median")
+    ax.axhline(TOLERANCE, color="0.5", ls="--", lw=0.8, label="goal")
+    if r["noise_floor"]:
+        ax.axhline(r["noise_floor"], color="C3", ls=":", lw=0.8, label="noise floor at the end")
+    ax.set_xlabel("Newton step (after the split)")
+    ax.set_ylabel("relative torque residual")
+    ax.set_title(f"{r['fibers']:,} x {r['segments']} at {r['multiple']:g}x: "
+                 + ("converged" if r["success"] else "not converged"))
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(d / f"newton_{r['resolution']}.png", dpi=120)
+    print("\n".join(lines))
+    return 0 if r["success"] else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -23,8 +23,6 @@ import warnings
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import md_table, output_dir  # noqa: E402
 from charged_spectrum import COULOMB_TOLERANCE, RESOLUTIONS, _setup  # noqa: E402

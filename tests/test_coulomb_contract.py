@@ -60,3 +60,38 @@ def test_every_engine_keeps_the_pointwise_contract_at_the_sources(method):
     x, q, _ = clustered(2, n=2500)
     _, e = evaluate(x, q, method=method, tolerance=tolerance, regularisation=0.0)
     assert pointwise_error(e, reference_field(x, q, x, exclude_self=True)) <= tolerance
+
+
+@pytest.fixture(scope="module")
+def hair_layer():
+    """512 fibers of 40 segments lying over the parametric head, uncharged: (tracers (M, 3), charges, a, reference)."""
+    from hairfield.charged.equilibrium import uncharged_start
+    from hairfield.charged.tracers import tracer_map_for_system
+    from hairfield.head.model import from_scene as head_from_scene
+    from hairfield.pipeline.head_stage import head_potentials
+    from hairfield.pipeline.layouts import system_for_scene
+    from hairfield.rod.material import from_scene as material_from_scene
+    from hairfield.scene import load_scene
+
+    sc = load_scene({
+        "hair": {"layout": "scalp", "region": "half", "count": 512, "length": "30 cm", "segments": 40,
+                 "comb_direction": [0, -1, -1], "comb_angle": "60 deg", "seed": 0},
+        "head": {"shape": "parametric", "sdf_resolution": 128, "contact_layer": "5 mm"},
+        "charge": {"line_density": "-7.7e-4 statC/cm", "tracer_density": "330 /m"},
+    })
+    head = head_from_scene(sc.head)
+    _, system = system_for_scene(sc, material_from_scene(sc.environment.humidity, sc.material), head=head)
+    tm = tracer_map_for_system(system, line_density=sc.charge.line_density, tracer_density=sc.charge.tracer_density)
+    eq = uncharged_start(system, head_potentials(sc, system, head), tolerance=1e-7, max_iterations=2000)
+    x = tm.positions(eq.nodes)
+    q = np.asarray(tm.charges)
+    a = sc.coulomb.regularisation
+    return x, q, a, evaluate(x, q, method="direct", regularisation=a)[1]  # float64: rounding ~1e-13
+
+
+@pytest.mark.parametrize("tolerance", [1e-3, 1e-4])
+def test_tree_keeps_the_pointwise_contract_on_a_half_scalps_hair_layer(hair_layer, tolerance):
+    # the cloud the calibration sets missed (50,688 tracers): a margin of 2 gave 1.5x and 2.5x the tolerance
+    x, q, a, ref = hair_layer
+    _, e = evaluate(x, q, method="tree", tolerance=tolerance, regularisation=a)
+    assert pointwise_error(e, ref) <= tolerance

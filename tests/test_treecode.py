@@ -112,9 +112,9 @@ def test_expansion_choice_follows_the_calibration():
         e = treecode._calibrated_error(p, theta)
         assert e <= tol / treecode.CALIBRATION_MARGIN and e < last
         last = e
-    # the 1e-3 choice on the calibration grid is a measured point, not an extrapolation
+    # the 1e-3 choice lies inside the calibrated range of theta: interpolated, not extrapolated
     p, theta = treecode.expansion_for_tolerance(1e-3)
-    assert theta in treecode.CALIBRATION_THETAS
+    assert treecode.CALIBRATION_THETAS[0] <= theta <= treecode.CALIBRATION_THETAS[-1] and p in treecode.CALIBRATION
 
 
 @pytest.mark.parametrize("tolerance", [1e-2, 1e-3, 1e-4])

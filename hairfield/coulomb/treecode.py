@@ -865,8 +865,12 @@ CALIBRATION = {
     9: (1.5e-7, 3.2e-6, 4.7e-5, 2.1e-4, 1.1e-3),
     10: (4.6e-8, 1.2e-6, 3.0e-5, 1.3e-4, 7.7e-4),
 }
-#: the calibrated error must be this many times below the requested tolerance
-CALIBRATION_MARGIN = 2.0
+#: the calibrated error must be this many times below the requested tolerance. 3, not 2:
+#: on a half scalp's hair layer (fibers lying over a head, denser than any calibration set)
+#: a margin of 2 gave 1.53 and 2.52 times the tolerance at 1e-3 and 1e-4 (512 x 40 fibers,
+#: 50,688 tracers) and 1.44 and 1.96 times on a charged 1,024 x 50 state; 3 gives 0.43-0.48
+#: and 0.20-0.45 at 10-20 % more time (tests/test_coulomb_contract.py, issue 21 section 3)
+CALIBRATION_MARGIN = 3.0
 
 
 def _calibrated_error(p: int, theta: float) -> float:

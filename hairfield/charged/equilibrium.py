@@ -415,18 +415,38 @@ def solve_charged(
                 ok = eq.success
                 crit = "torque residual" if ok else _lbfgs_stop(eq, max_iterations)
                 outer = eq.nit
-            elif coupling in ("split", "auto"):
+            elif coupling in ("split", "auto", "newton"):
                 small = len(coul.charges) <= AUTO_DIRECT_FINISH_MAX
+                newton = coupling == "newton"  # the split only for the far phase, then the Newton-CG
                 cr = _split(  # type: ignore[no-untyped-call]
-                    system, coul, theta, grav, tolerance, max_iterations, max_outer, near_radius, potentials,
-                    histories, stall_exit=coupling == "auto",
-                    stall_limit=2 if small else SPLIT_STALL_LIMIT_LARGE, group_size=group_size,
+                    system, coul, theta, grav, tolerance, max_iterations,
+                    min(max_outer, NEWTON_SPLIT_OUTER) if newton else max_outer, near_radius, potentials,
+                    histories, stall_exit=coupling != "split",
+                    stall_limit=2 if small or newton else SPLIT_STALL_LIMIT_LARGE, group_size=group_size,
                     anderson=anderson, inner=inner, on_outer=tick)
                 eq, outer, residual, force_change, crit, ok = (cr.equilibrium, cr.nit, cr.residual, cr.force_change,
                                                                cr.status, cr.success)
                 theta = eq.theta
                 nit += outer
                 energies.extend(cr.energies)
+                if newton:
+                    newton_info = {"split_outer": outer, "split_residual": residual}
+                if newton and not ok and np.all(np.isfinite(theta)):
+                    eq, nr, engine = _newton_finish(system, tracers, potentials, theta, float(frac), tolerance,
+                                                    method, coulomb_tolerance, regularisation, max_outer)
+                    coul.evaluations += nr.nfev
+                    theta, residual, ok = eq.theta, nr.residual, nr.success
+                    crit = "torque residual (split, then Newton-CG)" if ok else f"newton: {nr.status}"
+                    outer += nr.nit
+                    nit += nr.nit
+                    newton_info.update(nit=nr.nit, cg_iterations=nr.cg_iterations, nfev=nr.nfev,
+                                       percentiles=nr.percentiles, noise_floor=nr.noise_floor, status=nr.status,
+                                       seconds=nr.seconds, message=nr.message,
+                                       polish_tip_move=None if nr.polish is None else nr.polish.largest_tip_move)
+                    coul.last = cast(dict[str, FloatArray], {"positions": tracers.positions(eq.nodes),
+                                 "charges": np.asarray(tracers.charges) * float(frac),
+                                 "potential": nr.evaluation.potential, "field": nr.evaluation.field,
+                                 "method": engine})
                 if (coupling == "auto" and not ok and not small and crit in ("stalled", "max_iterations")
                         and cr.close is not None):
                     fin_local = _local_finish(system, coul, eq, grav, potentials, tolerance, max_iterations, cr.close)
@@ -455,33 +475,6 @@ def solve_charged(
                     energies.append(eq.energy)
                     ok = eq.success
                     crit = "torque residual (split, then monolithic)" if ok else _lbfgs_stop(eq, max_iterations)
-            elif coupling == "newton":
-                cr = _split(  # type: ignore[no-untyped-call]
-                    system, coul, theta, grav, tolerance, max_iterations, min(max_outer, NEWTON_SPLIT_OUTER),
-                    near_radius, potentials, histories, stall_exit=True, stall_limit=2, group_size=group_size,
-                    anderson=anderson, inner=inner, on_outer=tick)
-                eq, outer, residual, force_change, crit, ok = (cr.equilibrium, cr.nit, cr.residual, cr.force_change,
-                                                               cr.status, cr.success)
-                theta = eq.theta
-                nit += outer
-                energies.extend(cr.energies)
-                newton_info = {"split_outer": outer, "split_residual": residual}
-                if not ok and np.all(np.isfinite(theta)):
-                    eq, nr, engine = _newton_finish(system, tracers, potentials, theta, float(frac), tolerance,
-                                                    method, coulomb_tolerance, regularisation, max_outer)
-                    coul.evaluations += nr.nfev
-                    theta, residual, ok, crit = eq.theta, nr.residual, nr.success, nr.status
-                    crit = "torque residual (split, then Newton-CG)" if ok else f"newton: {nr.status}"
-                    outer += nr.nit
-                    nit += nr.nit
-                    newton_info.update(nit=nr.nit, cg_iterations=nr.cg_iterations, nfev=nr.nfev,
-                                       percentiles=nr.percentiles, noise_floor=nr.noise_floor, status=nr.status,
-                                       seconds=nr.seconds, message=nr.message,
-                                       polish_tip_move=None if nr.polish is None else nr.polish.largest_tip_move)
-                    coul.last = cast(dict[str, FloatArray], {"positions": tracers.positions(eq.nodes),
-                                 "charges": np.asarray(tracers.charges) * float(frac),
-                                 "potential": nr.evaluation.potential, "field": nr.evaluation.field,
-                                 "method": engine})
             else:
                 cr = _staggered(  # type: ignore[no-untyped-call]
                     system, coul, theta, grav, tolerance, max_iterations, max_outer, relaxation, force_tolerance,

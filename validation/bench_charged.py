@@ -45,7 +45,7 @@ COUNTS = {"coarse": 30, "medium": 100, "full": 300}
 PERTURBATIONS = (1e-9, -1e-9, 1e-6, -1e-6)
 
 
-def _scene(count: int, **over: Any) -> Any:
+def _scene(count: int, keep_probes: bool = False, **over: Any) -> Any:
     sc = load_scene(builtin_scene_path("tress_charged"))
     hair = sc.hair.__class__(**{**sc.hair.__dict__, "count": count, "segments": over.pop("segments", 100)})
     coul = sc.coulomb.__class__(**{**sc.coulomb.__dict__,
@@ -56,7 +56,8 @@ def _scene(count: int, **over: Any) -> Any:
     solver = sc.solver.__class__(**{**sc.solver.__dict__, **({"tolerance": over.pop("solver_tolerance")}
                                                              if "solver_tolerance" in over else {})})
     assert not over, over
-    return sc.replace(hair=hair, coulomb=coul, charge=charge, solver=solver, probes=())
+    return sc.replace(hair=hair, coulomb=coul, charge=charge, solver=solver, probes=sc.probes if keep_probes else (),
+                      fem=None)
 
 
 def _tips(r: Any) -> np.ndarray:
@@ -171,10 +172,65 @@ def run(resolution: str = "coarse") -> dict[str, Any]:
     return out
 
 
+#: issue 20, step 6: the default run's aggregates within this of a tight from-scratch reference
+AGGREGATE_GOAL = 5e-3
+
+
+def _aggregates(r: Any) -> dict[str, float]:
+    """Tip spread across the tress (RMS, two axes, m), mean |E| at the tracers and the fieldmeter's |E| (V/m)."""
+    sm = r.summary
+    spread = sm["tips"]["spread"]
+    return {"tip spread x": spread[0], "tip spread y": spread[1],
+            "mean |E| at the tracers": sm["mean_field_at_tracers"],
+            "fieldmeter |E|": float(np.linalg.norm(sm["probes"]["fieldmeter"]["field"]))}
+
+
+def aggregates(resolution: str = "full") -> dict[str, Any]:
+    """The default run against a tight from-scratch reference (direct sum, solver 1e-9), on aggregates.
+
+    The tips of wound fibers are not determined to 0.1 mm (docs/validation.md); what a user
+    reads from a run is its aggregates. Also: the default run's tips against its own
+    exact-force polished minimum.
+    """
+    warnings.simplefilter("ignore")
+    n = COUNTS[resolution]
+    t = time.perf_counter()
+    default = hairfield.run(_scene(n, keep_probes=True))
+    t_default = time.perf_counter() - t
+    t = time.perf_counter()
+    ref = hairfield.run(_scene(n, keep_probes=True, method="direct", solver_tolerance=1e-9))
+    t_ref = time.perf_counter() - t
+    own = _Exact(n).polish(default.theta)
+    a, b = _aggregates(default), _aggregates(ref)
+    rows = [{"quantity": k, "default": a[k], "reference": b[k], "relative difference": abs(a[k] - b[k]) / abs(b[k])}
+            for k in a]
+    return {"fibers": n, "rows": rows, "default_seconds": t_default, "reference_seconds": t_ref,
+            "default_converged": default.converged, "reference_converged": ref.converged,
+            "own_minimum_deviation_mm": _deviation_mm(_tips(default), _Exact(n).tips(own.theta)),
+            "met": all(r["relative difference"] <= AGGREGATE_GOAL for r in rows)}
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--resolution", default="full", choices=list(COUNTS))
+    ap.add_argument("--aggregates", action="store_true",
+                    help="only the default run's aggregates against the tight reference (issue 20, step 6)")
     a = ap.parse_args(argv)
+    if a.aggregates:
+        g = aggregates(a.resolution)
+        cols = ["quantity", "default", "reference", "relative difference"]
+        text = "\n".join([
+            f"# Charged tress aggregates: default run against a tight reference ({g['fibers']} fibers)", "",
+            f"Command: `python validation/bench_charged.py --resolution {a.resolution} --aggregates`. Default run "
+            f"{g['default_seconds']:.1f} s (converged: {g['default_converged']}); reference (direct sum, solver "
+            f"tolerance 1e-9, from scratch) {g['reference_seconds']:.1f} s (converged: {g['reference_converged']}).",
+            "", md_table(cols, [[r[c] for c in cols] for r in g["rows"]]), "",
+            f"- goal: every aggregate within {AGGREGATE_GOAL:.1%} of the reference: {'met' if g['met'] else 'NOT met'}",
+            f"- the default run's tips against its own exact-force polished minimum: "
+            f"{g['own_minimum_deviation_mm']:.3g} mm (goal 0.1 mm)"])
+        (output_dir("bench_charged") / f"aggregates_{a.resolution}.md").write_text(text + "\n")
+        print(text)
+        return 0 if g["met"] else 1
     r = run(a.resolution)
     d = output_dir("bench_charged")
     df = r["default"]

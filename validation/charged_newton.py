@@ -10,7 +10,11 @@ same state on a tree with another root box), the largest tip move of an exact-fo
 polish of the 20 worst fibers, the Coulomb evaluations and the time; the figure shows
 the largest and median fiber residual after every Newton step.
 
-Usage: python validation/charged_newton.py [--resolution tiny|coarse|medium|full] [--newton N]
+With ``--curvature`` it measures instead why the Newton-CG's trust region stays small: at
+the split's state, the per-fiber blocks' negative eigenvalues and, along the first CG
+direction d = -P^-1 g, each fiber's share of the curvature d . H d.
+
+Usage: python validation/charged_newton.py [--resolution tiny|coarse|medium|full] [--newton N] [--curvature]
 """
 
 from __future__ import annotations
@@ -73,14 +77,58 @@ def run(resolution: str = "coarse", newton: int | None = None) -> dict[str, Any]
             "newton_cap": newton or 50, "split_cap": ce.NEWTON_SPLIT_OUTER}
 
 
+def curvature(resolution: str) -> dict[str, Any]:
+    """Blocks and per-fiber curvature along -P^-1 g at the state of `NEWTON_SPLIT_OUTER` split iterations."""
+    import numpy as np
+
+    from hairfield.charged.newton import BlockPreconditioner, CoupledEnergy
+
+    nf, segments, multiple, _, _ = RESOLUTIONS[resolution]
+    s = _setup(nf, segments, multiple)
+    sc = s["scene"]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        cr = solve_charged(s["system"], s["tracers"], coupling="split", tolerance=TOLERANCE,
+                           max_outer=ce.NEWTON_SPLIT_OUTER, method=sc.coulomb.method,
+                           coulomb_tolerance=COULOMB_TOLERANCE, regularisation=sc.coulomb.regularisation,
+                           potentials=s["potentials"], max_iterations=sc.solver.max_iterations)
+    en = CoupledEnergy(s["system"], s["tracers"], s["potentials"], tolerance=COULOMB_TOLERANCE,
+                       regularisation=sc.coulomb.regularisation)
+    ev = en.gradient(cr.equilibrium.theta, rebuild=True)
+    t = time.perf_counter()
+    pre = BlockPreconditioner(en, ev)
+    t_blocks = time.perf_counter() - t
+    d = -pre.apply(ev.grad)
+    hd = en.hvp(ev, d)
+    kap = np.zeros(nf)
+    np.add.at(kap, s["system"].joint_fiber, np.sum(d * hd, axis=1))
+    neg = kap < 0
+    order = np.argsort(kap)[:5]
+    nodes = s["system"].nodes_by_fiber(ev.nodes)
+    return {"resolution": resolution, "split_residual": cr.residual, "block_negative_eigenvalues": pre.negative,
+            "indefinite_blocks": pre.indefinite, "blocks_seconds": t_blocks, "curvature": float(kap.sum()),
+            "fibers_negative": int(neg.sum()), "negative_share": float(np.abs(kap[neg]).sum() / np.abs(kap).sum()),
+            "most_negative": order.tolist(), "their_residuals": ev.fiber_residual[order].tolist(),
+            "their_root_z": nodes[order, 0, 2].tolist(), "their_tip_z": nodes[order, -1, 2].tolist()}
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--resolution", choices=list(RESOLUTIONS), default="coarse")
     ap.add_argument("--newton", type=int, default=None, help="Newton steps at most (default 50)")
+    ap.add_argument("--curvature", action="store_true", help="measure the curvature along -P^-1 g instead")
     a = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     for name in ("numba", "hairfield.rod.statics"):
         logging.getLogger(name).setLevel(logging.WARNING)
+    if a.curvature:
+        c = curvature(a.resolution)
+        text = "\n".join(f"- {k}: {v}" for k, v in c.items())
+        (output_dir("charged_newton") / f"curvature_{a.resolution}.md").write_text(
+            f"# Curvature along -P^-1 g after the split ({a.resolution})\n\nCommand: `python "
+            f"validation/charged_newton.py --resolution {a.resolution} --curvature`\n\n{text}\n")
+        print(text)
+        return 0
     r = run(a.resolution, a.newton)
     d = output_dir("charged_newton")
     pct = r["percentiles"] or {}
@@ -111,6 +159,7 @@ def main(argv: list[str] | None = None) -> int:
         k = [x["step"] for x in h]
         ax.semilogy(k, [x["residual"] for x in h], "o-", ms=3, label="largest fiber residual")
         ax.semilogy(k, [x["median"] for x in h], "s-", ms=3, label="median")
+        ax.semilogy([k[-1] + 1], [r["residual"]], "*", color="C0", ms=9, label="largest, final (fresh tree)")
     ax.axhline(TOLERANCE, color="0.5", ls="--", lw=0.8, label="goal")
     if r["noise_floor"]:
         ax.axhline(r["noise_floor"], color="C3", ls=":", lw=0.8, label="noise floor at the end")

@@ -419,16 +419,22 @@ def test_auto_on_a_large_scene_finishes_locally_or_stops_loudly(monkeypatch):
     forces = s.gravity_forces() + tm.to_nodes(tm.charges[:, None] * e)
     res, _ = total_residual(s, r.equilibrium.theta, forces, reference_torque(s, forces))
     assert res < 1e-6
+    # more fibers left than a local finish takes: the Newton-CG finishes them
+    monkeypatch.setattr(ch, "LOCAL_FINISH_MAX", 0)
+    many = solve_charged(s, tm, coupling="auto", method="direct", max_outer=50)
+    assert many.success and many.status == "torque residual (split, then Newton-CG)"
+    assert many.newton["nit"] >= 1 and many.newton["percentiles"]["p100"] == pytest.approx(many.residual)
+    np.testing.assert_allclose(many.equilibrium.nodes, r.equilibrium.nodes, atol=1e-5)
+    # where its blocks would not fit in memory: no Newton-CG, and what stalls says so loudly
+    monkeypatch.setattr(ch, "NEWTON_AUTO_MEMORY", 0.0)
+    with pytest.warns(ConvergenceWarning, match="stopped contracting"):
+        many = solve_charged(s, tm, coupling="auto", method="direct", max_outer=50)
+    assert not many.success and many.status == "stalled"
     with pytest.warns(ConvergenceWarning, match="stopped contracting"):
         # inner solves cut to 2 iterations: the outer iteration stops contracting (with 3 it
         # converges since the mixer's bookkeeping of re-listed pairs, 33 evaluations)
         bad = solve_charged(s, tm, coupling="auto", method="direct", max_outer=50, max_iterations=2)
     assert not bad.success and bad.status == "stalled"
-    # more fibers left than a local finish takes: no finish, a loud "stalled"
-    monkeypatch.setattr(ch, "LOCAL_FINISH_MAX", 0)
-    with pytest.warns(ConvergenceWarning, match="stopped contracting"):
-        many = solve_charged(s, tm, coupling="auto", method="direct", max_outer=50)
-    assert not many.success and many.status == "stalled"
 
 
 def test_plasma_stiffness_is_q_rho_over_eps0_of_the_binned_charge():

@@ -33,7 +33,9 @@ Couplings (`[solver] coupling`):
   nonlinearly), then the coupled trust-region Newton-CG of `hairfield.charged.newton`
   from where it stands (the collective modes no frozen far field resolves).
 - ``auto`` (default): ``split`` while it contracts, then ``monolithic`` from there if
-  the far field is too stiff (strong charge) for the split to converge.
+  the far field is too stiff (strong charge) for the split to converge; above
+  `AUTO_DIRECT_FINISH_MAX` tracers a local finish of the fibers left, then the Newton-CG
+  where its blocks fit (`newton_fits`).
 
 All stop on the same criterion: the relative torque residual of the *total* energy,
 evaluated with fresh Coulomb forces (`hairfield.rod.statics`), and say which criterion
@@ -432,21 +434,12 @@ def solve_charged(
                 if newton:
                     newton_info = {"split_outer": outer, "split_residual": residual}
                 if newton and not ok and np.all(np.isfinite(theta)):
-                    eq, nr, engine = _newton_finish(system, tracers, potentials, theta, float(frac), tolerance,
-                                                    method, coulomb_tolerance, regularisation, max_outer)
-                    coul.evaluations += nr.nfev
+                    eq, nr = _newton_finish(system, tracers, coul, potentials, theta, tolerance, method,
+                                            coulomb_tolerance, max_outer, newton_info)
                     theta, residual, ok = eq.theta, nr.residual, nr.success
                     crit = "torque residual (split, then Newton-CG)" if ok else f"newton: {nr.status}"
                     outer += nr.nit
                     nit += nr.nit
-                    newton_info.update(nit=nr.nit, cg_iterations=nr.cg_iterations, nfev=nr.nfev,
-                                       percentiles=nr.percentiles, noise_floor=nr.noise_floor, status=nr.status,
-                                       seconds=nr.seconds, message=nr.message,
-                                       polish_tip_move=None if nr.polish is None else nr.polish.largest_tip_move)
-                    coul.last = cast(dict[str, FloatArray], {"positions": tracers.positions(eq.nodes),
-                                 "charges": np.asarray(tracers.charges) * float(frac),
-                                 "potential": nr.evaluation.potential, "field": nr.evaluation.field,
-                                 "method": engine})
                 if (coupling == "auto" and not ok and not small and crit in ("stalled", "max_iterations")
                         and cr.close is not None):
                     fin_local = _local_finish(system, coul, eq, grav, potentials, tolerance, max_iterations, cr.close)
@@ -455,6 +448,19 @@ def solve_charged(
                         theta = eq.theta
                         crit = "torque residual (split, then local finish)" if ok else crit
                     log.info("local finish of %d fibers: residual %.2e", fin_local.fibers, fin_local.residual)
+                if (coupling == "auto" and not ok and not small and crit in ("stalled", "max_iterations")
+                        and np.all(np.isfinite(theta)) and newton_fits(system)):
+                    # a large scene whose split stalled: the coupled Newton-CG from there (measured on
+                    # 1,024 x 50 at 4x the charge: split + local finish stalled at 1.1e-5 after 25
+                    # evaluations; split 6 + Newton-CG converged to 2.7e-8)
+                    newton_info = {"split_outer": outer, "split_residual": residual}
+                    eq, nr = _newton_finish(system, tracers, coul, potentials, theta, tolerance, method,
+                                            coulomb_tolerance, max_outer, newton_info)
+                    if nr.success or nr.residual < residual:
+                        theta, residual, ok = eq.theta, nr.residual, nr.success
+                        crit = "torque residual (split, then Newton-CG)" if ok else crit
+                    outer += nr.nit
+                    nit += nr.nit
                 if coupling == "auto" and not ok and small and np.all(np.isfinite(theta)):
                     # strong charge: the far field is collectively stiff, finish monolithically. The
                     # line search needs an energy free of engine noise: float64 direct sum where affordable.
@@ -516,17 +522,36 @@ def solve_charged(
 
 #: ``newton`` coupling: split outer iterations before the Newton-CG takes over
 NEWTON_SPLIT_OUTER = 6
+#: ``auto``: a stalled split on a large scene is finished by the Newton-CG when its blocks
+#: take at most this share of the machine's memory (else the scene ends "stalled")
+NEWTON_AUTO_MEMORY = 0.25
 
 
-def _newton_finish(system: RodSystem, tracers: Any, potentials: Sequence[NodePotential], theta: FloatArray,
-                   scale: float, tolerance: float, method: str, coulomb_tolerance: float,
-                   regularisation: float | None, max_outer: int) -> tuple[EquilibriumResult, Any, str]:
-    """The coupled Newton-CG (`hairfield.charged.newton`) from theta: as an `EquilibriumResult`, itself, its engine."""
+def newton_block_bytes(system: RodSystem) -> int:
+    """Bytes of the Newton-CG's per-fiber Hessian blocks for `system`: 8 F (3 n_max)^2."""
+    return int(8 * system.n_fibers * (3 * int(system.segments_per_fiber.max())) ** 2)
+
+
+def newton_fits(system: RodSystem) -> bool:
+    """Whether ``auto`` may finish with the Newton-CG: blocks within `NEWTON_AUTO_MEMORY` of the machine's memory."""
+    from hairfield.machine import machine_memory
+
+    return newton_block_bytes(system) <= NEWTON_AUTO_MEMORY * machine_memory()
+
+
+def _newton_finish(system: RodSystem, tracers: Any, coul: CoulombPotential, potentials: Sequence[NodePotential],
+                   theta: FloatArray, tolerance: float, method: str, coulomb_tolerance: float, max_outer: int,
+                   info: dict[str, Any]) -> tuple[EquilibriumResult, Any]:
+    """The coupled Newton-CG (`hairfield.charged.newton`) from theta, as an `EquilibriumResult` and itself.
+
+    Counts its evaluations in `coul`, leaves its final field in ``coul.last`` (for the
+    output stage) and its figures in `info` (`ChargedResult.newton`).
+    """
     from hairfield.charged.newton import CoupledEnergy, solve_newton
 
     engine = "direct" if method == "direct" else "auto"
-    energy = CoupledEnergy(system, tracers, potentials, scale=scale, tolerance=coulomb_tolerance,
-                           regularisation=regularisation, method=engine)
+    energy = CoupledEnergy(system, tracers, potentials, scale=coul.scale, tolerance=coulomb_tolerance,
+                           regularisation=coul.regularisation, method=engine)
     nr = solve_newton(energy, theta, tolerance=tolerance, max_iterations=max_outer)
     ev = nr.evaluation
     _, frames = system.positions(ev.theta)
@@ -534,7 +559,13 @@ def _newton_finish(system: RodSystem, tracers: Any, potentials: Sequence[NodePot
                            energy=ev.separable_energy, theta=ev.theta, nodes=ev.nodes, frames=frames,
                            fiber_residual=ev.fiber_residual, seconds=nr.seconds, method="newton",
                            status="converged" if nr.success else "tolerance")
-    return eq, nr, energy.method
+    coul.evaluations += nr.nfev
+    coul.last = cast(dict[str, FloatArray], {"positions": tracers.positions(ev.nodes), "charges": energy.charges,
+                                             "potential": ev.potential, "field": ev.field, "method": energy.method})
+    info.update(nit=nr.nit, cg_iterations=nr.cg_iterations, nfev=nr.nfev, percentiles=nr.percentiles,
+                noise_floor=nr.noise_floor, status=nr.status, seconds=nr.seconds, message=nr.message,
+                polish_tip_move=None if nr.polish is None else nr.polish.largest_tip_move)
+    return eq, nr
 
 
 def _staggered(system, coul, theta, grav, tolerance, max_iterations, max_outer, relaxation,  # type: ignore[no-untyped-def]

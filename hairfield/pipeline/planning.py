@@ -8,6 +8,7 @@ from typing import Any
 
 import numpy as np
 
+from hairfield.machine import machine_memory
 from hairfield.rod.material import FiberMaterial, from_scene
 from hairfield.scene import Scene, builtin_scene_path, load_scene
 
@@ -129,21 +130,6 @@ def _fmt_bytes(b: float) -> str:
         if b >= size:
             return f"{b / size:.3g} {unit}"
     return f"{b:.0f} B"
-
-
-def machine_memory() -> float:
-    """Memory this process may use, bytes: the physical memory, or the cgroup limit if lower."""
-    import os
-
-    total = float(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
-    for p in ("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory/memory.limit_in_bytes"):
-        try:
-            text = open(p).read().strip()
-        except OSError:
-            continue
-        if text.isdigit():
-            total = min(total, float(text))
-    return total
 
 
 def parse_memory(text: str) -> float:

@@ -54,7 +54,10 @@ def test_a_users_load_acts_like_the_same_dead_load():
     f = 2e-6
     dead = np.zeros((system.n_nodes, 3))
     dead[:, 2] = f
-    by_load = solve_equilibrium(system, potentials=[Pull(f)], tolerance=1e-9, chunk=1)
-    by_dead = solve_equilibrium(system, external_forces=dead, tolerance=1e-9, chunk=1)
+    # tolerance 1e-8: at 1e-9 scipy's L-BFGS-B stops the load's solve on its relative-reduction
+    # test at 1.3e-9 on some CPUs (this session's machine; the energy -f sum z is part of its F),
+    # a floating-point margin, not a difference of the two loads
+    by_load = solve_equilibrium(system, potentials=[Pull(f)], tolerance=1e-8, chunk=1)
+    by_dead = solve_equilibrium(system, external_forces=dead, tolerance=1e-8, chunk=1)
     assert by_load.success and by_dead.success
     np.testing.assert_allclose(by_load.nodes, by_dead.nodes, atol=1e-9)

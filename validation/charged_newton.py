@@ -39,8 +39,8 @@ TOLERANCE = 1e-6
 log = logging.getLogger("charged_newton")
 
 
-def run(resolution: str = "coarse", newton: int | None = None) -> dict[str, Any]:
-    """One solve at `resolution` (`charged_spectrum.RESOLUTIONS`); `newton` caps the Newton steps."""
+def run(resolution: str = "coarse", newton: int | None = None, coupling: str = "newton") -> dict[str, Any]:
+    """One solve at `resolution` (`charged_spectrum.RESOLUTIONS`); `newton` caps the Newton steps (and outer ones)."""
     nf, segments, multiple, _, _ = RESOLUTIONS[resolution]
     t = time.perf_counter()
     s = _setup(nf, segments, multiple)
@@ -59,7 +59,7 @@ def run(resolution: str = "coarse", newton: int | None = None) -> dict[str, Any]
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            cr = solve_charged(s["system"], s["tracers"], coupling="newton", tolerance=TOLERANCE,
+            cr = solve_charged(s["system"], s["tracers"], coupling=coupling, tolerance=TOLERANCE,
                                max_outer=newton or 50, method=sc.coulomb.method,
                                coulomb_tolerance=COULOMB_TOLERANCE, regularisation=sc.coulomb.regularisation,
                                potentials=s["potentials"], max_iterations=sc.solver.max_iterations)
@@ -74,7 +74,7 @@ def run(resolution: str = "coarse", newton: int | None = None) -> dict[str, Any]
             "percentiles": nw.get("percentiles"), "noise_floor": nw.get("noise_floor"),
             "polish_tip_move": nw.get("polish_tip_move"), "coulomb_evaluations": cr.coulomb_evaluations,
             "newton_seconds": nw.get("seconds"), "seconds": seconds, "setup_seconds": t_setup, "history": steps,
-            "newton_cap": newton or 50, "split_cap": ce.NEWTON_SPLIT_OUTER}
+            "newton_cap": newton or 50, "split_cap": ce.NEWTON_SPLIT_OUTER, "coupling": coupling}
 
 
 def curvature(resolution: str) -> dict[str, Any]:
@@ -117,6 +117,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--resolution", choices=list(RESOLUTIONS), default="coarse")
     ap.add_argument("--newton", type=int, default=None, help="Newton steps at most (default 50)")
     ap.add_argument("--curvature", action="store_true", help="measure the curvature along -P^-1 g instead")
+    ap.add_argument("--coupling", choices=["newton", "auto"], default="newton",
+                    help="auto: the default coupling (split, local finish, then the Newton-CG where it fits)")
     a = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     for name in ("numba", "hairfield.rod.statics"):
@@ -129,12 +131,12 @@ def main(argv: list[str] | None = None) -> int:
             f"validation/charged_newton.py --resolution {a.resolution} --curvature`\n\n{text}\n")
         print(text)
         return 0
-    r = run(a.resolution, a.newton)
+    r = run(a.resolution, a.newton, a.coupling)
     d = output_dir("charged_newton")
     pct = r["percentiles"] or {}
     cols = ["size", "tracers", "split outer (residual)", "Newton steps (CG)", "largest residual", "p50 / p99",
             "noise floor", "polish tip move (mm)", "Coulomb evaluations", "converged", "time (s)"]
-    row = [f"{r['fibers']:,} x {r['segments']}", r["tracers"], f"{r['split_outer']} ({r['split_residual']:.2e})",
+    row = [f"{r['fibers']:,} x {r['segments']}", r["tracers"], ("-" if r["split_outer"] is None else f"{r['split_outer']} ({r['split_residual']:.2e})"),
            f"{r['newton_steps']} ({r['cg_iterations']})", f"{r['residual']:.2e}",
            f"{pct.get('p50', float('nan')):.1e} / {pct.get('p99', float('nan')):.1e}",
            "-" if r["noise_floor"] is None else f"{r['noise_floor']:.1e}",
@@ -143,11 +145,13 @@ def main(argv: list[str] | None = None) -> int:
     lines = [f"# Newton-CG on the charged half scalp ({r['fibers']:,} x {r['segments']} at {r['multiple']:g}x the "
              f"paper's charge, {r['resolution']})", "",
              f"Command: `python validation/charged_newton.py --resolution {r['resolution']}"
-             + (f" --newton {a.newton}" if a.newton else "") + f"`. Goal: largest fiber residual <= {TOLERANCE:g} "
+             + (f" --newton {a.newton}" if a.newton else "") + (" --coupling auto" if a.coupling == "auto" else "")
+             + f"`. Coupling `{r['coupling']}`. Goal: largest fiber residual <= {TOLERANCE:g} "
              f"(FMM {COULOMB_TOLERANCE:g}); split for at most {r['split_cap']} outer iterations, then Newton-CG "
              f"(at most {r['newton_cap']} steps). Setup (head, scalp, uncharged start) {r['setup_seconds']:.0f} s, "
              "not in the time below.", "", md_table(cols, [row])]
-    (d / f"report_{r['resolution']}.md").write_text("\n".join(lines) + "\n")
+    tag = r["resolution"] + ("_auto" if a.coupling == "auto" else "")
+    (d / f"report_{tag}.md").write_text("\n".join(lines) + "\n")
     import matplotlib
 
     matplotlib.use("Agg")
@@ -169,7 +173,7 @@ def main(argv: list[str] | None = None) -> int:
                  + ("converged" if r["success"] else "not converged"))
     ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(d / f"newton_{r['resolution']}.png", dpi=120)
+    fig.savefig(d / f"newton_{tag}.png", dpi=120)
     print("\n".join(lines))
     return 0 if r["success"] else 1
 

@@ -136,7 +136,8 @@ def main(argv: list[str] | None = None) -> int:
     pct = r["percentiles"] or {}
     cols = ["size", "tracers", "split outer (residual)", "Newton steps (CG)", "largest residual", "p50 / p99",
             "noise floor", "polish tip move (mm)", "Coulomb evaluations", "converged", "time (s)"]
-    row = [f"{r['fibers']:,} x {r['segments']}", r["tracers"], ("-" if r["split_outer"] is None else f"{r['split_outer']} ({r['split_residual']:.2e})"),
+    split_text = "-" if r["split_outer"] is None else f"{r['split_outer']} ({r['split_residual']:.2e})"
+    row = [f"{r['fibers']:,} x {r['segments']}", r["tracers"], split_text,
            f"{r['newton_steps']} ({r['cg_iterations']})", f"{r['residual']:.2e}",
            f"{pct.get('p50', float('nan')):.1e} / {pct.get('p99', float('nan')):.1e}",
            "-" if r["noise_floor"] is None else f"{r['noise_floor']:.1e}",

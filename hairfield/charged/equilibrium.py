@@ -527,16 +527,13 @@ NEWTON_SPLIT_OUTER = 6
 NEWTON_AUTO_MEMORY = 0.25
 
 
-def newton_block_bytes(system: RodSystem) -> int:
-    """Bytes of the Newton-CG's per-fiber Hessian blocks for `system`: 8 F (3 n_max)^2."""
-    return int(8 * system.n_fibers * (3 * int(system.segments_per_fiber.max())) ** 2)
-
-
 def newton_fits(system: RodSystem) -> bool:
     """Whether ``auto`` may finish with the Newton-CG: blocks within `NEWTON_AUTO_MEMORY` of the machine's memory."""
+    from hairfield.charged.newton import block_bytes
     from hairfield.machine import machine_memory
 
-    return newton_block_bytes(system) <= NEWTON_AUTO_MEMORY * machine_memory()
+    blocks = block_bytes(system.n_fibers, int(system.segments_per_fiber.max()))
+    return blocks <= NEWTON_AUTO_MEMORY * machine_memory()
 
 
 def _newton_finish(system: RodSystem, tracers: Any, coul: CoulombPotential, potentials: Sequence[NodePotential],

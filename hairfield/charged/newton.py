@@ -202,13 +202,21 @@ class CoupledEnergy:
             self.seconds += time.perf_counter() - t
             return phi, e
         if rebuild or self.tree is None or not self.tree.holds(pos):
-            self.tree = FixedTree(pos, self.charges, self.tolerance, self.regularisation, skin=self.skin,
-                                  box=self._box_for(pos))
+            self.tree = self.tree_at(pos, self._box_for(pos))
             self.rebuilds += 1
-        pot, fld, regularised = self.tree.evaluate(pos)
+        phi, e = self.field_on(self.tree, pos)
+        self.seconds += time.perf_counter() - t
+        return phi, e
+
+    def tree_at(self, pos: FloatArray, box: tuple[FloatArray, float] | None) -> FixedTree:
+        """A `FixedTree` of the tracers at pos (M, 3) with this energy's charges, tolerance and skin."""
+        return FixedTree(pos, self.charges, self.tolerance, self.regularisation, skin=self.skin, box=box)
+
+    def field_on(self, tree: FixedTree, pos: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Potential (M,) and field (M, 3) at the tracers from `tree`, the ball kernel applied, SI."""
+        pot, fld, regularised = tree.evaluate(pos)
         if not regularised:
             close_pair_correction(pos, self.charges, None, self.regularisation, pot, fld)
-        self.seconds += time.perf_counter() - t
         return pot * K_COULOMB, fld * K_COULOMB
 
     def _box_for(self, pos: FloatArray) -> tuple[FloatArray, float] | None:
@@ -262,19 +270,24 @@ class CoupledEnergy:
         return 0.5 * float(np.vdot(a.grad + b.grad, b.theta - a.theta))
 
     def gradient(self, theta: FloatArray, *, rebuild: bool = False) -> Evaluation:
-        """The total gradient at theta (J, 3); `rebuild` builds a new tree first."""
+        """The total gradient at theta (J, 3) with its energy and fiber residuals; `rebuild`: a new tree first."""
         system = self.system
         nodes, frames = system.positions(theta)
-        pos = self.tracers.positions(nodes)
-        phi, e = self.field(pos, rebuild=rebuild)
-        fc = np.asarray(self.tracers.to_nodes(self.charges[:, None] * e))
-        forces, e_pot = self._separable(nodes, self.gravity + fc)
-        _, grad = system.energy_gradient_at(theta, nodes, frames, forces)
+        phi, e, fc, forces, e_pot, grad = self._total_gradient(theta, nodes, frames, rebuild)
         e_rod = float(system.energy_gradient_at(theta, nodes, frames, self.gravity)[0].sum())  # elastic + gravity
         t_ref = reference_torque(system, forces)
         return Evaluation(theta=theta, grad=grad, nodes=nodes, coulomb_node_forces=fc, forces=forces, field=e,
                           potential=phi, t_ref=t_ref, fiber_residual=fiber_residual(system, grad, t_ref),
                           separable_energy=e_rod + e_pot)
+
+    def _total_gradient(self, theta: FloatArray, nodes: FloatArray, frames: FloatArray, rebuild: bool = False
+                        ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, float, FloatArray]:
+        """Potential, field, Coulomb node forces, total node forces, potentials' energy and dU/dtheta at theta."""
+        pos = self.tracers.positions(nodes)
+        phi, e = self.field(pos, rebuild=rebuild)
+        fc = np.asarray(self.tracers.to_nodes(self.charges[:, None] * e))
+        forces, e_pot = self._separable(nodes, self.gravity + fc)
+        return phi, e, fc, forces, e_pot, self.system.energy_gradient_at(theta, nodes, frames, forces)[1]
 
     def hvp(self, ev: Evaluation, v: FloatArray, rotation: float = HVP_ROTATION) -> FloatArray:
         """Hessian-vector product H v (J, 3) at `ev` by a forward difference of the gradient at a fixed tree."""
@@ -282,7 +295,10 @@ class CoupledEnergy:
         if vmax == 0.0:
             return np.zeros_like(v)
         eps = rotation / vmax
-        g1 = self.gradient(ev.theta + eps * v).grad
+        theta = ev.theta + eps * v
+        nodes, frames = self.system.positions(theta)
+        # the gradient alone: a product needs no energy, torque references or residuals (CG's hot path)
+        g1 = self._total_gradient(theta, nodes, frames)[-1]
         return (g1 - ev.grad) / eps
 
 
@@ -554,6 +570,11 @@ class NewtonResult:
     polish: Polish | None = None
 
 
+def block_bytes(fibers: int, segments: int) -> int:
+    """Bytes of the per-fiber Hessian blocks (`BlockPreconditioner`): float64 (3 n)^2 a fiber."""
+    return 8 * int(fibers) * (3 * int(segments)) ** 2
+
+
 def percentiles(fr: FloatArray) -> dict[str, float]:
     """The 50th, 99th and 100th percentiles of fiber residuals (F,)."""
     return {"p50": float(np.percentile(fr, 50)), "p99": float(np.percentile(fr, 99)), "p100": float(fr.max())}
@@ -570,11 +591,7 @@ def noise_floor(energy: CoupledEnergy, ev: Evaluation) -> float:
     lo, hi = pos.min(axis=0), pos.max(axis=0)
     size = float(np.max(hi - lo))
     box = (lo - 0.137 * size - 2 * energy.skin, 1.3 * size + 4 * energy.skin)
-    tree = FixedTree(pos, energy.charges, energy.tolerance, energy.regularisation, skin=energy.skin, box=box)
-    pot, fld, regularised = tree.evaluate(pos)
-    if not regularised:
-        close_pair_correction(pos, energy.charges, None, energy.regularisation, pot, fld)
-    e = fld * K_COULOMB
+    _, e = energy.field_on(energy.tree_at(pos, box), pos)
     system = energy.system
     fc = np.asarray(energy.tracers.to_nodes(energy.charges[:, None] * e))
     forces = energy.separable_forces(ev.nodes, energy.gravity + fc)
@@ -793,5 +810,5 @@ def solve_newton(energy: CoupledEnergy, theta0: FloatArray, *, tolerance: float 
                         polish=pol)
 
 
-__all__ = ["BlockPreconditioner", "CGStep", "CoupledEnergy", "Evaluation", "NewtonResult", "noise_floor",
+__all__ = ["BlockPreconditioner", "CGStep", "block_bytes", "CoupledEnergy", "Evaluation", "NewtonResult", "noise_floor",
            "percentiles", "solve_newton", "steihaug"]

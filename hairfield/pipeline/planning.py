@@ -155,8 +155,9 @@ def _with_memory(stages: list[Stage], sc: Scene, sizes: dict[str, int]) -> list[
 
     blocks = 0
     if sc.charged and sc.solver.coupling == "newton":
-        # the Newton-CG's per-fiber Hessian blocks, (3 n)^2 float64 a fiber (hairfield.charged.newton)
-        blocks = 8 * sizes["fibers"] * (3 * sizes["segments per fiber"]) ** 2
+        from hairfield.charged.newton import block_bytes
+
+        blocks = block_bytes(sizes["fibers"], sizes["segments per fiber"])  # the Newton-CG's Hessian blocks
         sizes["Newton block entries"] = blocks // 8
     mem = {
         "equilibrium": ROD_BYTES_PER_NODE * sizes["nodes"] + blocks,

@@ -427,14 +427,15 @@ def _summary(p: Plan, sc: Any, system: Any, head_model: Any, eqs: EquilibriumSta
         summary.update(coulomb_stage.summary())
         summary["energies"]["coulomb"] = 0.5 * float(coulomb_stage.charges @ coulomb_stage.potential)
     if eqs.charged is not None:
+        from hairfield.charged.newton import percentiles
+
         cr = eqs.charged
         summary["solver"].update({
             "coupling": sc.solver.coupling, "criterion": cr.status, "iterations": cr.nit,
             "coulomb_evaluations": cr.coulomb_evaluations, "coulomb_seconds": cr.coulomb_seconds,
             "force_change": cr.force_change, "charging_steps": cr.steps,
             # the convergence figures of issue 20 (step 4), the same for every coupling
-            "residual_percentiles": {k: float(np.percentile(cr.equilibrium.fiber_residual, q))
-                                     for k, q in (("p50", 50), ("p99", 99), ("p100", 100))},
+            "residual_percentiles": percentiles(cr.equilibrium.fiber_residual),
             "noise_floor": cr.newton.get("noise_floor"),
             "newton": {k: v for k, v in cr.newton.items() if k != "message"} or None,
         })

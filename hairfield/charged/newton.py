@@ -314,13 +314,14 @@ class BlockPreconditioner:
     identity.
     """
 
-    def __init__(self, energy: CoupledEnergy, ev: Evaluation, rotation: float = 1e-6) -> None:
+    def __init__(self, energy: CoupledEnergy, ev: Evaluation, rotation: float = 1e-6, *,
+                 coulomb_loads: bool = True) -> None:
         system = energy.system
         jo = system.joint_offsets
         nj = np.diff(jo)
         n = 3 * int(nj.max())
         nf = system.n_fibers
-        frozen = energy.gravity + ev.coulomb_node_forces
+        frozen = energy.gravity + ev.coulomb_node_forces if coulomb_loads else energy.gravity
         theta = ev.theta
 
         nodes0, frames0 = system.positions(theta)

@@ -1,0 +1,111 @@
+"""Block-preconditioned L-BFGS on the coupled charged energy (hairfield.charged.quasinewton)."""
+
+from collections import deque
+
+import numpy as np
+import pytest
+
+from hairfield.charged.equilibrium import solve_charged
+from hairfield.charged.newton import CoupledEnergy
+from hairfield.charged.quasinewton import exact_change, solve_lbfgs, two_loop
+from hairfield.charged.tracers import tracer_map_for_system
+from hairfield.pipeline.layouts import system_for_scene
+from hairfield.rod.material import from_scene
+from hairfield.scene import load_scene
+
+LAMBDA = -2.568e-11  # the paper's -7.7e-4 statC/cm in C/m
+
+
+def _fibers(count=8, segments=30, multiple=30.0, curl=False):
+    hair = {"layout": "tress", "count": count, "length": "12 cm", "segments": segments,
+            "cross_section": ["4 mm", "3 mm"]}
+    if curl:
+        hair["curl"] = {"radius": "4 mm", "pitch": "2 cm"}
+    sc = load_scene({"hair": hair})
+    s = system_for_scene(sc, from_scene(0.65, sc.material))[1]
+    return s, tracer_map_for_system(s, line_density=LAMBDA * multiple, tracer_density=330)
+
+
+def test_two_loop_meets_the_secant_condition_and_reduces_to_its_initial_hessian():
+    rng = np.random.default_rng(0)
+    n = 12
+    a = rng.normal(size=(n, n))
+    hess = a @ a.T + n * np.eye(n)  # SPD
+    pairs: deque = deque(maxlen=5)
+    for _ in range(5):
+        s = rng.normal(size=(n // 3, 3))
+        y = (hess @ s.ravel()).reshape(s.shape)
+        pairs.append((s, y, 1.0 / float(np.vdot(s, y))))
+    d = np.diag(hess)
+
+    def h0(v):
+        return (v.ravel() / d).reshape(v.shape)
+
+    s_last, y_last, _ = pairs[-1]
+    np.testing.assert_allclose(two_loop(y_last, pairs, h0), s_last, rtol=1e-10, atol=1e-12)  # H y = s (BFGS)
+    g = rng.normal(size=(n // 3, 3))
+    np.testing.assert_allclose(two_loop(g, deque(), h0), h0(g))
+    # the L-BFGS matrix is symmetric positive definite (every pair has s . y > 0)
+    basis = np.eye(n).reshape(n, n // 3, 3)
+    m = np.stack([two_loop(b, pairs, h0).ravel() for b in basis])
+    np.testing.assert_allclose(m, m.T, rtol=1e-9, atol=1e-12)
+    assert np.linalg.eigvalsh(0.5 * (m + m.T)).min() > 0
+
+
+def test_exact_change_is_the_energy_difference_of_the_direct_sum():
+    s, tm = _fibers(4, 12, multiple=30.0)
+    en = CoupledEnergy(s, tm, method="direct")
+    a = en.gradient(s.rest_theta)
+    step = 1e-3 * np.random.default_rng(2).normal(size=s.rest_theta.shape)
+    b = en.gradient(s.rest_theta + step)
+    pred = float(np.vdot(a.grad, step))
+    d = exact_change(en, a, b, pred)
+    # against the trapezoid of the gradient along the step (O(|s|^3)): they agree closely
+    trap = 0.5 * float(np.vdot(a.grad + b.grad, step))
+    assert d == pytest.approx(trap, rel=1e-3)
+    # and a central difference over the path confirms the energies (Simpson on three gradients)
+    m = en.gradient(s.rest_theta + 0.5 * step)
+    simpson = float(np.vdot(a.grad + 4 * m.grad + b.grad, step)) / 6.0
+    assert d == pytest.approx(simpson, rel=1e-6)
+
+
+def test_lbfgs_reaches_the_monolithic_minimum_of_a_strongly_charged_tress():
+    # straight fibers at 30x the paper's charge: far from the hanging start; the reference is
+    # scipy's L-BFGS-B on the same energy (an independent minimiser)
+    s, tm = _fibers(8, 30, multiple=30.0)
+    ref = solve_charged(s, tm, coupling="monolithic", method="direct", tolerance=1e-8)
+    assert ref.success
+    en = CoupledEnergy(s, tm, method="direct")
+    r = solve_lbfgs(en, s.rest_theta, tolerance=1e-9, polish=8)
+    assert r.success and r.status == "converged", r.message
+    assert r.residual <= 1e-9
+    np.testing.assert_allclose(r.evaluation.nodes, ref.equilibrium.nodes, atol=1e-6)
+    # no more Coulomb evaluations than scipy's L-BFGS-B without the blocks (measured 20 against 25)
+    assert r.nfev <= ref.coulomb_evaluations
+    assert r.polish is not None and r.polish.largest_tip_move < 1e-7
+    again = CoupledEnergy(s, tm, method="direct").gradient(r.theta)
+    assert again.residual == pytest.approx(r.residual, rel=1e-6)
+    assert all(row["kept"] in (True, False) for row in r.history) and len(r.history) == r.nit
+
+
+def test_lbfgs_on_the_fixed_tree_converges_or_names_the_noise_floor():
+    s, tm = _fibers(8, 30, multiple=30.0, curl=True)
+    fine = solve_lbfgs(CoupledEnergy(s, tm, method="tree", tolerance=1e-8), s.rest_theta, tolerance=1e-7)
+    assert fine.success, fine.message
+    assert np.isfinite(fine.noise_floor) and fine.noise_floor < 1e-7
+    coarse = solve_lbfgs(CoupledEnergy(s, tm, method="tree", tolerance=1e-1), s.rest_theta, tolerance=1e-10,
+                         max_iterations=80)
+    assert not coarse.success and coarse.status != "converged"
+    assert coarse.noise_floor > 1e-10 and "noise floor" in coarse.message
+
+
+def test_bad_arguments_are_named():
+    s, tm = _fibers(2, 6)
+    en = CoupledEnergy(s, tm, method="direct")
+    for kw, name in (({"tolerance": 0.0}, "tolerance"), ({"memory": 0}, "memory"), ({"max_iterations": 0},
+                     "max_iterations"), ({"block_refresh": 1.5}, "block_refresh"), ({"max_rotation": -1.0},
+                     "max_rotation")):
+        with pytest.raises(ValueError, match=name):
+            solve_lbfgs(en, s.rest_theta, **kw)
+    with pytest.raises(ValueError, match="theta0"):
+        solve_lbfgs(en, s.rest_theta[:-1])

@@ -406,7 +406,7 @@ class Solver:
     method: str = field(default="lbfgs", metadata=spec(choice("lbfgs"), "minimiser"))
     coupling: str = field(
         default="auto",
-        metadata=spec(choice("auto", "monolithic", "staggered", "split", "newton"), "Coulomb-rod coupling"),
+        metadata=spec(choice("auto", "monolithic", "staggered", "split", "newton", "lbfgs"), "Coulomb-rod coupling"),
     )
     near_radius: float = field(
         default=2e-3,

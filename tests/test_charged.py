@@ -405,7 +405,8 @@ def test_auto_on_a_large_scene_finishes_locally_or_stops_loudly(monkeypatch):
     s = _tress(8, 30)
     tm = tracer_map_for_system(s, line_density=LAMBDA * 100, tracer_density=330)
     small = solve_charged(s, tm, coupling="auto", method="direct")
-    assert small.success and "monolithic" in small.status
+    assert small.success and small.status == "torque residual (split, then L-BFGS)"
+    assert small.newton["solver"] == "block-preconditioned L-BFGS" and small.newton["nit"] >= 1
     monkeypatch.setattr(ch, "AUTO_DIRECT_FINISH_MAX", 0)
     r = solve_charged(s, tm, coupling="auto", method="direct", max_outer=50)
     assert r.success and r.status == "torque residual (split, then local finish)"

@@ -109,3 +109,20 @@ def test_bad_arguments_are_named():
             solve_lbfgs(en, s.rest_theta, **kw)
     with pytest.raises(ValueError, match="theta0"):
         solve_lbfgs(en, s.rest_theta[:-1])
+
+
+def test_lbfgs_coupling_of_solve_charged_reaches_the_monolithic_minimum_and_reports_its_figures(monkeypatch):
+    import hairfield.charged.equilibrium as ce
+
+    monkeypatch.setattr(ce, "NEWTON_SPLIT_OUTER", 1)  # one split iteration cannot converge it: L-BFGS finishes
+    s, tm = _fibers(8, 30, multiple=30.0)
+    ref = solve_charged(s, tm, coupling="monolithic", method="direct", tolerance=1e-8)
+    r = solve_charged(s, tm, coupling="lbfgs", method="direct", tolerance=1e-9)
+    assert r.success, r.message
+    assert r.residual <= 1e-9 and r.status == "torque residual (split, then L-BFGS)"
+    np.testing.assert_allclose(r.equilibrium.nodes, ref.equilibrium.nodes, atol=1e-6)
+    info = r.newton
+    assert info["solver"] == "block-preconditioned L-BFGS" and info["split_outer"] == 1 and info["nit"] >= 1
+    assert info["percentiles"]["p100"] == pytest.approx(r.residual)
+    assert info["polish_tip_move"] < 1e-4  # the exact-force polish of the worst fibers hardly moves them
+    np.testing.assert_allclose(r.fields["positions"], tm.positions(r.equilibrium.nodes))

@@ -12,7 +12,7 @@ rotations through the rod's torque sums (`hairfield.rod`).
 
 Couplings (`[solver] coupling`):
 
-- ``monolithic`` (default): L-BFGS on the total energy, all fibers together (the
+- ``monolithic``: L-BFGS on the total energy, all fibers together (the
   Coulomb energy couples them); one Coulomb evaluation per energy evaluation.
 - ``staggered`` (the paper's scheme, Sec. 4): freeze the Coulomb forces as dead loads,
   solve the rods (cheap, exact, chunked), recompute the forces, repeat with
@@ -32,8 +32,13 @@ Couplings (`[solver] coupling`):
   phase: fibers falling onto the head, crown fibers swinging out, each fiber solved
   nonlinearly), then the coupled trust-region Newton-CG of `hairfield.charged.newton`
   from where it stands (the collective modes no frozen far field resolves).
-- ``auto`` (default): ``split`` while it contracts, then ``monolithic`` from there if
-  the far field is too stiff (strong charge) for the split to converge; above
+- ``lbfgs``: ``split`` for at most `NEWTON_SPLIT_OUTER` outer iterations, then the
+  block-preconditioned L-BFGS of `hairfield.charged.quasinewton` on the coupled energy
+  (the per-fiber Newton blocks as its initial inverse Hessian; a line search instead of
+  a trust region, so negative curvature between like-charged neighbours does not stall it).
+- ``auto`` (default): ``split`` while it contracts, then the block-preconditioned
+  L-BFGS from there if the far field is too stiff (strong charge) for the split to
+  converge (up to `AUTO_DIRECT_FINISH_MAX` tracers, with the float64 direct sum); above
   `AUTO_DIRECT_FINISH_MAX` tracers a local finish of the fibers left, then the Newton-CG
   where its blocks fit (`newton_fits`).
 
@@ -76,7 +81,7 @@ FloatArray = NDArray[np.float64]
 
 
 #: couplings of `solve_charged`
-COUPLINGS = ("auto", "monolithic", "staggered", "split", "newton")
+COUPLINGS = ("auto", "monolithic", "staggered", "split", "newton", "lbfgs")
 #: inner solves of the split coupling
 INNER_SOLVES = ("auto", "sweeps", "coupled")
 #: `auto` leaves the split scheme when the residual shrinks by less than this per outer
@@ -101,9 +106,9 @@ SPLIT_STALL_LIMIT_LARGE = 4
 #: the local finish of a stalled split on a large scene takes at most this many fibers
 #: (those above tolerance and their close neighbours; a direct sum over their tracers)
 LOCAL_FINISH_MAX = 256
-#: up to this many tracers `auto` finishes monolithically with the float64 direct sum;
-#: above it, a monolithic minimisation (one full evaluation per line-search step, with
-#: the engine's noise in its energy) is out of reach and `auto` stays with the split
+#: up to this many tracers `auto` finishes with the block-preconditioned L-BFGS on the
+#: float64 direct sum; above it (one full evaluation per line-search step) a local finish,
+#: then the Newton-CG where its blocks fit
 AUTO_DIRECT_FINISH_MAX = 60_000
 
 
@@ -318,7 +323,8 @@ def solve_charged(
     system : RodSystem
     tracers : hairfield.charged.tracers.TracerMap
         Tracer charges (full charge) and their map from the nodes.
-    coupling : {"monolithic", "staggered"}
+    coupling : {"auto", "monolithic", "staggered", "split", "newton", "lbfgs"}
+        Module docstring.
     steps : int
         Charging steps (schedule in the module docstring).
     tolerance : float
@@ -376,7 +382,7 @@ def solve_charged(
         theta = np.array(theta0, dtype=np.float64)
         if theta.shape != (system.n_joints, 3):
             raise ValueError(f"theta0 has shape {theta.shape}; expected ({system.n_joints}, 3)")
-    elif coupling in ("split", "auto", "newton"):
+    elif coupling in ("split", "auto", "newton", "lbfgs"):
         # Start from the uncharged equilibrium: at the paper's charge the electric force is
         # ~1 % of the weight, and without Coulomb the loads are separable, so the fast
         # per-fiber solver of `hairfield.rod.statics` does the large first move (hair falling
@@ -417,9 +423,9 @@ def solve_charged(
                 ok = eq.success
                 crit = "torque residual" if ok else _lbfgs_stop(eq, max_iterations)
                 outer = eq.nit
-            elif coupling in ("split", "auto", "newton"):
+            elif coupling in ("split", "auto", "newton", "lbfgs"):
                 small = len(coul.charges) <= AUTO_DIRECT_FINISH_MAX
-                newton = coupling == "newton"  # the split only for the far phase, then the Newton-CG
+                newton = coupling in ("newton", "lbfgs")  # the split only for the far phase, then the coupled solver
                 cr = _split(  # type: ignore[no-untyped-call]
                     system, coul, theta, grav, tolerance, max_iterations,
                     min(max_outer, NEWTON_SPLIT_OUTER) if newton else max_outer, near_radius, potentials,
@@ -435,9 +441,11 @@ def solve_charged(
                     newton_info = {"split_outer": outer, "split_residual": residual}
                 if newton and not ok and np.all(np.isfinite(theta)):
                     eq, nr = _newton_finish(system, tracers, coul, potentials, theta, tolerance, method,
-                                            coulomb_tolerance, max_outer, newton_info)
+                                            coulomb_tolerance, max_outer if coupling == "newton" else max_iterations,
+                                            newton_info, solver=coupling)
                     theta, residual, ok = eq.theta, nr.residual, nr.success
-                    crit = "torque residual (split, then Newton-CG)" if ok else f"newton: {nr.status}"
+                    name = "Newton-CG" if coupling == "newton" else "L-BFGS"
+                    crit = f"torque residual (split, then {name})" if ok else f"{coupling}: {nr.status}"
                     outer += nr.nit
                     nit += nr.nit
                 if (coupling == "auto" and not ok and not small and crit in ("stalled", "max_iterations")
@@ -462,25 +470,18 @@ def solve_charged(
                     outer += nr.nit
                     nit += nr.nit
                 if coupling == "auto" and not ok and small and np.all(np.isfinite(theta)):
-                    # strong charge: the far field is collectively stiff, finish monolithically. The
-                    # line search needs an energy free of engine noise: float64 direct sum where affordable.
-                    fin = coul
-                    if coul.method != "direct":
-                        fin = CoulombPotential(tracers, scale=coul.scale, method="direct", tolerance=coul.tolerance,
-                                               regularisation=coul.regularisation)
-                    eq = solve_equilibrium(system, theta0=theta, tolerance=tolerance, max_iterations=max_iterations,
-                                           potentials=[fin, *potentials], chunk=None)
-                    if fin is not coul:
-                        coul.evaluations += fin.evaluations
-                        coul.seconds += fin.seconds
-                    histories.append(eq.history)
-                    theta = eq.theta
-                    nit += eq.nit
-                    outer += eq.nit
-                    residual = eq.residual
-                    energies.append(eq.energy)
-                    ok = eq.success
-                    crit = "torque residual (split, then monolithic)" if ok else _lbfgs_stop(eq, max_iterations)
+                    # strong charge: the far field is collectively stiff, finish with the coupled
+                    # block-preconditioned L-BFGS (its line search needs an energy free of engine
+                    # noise: the float64 direct sum up to AUTO_DIRECT_FINISH_MAX tracers). Measured on
+                    # the full tress at 20x: scipy's monolithic L-BFGS-B had not converged after 24 min,
+                    # this converged to 6.2e-8 in 283 evaluations (docs/notes/charged-tress.md)
+                    newton_info = {"split_outer": outer, "split_residual": residual}
+                    eq, nr = _newton_finish(system, tracers, coul, potentials, theta, tolerance, "direct",
+                                            coulomb_tolerance, max_iterations, newton_info, solver="lbfgs")
+                    theta, residual, ok = eq.theta, nr.residual, nr.success
+                    crit = "torque residual (split, then L-BFGS)" if ok else f"lbfgs: {nr.status}"
+                    outer += nr.nit
+                    nit += nr.nit
             else:
                 cr = _staggered(  # type: ignore[no-untyped-call]
                     system, coul, theta, grav, tolerance, max_iterations, max_outer, relaxation, force_tolerance,
@@ -538,28 +539,36 @@ def newton_fits(system: RodSystem) -> bool:
 
 def _newton_finish(system: RodSystem, tracers: Any, coul: CoulombPotential, potentials: Sequence[NodePotential],
                    theta: FloatArray, tolerance: float, method: str, coulomb_tolerance: float, max_outer: int,
-                   info: dict[str, Any]) -> tuple[EquilibriumResult, Any]:
-    """The coupled Newton-CG (`hairfield.charged.newton`) from theta, as an `EquilibriumResult` and itself.
+                   info: dict[str, Any], solver: str = "newton") -> tuple[EquilibriumResult, Any]:
+    """A coupled solver from theta, as an `EquilibriumResult` and its `NewtonResult`.
 
-    Counts its evaluations in `coul`, leaves its final field in ``coul.last`` (for the
-    output stage) and its figures in `info` (`ChargedResult.newton`).
+    `solver`: ``"newton"`` the trust-region Newton-CG (`hairfield.charged.newton`, at most
+    `max_outer` steps), ``"lbfgs"`` the block-preconditioned L-BFGS
+    (`hairfield.charged.quasinewton`, at most `max_outer` iterations). Counts its
+    evaluations in `coul`, leaves its final field in ``coul.last`` (for the output stage)
+    and its figures in `info` (`ChargedResult.newton`).
     """
     from hairfield.charged.newton import CoupledEnergy, solve_newton
+    from hairfield.charged.quasinewton import solve_lbfgs
 
     engine = "direct" if method == "direct" else "auto"
     energy = CoupledEnergy(system, tracers, potentials, scale=coul.scale, tolerance=coulomb_tolerance,
                            regularisation=coul.regularisation, method=engine)
-    nr = solve_newton(energy, theta, tolerance=tolerance, max_iterations=max_outer)
+    if solver == "lbfgs":
+        nr = solve_lbfgs(energy, theta, tolerance=tolerance, max_iterations=max_outer)
+    else:
+        nr = solve_newton(energy, theta, tolerance=tolerance, max_iterations=max_outer)
     ev = nr.evaluation
     _, frames = system.positions(ev.theta)
     eq = EquilibriumResult(success=nr.success, message=nr.message, nit=nr.nit, nfev=nr.nfev, residual=nr.residual,
                            energy=ev.separable_energy, theta=ev.theta, nodes=ev.nodes, frames=frames,
-                           fiber_residual=ev.fiber_residual, seconds=nr.seconds, method="newton",
+                           fiber_residual=ev.fiber_residual, seconds=nr.seconds, method=solver,
                            status="converged" if nr.success else "tolerance")
     coul.evaluations += nr.nfev
     coul.last = cast(dict[str, FloatArray], {"positions": tracers.positions(ev.nodes), "charges": energy.charges,
                                              "potential": ev.potential, "field": ev.field, "method": energy.method})
-    info.update(nit=nr.nit, cg_iterations=nr.cg_iterations, nfev=nr.nfev, percentiles=nr.percentiles,
+    info.update(solver="block-preconditioned L-BFGS" if solver == "lbfgs" else "trust-region Newton-CG",
+                nit=nr.nit, cg_iterations=nr.cg_iterations, nfev=nr.nfev, percentiles=nr.percentiles,
                 noise_floor=nr.noise_floor, status=nr.status, seconds=nr.seconds, message=nr.message,
                 polish_tip_move=None if nr.polish is None else nr.polish.largest_tip_move)
     return eq, nr

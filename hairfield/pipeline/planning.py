@@ -154,10 +154,10 @@ def _with_memory(stages: list[Stage], sc: Scene, sizes: dict[str, int]) -> list[
     import re
 
     blocks = 0
-    if sc.charged and sc.solver.coupling == "newton":
+    if sc.charged and sc.solver.coupling in ("newton", "lbfgs"):
         from hairfield.charged.newton import block_bytes
 
-        blocks = block_bytes(sizes["fibers"], sizes["segments per fiber"])  # the Newton-CG's Hessian blocks
+        blocks = block_bytes(sizes["fibers"], sizes["segments per fiber"])  # the coupled solver's Hessian blocks
         sizes["Newton block entries"] = blocks // 8
     mem = {
         "equilibrium": ROD_BYTES_PER_NODE * sizes["nodes"] + blocks,

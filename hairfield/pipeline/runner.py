@@ -402,9 +402,7 @@ def _summary(p: Plan, sc: Any, system: Any, head_model: Any, eqs: EquilibriumSta
             "stiffness": mat.stiffness.tolist(),
         },
         "solver": {
-            "method": ("L-BFGS per fiber (compiled, hairfield.rod.statics), scaled exponential-map coordinates"
-                       if eq.method == "fibers"
-                       else "L-BFGS-B (scipy), scaled exponential-map coordinates"),
+            "method": SOLVER_METHODS.get(eq.method, "L-BFGS-B (scipy), scaled exponential-map coordinates"),
             "tolerance": sc.solver.tolerance,
             "residual": eqs.residual,
             "iterations": eq.nit,
@@ -452,6 +450,14 @@ def _summary(p: Plan, sc: Any, system: Any, head_model: Any, eqs: EquilibriumSta
     if coulomb_stage is not None:
         summary["comparison"] = comparison(summary)
     return summary
+
+
+#: ``summary.json`` ``solver.method`` by the method of the equilibrium that ended the run
+SOLVER_METHODS = {
+    "fibers": "L-BFGS per fiber (compiled, hairfield.rod.statics), scaled exponential-map coordinates",
+    "newton": "trust-region Newton-CG on the coupled energy (hairfield.charged.newton)",
+    "lbfgs": "block-preconditioned L-BFGS on the coupled energy (hairfield.charged.quasinewton)",
+}
 
 
 def _warnings(p: Plan, summary: dict[str, Any]) -> list[str]:

@@ -142,6 +142,23 @@ def test_run_warm_start_theta0():
         hairfield.run(raw, theta0=cold.theta[:-1])
 
 
+def test_secant_start_is_exact_for_rotations_linear_in_the_charge():
+    from types import SimpleNamespace
+
+    a, b = np.full((4, 3), 0.1), np.linspace(-1, 1, 12).reshape(4, 3)
+    theta = lambda s: a + s * b  # noqa: E731
+    solved = {k: SimpleNamespace(theta=theta(k)) for k in (0.0, 2.0, 3.0)}
+    # between two solved charges (interpolation), beyond them (extrapolation, one interval at most)
+    np.testing.assert_allclose(cal.secant_start(solved, 3.0, 2.6), theta(2.6), atol=1e-14)
+    np.testing.assert_allclose(cal.secant_start(solved, 3.0, 3.5), theta(3.5), atol=1e-14)
+    np.testing.assert_allclose(cal.secant_start(solved, 3.0, 9.0), theta(4.0), atol=1e-14)  # clipped
+    # only the uncharged state beside it: the line through it
+    only = {k: solved[k] for k in (0.0, 2.0)}
+    np.testing.assert_allclose(cal.secant_start(only, 2.0, 1.9), theta(1.9), atol=1e-14)
+    # nothing charged solved yet: the uncharged state itself
+    np.testing.assert_array_equal(cal.secant_start({0.0: solved[0.0]}, 0.0, 1.0), theta(0.0))
+
+
 def test_straight_fiber_without_gravity_is_linear():
     """One straight fiber, no gravity: the Coulomb forces are along it, the shape never
     changes, the probe field is linear in the charge, and the answer is the linear one."""

@@ -39,9 +39,16 @@ TOLERANCE = 1e-6
 log = logging.getLogger("charged_newton")
 
 
-def run(resolution: str = "coarse", newton: int | None = None, coupling: str = "newton") -> dict[str, Any]:
-    """One solve at `resolution` (`charged_spectrum.RESOLUTIONS`); `newton` caps the Newton steps (and outer ones)."""
-    nf, segments, multiple, _, _ = RESOLUTIONS[resolution]
+def run(resolution: str = "coarse", newton: int | None = None, coupling: str = "newton",
+        multiple: float | None = None, tolerance: float = TOLERANCE,
+        coulomb_tolerance: float = COULOMB_TOLERANCE) -> dict[str, Any]:
+    """One solve at `resolution` (`charged_spectrum.RESOLUTIONS`); `newton` caps the Newton steps (and outer ones).
+
+    `multiple` replaces the resolution's charge (times the paper's line density),
+    `tolerance` the goal on the largest fiber residual, `coulomb_tolerance` the FMM's.
+    """
+    nf, segments, default_multiple, _, _ = RESOLUTIONS[resolution]
+    multiple = default_multiple if multiple is None else multiple
     t = time.perf_counter()
     s = _setup(nf, segments, multiple)
     t_setup = time.perf_counter() - t
@@ -50,21 +57,25 @@ def run(resolution: str = "coarse", newton: int | None = None, coupling: str = "
 
     class Record(logging.Handler):
         def emit(self, record: logging.LogRecord) -> None:
-            if record.name == "hairfield.charged.newton" and record.msg.startswith("newton %d:"):
+            if ((record.name == "hairfield.charged.newton" and record.msg.startswith("newton %d:"))
+                    or (record.name == "hairfield.charged.quasinewton" and record.msg.startswith("lbfgs %d:"))):
                 steps.append({"step": record.args[0], "residual": record.args[1], "median": record.args[2]})
 
     handler = Record()
     logging.getLogger("hairfield.charged.newton").addHandler(handler)
+    logging.getLogger("hairfield.charged.quasinewton").addHandler(handler)
     t = time.perf_counter()
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            cr = solve_charged(s["system"], s["tracers"], coupling=coupling, tolerance=TOLERANCE,
+            cr = solve_charged(s["system"], s["tracers"], coupling=coupling, tolerance=tolerance,
                                max_outer=newton or 50, method=sc.coulomb.method,
-                               coulomb_tolerance=COULOMB_TOLERANCE, regularisation=sc.coulomb.regularisation,
-                               potentials=s["potentials"], max_iterations=sc.solver.max_iterations)
+                               max_iterations=(newton or 500) if coupling == "lbfgs" else sc.solver.max_iterations,
+                               coulomb_tolerance=coulomb_tolerance, regularisation=sc.coulomb.regularisation,
+                               potentials=s["potentials"])
     finally:
         logging.getLogger("hairfield.charged.newton").removeHandler(handler)
+        logging.getLogger("hairfield.charged.quasinewton").removeHandler(handler)
     seconds = time.perf_counter() - t
     nw = cr.newton
     return {"resolution": resolution, "fibers": nf, "segments": segments, "multiple": multiple,
@@ -74,7 +85,8 @@ def run(resolution: str = "coarse", newton: int | None = None, coupling: str = "
             "percentiles": nw.get("percentiles"), "noise_floor": nw.get("noise_floor"),
             "polish_tip_move": nw.get("polish_tip_move"), "coulomb_evaluations": cr.coulomb_evaluations,
             "newton_seconds": nw.get("seconds"), "seconds": seconds, "setup_seconds": t_setup, "history": steps,
-            "newton_cap": newton or 50, "split_cap": ce.NEWTON_SPLIT_OUTER, "coupling": coupling}
+            "newton_cap": newton or 50, "split_cap": ce.NEWTON_SPLIT_OUTER, "coupling": coupling,
+            "tolerance": tolerance, "coulomb_tolerance": coulomb_tolerance}
 
 
 def curvature(resolution: str) -> dict[str, Any]:
@@ -117,9 +129,21 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--resolution", choices=list(RESOLUTIONS), default="coarse")
     ap.add_argument("--newton", type=int, default=None, help="Newton steps at most (default 50)")
     ap.add_argument("--curvature", action="store_true", help="measure the curvature along -P^-1 g instead")
-    ap.add_argument("--coupling", choices=["newton", "auto"], default="newton",
-                    help="auto: the default coupling (split, local finish, then the Newton-CG where it fits)")
+    ap.add_argument("--coupling", choices=["newton", "auto", "lbfgs"], default="newton",
+                    help="auto: the default coupling (split, local finish, then the Newton-CG where it fits); "
+                         "lbfgs: split, then the block-preconditioned L-BFGS (at most --newton iterations, "
+                         "default 500)")
+    ap.add_argument("--multiple", type=float, default=None,
+                    help="the charge, times the paper's line density (default: the resolution's, 4)")
+    ap.add_argument("--tolerance", type=float, default=TOLERANCE, help=f"goal (default {TOLERANCE:g})")
+    ap.add_argument("--coulomb-tolerance", type=float, default=COULOMB_TOLERANCE,
+                    help=f"FMM tolerance (default {COULOMB_TOLERANCE:g})")
     a = ap.parse_args(argv)
+    for name, v in (("--tolerance", a.tolerance), ("--coulomb-tolerance", a.coulomb_tolerance)):
+        if not 0 < v < 1:
+            ap.error(f"{name} {v}: must be in (0, 1)")
+    if a.multiple is not None and not a.multiple > 0:
+        ap.error(f"--multiple {a.multiple}: must be > 0")
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     for name in ("numba", "hairfield.rod.statics"):
         logging.getLogger(name).setLevel(logging.WARNING)
@@ -131,7 +155,7 @@ def main(argv: list[str] | None = None) -> int:
             f"validation/charged_newton.py --resolution {a.resolution} --curvature`\n\n{text}\n")
         print(text)
         return 0
-    r = run(a.resolution, a.newton, a.coupling)
+    r = run(a.resolution, a.newton, a.coupling, a.multiple, a.tolerance, a.coulomb_tolerance)
     d = output_dir("charged_newton")
     pct = r["percentiles"] or {}
     cols = ["size", "tracers", "split outer (residual)", "Newton steps (CG)", "largest residual", "p50 / p99",
@@ -146,12 +170,16 @@ def main(argv: list[str] | None = None) -> int:
     lines = [f"# Newton-CG on the charged half scalp ({r['fibers']:,} x {r['segments']} at {r['multiple']:g}x the "
              f"paper's charge, {r['resolution']})", "",
              f"Command: `python validation/charged_newton.py --resolution {r['resolution']}"
-             + (f" --newton {a.newton}" if a.newton else "") + (" --coupling auto" if a.coupling == "auto" else "")
-             + f"`. Coupling `{r['coupling']}`. Goal: largest fiber residual <= {TOLERANCE:g} "
-             f"(FMM {COULOMB_TOLERANCE:g}); split for at most {r['split_cap']} outer iterations, then Newton-CG "
+             + (f" --newton {a.newton}" if a.newton else "") + (f" --coupling {a.coupling}" if a.coupling != "newton" else "")
+             + (f" --multiple {a.multiple:g}" if a.multiple is not None else "")
+             + (f" --tolerance {a.tolerance:g}" if a.tolerance != TOLERANCE else "")
+             + (f" --coulomb-tolerance {a.coulomb_tolerance:g}" if a.coulomb_tolerance != COULOMB_TOLERANCE else "")
+             + f"`. Coupling `{r['coupling']}`. Goal: largest fiber residual <= {r['tolerance']:g} "
+             f"(FMM {r['coulomb_tolerance']:g}); split for at most {r['split_cap']} outer iterations, then Newton-CG "
              f"(at most {r['newton_cap']} steps). Setup (head, scalp, uncharged start) {r['setup_seconds']:.0f} s, "
              "not in the time below.", "", md_table(cols, [row])]
-    tag = r["resolution"] + ("_auto" if a.coupling == "auto" else "")
+    tag = (r["resolution"] + ("" if a.coupling == "newton" else f"_{a.coupling}")
+           + ("" if a.multiple is None else f"_{a.multiple:g}x"))
     (d / f"report_{tag}.md").write_text("\n".join(lines) + "\n")
     import matplotlib
 
@@ -165,7 +193,7 @@ def main(argv: list[str] | None = None) -> int:
         ax.semilogy(k, [x["residual"] for x in h], "o-", ms=3, label="largest fiber residual")
         ax.semilogy(k, [x["median"] for x in h], "s-", ms=3, label="median")
         ax.semilogy([k[-1] + 1], [r["residual"]], "*", color="C0", ms=9, label="largest, final (fresh tree)")
-    ax.axhline(TOLERANCE, color="0.5", ls="--", lw=0.8, label="goal")
+    ax.axhline(r["tolerance"], color="0.5", ls="--", lw=0.8, label="goal")
     if r["noise_floor"]:
         ax.axhline(r["noise_floor"], color="C3", ls=":", lw=0.8, label="noise floor at the end")
     ax.set_xlabel("Newton step (after the split)")

@@ -16,7 +16,7 @@ is linear at the hanging shape; at those charges the fibers would spread (the ch
 equilibrium), so it is a lower bound on the shape change, not a prediction of it.
 
 At ``full`` resolution, the self-consistent answer beside it (issue 25): the charge whose
-*charged equilibrium* reads 20 and 120 kV/m at the fieldmeter fixed where the hanging
+*charged equilibrium* reads 20, 45 and 120 kV/m at the fieldmeter fixed where the hanging
 tress puts it (`hairfield.pipeline.calibrate`, the built-in ``tress_charged`` scene, free
 standing, Coulomb direct/mixed engine; minutes per target on two cores).
 
@@ -99,7 +99,7 @@ def run(resolution: str = "coarse") -> dict:
     return out
 
 
-def self_consistent(targets: tuple[float, ...] = PATENT) -> dict[str, dict]:
+def self_consistent(targets: tuple[float, ...] = (20e3, 45e3, 120e3)) -> dict[str, dict]:
     """`calibrate` the built-in charged tress to each target (V/m) at the fixed fieldmeter."""
     from hairfield.pipeline.calibrate import calibrate
 

@@ -477,6 +477,24 @@ def _linear_estimate(setup: _Setup, probe: Any, uncharged_nodes: FloatArray) -> 
     return (setup.sign * setup.target / per if per * setup.target > 0 else math.nan), per
 
 
+def secant_start(solved: dict[float, Any], near: float, s: float) -> FloatArray:
+    """The warm start (J, 3) for charge magnitude `s`: the secant predictor of continuation.
+
+    The joint rotations of the solved charge `near` moved along the line through the
+    other solved charge nearest to `s` (the uncharged state when it is the only other one):
+    theta = theta_near + w (theta_other - theta_near), w = (s - near) / (other - near),
+    clipped to [-1, 1] (one interval's step at most). Measured on the full tress at
+    20 kV/m: see docs/notes/calibrate.md.
+    """
+    theta = np.asarray(solved[near].theta, dtype=np.float64)
+    others = [k for k in solved if k != near]
+    if not others or near == 0.0:
+        return theta
+    other = min(others, key=lambda k: abs(k - s))
+    w = min(1.0, max(-1.0, (s - near) / (other - near)))
+    return theta + w * (np.asarray(solved[other].theta, dtype=np.float64) - theta)
+
+
 def calibrate(
     scene: Any,
     *,
@@ -554,7 +572,7 @@ def calibrate(
         sc = ev_scene.replace(charge=replace(ev_scene.charge, line_density=lam))
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", ConvergenceWarning)
-            r = run(sc, theta0=solved[near].theta)
+            r = run(sc, theta0=secant_start(solved, near, s))
         entry = r.summary.get("probes", {}).get(pr.name)
         reading = _reading(setup.quantity, entry) if entry else None
         p = CalibrationPoint(

@@ -50,6 +50,85 @@ def _segments(nodes: FloatArray, values: FloatArray | None) -> tuple[FloatArray,
     return seg, val
 
 
+def log_ticks(vmin: float, vmax: float) -> list[float]:
+    """Ticks of a log colour scale from `vmin` to `vmax`: 1, 2, 5 per decade, every digit if that gives fewer than 2."""
+    if not (vmin > 0 and vmax > vmin):
+        return []
+    decades = np.arange(np.floor(np.log10(vmin)), np.ceil(np.log10(vmax)) + 1)
+    for subs in ((1.0, 2.0, 5.0), tuple(float(k) for k in range(1, 10))):
+        t = [float(f"{m * 10.0 ** d:.12g}") for d in decades for m in subs]
+        t = [v for v in t if vmin * (1 - 1e-9) <= v <= vmax * (1 + 1e-9)]
+        if len(t) >= 2:
+            return t
+    return [vmin, vmax]
+
+
+def _plain_log_colorbar(cbar: Any) -> None:
+    """Label a log colour bar with plain numbers (2, 5, 10, 20 ...), not 2x10^1, and no minor labels."""
+    from matplotlib.ticker import FixedLocator, FuncFormatter, NullFormatter, NullLocator
+
+    ticks = log_ticks(float(cbar.norm.vmin), float(cbar.norm.vmax))
+    if not ticks:
+        return
+    cbar.ax.yaxis.set_major_locator(FixedLocator(ticks))
+    cbar.ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:.3g}"))
+    cbar.ax.yaxis.set_minor_locator(NullLocator())
+    cbar.ax.yaxis.set_minor_formatter(NullFormatter())
+
+
+#: panel layout, inches: panel height, margin left of a panel (y label), gap after it, below it
+#: (x label), above the first row (title), above a later row (its panels' titles); widest
+#: view panel, widest view from below, widest row of panels before the next row starts
+PANEL_HEIGHT, PANEL_LEFT, PANEL_GAP, PANEL_BOTTOM, FIGURE_TOP, ROW_TOP = 5.0, 0.75, 0.25, 0.6, 0.75, 0.4
+PANEL_MAX_WIDTH, BELOW_MAX_WIDTH, ROW_MAX_WIDTH = 6.0, 2.6, 14.0
+
+
+def panel_layout(boxes: list[tuple[float, float, bool]], *, colour_bar: bool
+                 ) -> tuple[tuple[float, float], list[tuple[float, float, float, float]],
+                            tuple[float, float, float, float]]:
+    """Where `render_fibers` puts its panels: every view at its true aspect, in rows.
+
+    `boxes`: per panel the view box's width and height (any unit) and whether it is the
+    view from below. A tall view (a hanging tress) gets the full panel height, a wide one
+    (a fly-away tress) at most `PANEL_MAX_WIDTH` inches, the view from below at most
+    `BELOW_MAX_WIDTH`; panels fill a row up to `ROW_MAX_WIDTH` inches (always at least
+    one), then start the next row, so a wide scene is drawn two rows high (two views each)
+    instead of one long strip. Returns the figure size (inches), each panel's rectangle
+    and the colour bar's (figure fractions: left, bottom, width, height), right of the
+    widest row, centred on the rows, at most 0.8 of a panel height long.
+    """
+    sizes = []
+    for du, dv, below in boxes:
+        du, dv = max(float(du), 1e-12), max(float(dv), 1e-12)
+        w = min(PANEL_HEIGHT * du / dv, BELOW_MAX_WIDTH if below else PANEL_MAX_WIDTH)
+        sizes.append((w, min(w * dv / du, PANEL_HEIGHT)))
+    rows: list[list[tuple[float, float]]] = [[]]
+    for w, h in sizes:
+        used = sum(PANEL_LEFT + a + PANEL_GAP for a, _ in rows[-1])
+        if rows[-1] and used + PANEL_LEFT + w + PANEL_GAP > ROW_MAX_WIDTH:
+            rows.append([])
+        rows[-1].append((w, h))
+    row_h = [max(h for _, h in r) for r in rows]
+    cbar = 1.3 if colour_bar else 0.2
+    row_w = max(sum(PANEL_LEFT + w + PANEL_GAP for w, _ in r) for r in rows)
+    width = row_w + cbar
+    height = FIGURE_TOP + sum(row_h) + PANEL_BOTTOM * len(rows) + ROW_TOP * (len(rows) - 1)
+    rects = []
+    top = height - FIGURE_TOP
+    for r, hr in zip(rows, row_h, strict=True):
+        base = top - hr  # the row's panels centred on its height
+        x = 0.0
+        for w, h in r:
+            x += PANEL_LEFT
+            rects.append((x / width, (base + 0.5 * (hr - h)) / height, w / width, h / height))
+            x += w + PANEL_GAP
+        top = base - PANEL_BOTTOM - ROW_TOP
+    span_lo, span_hi = PANEL_BOTTOM, height - FIGURE_TOP
+    long = min(0.8 * (span_hi - span_lo), 0.8 * PANEL_HEIGHT)
+    cb = ((row_w + 0.1) / width, (0.5 * (span_lo + span_hi) - 0.5 * long) / height, 0.18 / width, long / height)
+    return (width, height), rects, cb
+
+
 def _box(parts: list[FloatArray]) -> tuple[FloatArray, FloatArray]:
     pts = np.concatenate([p.reshape(-1, 3) for p in parts])
     pts = pts[np.isfinite(pts).all(axis=1)]
@@ -70,6 +149,7 @@ def render_fibers(
     max_fibers: int = 3000,
     max_segments: int = 40000,
     color: FloatArray | None = None,
+    value_limits: tuple[float, float] | None = None,
 ) -> None:
     """Write a PNG of the fibers: front, side and from-below views.
 
@@ -97,6 +177,9 @@ def render_fibers(
         At most about this many line segments per view (every k-th node kept).
     color : (F,) float64, optional
         A scalar per fiber instead of `values` (drawn with viridis, no colour bar).
+    value_limits : (float, float), optional
+        Fixed ends of the |E| colour scale, V/m (default: the 1st and 99.5th percentile of
+        the drawn segments' |E|), so that several runs' pictures share one scale.
     """
     mpl = require("matplotlib")
     mpl.use("Agg")
@@ -128,7 +211,10 @@ def render_fibers(
     cmap = "viridis"
     if sval is not None and values is not None:
         pos = sval[np.isfinite(sval) & (sval > 0)] / 1e3
-        vmin, vmax = (np.percentile(pos, [1, 99.5]) if pos.size else (1.0, 10.0))
+        if value_limits is not None:
+            vmin, vmax = (float(v) / 1e3 for v in value_limits)
+        else:
+            vmin, vmax = (np.percentile(pos, [1, 99.5]) if pos.size else (1.0, 10.0))
         norm = LogNorm(vmin=max(vmin, vmax * 1e-4), vmax=max(vmax, vmin * 1.01))
         cmap = "plasma"
     elif sval is not None:
@@ -136,24 +222,13 @@ def render_fibers(
 
     panels = ([("rest", "front")] if rest is not None else []) + [("run", "front"), ("run", "side"),
                                                                        ("run", "below")]
-    # panels placed by hand, in inches: every view at its true aspect, the tall ones (a
-    # hanging tress) at the full height, the view from below at most 2.6 in wide
-    hp, left, gap, bottom, top = 5.0, 0.75, 0.25, 0.6, 0.75
     sizes = []
     for _, v in panels:
         du, dv = hi[VIEWS[v][0]] - lo[VIEWS[v][0]], hi[VIEWS[v][1]] - lo[VIEWS[v][1]]
-        w = min(hp * du / dv, 2.6 if v == "below" else 3.0 * hp)
-        sizes.append((w, min(w * dv / du, hp)))
-    cbar = 1.3 if values is not None else 0.2
-    width = sum(left + w + gap for w, _ in sizes) + cbar
-    height = hp + bottom + top
+        sizes.append((du, dv, v == "below"))
+    (width, height), rects, cbar_rect = panel_layout(sizes, colour_bar=values is not None)
     fig = plt.figure(figsize=(width, height))
-    axes = []
-    x = 0.0
-    for w, h in sizes:
-        x += left
-        axes.append(fig.add_axes((x / width, (bottom + 0.5 * (hp - h)) / height, w / width, h / height)))
-        x += w + gap
+    axes = [fig.add_axes(r) for r in rects]
     mappable = None
     for ax, (which, view) in zip(axes, panels, strict=True):
         i, j, d, sign, name = VIEWS[view]
@@ -184,8 +259,8 @@ def render_fibers(
         ax.set_ylabel("xyz"[j] + " (cm)")
         ax.set_title(("uncharged rest state, " if which == "rest" else "") + name, fontsize=10)
     if mappable is not None and values is not None:
-        cax = fig.add_axes(((x + 0.1) / width, (bottom + 0.1 * hp) / height, 0.18 / width, 0.8 * hp / height))
-        fig.colorbar(mappable, cax=cax, label="|E| at the fibers (kV/m, log scale)")
+        cax = fig.add_axes(cbar_rect)
+        _plain_log_colorbar(fig.colorbar(mappable, cax=cax, label="|E| at the fibers (kV/m, log scale)"))
     if title:
         fig.suptitle(title, fontsize=10, wrap=True, y=1 - 0.15 / height, va="top")
     fig.savefig(path, dpi=110)
@@ -243,6 +318,7 @@ def render_slice(
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib import patheffects
     from matplotlib.colors import LogNorm
 
     normal, k = slice_plane(fmap, probes)
@@ -259,7 +335,7 @@ def render_slice(
     lo_, hi_ = (np.percentile(pos, [0.5, 99.8]) if pos.size else (1e-3, 1.0))
     im = ax.pcolormesh(ax_u * 100, ax_v * 100, np.maximum(mag, lo_).T, shading="auto", cmap="magma",
                        norm=LogNorm(vmin=lo_, vmax=max(hi_, lo_ * 1.01)))
-    fig.colorbar(im, ax=ax, label="|E| (kV/m, log scale)", shrink=0.9)
+    _plain_log_colorbar(fig.colorbar(im, ax=ax, label="|E| (kV/m, log scale)", shrink=0.9))
     if np.ptp(pot) > 0:
         cs = ax.contour(ax_u * 100, ax_v * 100, pot.T, levels=10, colors="w", linewidths=0.5, alpha=0.7)
         ax.clabel(cs, fontsize=6, fmt="%.0f V")
@@ -272,7 +348,8 @@ def render_slice(
         p = np.asarray(p, dtype=float)
         ax.plot(p[u] * 100, p[v] * 100, "o", mfc="none", mec="lime", ms=9, mew=1.5)
         ax.annotate(name, (p[u] * 100, p[v] * 100), xytext=(-8, 10), textcoords="offset points", color="lime",
-                    fontsize=8, ha="right")
+                    fontsize=8, ha="right",  # a dark outline: readable over the bright field near the hair
+                    path_effects=[patheffects.withStroke(linewidth=2.5, foreground="black")])
     ax.set_xlabel(f"{names[u]} (cm)")
     ax.set_ylabel(f"{names[v]} (cm)")
     ax.set_aspect("equal")

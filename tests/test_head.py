@@ -166,6 +166,45 @@ def test_mesh_head_distance_is_exact_with_unit_gradient_everywhere(tmp_path):
     np.testing.assert_array_equal(back(p[:10])[0], d[:10])
 
 
+def test_point_triangle_distance_and_pseudo_normal_sign():
+    """`hairfield.head.band`: Ericson's closest point on a triangle against a dense sampling of
+    it, and the sign of (x - c) . n with the closest feature's angle-weighted pseudo-normal
+    (Baerentzen & Aanaes 2005) against libigl's winding number on a coarse ellipsoid mesh,
+    where points near vertices and edges are common."""
+    from hairfield.head import band as bd
+
+    rng = np.random.default_rng(8)
+    tris = rng.normal(size=(20, 3, 3))
+    uv = rng.dirichlet(np.ones(3), 20_000)
+    for t in range(20):
+        dense = uv @ tris[t]
+        for x in rng.normal(scale=2.0, size=(10, 3)):
+            _, *c = bd.closest_on_triangle(x, tris, t)
+            brute = np.linalg.norm(dense - x, axis=1).min()
+            assert np.linalg.norm(x - np.array(c)) <= brute + 1e-12 and brute - np.linalg.norm(x - c) < 0.05
+    v, f = hd.ellipsoid_mesh((0.07, 0.09, 0.11), subdivisions=1)  # 80 triangles
+    v, f, _ = hd.check_mesh(v, f)
+    fn, en, vn = bd.pseudo_normals(v, f)
+    tri = np.ascontiguousarray(v[f])
+    p = rng.uniform(-0.13, 0.13, (3000, 3))
+    p[:1000] = v[rng.integers(0, len(v), 1000)] + rng.normal(scale=1e-3, size=(1000, 3))  # near vertices
+    sign = np.empty(len(p))
+    feats = set()
+    for i, x in enumerate(p):
+        best = (np.inf, 0, 0, None)
+        for t in range(len(f)):
+            feat, *c = bd.closest_on_triangle(x, tri, t)
+            d2 = float(np.sum((x - c) ** 2))
+            if d2 < best[0]:
+                best = (d2, t, feat, np.array(c))
+        _, t, feat, c = best
+        feats.add("vertex" if feat < 3 else "face" if feat == bd.FACE else "edge")
+        n = fn[t] if feat == bd.FACE else (en[t, feat - 3] if feat >= 3 else vn[t, feat])
+        sign[i] = 1.0 if np.dot(x - c, n) >= 0 else -1.0
+    exact = np.sign(hd.compute_sdf(v, f, p, workers=1))
+    assert feats == {"vertex", "edge", "face"} and np.array_equal(sign, exact)
+
+
 @pytest.mark.parametrize("order", [1, 3])
 def test_gradient_is_the_derivative_of_the_interpolant(tmp_path, order):
     _, _, fld = sphere(tmp_path, resolution=24, order=order, subdivisions=3)

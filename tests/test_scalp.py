@@ -249,46 +249,162 @@ def sphere(tmp_path_factory):
     return radius, hd.load("ellipsoid", semi_axes=(radius,) * 3, resolution=40, cache_dir=tmp_path_factory.mktemp("s"))
 
 
-def test_compiled_barrier_matches_the_potential(sphere):
+@pytest.fixture(scope="module")
+def parametric(tmp_path_factory):
+    return hd.load(resolution=48, cache_dir=tmp_path_factory.mktemp("p"))
+
+
+@pytest.mark.parametrize("which", ["sphere", "parametric"])
+def test_compiled_barrier_matches_the_potential(sphere, parametric, which):
     """`barrier_fiber` (the per-fiber solver's kernel) against `HeadBarrier.__call__`."""
-    radius, h = sphere
-    rng = np.random.default_rng(0)
-    u = rng.normal(size=(400, 3))
-    pts = u / np.linalg.norm(u, axis=1, keepdims=True) * (radius + rng.uniform(-0.012, 0.03, 400))[:, None]
-    pts[0] = [0.0, 0.0, radius]  # the "root"
-    bar = barrier_mod.HeadBarrier(h, 3e-4, thickness=5e-3)
+    if which == "sphere":
+        radius, h = sphere
+        rng = np.random.default_rng(0)
+        u = rng.normal(size=(400, 3))
+        pts = u / np.linalg.norm(u, axis=1, keepdims=True) * (radius + rng.uniform(-0.012, 0.03, 400))[:, None]
+        pts[0] = [0.0, 0.0, radius]  # the "root"
+    else:
+        h = parametric
+        pts = layer_points(h, 400, -0.012, 0.03, seed=0)
+    bar = barrier_mod.HeadBarrier(h, 3e-4, thickness=5e-3, mesh_distance="exact")
     e, g = bar(pts)
     grid = bar.grid_kernel()
     assert grid is not None and grid.inner_stiffness == pytest.approx(barrier_mod.INNER_FACTOR * 3e-4)
+    assert grid.geometry.kind == (barrier_mod.ELLIPSOID if which == "sphere" else barrier_mod.MESH)
+    # a mesh head reads the grid unless asked (`HeadBarrier`: the exact distance's kinks at creases)
+    plain = barrier_mod.HeadBarrier(h, 3e-4, thickness=5e-3).grid_kernel()
+    assert plain.geometry.kind == (barrier_mod.ELLIPSOID if which == "sphere" else barrier_mod.GRID)
+    e_grid, g_grid = barrier_mod.HeadBarrier(h, 3e-4, thickness=5e-3)(pts)
     forces = np.zeros_like(pts)
-    e2, work = barrier_mod.barrier_fiber(pts, forces, grid.stiffness, grid.thickness, grid.inner_stiffness,
-                                   grid.origin, grid.spacing, grid.values, grid.cells)
+    assert barrier_mod.barrier_fiber(pts, forces, plain.args())[0] == pytest.approx(e_grid, rel=1e-12)
+    np.testing.assert_allclose(forces, -g_grid, rtol=1e-12, atol=1e-18)
+    forces = np.zeros_like(pts)
+    e2, work = barrier_mod.barrier_fiber(pts, forces, grid.args())
     d = h.signed_distance(pts)[0]
     assert (d < 0).sum() > 50 and ((d > 0) & (d < 5e-3)).sum() > 20 and (d > 5e-3).sum() > 100
     assert e2 == pytest.approx(e, rel=1e-12)
     np.testing.assert_allclose(forces, -g, rtol=1e-12, atol=1e-18)
     assert work == pytest.approx(float(np.sum(g * (pts - pts[0]))), rel=1e-12)
-    # what the compiled solver cannot take: per-node stiffness, excluded nodes, trilinear fields
+    # what the compiled solver cannot take: per-node stiffness, excluded nodes
     assert barrier_mod.HeadBarrier(h, np.full(400, 3e-4)).grid_kernel() is None
     assert barrier_mod.HeadBarrier(h, 3e-4, exclude=np.zeros(400, bool)).grid_kernel() is None
 
 
-def test_barrier_cells_skip_only_cells_the_barrier_cannot_reach(sphere):
+def layer_points(h, n, lo, hi, *, seed):
+    """(n, 3) points at signed distances uniform in [lo, hi], m, off random surface points of head h."""
+    rng = np.random.default_rng(seed)
+    f = rng.choice(len(h.faces), n, p=np.linalg.norm(np.cross(*(h.vertices[h.faces[:, i]] - h.vertices[h.faces[:, 0]]
+                                                                 for i in (1, 2))), axis=1) / 2 / h.report.area)
+    b = rng.dirichlet(np.ones(3), n)
+    on = np.einsum("nj,njk->nk", b, h.vertices[h.faces[f]])
+    return on + rng.uniform(lo, hi, n)[:, None] * h.face_normals()[f]
+
+
+def test_barrier_distance_is_exact_in_its_layer():
+    """Issue 21 sec. 2, the compiled contact barrier: its distance and gradient are the exact
+    ones (the sphere's root find, libigl's for the parametric mesh head) to 1e-9 m at random
+    points in the layer, and no gradient is longer than 1 + 1e-3 at 10^5 points in the band.
+    The tricubic 128^3 grid (still the mesh default, `HeadBarrier`): gradients up to 1.21 long
+    (37 % of the band's points over 1 + 1e-3 on the parametric head), values off by 0.70 mm."""
+    delta = 2e-3
+    sph = hd.load("ellipsoid", semi_axes=(0.06, 0.06, 0.06), resolution=24)
+    head = hd.load(resolution=64)
+    for h, n in ((sph, 20_000), (head, 100_000)):
+        geo = barrier_mod.barrier_geometry(h, delta, "exact")
+        depth = min(geo.reach, 0.01)  # the mesh band's depth (ellipsoid: exact everywhere)
+        p = layer_points(h, n, -depth, delta, seed=3)
+        d, g = geo.distance(p, delta)
+        de, ge = h.signed_distance(p)
+        layer = (de >= -depth) & (de <= delta)
+        assert layer.mean() > 0.9
+        assert np.abs(d[layer] - de[layer]).max() < 1e-9
+        assert np.abs(np.linalg.norm(g[layer], axis=1) - 1.0).max() < 1e-3
+        assert np.abs(g[layer] - ge[layer]).max() < 1e-9
+        # the barrier cannot act farther out: skipped (inf) or computed >= delta
+        out = layer_points(h, 2000, delta, 0.05, seed=4)
+        assert np.all(geo.distance(out, delta)[0][h.signed_distance(out)[0] >= delta] >= delta)
+
+
+def test_mesh_band_cells_skip_only_cells_the_barrier_cannot_reach(parametric):
+    """The parametric head's band (`hairfield.head.band`): no point within reach of the surface
+    is left to the grid, cells without candidates are far outside or far inside by the grid's
+    sign, and the lists are cached beside the distance grid."""
+    from hairfield.head import band as bd
+
+    h = parametric
+    delta = 5e-3
+    geo = barrier_mod.barrier_geometry(h, delta, "exact")
+    f = h.field
+    lo = f.origin
+    hi = f.origin + f.spacing * (np.array(f.shape) - 1)
+    pts = np.random.default_rng(1).uniform(lo, hi, size=(200_000, 3))
+    d = h.signed_distance(pts)[0]
+    cell = np.clip(np.floor((pts - lo) / f.spacing).astype(int), 0, np.array(f.shape) - 2)
+    code = geo.cells[cell[:, 0], cell[:, 1], cell[:, 2]]
+    assert np.all(code[np.abs(d) <= geo.reach] >= 0)
+    assert np.all(d[code == bd.FAR_OUTSIDE] > geo.reach) and np.all(d[code == bd.FAR_INSIDE] < -geo.reach)
+    assert (geo.cells >= 0).mean() < 0.2
+    assert any(p.name.startswith("band-") for p in f.cache_file.parent.iterdir())
+    again = bd.mesh_band(h.vertices, h.faces, f.origin, f.spacing, f.values, geo.reach,
+                         cache_folder=f.cache_file.parent)
+    assert again.seconds == 0.0 and np.array_equal(again.candidates, geo.candidates)
+
+
+def test_grid_barrier_cells_skip_only_cells_the_barrier_cannot_reach(sphere):
+    """The grid's cell bound (`_barrier_cells`), which the barrier reads on open meshes."""
     radius, h = sphere
     delta = 5e-3
-    grid = barrier_mod.HeadBarrier(h, 1e-4, thickness=delta).grid_kernel()
     f = h.field
+    cells = barrier_mod._barrier_cells(hd.ghost_padded(f.values), delta)
     lo = f.origin
     hi = f.origin + f.spacing * (np.array(f.shape) - 1)
     pts = np.random.default_rng(1).uniform(lo - 0.01, hi + 0.01, size=(200_000, 3))
     d = h.signed_distance(pts)[0]
     cell = np.clip(np.floor((np.clip(pts, lo, hi) - lo) / f.spacing).astype(int), 0, np.array(f.shape) - 2)
-    flagged = grid.cells[cell[:, 0], cell[:, 1], cell[:, 2]] == 1
+    flagged = cells[cell[:, 0], cell[:, 1], cell[:, 2]] == 1
     assert np.all(flagged[d < delta])  # never skips a node the barrier acts on
     # but skips the box away from the head: left are its inside and a shell of a few cells (the
     # bound is loose by up to 5 cells along a diagonal; measured 0.42 of the cells here at 7 mm,
     # 0.13 for the parametric head at 128^3)
-    assert grid.cells.mean() < 0.5 and not np.any(flagged[d > delta + 8 * f.spacing.max()])
+    assert cells.mean() < 0.5 and not np.any(flagged[d > delta + 8 * f.spacing.max()])
+
+
+def test_open_mesh_barrier_reads_the_grid(tmp_path):
+    """An open mesh has no pseudo-normal sign at its holes: the barrier keeps the tricubic grid."""
+    from hairfield.head.model import check_mesh
+
+    v, fc = hd.ellipsoid_mesh((0.07, 0.08, 0.09), subdivisions=2)
+    keep = v[fc].mean(axis=1)[:, 2] > -0.08  # cut a hole at the bottom
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        v, fc, rep = check_mesh(v, fc[keep])
+        fld = hd.build_field(v, fc, resolution=24, cache_dir=tmp_path)
+    h = hd.HeadModel(v, fc, rep, fld, "open", {}, hd.MeshDistance(v, fc))
+    geo = barrier_mod.barrier_geometry(h, 5e-3, "exact")
+    assert not rep.closed and geo.kind == barrier_mod.GRID
+    p = layer_points(h, 500, -0.004, 0.01, seed=2)
+    d, g = geo.distance(p, 5e-3)
+    act = np.isfinite(d)
+    assert act.sum() > 200
+    np.testing.assert_array_equal(d[act], h.field(p[act])[0])
+    np.testing.assert_array_equal(g[act], h.field(p[act])[1])
+
+
+def test_mesh_barrier_gradient_matches_finite_differences(parametric):
+    """The barrier's force on the parametric head is minus the derivative of its energy
+    (central differences; the exact distance is C^1 off the medial axis)."""
+    h = parametric
+    p = layer_points(h, 300, -3e-3, 6e-3, seed=5)
+    bar = barrier_mod.HeadBarrier(h, 2e-4, thickness=5e-3, mesh_distance="exact")
+    e, g = bar(p)
+    assert np.abs(g).max() > 0
+    eps = 1e-7
+    for i in range(0, 300, 23):
+        for ax in range(3):
+            dp = np.zeros_like(p)
+            dp[i, ax] = eps
+            fd = (bar(p + dp)[0] - bar(p - dp)[0]) / (2 * eps)
+            assert fd == pytest.approx(g[i, ax], rel=1e-5, abs=1e-9 * np.abs(g).max())
 
 
 def test_barrier_keeps_fibers_rooted_on_the_head_within_a_millimetre(tmp_path):

@@ -25,10 +25,13 @@ d(x) = min over the box boundary of d(y) + |x - y| (`_beyond_box`: continuous, u
 gradient). Grids are cached on disk (`cache_dir`), keyed by the mesh content and the grid.
 
 `HeadModel.signed_distance` is exact for every head: an ellipsoid's by a 1-D root find
-(`Ellipsoid`; its grid, for the compiled barrier, is tabulated from it and cached as the
-mesh grids are), a mesh head's from its triangles (`MeshDistance`: libigl's closest
-point and winding number, unit gradient; the grid's interpolant reached gradients 1.22
-long). The grid serves the compiled contact barrier.
+(`Ellipsoid`; its grid is tabulated from it and cached as the mesh grids are), a mesh
+head's from its triangles (`MeshDistance`: libigl's closest point and winding number,
+unit gradient; the grid's interpolant reached gradients 1.22 long). The compiled contact
+barrier (`hairfield.loads.barrier`) computes the same exact distances in numba (the
+ellipsoid's `ellipsoid_point`; a closed mesh's triangles over a narrow band of the grid's
+cells, `hairfield.head.band`); the grid remains its sign far from the surface, its value
+deep inside the head, and the whole of it for open meshes.
 """
 
 from __future__ import annotations
@@ -1025,16 +1028,32 @@ def build_field(
 
 
 # ----------------------------------------------------------------------------- exact heads
-@numba.njit(cache=True, parallel=True)
-def _ellipsoid_distance(points, axes, center, out_d, out_g):  # type: ignore[no-untyped-def]
-    """Exact signed distance to an ellipsoid and its gradient (the unit normal at the closest point).
+@numba.njit(cache=True, inline="always")
+def _ellipsoid_f(x, axes, s):  # type: ignore[no-untyped-def]
+    """F(s) = sum_i (a_i x_i / (a_i^2 + s))^2 - 1 and F'(s) for `ellipsoid_point`."""
+    f = -1.0
+    df = 0.0
+    for i in range(3):
+        r = axes[i] * x[i] / (axes[i] ** 2 + s)
+        f += r * r
+        df -= 2.0 * r * r / (axes[i] ** 2 + s)
+    return f, df
+
+
+@numba.njit(cache=True, inline="always")
+def ellipsoid_point(x0, axes, center, g):  # type: ignore[no-untyped-def]
+    """Exact signed distance (returned), m, of one point x0 (3,) to an ellipsoid, its gradient into g (3,).
+
+    The gradient is the unit normal at the closest point. Compiled callers (the contact
+    barrier, `hairfield.loads.barrier.barrier_fiber`) call it per point.
 
     The closest point of x (relative to the centre, |x_i| by symmetry) is
     y_i = a_i^2 x_i / (a_i^2 + s) with s the largest root of
     F(s) = sum_i (a_i x_i / (a_i^2 + s))^2 - 1 (Lagrange; D. Eberly, "Distance from a
     point to an ellipse, an ellipsoid, or a hyperellipsoid", 2013). F falls strictly on
-    s > -a_min^2, so the root lies in [a_min |x_min| - a_min^2, |a x| - a_min^2] and is
-    found by bisection to round-off. When x_min = 0 inside and F stays below zero the
+    s > -a_min^2, so the root lies in [a_min |x_min| - a_min^2, |a x| - a_min^2] (and in
+    [|a x| - a_max^2, 0] inside, [0, ...] outside) and is found to round-off by Newton's
+    method from its lower end, safeguarded by bisection. When x_min = 0 inside and F stays below zero the
     closest point has y_min = a_min (1 - sum_others (y_i / a_i)^2)^(1/2) at s = -a_min^2.
     """
     m = 0
@@ -1042,68 +1061,99 @@ def _ellipsoid_distance(points, axes, center, out_d, out_g):  # type: ignore[no-
         if axes[i] < axes[m]:
             m = i
     am = axes[m]
-    for p in numba.prange(points.shape[0]):
-        x = np.empty(3)
-        sgn = np.empty(3)
-        q = 0.0
+    x = np.empty(3)
+    sgn = np.empty(3)
+    q = 0.0
+    for i in range(3):
+        v = x0[i] - center[i]
+        sgn[i] = 1.0 if v >= 0.0 else -1.0
+        x[i] = abs(v)
+        q += (v / axes[i]) ** 2
+    y = np.empty(3)
+    ax = 0.0
+    for i in range(3):
+        ax += (axes[i] * x[i]) ** 2
+    ax = np.sqrt(ax)
+    lo = am * x[m] - am * am
+    hi = ax - am * am
+    # tighter ends: F(s) >= |a x|^2 / (a_max^2 + s)^2 - 1 >= 0 for s <= |a x| - a_max^2, and
+    # F(0) = q - 1 has the sign of the side x lies on
+    lo = max(lo, ax - max(axes[0], axes[1], axes[2]) ** 2)
+    if q >= 1.0:
+        lo = max(lo, 0.0)
+    else:
+        hi = min(hi, 0.0)
+    # x on the plane(s) of the smallest axis, inside: F may stay below 0 (no root)
+    degenerate = False
+    if q < 1.0:
+        f = -1.0
+        on_plane = True
         for i in range(3):
-            v = points[p, i] - center[i]
-            sgn[i] = 1.0 if v >= 0.0 else -1.0
-            x[i] = abs(v)
-            q += (v / axes[i]) ** 2
-        y = np.empty(3)
-        ax = 0.0
+            if axes[i] == am:
+                on_plane = on_plane and x[i] == 0.0
+            else:
+                f += (axes[i] * x[i] / (axes[i] ** 2 - am * am)) ** 2
+        degenerate = on_plane and f <= 0.0
+    if degenerate:
+        r = 0.0
         for i in range(3):
-            ax += (axes[i] * x[i]) ** 2
-        ax = np.sqrt(ax)
-        lo = am * x[m] - am * am
-        hi = ax - am * am
-        # x on the plane(s) of the smallest axis, inside: F may stay below 0 (no root)
-        degenerate = False
-        if q < 1.0:
-            f = -1.0
-            on_plane = True
-            for i in range(3):
-                if axes[i] == am:
-                    on_plane = on_plane and x[i] == 0.0
+            if axes[i] != am:
+                y[i] = axes[i] ** 2 * x[i] / (axes[i] ** 2 - am * am)
+                r += (y[i] / axes[i]) ** 2
+            else:
+                y[i] = 0.0
+        y[m] = am * np.sqrt(max(1.0 - r, 0.0))
+    else:
+        # Newton from the left end, safeguarded by bisection: F is convex, so Newton steps
+        # from a point with F > 0 stay left of the root (each a new lower end) and converge
+        # quadratically; a bisection step per iteration keeps the slow start near the pole
+        # s = -a_min^2 in bounds (5-8 iterations against about 60 of plain bisection)
+        f_lo, df_lo = _ellipsoid_f(x, axes, lo)
+        s = lo
+        for _ in range(200):
+            if f_lo <= 0.0:
+                break
+            step = -f_lo / df_lo
+            if step <= 4e-16 * (am * am + abs(lo)):
+                s = lo + step
+                break
+            sn = lo + step
+            if sn < hi:
+                fn, dfn = _ellipsoid_f(x, axes, sn)
+                if fn > 0.0:
+                    lo, f_lo, df_lo = sn, fn, dfn
                 else:
-                    f += (axes[i] * x[i] / (axes[i] ** 2 - am * am)) ** 2
-            degenerate = on_plane and f <= 0.0
-        if degenerate:
-            r = 0.0
-            for i in range(3):
-                if axes[i] != am:
-                    y[i] = axes[i] ** 2 * x[i] / (axes[i] ** 2 - am * am)
-                    r += (y[i] / axes[i]) ** 2
-                else:
-                    y[i] = 0.0
-            y[m] = am * np.sqrt(max(1.0 - r, 0.0))
-        else:
-            for _ in range(200):
-                mid = 0.5 * (lo + hi)
-                if mid <= lo or mid >= hi:
-                    break
-                f = -1.0
-                for i in range(3):
-                    f += (axes[i] * x[i] / (axes[i] ** 2 + mid)) ** 2
-                if f > 0.0:
-                    lo = mid
-                else:
-                    hi = mid
+                    hi = sn
+            mid = 0.5 * (lo + hi)
+            if mid <= lo or mid >= hi:
+                s = mid
+                break
+            fm, dfm = _ellipsoid_f(x, axes, mid)
+            if fm > 0.0:
+                lo, f_lo, df_lo = mid, fm, dfm
+            else:
+                hi = mid
             s = 0.5 * (lo + hi)
-            for i in range(3):
-                den = axes[i] ** 2 + s
-                y[i] = axes[i] ** 2 * x[i] / den if den > 0.0 else 0.0
-        dist = 0.0
-        nn = 0.0
         for i in range(3):
-            dist += (x[i] - y[i]) ** 2
-            nn += (y[i] / axes[i] ** 2) ** 2
-        dist = np.sqrt(dist)
-        nn = np.sqrt(nn)
-        out_d[p] = dist if q >= 1.0 else -dist
-        for i in range(3):
-            out_g[p, i] = sgn[i] * y[i] / axes[i] ** 2 / nn if nn > 0.0 else (1.0 if i == 2 else 0.0)
+            den = axes[i] ** 2 + s
+            y[i] = axes[i] ** 2 * x[i] / den if den > 0.0 else 0.0
+    dist = 0.0
+    nn = 0.0
+    for i in range(3):
+        dist += (x[i] - y[i]) ** 2
+        nn += (y[i] / axes[i] ** 2) ** 2
+    dist = np.sqrt(dist)
+    nn = np.sqrt(nn)
+    for i in range(3):
+        g[i] = sgn[i] * y[i] / axes[i] ** 2 / nn if nn > 0.0 else (1.0 if i == 2 else 0.0)
+    return dist if q >= 1.0 else -dist
+
+
+@numba.njit(cache=True, parallel=True)
+def _ellipsoid_distance(points, axes, center, out_d, out_g):  # type: ignore[no-untyped-def]
+    """`ellipsoid_point` at points (n, 3) into out_d (n,) and out_g (n, 3)."""
+    for p in numba.prange(points.shape[0]):
+        out_d[p] = ellipsoid_point(points[p], axes, center, out_g[p])
 
 
 @dataclass(frozen=True)
@@ -1147,7 +1197,8 @@ class MeshDistance:
     1 + 1e-3) and 1.18 at 128^3 (17.0 %), values off by up to 1.3 and 0.56 mm.
     Cost: about 8-12 us per point on one core (the grid: under 1 us), paid by eq. (8)
     (`hairfield.loads.barrier.ScalpRepulsion`) and the head's summaries; the compiled
-    contact barrier keeps the grid.
+    contact barrier, which cannot call libigl, computes the same distance over a narrow
+    band of candidate triangles (`hairfield.head.band`: equal to the bit in the layer).
     """
 
     def __init__(self, vertices: FloatArray, faces: IntArray) -> None:
@@ -1184,8 +1235,8 @@ class MeshDistance:
         return sign * d, np.ascontiguousarray(g)
 
 
-#: version of the ellipsoid grids' cache entries (bump when `_ellipsoid_distance` changes)
-ELLIPSOID_CACHE_VERSION = 1
+#: version of the ellipsoid grids' cache entries (bump when `ellipsoid_point` changes)
+ELLIPSOID_CACHE_VERSION = 2
 
 
 def ellipsoid_field(
@@ -1254,8 +1305,8 @@ class HeadModel:
         Where it came from (``"parametric"``, ``"ellipsoid"`` or the file name).
     exact : Ellipsoid or MeshDistance or None
         What `signed_distance` evaluates, exact everywhere: the analytic surface of an
-        ellipsoid head, the triangles of a mesh head (the grid `field` serves the
-        compiled barrier).
+        ellipsoid head, the triangles of a mesh head (the compiled barrier computes the
+        same, `hairfield.loads.barrier.barrier_geometry`).
     """
 
     vertices: FloatArray

@@ -1,16 +1,34 @@
-"""The scalp repulsion (paper eq. 8): the head barrier through the signed distance field, and its compiled kernel."""
+"""The scalp repulsion (paper eq. 8), the head barrier, and the barrier's compiled kernel.
+
+Eq. (8) reads the head's exact signed distance (`HeadModel.signed_distance`), the
+barrier `barrier_distance`, its compiled counterpart (the per-fiber solver runs it without
+the GIL, so it cannot call libigl): an ellipsoid's root find; a closed mesh's own
+triangles over a narrow band (`hairfield.head.band`) with mesh_distance="exact", else
+(the default: `HeadBarrier` says why) and on open meshes the tricubic grid. The laws are
+those of `hairfield.head.scalp`'s docstring.
+"""
 
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+import weakref
+from dataclasses import dataclass, replace
 
 import numba
 import numpy as np
 from numpy.typing import NDArray
 
 from hairfield.constants import K_COULOMB
-from hairfield.head.model import HeadModel, clamp_to_cell, ghost_padded, tricubic_at
+from hairfield.head.band import FAR_INSIDE, FAR_OUTSIDE, band_distance, mesh_band
+from hairfield.head.model import (
+    Ellipsoid,
+    HeadModel,
+    MeshDistance,
+    clamp_to_cell,
+    ellipsoid_point,
+    ghost_padded,
+    tricubic_at,
+)
 from hairfield.loads.protocol import NodeLoad
 
 log = logging.getLogger(__name__)
@@ -21,7 +39,7 @@ INNER_FACTOR = 1e3
 #: typical energy evaluations of an equilibrium with the head barrier, in rod-evaluation
 #: equivalents: the per-fiber solver (`hairfield.rod.statics`, method "fibers") takes about 42
 #: evaluations per half-scalp fiber, each costing about 3 rod evaluations of CPU (chain,
-#: tricubic distance field, gradient and the fiber's L-BFGS update: 4.6e-7 s per joint),
+#: head distance, gradient and the fiber's L-BFGS update: 4.6e-7 s per joint, with the grid),
 #: on 2 cores (measured: 4,096 fibers 8 s of CPU; 65,000 fibers 119 s wall under load)
 CONTACT_EVALS = 42 * 3 // 2
 
@@ -106,6 +124,16 @@ class HeadBarrier(NodeLoad):
         Inside the head (d < 0) the stiffness grows to (1 + inner_factor) k: the energy
         gains inner_factor k / 2 d^2, which is C^1 at the surface and leaves every node
         outside the head untouched (module docstring). 0: the plain layer penalty.
+    mesh_distance : {"grid", "exact"}
+        The distance on a closed mesh head (an ellipsoid's is always its exact root find):
+        "exact", the triangles' own over a narrow band (`hairfield.head.band`: unit
+        gradient, equal to libigl's); "grid" (the default), the tricubic grid (gradients
+        up to 1.21 long, values off by up to 0.7 mm at 128^3). Why not exact by default: the
+        distance to a polyhedron has medial-axis kinks inside the layer at concave creases
+        (the parametric head: 1,084 of 9,627 edges concave, up to 108 deg), a C^0 barrier
+        force there; fibers resting in a crease cannot meet the torque tolerance (4,096-fiber
+        half scalp: 2 fibers stopped at 6.1e-5 and 4.2e-5 against 1e-7, next to a 60 deg
+        crease); the grid's interpolant is C^1 (it rounds the creases at its spacing).
     """
 
     separable = True
@@ -118,11 +146,15 @@ class HeadBarrier(NodeLoad):
         thickness: float = 2e-3,
         exclude: NDArray[np.bool_] | None = None,
         inner_factor: float = INNER_FACTOR,
+        mesh_distance: str = "grid",
     ) -> None:
         if not thickness > 0:
             raise ValueError(f"thickness = {thickness!r}: must be > 0")
         if not (inner_factor >= 0 and np.isfinite(inner_factor)):
             raise ValueError(f"inner_factor = {inner_factor!r}: must be a finite number >= 0")
+        if mesh_distance not in ("grid", "exact"):
+            raise ValueError(f"mesh_distance = {mesh_distance!r}: must be 'grid' or 'exact'")
+        self.mesh_distance = mesh_distance
         self.head = head
         self.stiffness = np.asarray(stiffness, dtype=np.float64)
         self.thickness = float(thickness)
@@ -134,9 +166,12 @@ class HeadBarrier(NodeLoad):
         _check_size(self.stiffness, nodes, "stiffness")
         if self.exclude is not None:
             _check_size(self.exclude, nodes, "exclude")
-        # the grid's interpolant, as in the compiled `barrier_fiber` (for an ellipsoid it
-        # is tabulated from the exact distance): both solvers see the same barrier
-        d, g = self.head.field(nodes)
+        # the compiled kernel's distance, as in `barrier_fiber`: both solvers see the same barrier
+        geo = barrier_geometry(self.head, self.thickness, self.mesh_distance)
+        if geo is None:  # a trilinear grid on a mesh: its interpolant
+            d, g = self.head.field(nodes)
+        else:
+            d, g = geo.distance(nodes, self.thickness)
         pen = np.maximum(self.thickness - d, 0.0)
         deep = np.maximum(-d, 0.0)
         k = np.broadcast_to(self.stiffness, d.shape)
@@ -151,30 +186,161 @@ class HeadBarrier(NodeLoad):
         """Return the same barrier on a slice of the nodes (per-node arrays sliced)."""
         k = self.stiffness if self.stiffness.ndim == 0 else self.stiffness[nodes]
         ex = None if self.exclude is None else self.exclude[nodes]
-        return HeadBarrier(self.head, k, thickness=self.thickness, exclude=ex, inner_factor=self.inner_factor)
+        return HeadBarrier(self.head, k, thickness=self.thickness, exclude=ex, inner_factor=self.inner_factor,
+                           mesh_distance=self.mesh_distance)
 
     def grid_kernel(self) -> BarrierGrid | None:
         """The barrier as plain arrays for compiled per-fiber solvers (`barrier_fiber`).
 
         None when it cannot be expressed so: per-node stiffness, excluded nodes, or a
-        distance field that is not tricubic.
+        mesh head read through a distance grid that is not tricubic.
         """
-        fld = self.head.field
-        if self.stiffness.ndim != 0 or self.exclude is not None or fld.order != 3:
+        if self.stiffness.ndim != 0 or self.exclude is not None:
             return None
-        cached = getattr(self, "_grid", None)
-        if cached is None:
-            # the stencil's points beyond the grid are extrapolations (`ghost_padded`)
-            cells = _barrier_cells(ghost_padded(fld.values), self.thickness)
-            cached = BarrierGrid(float(self.stiffness), self.thickness, self.inner_factor * float(self.stiffness),
-                                 fld.origin, fld.spacing, fld.values, cells)
-            self._grid = cached
-        return cached
+        geo = barrier_geometry(self.head, self.thickness, self.mesh_distance)
+        if geo is None:
+            return None
+        k = float(self.stiffness)
+        return BarrierGrid(k, self.thickness, self.inner_factor * k, geo)
+
+
+#: `BarrierGeometry.kind`: the tricubic grid (open meshes), an ellipsoid's root find, a closed mesh's triangles
+GRID, ELLIPSOID, MESH = 0, 1, 2
+
+
+@dataclass(frozen=True)
+class BarrierGeometry:
+    """The head's signed distance as the barrier's compiled kernel reads it (`barrier_distance`).
+
+    Exact where the barrier acts: an ellipsoid head by its root find
+    (`hairfield.head.model.ellipsoid_point`), a closed mesh head by its triangles over the
+    narrow band (`hairfield.head.band`: every point within `reach` of the surface) when
+    asked for (`HeadBarrier` mesh_distance="exact"); else a mesh by the tricubic grid (an
+    open one always: its pseudo-normals give no sign at the holes). Built once per head
+    and barrier thickness (`barrier_geometry`).
+
+    Attributes
+    ----------
+    kind : int
+        `GRID`, `ELLIPSOID` or `MESH`.
+    reach : float
+        D, m: exact where |d| <= D (MESH: delta + the cell's half-diagonal; ELLIPSOID: inf; GRID: 0).
+    origin, spacing : (3,) float64
+        The distance grid's corner and steps, m.
+    values : (nx, ny, nz) float64
+        Its signed distances, m.
+    cells : (nx - 1, ny - 1, nz - 1) int32
+        Per grid cell: `FAR_OUTSIDE` where the barrier cannot act, `FAR_INSIDE` where it
+        reads the grid's interpolant (GRID: wherever it may act, `_barrier_cells`; MESH:
+        farther than D inside), else the cell's candidate list (MESH).
+    clearance : float
+        The head's least distance to the grid box, m: beyond the box d >= clearance.
+    axes, center : (3,) float64
+        The ellipsoid's semi-axes and centre, m (ELLIPSOID).
+    triangles, face_normals, edge_normals, vertex_normals, start, candidates, centre_distance
+        The `hairfield.head.band.MeshBand` arrays (MESH; one-entry dummies otherwise).
+    """
+
+    kind: int
+    reach: float
+    origin: FloatArray
+    spacing: FloatArray
+    values: FloatArray
+    cells: NDArray[np.int32]
+    clearance: float
+    axes: FloatArray
+    center: FloatArray
+    triangles: FloatArray
+    face_normals: FloatArray
+    edge_normals: FloatArray
+    vertex_normals: FloatArray
+    start: NDArray[np.int64]
+    candidates: NDArray[np.int32]
+    centre_distance: FloatArray
+
+    def args(self) -> tuple:  # type: ignore[type-arg]
+        """The arrays in the order `barrier_distance` takes them (after x and delta)."""
+        return (self.kind, self.origin, self.spacing, np.ascontiguousarray(self.values), self.cells,
+                self.clearance, self.reach, self.axes, self.center, self.triangles, self.face_normals,
+                self.edge_normals, self.vertex_normals, self.start, self.candidates, self.centre_distance)
+
+    def distance(self, points: FloatArray, delta: float) -> tuple[FloatArray, FloatArray]:
+        """Signed distance (n,), m, and gradient (n, 3) at points (n, 3), m, as the compiled barrier sees them.
+
+        inf and a zero gradient where the barrier provably cannot act (d >= delta).
+        """
+        p = np.ascontiguousarray(np.asarray(points, dtype=np.float64).reshape(-1, 3))
+        d = np.empty(len(p))
+        g = np.zeros((len(p), 3))
+        if len(p):
+            _barrier_distances(p, float(delta), self.args(), d, g)
+        return d, g
+
+
+def empty_geometry(kind: int, reach: float = 0.0) -> BarrierGeometry:
+    """A `BarrierGeometry` of `kind` with a one-entry dummy for every array (one compiled signature for all kinds)."""
+    return BarrierGeometry(
+        kind=kind, reach=reach, origin=np.zeros(3), spacing=np.ones(3), values=np.zeros((2, 2, 2)),
+        cells=np.full((1, 1, 1), FAR_OUTSIDE, dtype=np.int32), clearance=0.0, axes=np.ones(3), center=np.zeros(3),
+        triangles=np.zeros((1, 3, 3)), face_normals=np.zeros((1, 3)), edge_normals=np.zeros((1, 3, 3)),
+        vertex_normals=np.zeros((1, 3, 3)), start=np.zeros(1, dtype=np.int64), candidates=np.zeros(0, dtype=np.int32),
+        centre_distance=np.zeros(0),
+    )
+
+
+#: geometries built, per (id of the head, thickness, mesh_distance); an entry goes with its head
+#: (weakref.finalize)
+_GEOMETRIES: dict[tuple[int, float, str], BarrierGeometry | None] = {}
+
+
+def barrier_geometry(head: HeadModel, thickness: float, mesh_distance: str = "grid") -> BarrierGeometry | None:
+    """The `BarrierGeometry` of a head for a barrier of `thickness` delta, m (built once per head and delta).
+
+    mesh_distance "exact": a closed mesh head's triangles over the narrow band, its
+    candidate lists cached on disk beside its distance grid (`hairfield.head.band.mesh_band`;
+    in memory only when the grid is not on disk); "grid": its tricubic grid (`HeadBarrier`
+    says why that is the default). Open meshes always read the grid; None for a mesh head
+    on a trilinear grid (the compiled kernel is tricubic).
+    """
+    key = (id(head), float(thickness), mesh_distance)
+    if key in _GEOMETRIES:
+        return _GEOMETRIES[key]
+    fld = head.field
+    lo, hi = head.bounds
+    box_hi = fld.origin + fld.spacing * (np.asarray(fld.shape) - 1)
+    clearance = float(min((lo - fld.origin).min(), (box_hi - hi).min()))
+    geo: BarrierGeometry | None
+    if isinstance(head.exact, Ellipsoid):
+        geo = replace(empty_geometry(ELLIPSOID, np.inf), axes=np.asarray(head.exact.semi_axes, dtype=np.float64),
+                      center=np.asarray(head.exact.center, dtype=np.float64))
+    elif mesh_distance == "exact" and isinstance(head.exact, MeshDistance) and head.report.closed:
+        reach = float(thickness) + 0.5 * float(np.linalg.norm(fld.spacing))
+        band = mesh_band(head.vertices, head.faces, fld.origin, fld.spacing, fld.values, reach,
+                         cache_folder=None if fld.cache_file is None else fld.cache_file.parent)
+        geo = replace(empty_geometry(MESH, reach), origin=fld.origin, spacing=fld.spacing,
+                      values=np.ascontiguousarray(fld.values), clearance=clearance, cells=band.cells,
+                      triangles=band.triangles, face_normals=band.face_normals, edge_normals=band.edge_normals,
+                      vertex_normals=band.vertex_normals, start=band.start, candidates=band.candidates,
+                      centre_distance=band.centre_distance)
+    elif fld.order == 3:
+        if mesh_distance == "exact":
+            log.info("head %s: an open mesh (its pseudo-normals give no sign at the holes); the contact barrier "
+                     "reads the tricubic distance grid", head.name)
+        # the stencil's points beyond the grid are extrapolations (`ghost_padded`)
+        flagged = _barrier_cells(ghost_padded(fld.values), float(thickness))
+        geo = replace(empty_geometry(GRID), origin=fld.origin, spacing=fld.spacing,
+                      values=np.ascontiguousarray(fld.values), clearance=clearance,
+                      cells=np.where(flagged == 1, FAR_INSIDE, FAR_OUTSIDE).astype(np.int32))
+    else:
+        geo = None
+    _GEOMETRIES[key] = geo
+    weakref.finalize(head, _GEOMETRIES.pop, key, None)
+    return geo
 
 
 @dataclass(frozen=True)
 class BarrierGrid:
-    """A `HeadBarrier` as the arrays its compiled kernel `barrier_fiber` reads.
+    """A `HeadBarrier` as the arguments of its compiled kernel `barrier_fiber` (`hairfield.rod.statics.barrier_args`).
 
     Attributes
     ----------
@@ -184,22 +350,18 @@ class BarrierGrid:
         delta, m.
     inner_stiffness : float
         Extra stiffness inside the head (d < 0), N/m.
-    origin, spacing : (3,) float64
-        The distance grid's corner and steps, m.
-    values : (nx, ny, nz) float64
-        Signed distance at the grid points, m.
-    cells : (nx - 1, ny - 1, nz - 1) uint8
-        1 where the tricubic distance may fall below delta inside the cell (the barrier
-        may act), 0 where it provably cannot (`_barrier_cells`).
+    geometry : BarrierGeometry
+        The head's distance as the kernel reads it.
     """
 
     stiffness: float
     thickness: float
     inner_stiffness: float
-    origin: FloatArray
-    spacing: FloatArray
-    values: FloatArray
-    cells: NDArray[np.uint8]
+    geometry: BarrierGeometry
+
+    def args(self) -> tuple:  # type: ignore[type-arg]
+        """`barrier_fiber`'s `bar`: (k, delta, k_in, *geometry.args())."""
+        return (self.stiffness, self.thickness, self.inner_stiffness, *self.geometry.args())
 
 
 @numba.njit(cache=True, parallel=True)
@@ -231,44 +393,119 @@ def _barrier_cells(padded, delta):  # type: ignore[no-untyped-def]
 
 
 @numba.njit(cache=True, inline="always")
-def barrier_fiber(nodes, forces, k, delta, k_in, origin, spacing, values, cells):  # type: ignore[no-untyped-def]
+def barrier_distance(x, delta, kind, origin, spacing, values, cells, clearance, reach, axes, center,  # type: ignore[no-untyped-def]
+                     triangles, face_normals, edge_normals, vertex_normals, start, candidates, centre_distance,
+                     c, idx, t, inside, w, dw, g):
+    """The barrier's signed distance at x (3,), m, its gradient into g (3,): (d, acts).
+
+    acts False where the barrier provably cannot act (d >= delta; d is then inf and g
+    untouched). The geometry arguments are `BarrierGeometry.args()`; c, t (3,) float, idx
+    (3,) int, inside (3,) bool, w, dw (3, 4) float are work arrays.
+
+    ELLIPSOID: the root find (`ellipsoid_point`) where |x - centre| - a_max < delta (the
+    distance is at least that). MESH: the triangles of x's cell list (`band_distance`),
+    exact wherever |d| <= reach; farther than reach inside (cells `FAR_INSIDE`, or a listed
+    cell's point with the grid's interpolant < 0) the tricubic grid, whose value there is
+    off by its error (0.7 mm at 128^3) where it meets the exact one at depth reach (the
+    energy jumps there, deep under the contact layer). GRID: the tricubic grid in the cells
+    it may act in. Beyond the grid box d >= clearance; below delta (a box too tight)
+    the grid's continuation (`tricubic_at`).
+    """
+    if kind == ELLIPSOID:
+        r2 = 0.0
+        for a in range(3):
+            r2 += (x[a] - center[a]) ** 2
+        if np.sqrt(r2) - max(axes[0], axes[1], axes[2]) >= delta:
+            return np.inf, False
+        d = ellipsoid_point(x, axes, center, g)
+        return d, d < delta
+    nx, ny, nz = values.shape
+    for a in range(3):
+        inside[a] = True
+    ext2 = clamp_to_cell(x, origin, spacing, (nx, ny, nz), c, idx, t, inside)
+    if ext2 > 0.0 and clearance >= delta:
+        return np.inf, False
+    slot = FAR_INSIDE
+    if ext2 == 0.0:
+        slot = cells[idx[0], idx[1], idx[2]]
+        if slot == FAR_OUTSIDE:
+            return np.inf, False
+        if slot >= 0:
+            gap = 0.0
+            for a in range(3):
+                gap += (x[a] - origin[a] - (idx[a] + 0.5) * spacing[a]) ** 2
+            d, exact = band_distance(x, slot, np.sqrt(gap), reach, triangles, face_normals, edge_normals,
+                                     vertex_normals, start, candidates, centre_distance, g)
+            if exact:
+                return d, d < delta
+    d, gx, gy, gz = tricubic_at(x, origin, spacing, values, c, idx, t, inside, w, dw)
+    if slot >= 0 and d > 0.0:
+        return np.inf, False  # farther than reach (> delta) outside, by the grid's sign
+    g[0] = gx
+    g[1] = gy
+    g[2] = gz
+    return d, d < delta
+
+
+@numba.njit(cache=True, parallel=True)
+def _barrier_distances(points, delta, geo, out_d, out_g):  # type: ignore[no-untyped-def]
+    """`barrier_distance` at points (n, 3) into out_d (n,) (inf where it cannot act) and out_g (n, 3)."""
+    (kind, origin, spacing, values, cells, clearance, reach, axes, center, triangles, face_normals, edge_normals,
+     vertex_normals, start, candidates, centre_distance) = geo
+    for p in numba.prange(points.shape[0]):
+        c = np.empty(3)
+        idx = np.empty(3, dtype=np.int64)
+        t = np.empty(3)
+        inside = np.ones(3, dtype=np.bool_)
+        w = np.empty((3, 4))
+        dw = np.empty((3, 4))
+        d, _ = barrier_distance(points[p], delta, kind, origin, spacing, values, cells, clearance, reach, axes,
+                                center, triangles, face_normals, edge_normals, vertex_normals, start, candidates,
+                                centre_distance, c, idx, t, inside, w, dw, out_g[p])
+        out_d[p] = d
+
+
+@numba.njit(cache=True, inline="always")
+def barrier_fiber(nodes, forces, bar):  # type: ignore[no-untyped-def]
     """Barrier of one fiber: add its forces -dU/dx to forces (n, 3); return (energy, sum_m g_m . (x_m - x_0)).
 
     U = k/2 (delta - d)^2 per node where d < delta, + k_in/2 d^2 where d < 0 (module
-    docstring), d the tricubic distance; nodes (n, 3) are the fiber's, node 0 its root. The second value, with
-    g = dU/dx, lets the caller turn the rod energy of dead loads F - g into U_rod + U.
+    docstring), d the head's distance as `barrier_distance` gives it (exact for
+    ellipsoids and closed meshes); nodes (n, 3) are the fiber's, node 0 its root; bar =
+    `BarrierGrid.args()`. The second value, with g = dU/dx, lets the caller turn the rod
+    energy of dead loads F - g into U_rod + U.
     """
-    nx, ny, nz = values.shape
+    (k, delta, k_in, kind, origin, spacing, values, cells, clearance, reach, axes, center, triangles, face_normals,
+     edge_normals, vertex_normals, start, candidates, centre_distance) = bar
     c = np.empty(3)
     idx = np.empty(3, dtype=np.int64)
     t = np.empty(3)
     inside = np.ones(3, dtype=np.bool_)
     w = np.empty((3, 4))
     dw = np.empty((3, 4))
+    g = np.empty(3)
     energy = 0.0
     work = 0.0
     for m in range(nodes.shape[0]):
         x = nodes[m]
-        for a in range(3):
-            inside[a] = True
-        ext2 = clamp_to_cell(x, origin, spacing, (nx, ny, nz), c, idx, t, inside)
-        if ext2 == 0.0 and cells[idx[0], idx[1], idx[2]] == 0:
+        d, acts = barrier_distance(x, delta, kind, origin, spacing, values, cells, clearance, reach, axes, center,
+                                   triangles, face_normals, edge_normals, vertex_normals, start, candidates,
+                                   centre_distance, c, idx, t, inside, w, dw, g)
+        if not acts:
             continue
-        d, gx, gy, gz = tricubic_at(x, origin, spacing, values, c, idx, t, inside, w, dw)
         pen = delta - d
-        if pen > 0.0:
-            energy += 0.5 * k * pen * pen
-            push = k * pen
-            if d < 0.0:
-                energy += 0.5 * k_in * d * d
-                push -= k_in * d
-            fx = push * gx
-            fy = push * gy
-            fz = push * gz
-            forces[m, 0] += fx
-            forces[m, 1] += fy
-            forces[m, 2] += fz
-            work -= fx * (x[0] - nodes[0, 0]) + fy * (x[1] - nodes[0, 1]) + fz * (x[2] - nodes[0, 2])
+        energy += 0.5 * k * pen * pen
+        push = k * pen
+        if d < 0.0:
+            energy += 0.5 * k_in * d * d
+            push -= k_in * d
+        fx = push * g[0]
+        fy = push * g[1]
+        fz = push * g[2]
+        forces[m, 0] += fx
+        forces[m, 1] += fy
+        forces[m, 2] += fz
+        work -= fx * (x[0] - nodes[0, 0]) + fy * (x[1] - nodes[0, 1]) + fz * (x[2] - nodes[0, 2])
     return energy, work
 
 

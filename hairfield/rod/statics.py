@@ -40,7 +40,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from hairfield.errors import ConvergenceWarning
-from hairfield.loads.barrier import BarrierGrid, barrier_fiber
+from hairfield.loads.barrier import GRID, BarrierGrid, barrier_fiber, empty_geometry
 from hairfield.loads.pairs import near_pairs_fiber, no_near_pairs
 from hairfield.loads.protocol import NodePotential, as_load
 from hairfield.rod.system import RodSubset, RodSystem, chain_fiber, grad_fiber
@@ -643,14 +643,13 @@ def _fiber_eval(x, f, n0, rest, scale, stiff_over_l, u, h, root_pos, root_frame,
                 grad, g, work, tp):
     """Scaled energy U / u and gradient g = dU/dz / u of one fiber at z = x; returns (U / u, max |dU/dtheta|).
 
-    loads = (node_mass, gravity, ext, has_ext, spring, anchor), bar = (k, delta, k_in, origin,
-    spacing, values, cells) and near (`near_pairs_fiber`) as passed to `lbfgs_fibers`;
-    f is the fiber, n0 its first node. Writes the fiber's theta, nodes and frames (th,
-    nd, fr: views into the outputs), its tracer positions into tp (with near pairs) and
-    its total dead loads plus barrier and near-pair forces into forces (n + 1, 3).
+    loads = (node_mass, gravity, ext, has_ext, spring, anchor), bar (`BarrierGrid.args`) and
+    near (`near_pairs_fiber`) as passed to `lbfgs_fibers`; f is the fiber, n0 its first node.
+    Writes the fiber's theta, nodes and frames (th, nd, fr: views into the outputs), its
+    tracer positions into tp (with near pairs) and its total dead loads plus barrier and
+    near-pair forces into forces (n + 1, 3).
     """
     node_mass, gravity, ext, has_ext, spring, anchor = loads
-    bar_k, bar_delta, bar_in, origin, spacing, values, cells = bar
     e33, loc, g3 = work
     nj = th.shape[0]
     for k in range(nj):
@@ -662,8 +661,8 @@ def _fiber_eval(x, f, n0, rest, scale, stiff_over_l, u, h, root_pos, root_frame,
             forces[m, i] = node_mass[n0 + m] * gravity[i] + (ext[n0 + m, i] if has_ext else 0.0)
     e_bar = 0.0
     w_bar = 0.0
-    if bar_k > 0.0:
-        e_bar, w_bar = barrier_fiber(nd, forces, bar_k, bar_delta, bar_in, origin, spacing, values, cells)
+    if bar[0] > 0.0:
+        e_bar, w_bar = barrier_fiber(nd, forces, bar)
     if near[0]:
         e_near, w_near = near_pairs_fiber(f, n0, nd, forces, near, tp)
         e_bar += e_near
@@ -698,7 +697,8 @@ def _dot(a, b):  # type: ignore[no-untyped-def]
 
 # numba's on-disk cache of the kernels below is keyed on this file only: after editing the
 # compiled helpers they inline from other modules (rod.chain_fiber, rod.grad_fiber,
-# scalp.barrier_fiber, head.tricubic_at, closepairs.near_pairs_fiber), clear hairfield/__pycache__/statics.*.nbi/nbc.
+# loads.barrier.barrier_fiber, head.model.tricubic_at / ellipsoid_point, head.band.band_distance,
+# closepairs.near_pairs_fiber), clear hairfield/rod/__pycache__/statics.*.nbi/nbc.
 @numba.njit(cache=True, nogil=True)
 def lbfgs_fibers(fibers, joint_off, h, root_pos, root_frame, stiffness, rest_theta, loads, bar, near, t_ref_in, tol,  # type: ignore[no-untyped-def]
                   max_iter, theta, nodes, frames, energy, fres, nit, nfev, status):
@@ -707,7 +707,7 @@ def lbfgs_fibers(fibers, joint_off, h, root_pos, root_frame, stiffness, rest_the
     loads = (node_mass (N,), gravity (3,), ext (N, 3) dead loads or a dummy, has_ext,
     spring (N,) or empty, anchor (N, 3) or empty): with a spring, node m also feels
     1/2 spring_m |x_m - anchor_m|^2;
-    bar = (k, delta, k_in, origin, spacing, values, cells) of a `BarrierGrid` (k = 0: none);
+    bar = `BarrierGrid.args()` of the head barrier (k = bar[0] = 0: none);
     near = the close tracer pairs of `near_pairs_fiber` (near[0] False: none); t_ref_in
     (F,) torque references to use instead of the start's (empty: the start's). With near
     pairs, the accepted tracer positions of every fiber are written into near's pos.
@@ -950,9 +950,12 @@ def barrier_args(barrier: BarrierGrid | None) -> tuple:  # type: ignore[type-arg
     A tuple, not a dataclass: it is an argument pack for a compiled (numba nopython) kernel.
     """
     if barrier is None:
-        return (0.0, 0.0, 0.0, np.zeros(3), np.ones(3), np.zeros((2, 2, 2)), np.zeros((1, 1, 1), dtype=np.uint8))
-    b = barrier
-    return (b.stiffness, b.thickness, b.inner_stiffness, b.origin, b.spacing, np.ascontiguousarray(b.values), b.cells)
+        return NO_BARRIER.args()
+    return barrier.args()
+
+
+#: `barrier_args(None)`: zero stiffness, and the dummies of every array (the same compiled signature)
+NO_BARRIER = BarrierGrid(0.0, 0.0, 0.0, empty_geometry(GRID))
 
 
 def run_packets(kernel, fibers, args, workers=None, progress=None):  # type: ignore[no-untyped-def]

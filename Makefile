@@ -7,6 +7,7 @@ PYVER := $(shell cat .python-version)
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
+DEMO_STAMP := $(VENV)/.installed-demo
 OUT ?= out/demo
 PYTEST_ARGS ?=
 
@@ -18,15 +19,29 @@ find_python = $(shell (command -v pyenv >/dev/null 2>&1 && pyenv which python 2>
 
 venv: $(STAMP)
 
-$(STAMP): pyproject.toml .python-version constraints.txt
+# The interpreter check and the venv, shared by both stamps.
+define make_venv
 	@py="$(find_python)"; \
 	if [ -z "$$py" ]; then echo "error: no Python $(PYVER) found (install it, e.g. 'pyenv install $(PYVER)')" >&2; exit 2; fi; \
 	ver=$$("$$py" -c 'import sys; print("%d.%d" % sys.version_info[:2])'); \
 	if [ "$$ver" != "$(PYVER)" ]; then echo "error: $$py is Python $$ver, .python-version asks for $(PYVER)" >&2; exit 2; fi; \
 	if [ ! -x $(PY) ]; then echo "creating $(VENV) with $$py ($$ver)"; "$$py" -m venv $(VENV); fi
 	$(PY) -m pip install --quiet --upgrade pip
+endef
+
+# make test (and lint, bench, ...): every extra (fem, dev, usd, dist, viz)
+$(STAMP): pyproject.toml .python-version constraints.txt
+	$(make_venv)
 	$(PY) -m pip install --quiet -e ".[fem,dev,usd,dist,viz]" -c constraints.txt
-	@touch $(STAMP)
+	@touch $(STAMP) $(DEMO_STAMP)
+
+# make demo: only what the default run needs (the FEM check: fem); a venv made by
+# `make test` already has it
+$(DEMO_STAMP): pyproject.toml .python-version constraints.txt
+	$(make_venv)
+	@if [ -f $(STAMP) ] && [ $(STAMP) -nt pyproject.toml ] && [ $(STAMP) -nt constraints.txt ]; then :; \
+	else $(PY) -m pip install --quiet -e ".[fem]" -c constraints.txt; fi
+	@touch $(DEMO_STAMP)
 
 # The newest versions the registry serves, written to constraints.txt; run `make test` next
 # and commit both only if it passes.
@@ -36,7 +51,7 @@ constraints: $(STAMP)
 	@mv constraints.txt.new constraints.txt
 	@touch $(STAMP)
 
-demo: $(STAMP)
+demo: $(DEMO_STAMP)
 	$(VENV)/bin/hairfield run -o $(OUT)
 
 test: $(STAMP)

@@ -71,3 +71,19 @@ def test_charged_spectrum_tiny_noise_floor_and_a_positive_preconditioned_spectru
     assert rows["root"]["largest |diff| vs FMM 1e-3"] > 0
     sp = r["spectrum"]
     assert sp["steps"] == 12 and sp["negative"] == 0 and 0 < min(sp["ritz"]) < max(sp["ritz"]) < 10
+
+
+@pytest.mark.slow
+def test_charged_newton_tiny_with_the_lbfgs_finish(monkeypatch):
+    # validation/charged_newton.py --coupling lbfgs on the stand-in at its tiniest (48 x 16 at
+    # 4x, scalp charged): after one split outer iteration (too few to converge it alone) the
+    # block-preconditioned L-BFGS finishes (measured 2026-12-23: 6 iterations, residual 1.4e-7,
+    # polish tip move 1.5e-7 m); its residual percentiles are the final state's
+    import hairfield.charged.equilibrium as ce
+
+    monkeypatch.setattr(ce, "NEWTON_SPLIT_OUTER", 1)
+    r = _load("charged_newton").run("tiny", coupling="lbfgs")
+    assert r["success"] and r["status"] == "torque residual (split, then L-BFGS)"
+    assert r["split_outer"] == 1 and r["newton_steps"] >= 1
+    assert r["residual"] <= 1e-6 and r["percentiles"]["p100"] == pytest.approx(r["residual"])
+    assert r["polish_tip_move"] < 1e-4  # the exact-force polish of the worst fibers hardly moves them

@@ -170,7 +170,8 @@ def main(argv: list[str] | None = None) -> int:
     lines = [f"# Newton-CG on the charged half scalp ({r['fibers']:,} x {r['segments']} at {r['multiple']:g}x the "
              f"paper's charge, {r['resolution']})", "",
              f"Command: `python validation/charged_newton.py --resolution {r['resolution']}"
-             + (f" --newton {a.newton}" if a.newton else "") + (f" --coupling {a.coupling}" if a.coupling != "newton" else "")
+             + (f" --newton {a.newton}" if a.newton else "")
+             + (f" --coupling {a.coupling}" if a.coupling != "newton" else "")
              + (f" --multiple {a.multiple:g}" if a.multiple is not None else "")
              + (f" --tolerance {a.tolerance:g}" if a.tolerance != TOLERANCE else "")
              + (f" --coulomb-tolerance {a.coulomb_tolerance:g}" if a.coulomb_tolerance != COULOMB_TOLERANCE else "")

@@ -192,7 +192,8 @@ def solve_lbfgs(energy: CoupledEnergy, theta0: FloatArray, *, tolerance: float =
         alpha = min(1.0, max_rotation / rot) if rot > 0 else 1.0
         trial: Evaluation | None = None
         backtracks = 0
-        for backtracks in range(LINE_SEARCH_MAX + 1):
+        for k in range(LINE_SEARCH_MAX + 1):
+            backtracks = k
             cand = energy.gradient(ev.theta + alpha * d)
             if np.all(np.isfinite(cand.grad)):
                 df = exact_change(energy, ev, cand, alpha * gd)
@@ -242,7 +243,8 @@ def solve_lbfgs(energy: CoupledEnergy, theta0: FloatArray, *, tolerance: float =
         success, status = False, "below noise floor"
     pol = polish_worst(energy, ev, polish) if polish > 0 and np.all(np.isfinite(ev.nodes)) else None
     if success:
-        message = f"converged: largest fiber residual {ev.residual:.2e} <= {tolerance:.1e} after {nit} L-BFGS iterations"
+        message = (f"converged: largest fiber residual {ev.residual:.2e} <= {tolerance:.1e} "
+                   f"after {nit} L-BFGS iterations")
     elif status == "below noise floor":
         message = (f"not converged: the tolerance {tolerance:.1e} is below the Coulomb engine's noise floor "
                    f"{floor:.1e} at tolerance {energy.tolerance:g} (tighten [coulomb] tolerance)")

@@ -492,7 +492,8 @@ def secant_start(solved: dict[float, Any], near: float, s: float) -> FloatArray:
         return theta
     other = min(others, key=lambda k: abs(k - s))
     w = min(1.0, max(-1.0, (s - near) / (other - near)))
-    return theta + w * (np.asarray(solved[other].theta, dtype=np.float64) - theta)
+    out: FloatArray = theta + w * (np.asarray(solved[other].theta, dtype=np.float64) - theta)
+    return out
 
 
 def calibrate(

@@ -8,22 +8,8 @@ import pytest
 from hairfield.charged.equilibrium import solve_charged
 from hairfield.charged.newton import CoupledEnergy
 from hairfield.charged.quasinewton import exact_change, solve_lbfgs, two_loop
-from hairfield.charged.tracers import tracer_map_for_system
-from hairfield.pipeline.layouts import system_for_scene
-from hairfield.rod.material import from_scene
-from hairfield.scene import load_scene
 
-LAMBDA = -2.568e-11  # the paper's -7.7e-4 statC/cm in C/m
-
-
-def _fibers(count=8, segments=30, multiple=30.0, curl=False):
-    hair = {"layout": "tress", "count": count, "length": "12 cm", "segments": segments,
-            "cross_section": ["4 mm", "3 mm"]}
-    if curl:
-        hair["curl"] = {"radius": "4 mm", "pitch": "2 cm"}
-    sc = load_scene({"hair": hair})
-    s = system_for_scene(sc, from_scene(0.65, sc.material))[1]
-    return s, tracer_map_for_system(s, line_density=LAMBDA * multiple, tracer_density=330)
+from .test_newton import _fibers
 
 
 def test_two_loop_meets_the_secant_condition_and_reduces_to_its_initial_hessian():

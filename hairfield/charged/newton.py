@@ -785,6 +785,19 @@ def solve_newton(energy: CoupledEnergy, theta0: FloatArray, *, tolerance: float 
             if energy.method != "direct":
                 ev = energy.gradient(ev.theta, rebuild=True)
             status = "converged" if ev.residual <= tolerance else "max_iterations"
+    return finish(energy, ev, status, tolerance=tolerance, nit=nit, cg_iterations=cg_total, history=history,
+                  t_start=t_start, check_noise=check_noise, polish=polish, steps="Newton steps")
+
+
+def finish(energy: CoupledEnergy, ev: Evaluation, status: str, *, tolerance: float, nit: int, cg_iterations: int,
+           history: list[dict[str, Any]], t_start: float, check_noise: bool, polish: int,
+           steps: str) -> NewtonResult:
+    """The end of a coupled solve (`solve_newton`, `quasinewton.solve_lbfgs`): noise floor, polish, message, result.
+
+    A run that reached its tolerance below the noise floor measured at its final state
+    is not converged (status ``"below noise floor"``); `steps` names the iterations in
+    the message ("Newton steps", "L-BFGS iterations").
+    """
     floor = noise_floor(energy, ev) if check_noise else math.nan
     success = status == "converged"
     if success and math.isfinite(floor) and floor > tolerance:
@@ -793,10 +806,10 @@ def solve_newton(energy: CoupledEnergy, theta0: FloatArray, *, tolerance: float 
     pct = percentiles(ev.fiber_residual)
     pol = polish_worst(energy, ev, polish) if polish > 0 and np.all(np.isfinite(ev.nodes)) else None
     if pol is not None:
-        log.info("newton: exact-force polish of the %d worst fibers moves a tip by at most %.3g mm (%.1f s)",
+        log.info("exact-force polish of the %d worst fibers moves a tip by at most %.3g mm (%.1f s)",
                  len(pol.fibers), 1e3 * pol.largest_tip_move, pol.seconds)
     if success:
-        message = f"converged: largest fiber residual {ev.residual:.2e} <= {tolerance:.1e} after {nit} Newton steps"
+        message = f"converged: largest fiber residual {ev.residual:.2e} <= {tolerance:.1e} after {nit} {steps}"
     elif status == "below noise floor":
         message = (f"not converged: the tolerance {tolerance:.1e} is below the Coulomb engine's noise floor "
                    f"{floor:.1e} at tolerance {energy.tolerance:g} (tighten [coulomb] tolerance)")
@@ -806,10 +819,10 @@ def solve_newton(energy: CoupledEnergy, theta0: FloatArray, *, tolerance: float 
             message += (f"; the tolerance is below the Coulomb engine's noise floor {floor:.1e} at tolerance "
                         f"{energy.tolerance:g} (tighten [coulomb] tolerance)")
     return NewtonResult(success=success, status=status, message=message, nit=nit, nfev=energy.evaluations,
-                        cg_iterations=cg_total, theta=ev.theta, evaluation=ev, residual=ev.residual,
+                        cg_iterations=cg_iterations, theta=ev.theta, evaluation=ev, residual=ev.residual,
                         percentiles=pct, noise_floor=floor, seconds=time.perf_counter() - t_start, history=history,
                         polish=pol)
 
 
-__all__ = ["BlockPreconditioner", "CGStep", "block_bytes", "CoupledEnergy", "Evaluation", "NewtonResult", "noise_floor",
-           "percentiles", "solve_newton", "steihaug"]
+__all__ = ["BlockPreconditioner", "CGStep", "block_bytes", "CoupledEnergy", "Evaluation", "NewtonResult", "finish",
+           "noise_floor", "percentiles", "solve_newton", "steihaug"]

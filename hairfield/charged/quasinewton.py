@@ -52,9 +52,7 @@ from hairfield.charged.newton import (
     CoupledEnergy,
     Evaluation,
     NewtonResult,
-    noise_floor,
-    percentiles,
-    polish_worst,
+    finish,
 )
 
 log = logging.getLogger(__name__)
@@ -237,26 +235,8 @@ def solve_lbfgs(energy: CoupledEnergy, theta0: FloatArray, *, tolerance: float =
             if energy.method != "direct":
                 ev = energy.gradient(ev.theta, rebuild=True)
             status = "converged" if ev.residual <= tolerance else "max_iterations"
-    floor = noise_floor(energy, ev) if check_noise else math.nan
-    success = status == "converged"
-    if success and math.isfinite(floor) and floor > tolerance:
-        success, status = False, "below noise floor"
-    pol = polish_worst(energy, ev, polish) if polish > 0 and np.all(np.isfinite(ev.nodes)) else None
-    if success:
-        message = (f"converged: largest fiber residual {ev.residual:.2e} <= {tolerance:.1e} "
-                   f"after {nit} L-BFGS iterations")
-    elif status == "below noise floor":
-        message = (f"not converged: the tolerance {tolerance:.1e} is below the Coulomb engine's noise floor "
-                   f"{floor:.1e} at tolerance {energy.tolerance:g} (tighten [coulomb] tolerance)")
-    else:
-        message = f"not converged ({status}): largest fiber residual {ev.residual:.2e} > {tolerance:.1e}"
-        if math.isfinite(floor) and floor > tolerance:
-            message += (f"; the tolerance is below the Coulomb engine's noise floor {floor:.1e} at tolerance "
-                        f"{energy.tolerance:g} (tighten [coulomb] tolerance)")
-    return NewtonResult(success=success, status=status, message=message, nit=nit, nfev=energy.evaluations,
-                        cg_iterations=0, theta=ev.theta, evaluation=ev, residual=ev.residual,
-                        percentiles=percentiles(ev.fiber_residual), noise_floor=floor,
-                        seconds=time.perf_counter() - t_start, history=history, polish=pol)
+    return finish(energy, ev, status, tolerance=tolerance, nit=nit, cg_iterations=0, history=history,
+                  t_start=t_start, check_noise=check_noise, polish=polish, steps="L-BFGS iterations")
 
 
 __all__ = ["exact_change", "solve_lbfgs", "two_loop"]

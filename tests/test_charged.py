@@ -544,3 +544,22 @@ def _direct(src, q, at):
     from hairfield.coulomb.engine import evaluate
 
     return evaluate(src, q, at, method="direct", regularisation=0.0)[1]
+
+
+def test_auto_finishes_without_blocks_where_they_would_not_fit(monkeypatch):
+    # a small scene whose per-fiber blocks would exceed NEWTON_AUTO_MEMORY of the machine:
+    # auto's strong-charge finish is scipy's monolithic L-BFGS-B instead of the
+    # block-preconditioned L-BFGS, at the same minimum
+    import hairfield.charged.equilibrium as ch
+
+    s = _tress(8, 30)
+    tm = tracer_map_for_system(s, line_density=LAMBDA * 100, tracer_density=330)
+    blocks = solve_charged(s, tm, coupling="auto", method="direct")
+    assert blocks.success and blocks.status == "torque residual (split, then L-BFGS)"
+    monkeypatch.setattr(ch, "NEWTON_AUTO_MEMORY", 0.0)
+    mono = solve_charged(s, tm, coupling="auto", method="direct")
+    assert mono.success and mono.status == "torque residual (split, then monolithic)"
+    assert not mono.newton  # no coupled solver ran
+    np.testing.assert_allclose(mono.equilibrium.nodes, blocks.equilibrium.nodes, atol=1e-5)
+    # the field handed to the output stage is the one at the final nodes
+    np.testing.assert_allclose(mono.fields["positions"], tm.positions(mono.equilibrium.nodes))

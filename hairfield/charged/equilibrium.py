@@ -469,7 +469,24 @@ def solve_charged(
                         crit = "torque residual (split, then Newton-CG)" if ok else crit
                     outer += nr.nit
                     nit += nr.nit
-                if coupling == "auto" and not ok and small and np.all(np.isfinite(theta)):
+                if (coupling == "auto" and not ok and small and np.all(np.isfinite(theta))
+                        and not newton_fits(system)):
+                    # blocks too large for the machine (few, very long fibers): scipy's monolithic
+                    # L-BFGS-B on the float64 direct sum, as before the block-preconditioned finish
+                    fin = CoulombPotential(tracers, scale=coul.scale, method="direct", tolerance=coul.tolerance,
+                                           regularisation=coul.regularisation)
+                    eq = solve_equilibrium(system, theta0=theta, tolerance=tolerance, max_iterations=max_iterations,
+                                           potentials=[fin, *potentials], chunk=None)
+                    coul.evaluations += fin.evaluations
+                    coul.seconds += fin.seconds
+                    coul.last = dict(fin.last)
+                    histories.append(eq.history)
+                    theta, residual, ok = eq.theta, eq.residual, eq.success
+                    nit += eq.nit
+                    outer += eq.nit
+                    energies.append(eq.energy)
+                    crit = "torque residual (split, then monolithic)" if ok else _lbfgs_stop(eq, max_iterations)
+                elif coupling == "auto" and not ok and small and np.all(np.isfinite(theta)):
                     # strong charge: the far field is collectively stiff, finish with the coupled
                     # block-preconditioned L-BFGS (its line search needs an energy free of engine
                     # noise: the float64 direct sum up to AUTO_DIRECT_FINISH_MAX tracers). Measured on

@@ -154,11 +154,16 @@ def _with_memory(stages: list[Stage], sc: Scene, sizes: dict[str, int]) -> list[
     import re
 
     blocks = 0
-    if sc.charged and sc.solver.coupling in ("newton", "lbfgs"):
+    if sc.charged and sc.solver.coupling in ("newton", "lbfgs", "auto"):
+        from hairfield.charged.equilibrium import NEWTON_AUTO_MEMORY
         from hairfield.charged.newton import block_bytes
+        from hairfield.machine import machine_memory
 
         blocks = block_bytes(sizes["fibers"], sizes["segments per fiber"])  # the coupled solver's Hessian blocks
-        sizes["Newton block entries"] = blocks // 8
+        if sc.solver.coupling == "auto" and blocks > NEWTON_AUTO_MEMORY * machine_memory():
+            blocks = 0  # auto finishes without them (equilibrium.newton_fits)
+        if blocks:
+            sizes["Newton block entries"] = blocks // 8
     mem = {
         "equilibrium": ROD_BYTES_PER_NODE * sizes["nodes"] + blocks,
         "head": SDF_BYTES_PER_POINT * sizes.get("distance grid points", 0),

@@ -163,7 +163,8 @@ def _with_memory(stages: list[Stage], sc: Scene, sizes: dict[str, int]) -> list[
         if sc.solver.coupling == "auto" and blocks > NEWTON_AUTO_MEMORY * machine_memory():
             blocks = 0  # auto finishes without them (equilibrium.newton_fits)
         if blocks:
-            sizes["Newton block entries"] = blocks // 8
+            key = "block entries (if the split stalls)" if sc.solver.coupling == "auto" else "block entries"
+            sizes[key] = blocks // 8
     mem = {
         "equilibrium": ROD_BYTES_PER_NODE * sizes["nodes"] + blocks,
         "head": SDF_BYTES_PER_POINT * sizes.get("distance grid points", 0),

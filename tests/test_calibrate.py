@@ -208,6 +208,37 @@ def test_round_trip_recovers_a_known_charge(tmp_path):
     assert (tmp_path / "cal" / "calibration.png").stat().st_size > 10_000
 
 
+@pytest.mark.slow
+@pytest.mark.fem
+def test_round_trip_on_a_grounded_head_reads_the_fem(tmp_path):
+    """With a conductor head the probe is read by the FEM (the head's induced charge is in
+    the reading): calibrating to the FEM reading of a run at a known charge gives that
+    charge back, and the free-space Coulomb reading there is measurably different."""
+    pytest.importorskip("gmsh")
+    head = {"shape": "ellipsoid", "semi_axes": ["5 cm", "5 cm", "5 cm"], "center": ["0 cm", "-7 cm", "-5 cm"]}
+    fem = {"head": "grounded", "mesh_size": "2 cm", "probe_mesh_size": "1 cm"}
+    known = -0.3 * STATC_PER_CM
+    sc = hairfield.load_scene(tiny(f"{known} C/m", head=head, fem=fem))
+    r0 = hairfield.run(sc.replace(charge=None, probes=(), fem=None))
+    fixed = resolve_probes(sc.probes, r0.nodes.reshape(-1, 3))[0]
+    ref = hairfield.run(sc.replace(probes=(fixed.__class__(name="fieldmeter", position=fixed.position),)))
+    entry = ref.summary["probes"]["fieldmeter"]
+    target = float(np.linalg.norm(entry["fem"]["field"]))
+    coulomb = float(np.linalg.norm(entry["field"]))
+    assert abs(coulomb / target - 1) > 0.05  # the grounded head changes the reading
+    # rtol 1e-4: the FEM reading is re-meshed around every equilibrium's tracers, a noise of
+    # ~3e-5 in the reading (with rtol 1e-6 the search ends on its bracket after 8 equilibria)
+    res = cal.calibrate(tiny("-2e-2 statC/cm", head=head, fem=fem), probe="fieldmeter", target=target, rtol=1e-4,
+                        out=tmp_path / "cal")
+    assert res.success and res.status == cal.CONVERGED, res.message
+    assert res.line_density == pytest.approx(known, rel=1e-3)
+    # the answer's final run re-meshes around its (warm-started, re-converged) tracers: the FEM
+    # reading moves by ~3e-5 (measured 2.6e-5)
+    assert res.reading == pytest.approx(target, rel=1e-4)
+    assert res.fem is not None and np.linalg.norm(res.fem["probe"]["field"]) == pytest.approx(res.reading, rel=1e-12)
+    assert res.nfev <= 6
+
+
 def test_from_surface_probe_follows_the_tress():
     res = cal.calibrate(tiny(), probe="fieldmeter", target="4 kV/m", probe_mode="from_surface", rtol=1e-3)
     assert res.success, res.message

@@ -435,10 +435,30 @@ def _reading(quantity: str, entry: dict[str, Any]) -> float:
     return float(np.linalg.norm(entry["field"])) if quantity == "field" else float(entry["potential"])
 
 
+def conductor_head(scene: Any) -> bool:
+    """Whether the probe must be read by the FEM: a head that is a conductor (grounded, at a potential, floating).
+
+    Its induced charge is part of the field at the probe, which the free-space Coulomb
+    sum does not hold (a grounded head behind the tress lowers the fieldmeter's |E| by
+    41 %, docs/validation.md).
+    """
+    return scene.fem is not None and scene.head is not None and scene.fem.head != "transparent"
+
+
+def _probe_values(setup: _Setup, entry: dict[str, Any]) -> dict[str, Any]:
+    """The probe's field and potential the root find reads: the FEM's with a conductor head, else the Coulomb sum's."""
+    if conductor_head(setup.scene):
+        if "fem" not in entry:
+            raise RuntimeError("a conductor head's probe has no FEM value")  # the FEM stage always adds it
+        return dict(entry["fem"])
+    return entry
+
+
 def _eval_scene(setup: _Setup, probe: Any) -> Any:
-    """The scene of the root find's equilibria: only this probe, no FEM, no files, no grid."""
+    """The scene of the root find's equilibria: only this probe, no files, no grid; FEM with a conductor head."""
     sc = setup.scene
-    return sc.replace(probes=(probe,), fem=None, output=replace(sc.output, grid=None, png=False, vtp=False))
+    fem = sc.fem if conductor_head(sc) else None
+    return sc.replace(probes=(probe,), fem=fem, output=replace(sc.output, grid=None, png=False, vtp=False))
 
 
 def _uncharged(setup: _Setup) -> tuple[Any, Any]:
@@ -471,8 +491,13 @@ def _linear_estimate(setup: _Setup, probe: Any, uncharged_nodes: FloatArray) -> 
     if probe.relative:  # from_surface mode: the first placement is the uncharged one's
         probe = resolve_probes((probe,), _flat(uncharged_nodes))[0]
     cl = sc.coulomb
-    pv = probe_values(pos, q, {probe.name: probe.position}, method=cl.method, tolerance=cl.tolerance,
-                      regularisation=cl.regularisation)[probe.name]
+    if conductor_head(sc):  # the head's induced charge is linear in the charges too: one FEM solve
+        from hairfield.pipeline.fem_stage import run_stage
+
+        pv = run_stage(sc, pos, q, {probe.name: np.asarray(probe.position, dtype=np.float64)}).probes[probe.name]
+    else:
+        pv = probe_values(pos, q, {probe.name: probe.position}, method=cl.method, tolerance=cl.tolerance,
+                          regularisation=cl.regularisation)[probe.name]
     per = _reading(setup.quantity, pv) / abs(lam)
     return (setup.sign * setup.target / per if per * setup.target > 0 else math.nan), per
 
@@ -575,10 +600,11 @@ def calibrate(
             warnings.simplefilter("ignore", ConvergenceWarning)
             r = run(sc, theta0=secant_start(solved, near, s))
         entry = r.summary.get("probes", {}).get(pr.name)
-        reading = _reading(setup.quantity, entry) if entry else None
+        vals = _probe_values(setup, entry) if entry else None
+        reading = _reading(setup.quantity, vals) if vals else None
         p = CalibrationPoint(
-            line_density=lam, reading=reading, probe_field=list(entry["field"]) if entry else [],
-            probe_potential=float(entry["potential"]) if entry else math.nan,
+            line_density=lam, reading=reading, probe_field=list(vals["field"]) if vals else [],
+            probe_potential=float(vals["potential"]) if vals else math.nan,
             probe_position=list(entry["position"]) if entry else [], converged=r.converged, message=r.message,
             tip_spread=r.summary["tips"]["spread"], mean_field_at_tracers=float(r.summary.get("mean_field_at_tracers",
                                                                                               math.nan)),
@@ -628,8 +654,9 @@ def _finish(setup: _Setup, search: RootSearch, pr: Any, points: list[Calibration
                 search = replace(search, success=False, status=NOT_CONVERGED,
                                  message=f"the answer's final run did not converge: {final.message}")
             entry = final.summary["probes"][pr.name]
-            reading = _reading(setup.quantity, entry)
-            field_, potential = list(entry["field"]), float(entry["potential"])
+            vals = _probe_values(setup, entry)
+            reading = _reading(setup.quantity, vals)
+            field_, potential = list(vals["field"]), float(vals["potential"])
             pr_pos = tuple(entry["position"])
             if "fem" in entry:
                 fem = {"probe": entry["fem"], "fem_vs_coulomb": entry.get("fem_vs_coulomb")}

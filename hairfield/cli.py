@@ -73,7 +73,13 @@ def _parser() -> argparse.ArgumentParser:
     w.add_argument("--scheduler", metavar="ADDRESS", help="an existing Dask scheduler (default: a LocalCluster)")
     w.add_argument("--workers", type=int, metavar="N",
                    help="LocalCluster worker processes (default: one per core; 0: in this process)")
-    k = sub.add_parser("calibrate", help="the charge whose charged equilibrium gives a probe reading")
+    k = sub.add_parser("calibrate", help="the charge whose charged equilibrium gives a probe reading",
+                       description="Find [charge] line_density whose charged equilibrium gives the reading at the "
+                                   "probe (a root find in log charge, each step a converged equilibrium "
+                                   "warm-started from the solved ones). The probe is read by the Coulomb sum, or "
+                                   "by the FEM where the scene's head is a conductor ([fem] head = grounded, "
+                                   "potential or floating). Exit 0: found; 1: not reachable (the curve so far is "
+                                   "written); 2: bad input.")
     k.add_argument("scene", help="charged scene file (TOML) with the probe")
     k.add_argument("--probe", required=True, metavar="NAME", help="the [[probe]] whose reading is given")
     k.add_argument("--target", required=True, help='the reading: "45 kV/m" (field) or "-3 kV" (potential)')

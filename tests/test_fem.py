@@ -860,3 +860,34 @@ def test_fem_command_places_from_surface_probes_at_the_equilibrium(tmp_path: Pat
     np.testing.assert_allclose(pr["position"], ref["position"], atol=1e-12)
     assert np.linalg.norm(pr["position"]) > 0.03
     assert pr["fem_vs_coulomb"]["field"] < 1e-2 and pr["fem_vs_coulomb"]["potential"] < 1e-2
+
+
+def test_charges_a_few_micrometres_inside_a_conductor_head_are_moved_out_deeper_ones_refused():
+    # the soft contact barrier can leave tracers micrometres inside the head (measured: 3
+    # tracers 0.012 mm deep at 35x the paper's charge); a conductor cannot hold a charge, so
+    # the FEM takes them just outside the surface, and refuses deeper ones naming the depth
+    from hairfield.errors import SceneError
+    from hairfield.pipeline.fem_stage import CHARGE_CLEARANCE, charges_outside, settings
+    from hairfield.scene import load_scene
+
+    sc = load_scene({"hair": {"layout": "tress", "count": 2, "length": "5 cm", "segments": 5},
+                     "charge": {"line_density": "-1e-3 statC/cm"},
+                     "head": {"shape": "ellipsoid", "semi_axes": ["5 cm", "5 cm", "5 cm"],
+                              "center": ["0 cm", "8 cm", "0 cm"]},
+                     "fem": {"head": "grounded"}})
+    c = np.array([0.0, 0.08, 0.0])
+    out = np.array([[0.0, 0.0, 0.0], [0.0, 0.02, -0.01]])
+    shallow = c + (0.05 - 1.2e-5) * np.array([0.0, -1.0, 0.0])  # 0.012 mm inside
+    pos, moved = charges_outside(sc, np.vstack([out, shallow]))
+    np.testing.assert_array_equal(pos[:2], out)  # the others untouched
+    assert moved["count"] == 1 and moved["deepest"] == pytest.approx(1.2e-5, rel=1e-6)
+    assert np.linalg.norm(pos[2] - c) == pytest.approx(0.05 + CHARGE_CLEARANCE, rel=1e-9)
+    settings(sc, pos)  # accepted now
+    deep = c + 0.048 * np.array([0.0, -1.0, 0.0])  # 2 mm inside: left, and refused
+    pos, moved = charges_outside(sc, np.vstack([out, deep]))
+    assert moved["count"] == 0
+    with pytest.raises(SceneError, match=r"1 charge\(s\) lie inside the conductor head \(deepest 2 mm"):
+        settings(sc, pos)
+    # a transparent head holds no charge: nothing is moved
+    pos, moved = charges_outside(sc.replace(fem=sc.fem.__class__(head="transparent")), np.vstack([out, shallow]))
+    assert moved["count"] == 0 and np.array_equal(pos[2], shallow)

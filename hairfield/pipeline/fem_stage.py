@@ -97,6 +97,48 @@ def head_shape_of(scene: Any) -> HeadShape | HeadSurface | None:
     return None
 
 
+#: charges that the soft contact barrier let into a conductor head by at most this (m) are
+#: moved out to `CHARGE_CLEARANCE` outside its surface before the FEM solve (measured: 3
+#: tracers 0.012 mm deep on the tress against a grounded head at 35x the paper's charge);
+#: deeper ones are an error
+CHARGE_INSIDE_TOLERANCE = 5e-4
+#: where those charges go: this far outside the surface, along its normal (m)
+CHARGE_CLEARANCE = 1e-5
+
+
+def charges_outside(scene: Any, positions: FloatArray) -> tuple[FloatArray, dict[str, float]]:
+    """Positions (N, 3) with the charges inside a conductor head moved out, and what was moved.
+
+    A grounded, fixed-potential or floating head is a conductor: a charge inside it has no
+    meaning for the field outside. The contact barrier (`hairfield.loads.barrier`) is soft,
+    so an equilibrium may leave nodes (and their tracers) a few micrometres inside; those
+    within `CHARGE_INSIDE_TOLERANCE` go to `CHARGE_CLEARANCE` outside along the surface
+    normal (`HeadShape.depth`). The others are left, for `settings` to refuse.
+
+    Returns
+    -------
+    positions : (N, 3) float64
+    moved : dict
+        ``count`` and ``deepest`` (m) of the moved charges (0 and 0.0 when none).
+    """
+    pos = np.array(positions, dtype=np.float64).reshape(-1, 3)
+    hs = head_shape_of(scene)
+    if scene.fem is None or scene.fem.head == "transparent" or hs is None or not len(pos):
+        return pos, {"count": 0, "deepest": 0.0}
+    inside = hs.contains(pos)
+    if not inside.any():
+        return pos, {"count": 0, "deepest": 0.0}
+    depth, normal = hs.depth(pos[inside])
+    ok = (depth > 0) & (depth <= CHARGE_INSIDE_TOLERANCE) & (np.linalg.norm(normal, axis=1) > 0.5)
+    idx = np.flatnonzero(inside)[ok]
+    pos[idx] += (depth[ok] + CHARGE_CLEARANCE)[:, None] * normal[ok]
+    moved = {"count": int(ok.sum()), "deepest": float(depth[ok].max()) if ok.any() else 0.0}
+    if moved["count"]:
+        log.warning("%d charge(s) lay inside the conductor head (deepest %.3g mm): moved %.3g mm outside its surface "
+                    "for the FEM", moved["count"], 1e3 * moved["deepest"], 1e3 * CHARGE_CLEARANCE)
+    return pos, moved
+
+
 def settings(
     scene: Any,
     positions: FloatArray,
@@ -151,7 +193,10 @@ def settings(
         reach.append(float(np.linalg.norm(corners - center, axis=1).max()))
         inside = hs.contains(pos) if check_inside else np.zeros(len(pos), dtype=bool)
         if inside.any():
-            raise SceneError("fem.head", fem.head, f"{int(inside.sum())} charge(s) lie inside the conductor head")
+            depth, _ = hs.depth(pos[inside])
+            raise SceneError("fem.head", fem.head, f"{int(inside.sum())} charge(s) lie inside the conductor head "
+                             f"(deepest {1e3 * float(np.max(depth)):.3g} mm; up to "
+                             f"{1e3 * CHARGE_INSIDE_TOLERANCE:g} mm are moved out, `charges_outside`)")
     R = (
         fem.outer_radius
         if fem.outer_radius is not None
@@ -234,6 +279,7 @@ def run_stage(
     from hairfield.fem.solve import solve
 
     comm = MPI.COMM_WORLD if comm is None else comm
+    positions, moved = charges_outside(scene, positions)
     probes = dict(probes or {})
     names = list(probes)
     pp = np.array([probes[n] for n in names], dtype=np.float64).reshape(-1, 3)
@@ -270,6 +316,8 @@ def run_stage(
         files = write_fem_files(Path(out), sol.phi, field_space=st.field_space, plane=patch_out)
     summary = sol.summary()
     summary["mesh_cached"] = mres.cached
+    if moved["count"]:
+        summary["charges_moved_out"] = moved
     summary["total_seconds"] = time.perf_counter() - t0
     summary["mesh_size"] = st.spec.mesh_size
     summary["probe_mesh_size"] = st.spec.probe_mesh_size

@@ -669,6 +669,24 @@ def polish_worst(energy: CoupledEnergy, ev: Evaluation, count: int = POLISH_FIBE
                   residual_before=before, seconds=time.perf_counter() - t0)
 
 
+def judge_fresh(energy: CoupledEnergy, ev: Evaluation, tolerance: float, checks: int,
+                ok: bool) -> tuple[Evaluation, int, bool, str | None]:
+    """A state whose residual is within `tolerance`, judged again on a tree built at it.
+
+    A tree kept from earlier states is another (equally accurate) approximation, whose
+    minimum may lie elsewhere; the direct sum needs no second look. Returns the
+    evaluation to go on from, the fresh checks so far, whether the last one passed, and
+    the status to stop with (None: go on; at most `FRESH_CHECKS` checks).
+    """
+    if energy.method == "direct" or checks >= FRESH_CHECKS:
+        return ev, checks, ok, "converged" if energy.method == "direct" or ok else "below noise floor"
+    ev = energy.gradient(ev.theta, rebuild=True)
+    ok = ev.residual <= tolerance
+    if not ok:
+        log.info("residual %.2e on a fresh tree, going on", ev.residual)
+    return ev, checks + 1, ok, "converged" if ok else None
+
+
 def solve_newton(energy: CoupledEnergy, theta0: FloatArray, *, tolerance: float = 1e-7, max_iterations: int = 100,
                  radius: float | None = None, check_noise: bool = True, polish: int = POLISH_FIBERS,
                  progress: Callable[[int, int], None] | None = None) -> NewtonResult:
@@ -721,20 +739,11 @@ def solve_newton(energy: CoupledEnergy, theta0: FloatArray, *, tolerance: float 
             status = "not finite"
             break
         if ev.residual <= tolerance:
-            if energy.method == "direct" or fresh_checks >= FRESH_CHECKS:
-                status = "converged" if energy.method == "direct" or fresh_ok else "below noise floor"
+            ev, fresh_checks, fresh_ok, stop = judge_fresh(energy, ev, tolerance, fresh_checks, fresh_ok)
+            if stop is not None:
+                status = stop
                 nit -= 1
                 break
-            # judged again on a tree built at this state: a tree kept from earlier states is
-            # another (equally accurate) approximation, whose minimum may lie elsewhere
-            ev = energy.gradient(ev.theta, rebuild=True)
-            fresh_checks += 1
-            fresh_ok = ev.residual <= tolerance
-            if fresh_ok:
-                status = "converged"
-                nit -= 1
-                break
-            log.info("newton: residual %.2e on a fresh tree, going on", ev.residual)
         t0 = time.perf_counter()
         if pre is None or since_blocks >= BLOCK_REFRESH:
             pre = BlockPreconditioner(energy, ev)
@@ -825,4 +834,4 @@ def finish(energy: CoupledEnergy, ev: Evaluation, status: str, *, tolerance: flo
 
 
 __all__ = ["BlockPreconditioner", "CGStep", "block_bytes", "CoupledEnergy", "Evaluation", "NewtonResult", "finish",
-           "noise_floor", "percentiles", "solve_newton", "steihaug"]
+           "judge_fresh", "noise_floor", "percentiles", "solve_newton", "steihaug"]

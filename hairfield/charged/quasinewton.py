@@ -46,13 +46,13 @@ from numpy.typing import NDArray
 
 from hairfield.charged.newton import (
     ENERGY_ROUNDING,
-    FRESH_CHECKS,
     POLISH_FIBERS,
     BlockPreconditioner,
     CoupledEnergy,
     Evaluation,
     NewtonResult,
     finish,
+    judge_fresh,
 )
 
 log = logging.getLogger(__name__)
@@ -163,15 +163,9 @@ def solve_lbfgs(energy: CoupledEnergy, theta0: FloatArray, *, tolerance: float =
             status = "not finite"
             break
         if ev.residual <= tolerance:
-            if energy.method == "direct" or fresh_checks >= FRESH_CHECKS:
-                status = "converged" if energy.method == "direct" or fresh_ok else "below noise floor"
-                nit -= 1
-                break
-            ev = energy.gradient(ev.theta, rebuild=True)  # judged again on a tree built at this state
-            fresh_checks += 1
-            fresh_ok = ev.residual <= tolerance
-            if fresh_ok:
-                status = "converged"
+            ev, fresh_checks, fresh_ok, stop = judge_fresh(energy, ev, tolerance, fresh_checks, fresh_ok)
+            if stop is not None:
+                status = stop
                 nit -= 1
                 break
         t0 = time.perf_counter()

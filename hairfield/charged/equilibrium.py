@@ -413,16 +413,10 @@ def solve_charged(
                 lambda k, si=si: progress(si * per_step + min(k, per_step), len(schedule) * per_step))
             coul.scale = float(frac)
             if coupling == "monolithic":
-                eq = solve_equilibrium(system, theta0=theta, tolerance=tolerance, max_iterations=max_iterations,
-                                       potentials=[coul, *potentials], chunk=None)
-                histories.append(eq.history)
-                theta = eq.theta
+                eq = _monolithic(system, coul, potentials, theta, tolerance, max_iterations, histories, energies)
+                theta, residual, ok, outer = eq.theta, eq.residual, eq.success, eq.nit
                 nit += eq.nit
-                residual = eq.residual
-                energies.append(eq.energy)
-                ok = eq.success
                 crit = "torque residual" if ok else _lbfgs_stop(eq, max_iterations)
-                outer = eq.nit
             elif coupling in ("split", "auto", "newton", "lbfgs"):
                 small = len(coul.charges) <= AUTO_DIRECT_FINISH_MAX
                 newton = coupling in ("newton", "lbfgs")  # the split only for the far phase, then the coupled solver
@@ -473,18 +467,11 @@ def solve_charged(
                         and not newton_fits(system)):
                     # blocks too large for the machine (few, very long fibers): scipy's monolithic
                     # L-BFGS-B on the float64 direct sum, as before the block-preconditioned finish
-                    fin = CoulombPotential(tracers, scale=coul.scale, method="direct", tolerance=coul.tolerance,
-                                           regularisation=coul.regularisation)
-                    eq = solve_equilibrium(system, theta0=theta, tolerance=tolerance, max_iterations=max_iterations,
-                                           potentials=[fin, *potentials], chunk=None)
-                    coul.evaluations += fin.evaluations
-                    coul.seconds += fin.seconds
-                    coul.last = dict(fin.last)
-                    histories.append(eq.history)
+                    eq = _monolithic(system, coul, potentials, theta, tolerance, max_iterations, histories, energies,
+                                     method="direct")
                     theta, residual, ok = eq.theta, eq.residual, eq.success
                     nit += eq.nit
                     outer += eq.nit
-                    energies.append(eq.energy)
                     crit = "torque residual (split, then monolithic)" if ok else _lbfgs_stop(eq, max_iterations)
                 elif coupling == "auto" and not ok and small and np.all(np.isfinite(theta)):
                     # strong charge: the far field is collectively stiff, finish with the coupled
@@ -554,14 +541,35 @@ def newton_fits(system: RodSystem) -> bool:
     return blocks <= NEWTON_AUTO_MEMORY * machine_memory()
 
 
+def _monolithic(system: RodSystem, coul: CoulombPotential, potentials: Sequence[NodePotential], theta: FloatArray,
+                tolerance: float, max_iterations: int, histories: list[list[float]], energies: list[float],
+                method: str | None = None) -> EquilibriumResult:
+    """The monolithic solve: scipy's L-BFGS-B on the total energy from theta, all fibers together.
+
+    With `method` another engine than `coul`'s (the float64 direct sum of a finish): its
+    evaluations are counted in `coul` and its last field left in ``coul.last``.
+    """
+    load = coul if method is None else CoulombPotential(coul.tracers, scale=coul.scale, method=method,
+                                                       tolerance=coul.tolerance, regularisation=coul.regularisation)
+    eq = solve_equilibrium(system, theta0=theta, tolerance=tolerance, max_iterations=max_iterations,
+                           potentials=[load, *potentials], chunk=None)
+    if load is not coul:
+        coul.evaluations += load.evaluations
+        coul.seconds += load.seconds
+        coul.last = dict(load.last)
+    histories.append(eq.history)
+    energies.append(eq.energy)
+    return eq
+
+
 def _newton_finish(system: RodSystem, tracers: Any, coul: CoulombPotential, potentials: Sequence[NodePotential],
-                   theta: FloatArray, tolerance: float, method: str, coulomb_tolerance: float, max_outer: int,
+                   theta: FloatArray, tolerance: float, method: str, coulomb_tolerance: float, max_steps: int,
                    info: dict[str, Any], solver: str = "newton") -> tuple[EquilibriumResult, Any]:
     """A coupled solver from theta, as an `EquilibriumResult` and its `NewtonResult`.
 
     `solver`: ``"newton"`` the trust-region Newton-CG (`hairfield.charged.newton`, at most
-    `max_outer` steps), ``"lbfgs"`` the block-preconditioned L-BFGS
-    (`hairfield.charged.quasinewton`, at most `max_outer` iterations). Counts its
+    `max_steps` steps), ``"lbfgs"`` the block-preconditioned L-BFGS
+    (`hairfield.charged.quasinewton`, at most `max_steps` iterations). Counts its
     evaluations in `coul`, leaves its final field in ``coul.last`` (for the output stage)
     and its figures in `info` (`ChargedResult.newton`).
     """
@@ -572,9 +580,9 @@ def _newton_finish(system: RodSystem, tracers: Any, coul: CoulombPotential, pote
     energy = CoupledEnergy(system, tracers, potentials, scale=coul.scale, tolerance=coulomb_tolerance,
                            regularisation=coul.regularisation, method=engine)
     if solver == "lbfgs":
-        nr = solve_lbfgs(energy, theta, tolerance=tolerance, max_iterations=max_outer)
+        nr = solve_lbfgs(energy, theta, tolerance=tolerance, max_iterations=max_steps)
     else:
-        nr = solve_newton(energy, theta, tolerance=tolerance, max_iterations=max_outer)
+        nr = solve_newton(energy, theta, tolerance=tolerance, max_iterations=max_steps)
     ev = nr.evaluation
     _, frames = system.positions(ev.theta)
     eq = EquilibriumResult(success=nr.success, message=nr.message, nit=nr.nit, nfev=nr.nfev, residual=nr.residual,

@@ -277,3 +277,22 @@ def test_an_equilibrium_that_stops_converging_ends_the_search_with_its_state():
     assert not last.converged and last.reading is not None and last.reading > 0
     assert "its last state reads |E|" in res.message and "statC/cm" in res.message
     assert res.run is None
+
+
+def test_validation_calibration_scenes_free_and_grounded():
+    """validation/patent_fieldmeter.py's scenes: valid, the grounded one read by the FEM."""
+    import importlib
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "validation"))
+    mod = importlib.import_module("patent_fieldmeter")
+    for setting in ("free", "grounded"):
+        for res in ("full", "lite"):
+            sc = hairfield.load_scene(mod.calibration_scene(setting, res))
+            cal.check_inputs(sc, probe="fieldmeter", target="20 kV/m")  # a calibratable scene
+            assert cal.conductor_head(sc) == (setting == "grounded")
+            assert sc.hair.segments == (50 if res == "lite" else 100)
+            assert sc.probes[0].along[1] == (-1 if setting == "grounded" else 1)
+    with pytest.raises(ValueError, match="setting"):
+        mod.calibration_scene("floating")

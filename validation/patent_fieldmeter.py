@@ -17,10 +17,14 @@ equilibrium), so it is a lower bound on the shape change, not a prediction of it
 
 At ``full`` resolution, the self-consistent answer beside it (issue 25): the charge whose
 *charged equilibrium* reads 20, 45 and 120 kV/m at the fieldmeter fixed where the hanging
-tress puts it (`hairfield.pipeline.calibrate`, the built-in ``tress_charged`` scene, free
-standing, Coulomb direct/mixed engine; minutes per target on two cores).
+tress puts it (`hairfield.pipeline.calibrate`, the built-in ``tress_charged`` scene), free
+standing and at the back of a grounded parametric head (the fieldmeter on the far side,
+read by the FEM). Minutes to an hour per target on two cores (docs/notes/calibrate.md);
+``--calibration lite`` calibrates the same tress with 50 segments and 100 tracers per
+metre (9,000 tracers, about 3x faster), ``--targets`` and ``--settings`` pick a part.
 
-    python validation/patent_fieldmeter.py [coarse|full]
+    python validation/patent_fieldmeter.py [coarse|full] [--calibration full|lite]
+        [--targets 20,45,120] [--settings free,grounded]
 """
 
 from __future__ import annotations
@@ -99,32 +103,79 @@ def run(resolution: str = "coarse") -> dict:
     return out
 
 
-def self_consistent(targets: tuple[float, ...] = (20e3, 45e3, 120e3)) -> dict[str, dict]:
-    """`calibrate` the built-in charged tress to each target (V/m) at the fixed fieldmeter."""
+def calibration_scene(setting: str = "free", calibration: str = "full") -> dict:
+    """The built-in charged tress as a scene mapping for `calibrate`.
+
+    `setting` ``"free"``: as built in (fieldmeter on +y); ``"grounded"``: the parametric
+    head behind the tress (`head_boundary_effect.HEAD_CENTER`), ``[fem] head =
+    "grounded"``, the fieldmeter on the far side (-y). `calibration` ``"lite"``: 50
+    segments and 100 tracers per metre. No field map (the calibration reads one probe).
+    """
+    import tomllib
+
+    from head_boundary_effect import HEAD_CENTER
+
+    if setting not in ("free", "grounded") or calibration not in ("full", "lite"):
+        raise ValueError(f"setting = {setting!r}, calibration = {calibration!r}: free|grounded, full|lite")
+    path = Path(__file__).resolve().parents[1] / "hairfield" / "scenes" / "tress_charged.toml"
+    raw = tomllib.loads(path.read_text())
+    raw["output"].pop("grid", None)
+    if calibration == "lite":
+        raw["hair"]["segments"] = 50
+        raw["charge"]["tracer_density"] = "100 /m"
+    if setting == "grounded":
+        raw["head"] = {"shape": "parametric", "center": [f"{100 * c:g} cm" for c in HEAD_CENTER]}
+        raw["fem"]["head"] = "grounded"
+        raw["probe"][0]["along"] = [0, -1, 0]
+    return raw
+
+
+def self_consistent(targets: tuple[float, ...] = (20e3, 45e3, 120e3), settings: tuple[str, ...] = ("free",),
+                    calibration: str = "full") -> dict[str, dict]:
+    """`calibrate` the paper's charged tress to each target (V/m) at the fixed fieldmeter."""
     from hairfield.pipeline.calibrate import calibrate
 
-    scene = Path(__file__).resolve().parents[1] / "hairfield" / "scenes" / "tress_charged.toml"
     paper = PAPER_DENSITY * STATC_PER_CM
     rows = {}
-    for e in targets:
-        t = time.perf_counter()
-        c = calibrate(scene, probe="fieldmeter", target=e, rtol=1e-2)
-        last = c.run.summary if c.run is not None else {}
-        best = max((p for p in c.points if p.reading is not None), key=lambda p: abs(p.line_density))
-        rows[f"{int(e / 1e3)} kV/m"] = {
-            "success": c.success, "message": c.message, "times_paper": c.line_density / paper,
-            "linear_times_paper": c.linear_estimate / paper, "reading": c.reading,
-            "tip_spread": last.get("tips", {}).get("spread", best.tip_spread),
-            "mean_field_tracers": last.get("mean_field_at_tracers", best.mean_field_at_tracers),
-            "evaluations": c.nfev, "seconds": time.perf_counter() - t,
-        }
+    for setting in settings:
+        for e in targets:
+            rows[f"{int(e / 1e3)} kV/m, {setting}"] = _calibrated(calibrate, calibration_scene(setting, calibration),
+                                                                  e, paper)
     return rows
 
 
-def main(resolution: str = "full") -> int:
+def _calibrated(calibrate, scene: dict, e: float, paper: float) -> dict:  # type: ignore[no-untyped-def]
+    t = time.perf_counter()
+    c = calibrate(scene, probe="fieldmeter", target=e, rtol=1e-2)
+    last = c.run.summary if c.run is not None else {}
+    best = max((p for p in c.points if p.reading is not None), key=lambda p: abs(p.line_density))
+    return {
+        "success": c.success, "message": c.message, "times_paper": c.line_density / paper,
+        "linear_times_paper": c.linear_estimate / paper, "reading": c.reading,
+        "tip_spread": last.get("tips", {}).get("spread", best.tip_spread),
+        "mean_field_tracers": last.get("mean_field_at_tracers", best.mean_field_at_tracers),
+        "evaluations": c.nfev, "seconds": time.perf_counter() - t,
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    import argparse
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("resolution", nargs="?", default="full", choices=("coarse", "full"))
+    ap.add_argument("--calibration", default="full", choices=("full", "lite"))
+    ap.add_argument("--targets", default="20,45,120", help="kV/m, comma-separated")
+    ap.add_argument("--settings", default="free,grounded", help="free, grounded, comma-separated")
+    a = ap.parse_args(argv)
+    resolution = a.resolution
     r = run(resolution)
     if resolution == "full":
-        r["self_consistent"] = self_consistent()
+        settings = tuple(x.strip() for x in a.settings.split(",") if x.strip())
+        bad = [x for x in settings if x not in ("free", "grounded")]
+        if bad:
+            ap.error(f"--settings {a.settings!r}: {bad[0]!r} is not free or grounded")
+        targets = tuple(float(x) * 1e3 for x in a.targets.split(","))
+        r["self_consistent"] = self_consistent(targets, settings, a.calibration)
     d = output_dir("patent_fieldmeter")
     free = r["cases"]["free (+y)"]
     gh = r["cases"]["grounded head (-y, behind)"]
@@ -178,7 +229,7 @@ def main(resolution: str = "full") -> int:
                  f"{v['mean_field_tracers'] / 1e3:.0f} kV/m", str(v["evaluations"]), f"{v['seconds']:.0f} s"]
                 for k, v in r["self_consistent"].items()]
         rep += ["", "Self-consistent (the charged equilibrium, fieldmeter fixed where the hanging tress puts it; "
-                "`hairfield calibrate`, free standing):", "",
+                "`hairfield calibrate`; grounded: read by the FEM):", "",
                 md_table(["target", "charge (x the paper's)", "linear estimate", "reading", "tip spread",
                           "mean |E| at tracers", "equilibria", "time"], rows)]
     (d / "report.md").write_text("\n".join(rep) + "\n")
@@ -211,4 +262,4 @@ def main(resolution: str = "full") -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main(sys.argv[1] if len(sys.argv) > 1 else "full"))
+    sys.exit(main())

@@ -172,6 +172,33 @@ def test_straight_fiber_without_gravity_is_linear():
     assert r.line_density == pytest.approx(r.linear_estimate, rel=1e-6)
     assert r.reading == pytest.approx(2e3, rel=1e-6)
     assert r.line_density < 0  # the scene's sign kept
+    # the probe's clearance: the nearest node of the straight fiber (a k-d tree here), the same
+    # at every point since the shape never changes
+    from scipy.spatial import cKDTree
+
+    gap = cKDTree(r.run.nodes.reshape(-1, 3)).query([0.05, 0.05, -0.05])[0]
+    assert 0.04 < gap < 0.08
+    assert r.probe_clearance == pytest.approx(gap, rel=1e-9)
+    assert all(p.probe_clearance == pytest.approx(gap, rel=1e-6) for p in r.points)
+    assert "reaches the probe" not in r.message
+
+
+def test_the_answer_says_when_the_charged_hair_reaches_the_probe(monkeypatch, tmp_path):
+    """A fieldmeter 1 cm from the tiny tress: at 20 kV/m the nearest fiber comes to 3.5 mm
+    of it (measured); the message says so where that is under CLEARANCE_SHARE of the
+    uncharged 1 cm, and calibration.json carries the clearance either way."""
+    raw = tiny()
+    raw["probe"][0]["from_surface"] = "1 cm"
+    res = cal.calibrate(raw, probe="fieldmeter", target="20 kV/m", rtol=1e-2, out=tmp_path / "a")
+    assert res.success and res.points[0].probe_clearance == pytest.approx(0.01, rel=1e-3)
+    assert 0.25 * 0.01 < res.probe_clearance < 0.5 * 0.01
+    assert "reaches the probe" not in res.message
+    back = json.loads((tmp_path / "a" / "calibration.json").read_text())
+    assert back["probe_clearance"] == pytest.approx(res.probe_clearance)
+    assert [p["probe_clearance"] for p in back["points"]] == pytest.approx([p.probe_clearance for p in res.points])
+    monkeypatch.setattr(cal, "CLEARANCE_SHARE", 0.5)
+    res = cal.calibrate(raw, probe="fieldmeter", target="20 kV/m", rtol=1e-2)
+    assert res.success and "the hair reaches the probe: the nearest fiber is 0.35 cm" in res.message
 
 
 def test_round_trip_recovers_a_known_charge(tmp_path):

@@ -62,6 +62,9 @@ QUANTITIES = ("field", "potential")
 PROBE_MODES = ("fixed", "from_surface")
 #: largest factor in the charge of one search step before the target is bracketed
 MAX_STEP = 4.0
+#: the answer's message says the hair reaches the probe when the nearest fiber node is
+#: closer to it than this share of its distance on the uncharged tress
+CLEARANCE_SHARE = 0.25
 #: below this log-log slope (reading against charge) the reading is taken as saturated
 MIN_SLOPE = 0.05
 #: C/m per statC/cm
@@ -268,6 +271,8 @@ class CalibrationPoint:
     seconds : float
     warm_start : float or None
         Line density (C/m) of the equilibrium it started from (0 = the uncharged one).
+    probe_clearance : float
+        Distance from the probe to the nearest fiber node, m (NaN without a state).
     """
 
     line_density: float
@@ -282,6 +287,7 @@ class CalibrationPoint:
     iterations: int
     seconds: float
     warm_start: float | None
+    probe_clearance: float = math.nan
 
     def to_dict(self) -> dict[str, Any]:
         """Return the JSON form (line density also in statC/cm)."""
@@ -309,6 +315,10 @@ class CalibrationResult:
     quantity, probe, probe_mode : str
     probe_position : (3,) tuple of float
         Where the probe was (fixed mode) or ended (from_surface), m.
+    probe_clearance : float
+        Distance from the probe to the nearest fiber node at the answer, m: where the
+        charged hair reaches the probe (under `CLEARANCE_SHARE` of the uncharged
+        distance) the message says so.
     linear_estimate : float
         The line density (C/m) the reading gives when the shape is held at the
         uncharged one.
@@ -352,6 +362,7 @@ class CalibrationResult:
     out: Path | None = None
     probe_field: list[float] = field(default_factory=list)
     probe_potential: float = math.nan
+    probe_clearance: float = math.nan
 
     def summary(self) -> dict[str, Any]:
         """Return what ``calibration.json`` holds."""
@@ -366,6 +377,7 @@ class CalibrationResult:
             "linear_estimate_statC_per_cm": self.linear_estimate / STATC_PER_CM,
             "reading": self.reading, "residual": self.residual,
             "probe_field": self.probe_field, "probe_potential": self.probe_potential,
+            "probe_clearance": self.probe_clearance,
             "fem": self.fem, "nit": self.nit, "evaluations": self.nfev, "seconds": self.seconds,
             "points": [p.to_dict() for p in self.points],
         }
@@ -502,6 +514,14 @@ def _linear_estimate(setup: _Setup, probe: Any, uncharged_nodes: FloatArray) -> 
     return (setup.sign * setup.target / per if per * setup.target > 0 else math.nan), per
 
 
+def clearance(nodes: FloatArray, position: Any) -> float:
+    """Distance (m) from `position` (3,) to the nearest of the fiber nodes (..., 3)."""
+    x = np.asarray(nodes, dtype=np.float64).reshape(-1, 3)
+    if not len(x) or not np.all(np.isfinite(x)):
+        return math.nan
+    return float(np.sqrt(np.min(np.sum((x - np.asarray(position, dtype=np.float64)) ** 2, axis=1))))
+
+
 def secant_start(solved: dict[float, Any], near: float, s: float) -> FloatArray:
     """The warm start (J, 3) for charge magnitude `s`: the secant predictor of continuation.
 
@@ -586,7 +606,7 @@ def calibrate(
                                probe_position=list(at0), converged=r0.converged, message=r0.message,
                                tip_spread=r0.summary["tips"]["spread"], mean_field_at_tracers=0.0,
                                iterations=int(r0.summary["solver"]["iterations"]), seconds=r0.timings["total"],
-                               warm_start=None)]
+                               warm_start=None, probe_clearance=clearance(r0.nodes, at0))]
     solved: dict[float, Any] = {0.0: r0}  # |lambda| -> RunResult
     ev_scene = _eval_scene(setup, pr)
 
@@ -609,7 +629,8 @@ def calibrate(
             tip_spread=r.summary["tips"]["spread"], mean_field_at_tracers=float(r.summary.get("mean_field_at_tracers",
                                                                                               math.nan)),
             iterations=int(r.summary["solver"]["iterations"]), seconds=time.perf_counter() - t,
-            warm_start=setup.sign * near)
+            warm_start=setup.sign * near,
+            probe_clearance=clearance(r.nodes, entry["position"]) if entry else math.nan)
         points.append(p)
         log.info("line density %.4g C/m: reading %s, %s (%.1f s)", lam, reading, r.message, p.seconds)
         if callback is not None:
@@ -658,18 +679,26 @@ def _finish(setup: _Setup, search: RootSearch, pr: Any, points: list[Calibration
             reading = _reading(setup.quantity, vals)
             field_, potential = list(vals["field"]), float(vals["potential"])
             pr_pos = tuple(entry["position"])
+            gap = clearance(final.nodes, pr_pos)
             if "fem" in entry:
                 fem = {"probe": entry["fem"], "fem_vs_coulomb": entry.get("fem_vs_coulomb")}
         else:
             pr_pos = tuple(best.probe_position) if best is not None and best.probe_position else pr.position
+            gap = best.probe_clearance if best is not None else math.nan
         msg = _message(setup, search, lam, reading, unit, points[-1] if len(points) > 1 else None)
+        gap0 = points[0].probe_clearance
+        if gap < CLEARANCE_SHARE * gap0:
+            msg += (f"; the hair reaches the probe: the nearest fiber is {gap * 100:.2g} cm from it ({gap0 * 100:.3g} "
+                    "cm on the uncharged tress), so the reading is taken among the fibers")
+            log.warning("calibrate: the charged hair reaches the probe (nearest fiber %.3g m, uncharged %.3g m)",
+                        gap, gap0)
         res = CalibrationResult(
             success=search.success, status=search.status, message=msg, line_density=lam, reading=reading,
             target=setup.target, quantity=setup.quantity, probe=pr.name, probe_mode=setup.probe_mode,
             probe_position=pr_pos, linear_estimate=lam_lin, nit=search.nit, nfev=search.nfev,
             residual=reading / setup.target - 1.0, points=tuple(points), run=final, uncharged_nodes=r0.nodes,
             fem=fem, seconds=time.perf_counter() - t0, out=None if out is None else Path(out),
-            probe_field=field_, probe_potential=potential)
+            probe_field=field_, probe_potential=potential, probe_clearance=gap)
         if tmp is not None:
             from hairfield.io.output import write_summary
 

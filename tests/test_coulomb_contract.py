@@ -89,6 +89,23 @@ def hair_layer():
     return x, q, a, evaluate(x, q, method="direct", regularisation=a)[1]  # float64: rounding ~1e-13
 
 
+def test_tree_keeps_the_contract_at_1e6_at_targets_around_a_half_scalps_hair_layer(hair_layer):
+    # "auto" offers the tree at separate targets from 1e-6 (TREE_TARGETS_MIN_TOLERANCE):
+    # targets among and around the hair, against the float64 direct sum
+    from hairfield.coulomb.engine import TREE_TARGETS_MIN_TOLERANCE, choose_method
+
+    x, q, a, _ = hair_layer
+    rng = np.random.default_rng(7)
+    y = np.concatenate([x[rng.choice(len(x), 2000, replace=False)] + rng.normal(scale=2e-3, size=(2000, 3)),
+                        rng.uniform(x.min(0) - 0.05, x.max(0) + 0.05, (3000, 3))])
+    ref = evaluate(x, q, y, method="direct", regularisation=a)[1]
+    _, e = evaluate(x, q, y, method="tree", tolerance=TREE_TARGETS_MIN_TOLERANCE, regularisation=a)
+    assert pointwise_error(e, ref) <= TREE_TARGETS_MIN_TOLERANCE
+    # and auto takes it for a field map of the tress's size, not for the charges themselves
+    assert choose_method(29_700, 110_592, 1e-6, targets=True) == "tree"
+    assert choose_method(29_700, 29_700, 1e-6) != "tree"
+
+
 @pytest.mark.parametrize("tolerance", [1e-3, 1e-4])
 def test_tree_keeps_the_pointwise_contract_on_a_half_scalps_hair_layer(hair_layer, tolerance):
     # the cloud the calibration sets missed (50,688 tracers): a margin of 2 gave 1.5x and 2.5x the tolerance

@@ -175,6 +175,12 @@ TREE_SECONDS_PER_POINT = 2.0e-6
 #: "auto" offers the treecode from this tolerance up: its expansion order and theta
 #: are calibrated, and tested on hair-like sets, from 1e-4 up (tests/test_treecode.py)
 TREE_AUTO_MIN_TOLERANCE = 1e-4
+#: ... and at separate targets (field maps, probes) from this tolerance up: measured at
+#: 1e-6 on the curly tress's 48^3 field map (29,700 tracers, 110,592 points; largest
+#: error 1.5e-8 of the RMS field against the direct sum, 2.0 s against FMM3D's 9.9 s and
+#: the direct sum's 4.7 s, the same load) and tested on clustered sources and a half
+#: scalp's hair layer (tests/test_coulomb_contract.py)
+TREE_TARGETS_MIN_TOLERANCE = 1e-6
 #: measured fmm3dpy wheel (single-threaded) cost per point (sources + targets), s,
 #: at eps 1e-3 and 1e-6, same benchmark; interpolated log-linearly in the digits
 FMM_SECONDS_PER_POINT = {3: 1.0e-5, 6: 3.0e-5}
@@ -233,8 +239,8 @@ def choose_method(n_sources: int, n_targets: int, tolerance: float, *, targets: 
 
     The fastest engine by the measured cost model (`estimate_seconds`) among those
     whose measured error meets the tolerance: ``mixed`` from `MIXED_MIN_TOLERANCE`,
-    ``fmm`` from `AUTO_FMM_MIN_TOLERANCE`, ``tree`` from `TREE_AUTO_MIN_TOLERANCE`,
-    ``direct`` always. Measured
+    ``fmm`` from `AUTO_FMM_MIN_TOLERANCE`, ``tree`` from `TREE_AUTO_MIN_TOLERANCE`
+    (at separate targets from `TREE_TARGETS_MIN_TOLERANCE`), ``direct`` always. Measured
     crossovers for a sources-only evaluation on hair-like charges (M = N,
     validation/bench_coulomb.py): the fmm3dpy wheel at 1e-3 beats the float64 direct
     sum from N = 2.1e4 and the mixed sum from N = 4.4e4; at 1e-6 from 7.9e4 and
@@ -264,7 +270,7 @@ def choose_method(n_sources: int, n_targets: int, tolerance: float, *, targets: 
         options.append("mixed")
     if tolerance >= AUTO_FMM_MIN_TOLERANCE:
         options.append("fmm")
-    if tolerance >= TREE_AUTO_MIN_TOLERANCE:
+    if tolerance >= (TREE_TARGETS_MIN_TOLERANCE if targets else TREE_AUTO_MIN_TOLERANCE):
         options.append("tree")
     return min(options, key=lambda m: estimate_seconds(n_sources, n_targets, m, tolerance))
 

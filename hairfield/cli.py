@@ -290,7 +290,13 @@ class _Terminated(KeyboardInterrupt):
 
 @contextmanager
 def _signals_as_interrupts() -> Iterator[None]:
-    """SIGTERM raises `_Terminated` while the command runs (SIGINT already raises KeyboardInterrupt)."""
+    """SIGTERM raises `_Terminated` and SIGINT KeyboardInterrupt while the command runs.
+
+    Python's own SIGINT handler is put back for the command's duration: a library loaded
+    earlier in the process may have replaced it (``gmsh.initialize()`` with its default
+    ``interruptible=True`` leaves SIGINT at the C default), and then Ctrl-C would not end
+    the run with 130 and the previous output folder kept. Both are restored afterwards.
+    """
     if threading.current_thread() is not threading.main_thread():
         yield
         return
@@ -299,10 +305,12 @@ def _signals_as_interrupts() -> Iterator[None]:
         raise _Terminated(signum)
 
     previous = signal.signal(signal.SIGTERM, _raise)
+    previous_int = signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         yield
     finally:
         signal.signal(signal.SIGTERM, previous)
+        signal.signal(signal.SIGINT, previous_int if previous_int is not None else signal.default_int_handler)
 
 
 def _cmd_sweep(args: argparse.Namespace) -> int:

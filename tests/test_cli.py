@@ -175,6 +175,26 @@ def test_a_signal_ends_the_run_with_its_exit_code_and_keeps_the_previous_folder(
     assert sorted(x.name for x in tmp_path.iterdir()) == ["res", "s.toml"]
 
 
+def test_sigint_ends_the_run_even_where_a_library_replaced_its_handler(tmp_path, capsys, monkeypatch):
+    # gmsh.initialize() (interruptible, its default) leaves SIGINT at SIG_IGN/SIG_DFL-like C
+    # handlers; the command puts Python's back for its duration and restores the caller's
+    import os
+    import signal
+
+    import hairfield.io.output as output
+
+    p = tmp_path / "s.toml"
+    p.write_text(SMALL)
+    monkeypatch.setattr(output, "write_summary", lambda path, summary: os.kill(os.getpid(), signal.SIGINT))
+    old = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        assert main(["run", str(p), "-o", str(tmp_path / "res"), "-q"]) == 130
+        assert signal.getsignal(signal.SIGINT) == signal.SIG_IGN  # the caller's handler is back
+    finally:
+        signal.signal(signal.SIGINT, old)
+    assert not (tmp_path / "res").exists()
+
+
 def test_sigterm_to_a_real_process_exits_143_without_a_traceback(tmp_path):
     import signal
     import time

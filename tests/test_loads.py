@@ -61,3 +61,37 @@ def test_a_users_load_acts_like_the_same_dead_load():
     by_dead = solve_equilibrium(system, external_forces=dead, tolerance=1e-8, chunk=1)
     assert by_load.success and by_dead.success
     np.testing.assert_allclose(by_load.nodes, by_dead.nodes, atol=1e-9)
+
+
+def test_fused_pair_forces_match_the_kernel_pair_by_pair():
+    """`pair_forces` (one numba pass) against `regularised_kernel` summed pair by pair,
+    with pairs inside the regularisation ball, repeated tracers and held partners."""
+    from hairfield.coulomb.kernels import regularised_kernel
+    from hairfield.loads.pairs import pair_forces
+
+    rng = np.random.default_rng(4)
+    m, a = 40, 5e-4
+    pos = rng.normal(scale=2e-3, size=(m, 3))
+    pos[1] = pos[0] + [1e-4, 0, 0]  # inside the ball
+    pairs = np.array([(i, j) for i in range(m) for j in range(i + 1, m) if rng.random() < 0.3] + [(0, 1)])
+    qq = rng.normal(size=len(pairs))
+    e, f = pair_forces(pos, pos, pairs[:, 0], pairs[:, 1], qq, a, m, True)
+    d = pos[pairs[:, 0]] - pos[pairs[:, 1]]
+    big, small = regularised_kernel(np.linalg.norm(d, axis=1), a)
+    assert np.min(np.linalg.norm(d, axis=1)) < a
+    ref = np.zeros((m, 3))
+    for p, (i, j) in enumerate(pairs):
+        ref[i] += qq[p] * small[p] * d[p]
+        ref[j] -= qq[p] * small[p] * d[p]
+    assert e == pytest.approx(float(qq @ big), rel=1e-13)
+    np.testing.assert_allclose(f, ref, rtol=1e-12, atol=1e-12 * np.abs(ref).max())
+    # held partners: only the first tracer of each pair is pushed
+    held = rng.normal(scale=2e-3, size=(7, 3))
+    ci = rng.integers(0, m, size=7)
+    e2, f2 = pair_forces(pos, held, ci, np.arange(7), qq[:7], a, m, False)
+    d2 = pos[ci] - held
+    big2, small2 = regularised_kernel(np.linalg.norm(d2, axis=1), a)
+    ref2 = np.zeros((m, 3))
+    np.add.at(ref2, ci, (qq[:7] * small2)[:, None] * d2)
+    assert e2 == pytest.approx(float(qq[:7] @ big2), rel=1e-13)
+    np.testing.assert_allclose(f2, ref2, rtol=1e-12, atol=1e-12 * np.abs(ref2).max())

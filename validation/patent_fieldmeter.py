@@ -133,18 +133,15 @@ def calibration_scene(setting: str = "free", calibration: str = "full") -> dict:
 def self_consistent(targets: tuple[float, ...] = (20e3, 45e3, 120e3), settings: tuple[str, ...] = ("free",),
                     calibration: str = "full") -> dict[str, dict]:
     """`calibrate` the paper's charged tress to each target (V/m) at the fixed fieldmeter."""
+    paper = PAPER_DENSITY * STATC_PER_CM
+    return {f"{int(e / 1e3)} kV/m, {setting}": _calibrated(calibration_scene(setting, calibration), e, paper)
+            for setting in settings for e in targets}
+
+
+def _calibrated(scene: dict, e: float, paper: float) -> dict:
+    """One target's row of the self-consistent table."""
     from hairfield.pipeline.calibrate import calibrate
 
-    paper = PAPER_DENSITY * STATC_PER_CM
-    rows = {}
-    for setting in settings:
-        for e in targets:
-            rows[f"{int(e / 1e3)} kV/m, {setting}"] = _calibrated(calibrate, calibration_scene(setting, calibration),
-                                                                  e, paper)
-    return rows
-
-
-def _calibrated(calibrate, scene: dict, e: float, paper: float) -> dict:  # type: ignore[no-untyped-def]
     t = time.perf_counter()
     c = calibrate(scene, probe="fieldmeter", target=e, rtol=1e-2)
     last = c.run.summary if c.run is not None else {}
@@ -168,13 +165,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--settings", default="free,grounded", help="free, grounded, comma-separated")
     a = ap.parse_args(argv)
     resolution = a.resolution
+    # checked before any work
+    settings = tuple(x.strip() for x in a.settings.split(",") if x.strip())
+    bad = [x for x in settings if x not in ("free", "grounded")]
+    if bad:
+        ap.error(f"--settings {a.settings!r}: {bad[0]!r} is not free or grounded")
+    try:
+        targets = tuple(float(x) * 1e3 for x in a.targets.split(","))
+    except ValueError:
+        ap.error(f"--targets {a.targets!r}: numbers in kV/m, comma-separated")
     r = run(resolution)
     if resolution == "full":
-        settings = tuple(x.strip() for x in a.settings.split(",") if x.strip())
-        bad = [x for x in settings if x not in ("free", "grounded")]
-        if bad:
-            ap.error(f"--settings {a.settings!r}: {bad[0]!r} is not free or grounded")
-        targets = tuple(float(x) * 1e3 for x in a.targets.split(","))
         r["self_consistent"] = self_consistent(targets, settings, a.calibration)
     d = output_dir("patent_fieldmeter")
     free = r["cases"]["free (+y)"]

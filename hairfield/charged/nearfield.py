@@ -9,7 +9,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from hairfield.constants import K_COULOMB
-from hairfield.coulomb.kernels import pair_forces
+from hairfield.loads.pairs import pair_forces
 from hairfield.loads.protocol import NodeLoad
 
 log = logging.getLogger(__name__)

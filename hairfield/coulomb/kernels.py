@@ -70,47 +70,6 @@ def regularised_kernel(r: FloatArray, a: float) -> tuple[FloatArray, FloatArray]
     small_g = np.where(inside, 1.0 / a**3, g_out**3)
     return big_g, small_g
 
-@numba.njit(cache=True)
-def pair_forces(pos_i, pos_j, i, j, qq, a, m, both):  # type: ignore[no-untyped-def]
-    """Sum of qq G_a over listed pairs, and the forces on their tracers (m, 3), fused.
-
-    Pair p joins tracer i[p] at pos_i[i[p]] to j[p] at pos_j[j[p]] (charge product qq[p]);
-    the kernel is `regularised_kernel`'s (1/r beyond a, the uniform ball inside; a >= 0).
-    Returns (sum_p qq_p G(r_p), F) with F[i[p]] += qq_p g(r_p) d_p and, when `both`,
-    F[j[p]] -= the same (pairs within one set; else j indexes tracers held elsewhere),
-    d_p = pos_i[i[p]] - pos_j[j[p]], in units of k (multiply by K_COULOMB). One pass
-    instead of numpy's gather, kernel and two bincounts per component (the close pairs
-    of the curly tress: 60 % of a default run's time before).
-    """
-    f = np.zeros((m, 3))
-    e = 0.0
-    a3 = a * a * a
-    for p in range(len(i)):
-        ii = i[p]
-        jj = j[p]
-        dx = pos_i[ii, 0] - pos_j[jj, 0]
-        dy = pos_i[ii, 1] - pos_j[jj, 1]
-        dz = pos_i[ii, 2] - pos_j[jj, 2]
-        r2 = dx * dx + dy * dy + dz * dz
-        r = np.sqrt(r2)
-        if r < a:
-            big = (3.0 * a * a - r2) / (2.0 * a3)
-            small = 1.0 / a3
-        else:
-            big = 1.0 / r
-            small = big * big * big
-        e += qq[p] * big
-        c = qq[p] * small
-        f[ii, 0] += c * dx
-        f[ii, 1] += c * dy
-        f[ii, 2] += c * dz
-        if both:
-            f[jj, 0] -= c * dx
-            f[jj, 1] -= c * dy
-            f[jj, 2] -= c * dz
-    return e, f
-
-
 # no 'nnan'/'ninf': the r = 0 branch must stay exact; 'reassoc' lets the source loop
 # vectorise (AVX-512 on the development machine), 'contract' allows FMA
 FAST_MATH = {"reassoc", "contract", "arcp", "afn", "nsz"}

@@ -22,6 +22,39 @@ def pair_factor(dx, dy, dz, a):  # type: ignore[no-untyped-def]
     return 1.0 / r, 1.0 / (r2 * r)
 
 
+@numba.njit(cache=True)
+def pair_forces(pos_i, pos_j, i, j, qq, a, m, both):  # type: ignore[no-untyped-def]
+    """Sum of qq G_a over listed pairs, and the forces on their tracers (m, 3), in one pass.
+
+    Pair p joins tracer i[p] at pos_i[i[p]] to j[p] at pos_j[j[p]] (charge product qq[p])
+    under `pair_factor`. Returns (sum_p qq_p G(r_p), F) with F[i[p]] += qq_p g(r_p) d_p
+    and, when `both`, F[j[p]] -= the same (pairs within one set; else j indexes tracers
+    held elsewhere), d_p = pos_i[i[p]] - pos_j[j[p]], in units of k (multiply by
+    K_COULOMB). `hairfield.charged.nearfield` calls it for the coupled inner solve; one
+    pass instead of numpy's gather, kernel and two bincounts per component (the close
+    pairs of the curly tress: 60 % of a default run's time before).
+    """
+    f = np.zeros((m, 3))
+    e = 0.0
+    for p in range(len(i)):
+        ii = i[p]
+        jj = j[p]
+        dx = pos_i[ii, 0] - pos_j[jj, 0]
+        dy = pos_i[ii, 1] - pos_j[jj, 1]
+        dz = pos_i[ii, 2] - pos_j[jj, 2]
+        big, small = pair_factor(dx, dy, dz, a)
+        e += qq[p] * big
+        c = qq[p] * small
+        f[ii, 0] += c * dx
+        f[ii, 1] += c * dy
+        f[ii, 2] += c * dz
+        if both:
+            f[jj, 0] -= c * dx
+            f[jj, 1] -= c * dy
+            f[jj, 2] -= c * dz
+    return e, f
+
+
 @numba.njit(cache=True, inline="always")
 def near_pairs_fiber(f, n0, nodes, forces, near, tp):  # type: ignore[no-untyped-def]
     """Close-pair and self Coulomb energy of fiber f: add its forces to forces (n, 3); return (energy, work).

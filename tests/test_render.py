@@ -81,3 +81,34 @@ def test_panel_layout_one_row_for_a_hanging_tress_two_rows_for_a_fly_away():
     for r in rects:  # every panel inside the figure, at its box's aspect, none overlapping the colour bar
         assert 0 <= r[0] and r[0] + r[2] <= cbar[0] and 0 <= r[1] and r[1] + r[3] <= 1
     assert rects[0][2] * w / (rects[0][3] * h) == pytest.approx(17.0 / 19.7)
+
+
+def test_grouped_lines_keep_every_segment_in_its_own_colour_and_go_far_to_near():
+    import matplotlib
+
+    from hairfield.io.render import _grouped_lines, _lut_keys
+
+    rng = np.random.default_rng(3)
+    seg = rng.normal(size=(500, 2, 2))
+    depth = rng.uniform(-1.0, 2.0, 500)
+    values = np.geomspace(1.0, 300.0, 500)[rng.permutation(500)]
+    values[:3] = [0.1, 1e4, np.nan]  # under, over, not finite
+    norm = matplotlib.colors.LogNorm(2.0, 200.0)
+    cmap = matplotlib.colormaps["plasma"]
+    keys = _lut_keys(values, norm, cmap.N)
+    lines, member = _grouped_lines(seg, depth, keys, 8)
+    # every segment once, as (start, end, NaN) rows, in its group's colour
+    rows = np.concatenate(lines).reshape(-1, 3, 2)
+    assert np.isnan(rows[:, 2]).all()
+    got = sorted(map(tuple, rows[:, :2].reshape(-1, 4).round(12)))
+    assert got == sorted(map(tuple, seg.reshape(-1, 4).round(12)))
+    slab_of = np.minimum((8 * (depth - depth.min()) / np.ptp(depth)).astype(int), 7)
+    colour = cmap(norm(values))
+    seen_slab = -1
+    for line, m in zip(lines, member, strict=True):
+        segs = line.reshape(-1, 3, 2)[:, :2]
+        idx = [int(np.flatnonzero((seg == s).all(axis=(1, 2)))[0]) for s in segs]
+        assert len(set(slab_of[idx])) == 1 and slab_of[idx[0]] >= seen_slab  # far to near
+        seen_slab = slab_of[idx[0]]
+        assert np.allclose(colour[idx], colour[m], equal_nan=True)
+    assert len(lines) <= 8 * (cmap.N + 3) and len(lines) < 500

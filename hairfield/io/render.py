@@ -3,7 +3,8 @@
 `render_fibers` draws fixed orthographic views, so runs compare at a glance as the paper's
 Fig. 4: front (x-z, camera at -y), side (y-z, camera at +x) and from below (x-y, camera
 at -z looking up at the tips, so x runs right to left), each cropped to the hair (and the
-head, drawn as a grey silhouette, where there is one), line segments drawn far to near.
+head, drawn as a grey silhouette, where there is one), line segments drawn far to near
+(in `DEPTH_SLABS` slabs of depth).
 A charged run colours every segment by |E| (log colour scale, kV/m) and, when the run
 has it, draws the uncharged rest state in the first panel. `render_slice` draws |E| (log
 scale) and potential contours on a plane of the field map, with the tracers near it and
@@ -36,6 +37,8 @@ VIEWS = {
 }
 HAIR_COLOUR = "#7a4a24"
 REST_COLOUR = "0.55"
+#: the fibers' segments are drawn far to near in this many slabs of depth
+DEPTH_SLABS = 64
 
 
 def _segments(nodes: FloatArray, values: FloatArray | None) -> tuple[FloatArray, FloatArray | None]:
@@ -48,6 +51,42 @@ def _segments(nodes: FloatArray, values: FloatArray | None) -> tuple[FloatArray,
         v = 0.5 * (values[:, :-1] + values[:, 1:])
         val = v[ok]
     return seg, val
+
+
+def _lut_keys(values: FloatArray, norm: Any, n: int) -> NDArray[np.int64]:
+    """The colour map's level (0..n-1; -1 under, n over, -2 not finite) of each value, as matplotlib picks it."""
+    x = np.ma.filled(np.ma.asarray(norm(values), dtype=float), np.nan)
+    with np.errstate(invalid="ignore"):
+        k = np.floor(x * n)
+    k = np.where(k == n, n - 1, k)
+    k = np.clip(k, -1, n)
+    return np.where(np.isfinite(x), k, -2).astype(np.int64)
+
+
+def _grouped_lines(seg2: FloatArray, depth: FloatArray, keys: NDArray[np.int64],
+                   slabs: int) -> tuple[list[FloatArray], NDArray[np.int64]]:
+    """Segments (S, 2, 2) grouped into polylines broken by NaN rows: one per depth slab and key.
+
+    The groups come far to near (`depth` ascending, cut into `slabs` equal slabs), and
+    within a slab by key. Returns the polylines ((3 m, 2): start, end, NaN per segment)
+    and the index of one member segment of each (for its value). matplotlib draws a NaN
+    as a break in the line, so the picture holds the same segments in the same colours,
+    only their order within one slab changes; its cost is per path (the default tress:
+    90,000 one-segment paths took 1.2 s of a 12 s run).
+    """
+    s = len(seg2)
+    if s == 0:
+        return [], np.zeros(0, np.int64)
+    lo, hi = float(depth.min()), float(depth.max())
+    slab = np.minimum((slabs * (depth - lo) / ((hi - lo) or 1.0)).astype(np.int64), slabs - 1)
+    key = slab * (int(keys.max()) + 3) + keys + 2
+    order = np.argsort(key, kind="stable")
+    key = key[order]
+    starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
+    pts = np.full((s, 3, 2), np.nan)
+    pts[:, :2] = seg2[order]
+    lines = np.split(pts.reshape(3 * s, 2), 3 * starts[1:])
+    return lines, order[starts]
 
 
 def log_ticks(vmin: float, vmax: float) -> list[float]:
@@ -241,11 +280,13 @@ def render_fibers(
             rest_lines = [f[np.isfinite(f).all(axis=1)][:, [i, j]] * 100 for f in rest]
             lc = LineCollection(rest_lines, colors=REST_COLOUR, linewidths=0.5, alpha=0.8, zorder=1)
         else:
-            order = np.argsort(sign * seg[:, :, d].mean(axis=1))  # far to near
-            lines = list(seg[order][:, :, [i, j]] * 100)
-            if sval is not None:
-                c = sval[order] / (1e3 if values is not None else 1.0)
-                lc = LineCollection(lines, array=c, cmap=cmap, norm=norm, linewidths=0.6, zorder=1)
+            # far to near in DEPTH_SLABS slabs, one polyline per slab and colour level
+            depth = sign * seg[:, :, d].mean(axis=1)
+            c = None if sval is None else sval / (1e3 if values is not None else 1.0)
+            keys = np.zeros(len(seg), np.int64) if c is None else _lut_keys(c, norm, plt.get_cmap(cmap).N)
+            lines, member = _grouped_lines(seg[:, :, [i, j]] * 100, depth, keys, DEPTH_SLABS)
+            if c is not None:
+                lc = LineCollection(lines, array=c[member], cmap=cmap, norm=norm, linewidths=0.6, zorder=1)
                 mappable = lc
             else:
                 lc = LineCollection(lines, colors=HAIR_COLOUR, linewidths=0.5, alpha=0.8, zorder=1)

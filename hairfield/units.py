@@ -9,12 +9,16 @@ their SI value in coulombs (1 statC = 3.33564e-10 C) before parsing.
 
 from __future__ import annotations
 
+import logging
 import math
+import os
 import re
 from functools import lru_cache
 from typing import Any
 
 from hairfield.errors import SceneError
+
+log = logging.getLogger(__name__)
 
 #: 1 statcoulomb in coulombs (= 0.1 C / c in SI, c in m/s).
 STATCOULOMB = 1.0 / 2.99792458e9
@@ -98,7 +102,16 @@ def registry() -> Any:
     """Return the shared pint UnitRegistry (created on first use)."""
     import pint
 
-    ureg = pint.UnitRegistry()
+    # pint parses its definitions file on every start (0.3 s of a 10 s run, measured);
+    # its own disk cache (keyed by the file's content) holds the parsed form. Any trouble
+    # with it (a folder we cannot write, another process writing the same file, which
+    # flexcache does not do atomically) falls back to parsing.
+    root = os.environ.get("HAIRFIELD_CACHE") or os.path.join(os.path.expanduser("~"), ".cache", "hairfield")
+    try:
+        ureg = pint.UnitRegistry(cache_folder=os.path.join(root, "pint"))
+    except Exception as exc:  # noqa: BLE001 - the cache is an optimisation only
+        log.debug("pint's cache in %s not used (%s): parsing its definitions", root, exc)
+        ureg = pint.UnitRegistry()
     ureg.define(f"statcoulomb_si = {STATCOULOMB!r} * coulomb")
     return ureg
 

@@ -75,3 +75,20 @@ def test_unit_strings_of_unbounded_cost_are_refused_at_once(text):
                                                  ("10**-9 C", "charge", 1e-9)])
 def test_ordinary_powers_still_parse(text, dim, si):
     assert parse_quantity(text, dim, key="k") == pytest.approx(si)
+
+
+def test_units_parse_with_pint_cache_unusable_or_in_place(tmp_path, monkeypatch):
+    from hairfield import units
+
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    for root in (blocker, tmp_path / "cache", tmp_path / "cache"):  # unusable; fresh; filled
+        monkeypatch.setenv("HAIRFIELD_CACHE", str(root))
+        units.registry.cache_clear()
+        try:
+            line = units.parse_quantity("-7.7e-4 statC/cm", "line_charge", key="k")
+            assert line == pytest.approx(-7.7e-4 * units.STATCOULOMB / 0.01, rel=1e-12)
+            assert units.parse_quantity("3 cm", "length", key="k") == pytest.approx(0.03)
+        finally:
+            units.registry.cache_clear()
+    assert any((tmp_path / "cache" / "pint").iterdir())

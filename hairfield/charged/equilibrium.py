@@ -992,7 +992,8 @@ def _split(system, coul, theta, grav, tolerance, max_iterations, max_outer, near
             # paper's charge, 30 outer iterations: best residual 6.1e-7 (317 s) against
             # 1.3e-6 (336 s); 8 fibers at 100x: converges in 36 evaluations, before not in 51
             f_far_nodes = mixer.shift(np.asarray(coul.tracers.to_nodes(f_listed_old - f_listed)))
-        inner_tol = max(0.5 * tolerance, 0.05 * residual) if np.isfinite(residual) else max(0.5 * tolerance, 1e-4)
+        inner_tol = (max(0.5 * tolerance, INNER_FORCING * residual) if np.isfinite(residual)
+                     else max(0.5 * tolerance, 1e-4))
         # the sweeps solve fiber by fiber: their tolerance follows the bulk (0.05 x the median
         # fiber residual), not the few fibers that hold the largest. Measured on 4,096 x 100
         # at the paper's charge, FMM 1e-3: converged (9.8e-8) after 24 outer iterations,
@@ -1258,6 +1259,11 @@ NEAR_PAIRS_MAX = 12_500_000
 NEAR_SKIN = 0.25
 #: lower bound of the conversion factor between the inner and outer torque references
 INNER_RATIO_FLOOR = 1e-2
+#: the coupled inner solve's tolerance: this share of the last full residual. Measured on
+#: the default tress (2026-12-24, `hairfield.run` without FEM): 0.05 and 0.1 converge in 7
+#: outer iterations (equilibrium 7.6-7.8 s); 0.2 and 0.3 need 29 and 33 (37.8 s): a looser
+#: inner solve leaves errors that the frozen far field then carries into the next one
+INNER_FORCING = 0.05
 #: the split coupling's inner rod solve works on groups of at most this many fibers
 #: (spatial neighbours) when a scene has more; one problem up to it (`_grouped_inner`)
 GROUP_FIBERS = 2048

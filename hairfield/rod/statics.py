@@ -576,8 +576,8 @@ def _run_lbfgs(fun, converged_at, callback, z0, rest, scale, system, t_ref, stat
             warnings.simplefilter("ignore", RuntimeWarning)
             res = minimize(
                 fun, res_x, jac=True, method="L-BFGS-B", callback=callback,
-                options={"maxiter": max_iterations - nit, "maxfun": 4 * (max_iterations - nit) + 20, "maxcor": 20,
-                         "ftol": 0.0, "gtol": 0.0},
+                options={"maxiter": max_iterations - nit, "maxfun": 4 * (max_iterations - nit) + 20,
+                         "maxcor": LBFGS_MEMORY, "ftol": 0.0, "gtol": 0.0},
             )
         res_x, msg, status = np.asarray(res.x), str(res.message), int(res.status)
         nit += int(res.nit)
@@ -618,6 +618,11 @@ def _run_lbfgs(fun, converged_at, callback, z0, rest, scale, system, t_ref, stat
 #: test_charged's small tress stopped at a residual of 1.05e-8 against its tolerance
 #: of 1e-8, and converges with the restarts (measured; docs/notes/environment.md)
 LBFGS_RESTARTS = 3
+#: scipy L-BFGS-B's memory (maxcor). The default tress (2026-12-24, `hairfield.run` without
+#: FEM, twice each, noisy machine): 20: equilibrium 7.6-9.2 s in 7 outer iterations; 10:
+#: 7.6-9.1 s, 7; 5: 6.5-7.0 s in 6 (mean |E| 1.7e-4 lower); 40: 9.3 s, 7. Not changed on
+#: one scene's luck (5 needed one outer iteration fewer, not fewer iterations per solve)
+LBFGS_MEMORY = 20
 
 
 # ----------------------------------------------------------------------------- per-fiber L-BFGS

@@ -39,7 +39,7 @@ def build(mesh_size: float = 0.009) -> tuple[np.ndarray, np.ndarray]:
     """Vertices (V, 3) and triangles (T, 3) of the fused head surface."""
     import gmsh
 
-    gmsh.initialize()
+    gmsh.initialize(interruptible=False)  # keep Python's SIGINT handler (as the package does)
     try:
         gmsh.option.setNumber("General.Verbosity", 1)
         occ = gmsh.model.occ

@@ -187,9 +187,23 @@ def test_the_answer_says_when_the_charged_hair_reaches_the_probe(monkeypatch, tm
     """A fieldmeter 1 cm from the tiny tress: at 20 kV/m the nearest fiber comes to 3.5 mm
     of it (measured); the message says so where that is under CLEARANCE_SHARE of the
     uncharged 1 cm, and calibration.json carries the clearance either way."""
+    from matplotlib.figure import Figure
+
+    titles = []
+    real = Figure.savefig
+
+    def keep(self, *a, **k):
+        if any(ax.get_title().startswith("side view") for ax in self.axes):  # calibration.png
+            titles[:] = [ax.get_title() for ax in self.axes]
+        return real(self, *a, **k)
+
+    monkeypatch.setattr(Figure, "savefig", keep)
     raw = tiny()
     raw["probe"][0]["from_surface"] = "1 cm"
     res = cal.calibrate(raw, probe="fieldmeter", target="20 kV/m", rtol=1e-2, out=tmp_path / "a")
+    # calibration.png says it too, under the side views
+    assert f"nearest fiber {res.points[0].probe_clearance * 100:.3g} cm from the probe" in titles[1]
+    assert f"nearest fiber {res.probe_clearance * 100:.3g} cm from the probe" in titles[2]
     assert res.success and res.points[0].probe_clearance == pytest.approx(0.01, rel=1e-3)
     assert 0.25 * 0.01 < res.probe_clearance < 0.5 * 0.01
     assert "reaches the probe" not in res.message

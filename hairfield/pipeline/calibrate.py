@@ -792,8 +792,9 @@ def plot_calibration(path: Path, res: CalibrationResult) -> None:
     ax.grid(True, which="both", alpha=0.2)
     # the tress seen from the side (y-z: the probe along +y), uncharged beside the answer
     ans = res.run.nodes if res.run is not None else None
-    for axis, nodes, colour, title in ((bx, res.uncharged_nodes, "0.45", "uncharged"),
-                                       (cx, ans, "C0", "at the answer")):
+    gap0 = res.points[0].probe_clearance if res.points else math.nan
+    for axis, nodes, colour, title, gap in ((bx, res.uncharged_nodes, "0.45", "uncharged", gap0),
+                                            (cx, ans, "C0", "at the answer", res.probe_clearance)):
         if nodes is not None:
             for f in nodes:
                 axis.plot(f[:, 1] * 100, f[:, 2] * 100, color=colour, lw=0.3)
@@ -802,7 +803,8 @@ def plot_calibration(path: Path, res: CalibrationResult) -> None:
         axis.plot([res.probe_position[1] * 100], [res.probe_position[2] * 100], "v", color="C3", ms=8)
         axis.set_aspect("equal", adjustable="box")
         axis.set_xlabel("y, cm")
-        axis.set_title(f"side view, {title}", fontsize=9)
+        near = f"\nnearest fiber {gap * 100:.3g} cm from the probe" if np.isfinite(gap) and nodes is not None else ""
+        axis.set_title(f"side view, {title}{near}", fontsize=9)
     bx.set_ylabel("z, cm")
     fig.suptitle(f"calibrate: {abs(res.line_density) / STATC_PER_CM:.4g} statC/cm "
                  f"(linear estimate {abs(res.linear_estimate) / STATC_PER_CM:.4g})", fontsize=10)

@@ -84,6 +84,6 @@ def test_charged_newton_tiny_with_the_lbfgs_finish(monkeypatch):
     monkeypatch.setattr(ce, "NEWTON_SPLIT_OUTER", 1)
     r = _load("charged_newton").run("tiny", coupling="lbfgs")
     assert r["success"] and r["status"] == "torque residual (split, then L-BFGS)"
-    assert r["split_outer"] == 1 and r["newton_steps"] >= 1
+    assert r["split_outer"] == 1 and r["newton_steps"] >= 1 and r["finish"] == "L-BFGS"
     assert r["residual"] <= 1e-6 and r["percentiles"]["p100"] == pytest.approx(r["residual"])
     assert r["polish_tip_move"] < 1e-4  # the exact-force polish of the worst fibers hardly moves them

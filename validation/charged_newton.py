@@ -59,7 +59,8 @@ def run(resolution: str = "coarse", newton: int | None = None, coupling: str = "
         def emit(self, record: logging.LogRecord) -> None:
             if ((record.name == "hairfield.charged.newton" and record.msg.startswith("newton %d:"))
                     or (record.name == "hairfield.charged.quasinewton" and record.msg.startswith("lbfgs %d:"))):
-                steps.append({"step": record.args[0], "residual": record.args[1], "median": record.args[2]})
+                steps.append({"step": record.args[0], "residual": record.args[1], "median": record.args[2],
+                              "finish": "L-BFGS" if record.name.endswith("quasinewton") else "Newton-CG"})
 
     handler = Record()
     logging.getLogger("hairfield.charged.newton").addHandler(handler)
@@ -86,7 +87,8 @@ def run(resolution: str = "coarse", newton: int | None = None, coupling: str = "
             "polish_tip_move": nw.get("polish_tip_move"), "coulomb_evaluations": cr.coulomb_evaluations,
             "newton_seconds": nw.get("seconds"), "seconds": seconds, "setup_seconds": t_setup, "history": steps,
             "newton_cap": newton or 50, "split_cap": ce.NEWTON_SPLIT_OUTER, "coupling": coupling,
-            "tolerance": tolerance, "coulomb_tolerance": coulomb_tolerance}
+            "tolerance": tolerance, "coulomb_tolerance": coulomb_tolerance,
+            "finish": steps[-1]["finish"] if steps else ("L-BFGS" if coupling == "lbfgs" else "Newton-CG")}
 
 
 def curvature(resolution: str) -> dict[str, Any]:
@@ -158,16 +160,19 @@ def main(argv: list[str] | None = None) -> int:
     r = run(a.resolution, a.newton, a.coupling, a.multiple, a.tolerance, a.coulomb_tolerance)
     d = output_dir("charged_newton")
     pct = r["percentiles"] or {}
-    cols = ["size", "tracers", "split outer (residual)", "Newton steps (CG)", "largest residual", "p50 / p99",
+    fin = r["finish"]
+    steps_col = "Newton steps (CG)" if fin == "Newton-CG" else f"{fin} iterations"
+    cols = ["size", "tracers", "split outer (residual)", steps_col, "largest residual", "p50 / p99",
             "noise floor", "polish tip move (mm)", "Coulomb evaluations", "converged", "time (s)"]
     split_text = "-" if r["split_outer"] is None else f"{r['split_outer']} ({r['split_residual']:.2e})"
     row = [f"{r['fibers']:,} x {r['segments']}", r["tracers"], split_text,
-           f"{r['newton_steps']} ({r['cg_iterations']})", f"{r['residual']:.2e}",
+           f"{r['newton_steps']} ({r['cg_iterations']})" if fin == "Newton-CG" else str(r["newton_steps"]),
+           f"{r['residual']:.2e}",
            f"{pct.get('p50', float('nan')):.1e} / {pct.get('p99', float('nan')):.1e}",
            "-" if r["noise_floor"] is None else f"{r['noise_floor']:.1e}",
            "-" if r["polish_tip_move"] is None else f"{1e3 * r['polish_tip_move']:.2g}",
            r["coulomb_evaluations"], "yes" if r["success"] else f"no ({r['status']})", f"{r['seconds']:.0f}"]
-    lines = [f"# Newton-CG on the charged half scalp ({r['fibers']:,} x {r['segments']} at {r['multiple']:g}x the "
+    lines = [f"# {fin} on the charged half scalp ({r['fibers']:,} x {r['segments']} at {r['multiple']:g}x the "
              f"paper's charge, {r['resolution']})", "",
              f"Command: `python validation/charged_newton.py --resolution {r['resolution']}"
              + (f" --newton {a.newton}" if a.newton else "")
@@ -176,7 +181,7 @@ def main(argv: list[str] | None = None) -> int:
              + (f" --tolerance {a.tolerance:g}" if a.tolerance != TOLERANCE else "")
              + (f" --coulomb-tolerance {a.coulomb_tolerance:g}" if a.coulomb_tolerance != COULOMB_TOLERANCE else "")
              + f"`. Coupling `{r['coupling']}`. Goal: largest fiber residual <= {r['tolerance']:g} "
-             f"(FMM {r['coulomb_tolerance']:g}); split for at most {r['split_cap']} outer iterations, then Newton-CG "
+             f"(FMM {r['coulomb_tolerance']:g}); split for at most {r['split_cap']} outer iterations, then {fin} "
              f"(at most {r['newton_cap']} steps). Setup (head, scalp, uncharged start) {r['setup_seconds']:.0f} s, "
              "not in the time below.", "", md_table(cols, [row])]
     tag = (r["resolution"] + ("" if a.coupling == "newton" else f"_{a.coupling}")
@@ -197,7 +202,7 @@ def main(argv: list[str] | None = None) -> int:
     ax.axhline(r["tolerance"], color="0.5", ls="--", lw=0.8, label="goal")
     if r["noise_floor"]:
         ax.axhline(r["noise_floor"], color="C3", ls=":", lw=0.8, label="noise floor at the end")
-    ax.set_xlabel("Newton step (after the split)")
+    ax.set_xlabel(f"{fin} {'step' if fin == 'Newton-CG' else 'iteration'} (after the split)")
     ax.set_ylabel("relative torque residual")
     ax.set_title(f"{r['fibers']:,} x {r['segments']} at {r['multiple']:g}x: "
                  + ("converged" if r["success"] else "not converged"))

@@ -57,8 +57,10 @@ def run(resolution: str = "coarse", newton: int | None = None, coupling: str = "
 
     class Record(logging.Handler):
         def emit(self, record: logging.LogRecord) -> None:
-            if ((record.name == "hairfield.charged.newton" and record.msg.startswith("newton %d:"))
-                    or (record.name == "hairfield.charged.quasinewton" and record.msg.startswith("lbfgs %d:"))):
+            # the per-step lines only (a failed line search logs "lbfgs %d: line search failed")
+            if ((record.name == "hairfield.charged.newton" and record.msg.startswith("newton %d: residual"))
+                    or (record.name == "hairfield.charged.quasinewton"
+                        and record.msg.startswith("lbfgs %d: residual"))):
                 steps.append({"step": record.args[0], "residual": record.args[1], "median": record.args[2],
                               "finish": "L-BFGS" if record.name.endswith("quasinewton") else "Newton-CG"})
 

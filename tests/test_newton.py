@@ -133,6 +133,23 @@ def test_block_preconditioner_inverts_the_separable_blocks():
     np.testing.assert_allclose(pre.apply(hv), v, rtol=0, atol=1e-4 * np.abs(v).max())
 
 
+def test_soft_modes_of_a_nearly_singular_block_are_raised_to_the_floor_and_nothing_else_moves():
+    """Four blocks of a known spectrum, one with two soft modes (1e-4, 2e-4): they go to
+    SOFT_FLOOR x the median fiber's smallest eigenvalue (1 here), every other eigenvalue
+    and every other block stays as it was."""
+    rng = np.random.default_rng(7)
+    lam = np.array([[1.0, 2, 3, 4, 5, 6]] * 3 + [[1e-4, 2e-4, 3, 4, 5, 6]])
+    q = np.linalg.qr(rng.normal(size=(4, 6, 6)))[0]
+    inverse = np.matmul(q / lam[:, None, :], q.transpose(0, 2, 1))
+    pre = BlockPreconditioner.__new__(BlockPreconditioner)
+    pre.inverse = inverse.copy()
+    floor = 0.3 * 1.0  # the median fiber's smallest eigenvalue is a regular block's
+    assert pre._floor_soft_modes(0.3) == 2
+    np.testing.assert_allclose(pre.inverse[:3], inverse[:3], rtol=0, atol=0)
+    got = np.sort(1.0 / np.linalg.eigvalsh(pre.inverse[3]))
+    np.testing.assert_allclose(got, [floor, floor, 3, 4, 5, 6], rtol=1e-6)
+
+
 def test_newton_reaches_the_monolithic_minimum_of_a_strongly_charged_tress():
     # straight fibers at 30x the paper's charge: one minimum, far from the hanging start
     s, tm = _fibers(8, 30, multiple=30.0)

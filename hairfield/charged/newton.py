@@ -107,6 +107,14 @@ POLISH_TOLERANCE = 1e-9
 INVERT_CHUNK = 256
 #: block eigenvalues are floored at this share of the block's largest |lambda|
 BLOCK_FLOOR = 1e-8
+#: and every block's soft modes at this share of the median fiber's smallest eigenvalue,
+#: 0 off (`BlockPreconditioner._floor_soft_modes`)
+SOFT_FLOOR = 0.3
+#: soft modes floored per block at most, the power iterations that find each, and the
+#: blocks that give the median
+SOFT_MODES = 3
+SOFT_POWER_STEPS = 30
+SOFT_SAMPLE = 64
 
 
 @dataclass(frozen=True)
@@ -399,6 +407,57 @@ class BlockPreconditioner:
                 chunk[definite] = np.linalg.inv(chunk[definite])
             self.indefinite += int(indefinite.size)
         self.inverse = blocks
+        self.floored = self._floor_soft_modes(SOFT_FLOOR) if SOFT_FLOOR > 0 else 0
+
+    def _floor_soft_modes(self, share: float) -> int:
+        """Raise each block's eigenvalues below `share` x the median fiber's smallest to that floor; return how many.
+
+        A fiber whose own block is nearly singular (a compressive Coulomb load almost
+        cancelling its bending stiffness, or a fiber balanced on the scalp) is held by its
+        neighbours' charge, which no block carries (the plasma stiffness of
+        `hairfield.charged.equilibrium`). Left as it is, its part of -P^-1 g is 3-10x
+        the next fiber's and 30-100x the median's, and sets the rotation cap and the
+        backtracks of every L-BFGS step (measured on 256 x 30 at 30x,
+        docs/notes/charged-half-scalp.md). The median comes from power iteration on
+        `SOFT_SAMPLE` of the inverses; trace(B^-1) >= 1 / lambda_min picks the candidate
+        blocks, and in each the dominant eigenpair (mu, v) of B^-1 (power iteration) is
+        deflated to the floor, B^-1 -= (mu - 1/floor) v v^T, up to `SOFT_MODES` modes.
+        Measured with an exact eigenvalue floor, which this reproduces cheaply: 256 x 30
+        at 30x converged in 209 L-BFGS iterations against 235; 1,024 x 50 at 30x: median
+        residual 1.05e-3 after 120 against 3.65e-3.
+        """
+        inv = self.inverse
+        tr = np.trace(inv, axis1=1, axis2=2)
+        ok = np.isfinite(tr) & (tr > 0)
+        if not ok.any():
+            return 0
+        rng = np.random.default_rng(0)
+        # the median fiber's smallest eigenvalue: power iteration on a sample of the inverses
+        sample = np.flatnonzero(ok)
+        if sample.size > SOFT_SAMPLE:
+            sample = rng.choice(sample, SOFT_SAMPLE, replace=False)
+        v = rng.standard_normal((sample.size, inv.shape[1], 1))
+        for _ in range(SOFT_POWER_STEPS):
+            w = np.matmul(inv[sample], v)
+            v = w / np.linalg.norm(w, axis=1, keepdims=True)
+        mu = np.sum(v * np.matmul(inv[sample], v), axis=(1, 2))
+        floor = share * float(np.median(1.0 / mu))
+        count = 0
+        # trace(B^-1) >= 1 / lambda_min: every block with a mode below the floor is a candidate
+        for f in np.flatnonzero(ok & (tr > 1.0 / floor)):
+            b = inv[f]
+            for _ in range(SOFT_MODES):
+                v = rng.standard_normal(b.shape[0])
+                v /= np.linalg.norm(v)
+                for _ in range(SOFT_POWER_STEPS):
+                    w = b @ v
+                    v = w / np.linalg.norm(w)
+                mu = float(v @ b @ v)
+                if mu * floor <= 1.0 + 1e-6:  # (a mode floored already comes back at 1/floor)
+                    break
+                b -= (mu - 1.0 / floor) * np.outer(v, v)
+                count += 1
+        return count
 
     def apply(self, r: FloatArray, weights: FloatArray | None = None) -> FloatArray:
         """(W P)^-1 r for r (J, 3), W = diag(weights) (F,) by fiber (default 1)."""

@@ -440,8 +440,8 @@ class BlockPreconditioner:
         for _ in range(SOFT_POWER_STEPS):
             w = np.matmul(inv[sample], v)
             v = w / np.linalg.norm(w, axis=1, keepdims=True)
-        mu = np.sum(v * np.matmul(inv[sample], v), axis=(1, 2))
-        floor = share * float(np.median(1.0 / mu))
+        mus = np.sum(v * np.matmul(inv[sample], v), axis=(1, 2))
+        floor = share * float(np.median(1.0 / mus))
         count = 0
         # trace(B^-1) >= 1 / lambda_min: every block with a mode below the floor is a candidate
         for f in np.flatnonzero(ok & (tr > 1.0 / floor)):
@@ -452,10 +452,10 @@ class BlockPreconditioner:
                 for _ in range(SOFT_POWER_STEPS):
                     w = b @ v
                     v = w / np.linalg.norm(w)
-                mu = float(v @ b @ v)
-                if mu * floor <= 1.0 + 1e-6:  # (a mode floored already comes back at 1/floor)
+                top = float(v @ b @ v)
+                if top * floor <= 1.0 + 1e-6:  # (a mode floored already comes back at 1/floor)
                     break
-                b -= (mu - 1.0 / floor) * np.outer(v, v)
+                b -= (top - 1.0 / floor) * np.outer(v, v)
                 count += 1
         return count
 

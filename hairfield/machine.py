@@ -1,8 +1,18 @@
-"""What the machine offers a run: its memory (used by the plan's memory check and the solvers' choices)."""
+"""What the machine offers a run: its memory (the plan's memory check, the solvers' choices) and its cache folder."""
 
 from __future__ import annotations
 
 import os
+from pathlib import Path
+
+#: environment variable naming the cache folder (default ~/.cache/hairfield)
+CACHE_ENV = "HAIRFIELD_CACHE"
+
+
+def cache_root() -> Path:
+    """``$HAIRFIELD_CACHE`` or ``~/.cache/hairfield``: the head's distance fields, FEM meshes and pint's units."""
+    env = os.environ.get(CACHE_ENV)
+    return Path(env).expanduser() if env else Path.home() / ".cache" / "hairfield"
 
 
 def machine_memory() -> float:

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import logging
 import math
-import os
 import re
 from functools import lru_cache
 from typing import Any
@@ -106,9 +105,11 @@ def registry() -> Any:
     # its own disk cache (keyed by the file's content) holds the parsed form. Any trouble
     # with it (a folder we cannot write, another process writing the same file, which
     # flexcache does not do atomically) falls back to parsing.
-    root = os.environ.get("HAIRFIELD_CACHE") or os.path.join(os.path.expanduser("~"), ".cache", "hairfield")
+    from hairfield.machine import cache_root
+
+    root = cache_root() / "pint"
     try:
-        ureg = pint.UnitRegistry(cache_folder=os.path.join(root, "pint"))
+        ureg = pint.UnitRegistry(cache_folder=str(root))
     except Exception as exc:  # noqa: BLE001 - the cache is an optimisation only
         log.debug("pint's cache in %s not used (%s): parsing its definitions", root, exc)
         ureg = pint.UnitRegistry()

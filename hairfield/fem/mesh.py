@@ -35,6 +35,7 @@ from numpy.typing import NDArray
 
 from hairfield.io.atomic import atomic_write, remove_stale
 from hairfield.io.cache import discard, file_digest, read_json, write_json
+from hairfield.machine import cache_root
 from hairfield.optional import require
 
 log = logging.getLogger(__name__)
@@ -333,9 +334,7 @@ class MeshResult:
 
 def default_cache_dir() -> Path:
     """Folder of cached meshes: ``$HAIRFIELD_CACHE/fem`` or ``~/.cache/hairfield/fem``."""
-    root = os.environ.get("HAIRFIELD_CACHE")
-    base = Path(root) if root else Path.home() / ".cache" / "hairfield"
-    return base / "fem"
+    return cache_root() / "fem"
 
 
 def sample_points(points: FloatArray, max_points: int = MAX_CHARGE_SAMPLES) -> FloatArray:

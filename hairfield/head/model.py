@@ -51,6 +51,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from hairfield.errors import HairfieldError
+from hairfield.machine import cache_root
 from hairfield.optional import require
 
 log = logging.getLogger(__name__)
@@ -64,8 +65,6 @@ UNITS: dict[str, float] = {"m": 1.0, "cm": 1e-2, "mm": 1e-3, "um": 1e-6}
 CACHE_VERSION = 1
 #: grid margin around the mesh's bounding box, as a fraction of its largest extent
 DEFAULT_PADDING = 0.25
-#: environment variable naming the cache folder (default ~/.cache/hairfield)
-CACHE_ENV = "HAIRFIELD_CACHE"
 #: measured cost of the exact distance + winding number per grid point, 2 processes on 2 busy cores, s
 SDF_SECONDS_PER_POINT = 6e-6
 
@@ -942,9 +941,8 @@ def compute_sdf(
 
 
 def default_cache_dir() -> Path:
-    """``$HAIRFIELD_CACHE`` or ``~/.cache/hairfield``."""
-    env = os.environ.get(CACHE_ENV)
-    return Path(env).expanduser() if env else Path.home() / ".cache" / "hairfield"
+    """``$HAIRFIELD_CACHE`` or ``~/.cache/hairfield`` (`hairfield.machine.cache_root`)."""
+    return cache_root()
 
 
 def _cache_key(

@@ -407,7 +407,8 @@ class BlockPreconditioner:
                 chunk[definite] = np.linalg.inv(chunk[definite])
             self.indefinite += int(indefinite.size)
         self.inverse = blocks
-        self.floored = self._floor_soft_modes(SOFT_FLOOR) if SOFT_FLOOR > 0 else 0
+        floored = self._floor_soft_modes(SOFT_FLOOR) if SOFT_FLOOR > 0 else 0
+        log.debug("blocks: %d indefinite, %d soft modes floored", self.indefinite, floored)
 
     def _floor_soft_modes(self, share: float) -> int:
         """Raise each block's eigenvalues below `share` x the median fiber's smallest to that floor; return how many.

@@ -242,6 +242,9 @@ def test_bad_coupling_and_relaxation_are_named():
         solve_charged(s, tm, coupling="magic")
     with pytest.raises(ValueError, match="relaxation"):
         solve_charged(s, tm, coupling="staggered", relaxation=0.0)
+    for bad in (-1, 2.5, True):
+        with pytest.raises(ValueError, match="eliminate"):
+            solve_charged(s, tm, coupling="lbfgs", eliminate=bad)
 
 
 def test_every_minimisation_decreases_its_energy():

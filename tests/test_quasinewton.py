@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from hairfield.charged.equilibrium import solve_charged
-from hairfield.charged.newton import CoupledEnergy
-from hairfield.charged.quasinewton import exact_change, solve_lbfgs, two_loop
+from hairfield.charged.newton import CoupledEnergy, _solve_alone, relax_fibers
+from hairfield.charged.quasinewton import _to_eliminate, exact_change, solve_lbfgs, two_loop
 
 from .test_newton import _fibers
 
@@ -55,12 +55,18 @@ def test_exact_change_is_the_energy_difference_of_the_direct_sum():
     assert d == pytest.approx(simpson, rel=1e-6)
 
 
-def test_lbfgs_reaches_the_monolithic_minimum_of_a_strongly_charged_tress():
+@pytest.fixture(scope="module")
+def strong_tress():
     # straight fibers at 30x the paper's charge: far from the hanging start; the reference is
     # scipy's L-BFGS-B on the same energy (an independent minimiser)
     s, tm = _fibers(8, 30, multiple=30.0)
     ref = solve_charged(s, tm, coupling="monolithic", method="direct", tolerance=1e-8)
     assert ref.success
+    return s, tm, ref
+
+
+def test_lbfgs_reaches_the_monolithic_minimum_of_a_strongly_charged_tress(strong_tress):
+    s, tm, ref = strong_tress
     en = CoupledEnergy(s, tm, method="direct")
     r = solve_lbfgs(en, s.rest_theta, tolerance=1e-9, polish=8)
     assert r.success and r.status == "converged", r.message
@@ -72,6 +78,44 @@ def test_lbfgs_reaches_the_monolithic_minimum_of_a_strongly_charged_tress():
     again = CoupledEnergy(s, tm, method="direct").gradient(r.theta)
     assert again.residual == pytest.approx(r.residual, rel=1e-6)
     assert all(row["kept"] in (True, False) for row in r.history) and len(r.history) == r.nit
+
+
+def test_a_relaxed_fiber_is_at_the_minimum_of_the_full_energy_with_the_rest_held():
+    s, tm = _fibers(8, 30, multiple=30.0)
+    en = CoupledEnergy(s, tm, method="direct")
+    theta = s.rest_theta
+    ev = en.gradient(theta)
+    f = int(np.argmax(ev.fiber_residual))
+    out = relax_fibers(en, theta, np.array([f]), tolerance=1e-10)
+    after = en.gradient(out).fiber_residual
+    joints = s.subset(np.array([f])).joints
+    held = np.ones(len(theta), dtype=bool)
+    held[joints] = False
+    np.testing.assert_array_equal(out[held], theta[held])  # the rest held
+    assert ev.fiber_residual[f] > 1e-2 and after[f] < 1e-8  # the full energy agrees: the held field follows it
+    # the counter-example: the held field frozen as dead loads (the polish's model) ends elsewhere
+    dead, _, _ = _solve_alone(en, theta, ev.nodes, f, 1e-10)
+    moved = theta.copy()
+    moved[joints] = dead
+    assert en.gradient(moved).fiber_residual[f] > 1e3 * after[f]
+
+
+def test_fibers_are_taken_out_worst_first_above_the_share_up_to_the_cap():
+    r = np.array([1.0, 50.0, 2.0, 40.0, 1.0, 35.0, 1.0])
+    np.testing.assert_array_equal(_to_eliminate(r, np.zeros(0, dtype=np.int64), 2, 15.0), [1, 3])
+    np.testing.assert_array_equal(_to_eliminate(r, np.array([1]), 3, 15.0), [3, 5])
+    assert _to_eliminate(r, np.array([1, 3]), 2, 15.0).size == 0  # the cap reached
+    assert _to_eliminate(np.ones(5), np.zeros(0, dtype=np.int64), 4, 30.0).size == 0
+
+
+def test_lbfgs_with_fibers_taken_out_reaches_the_same_minimum(strong_tress):
+    s, tm, ref = strong_tress
+    en = CoupledEnergy(s, tm, method="direct")
+    r = solve_lbfgs(en, s.rest_theta, tolerance=1e-9, eliminate=2, eliminate_share=1.0, polish=8)
+    assert r.success and r.status == "converged", r.message
+    assert max(row["eliminated"] for row in r.history) == 2
+    np.testing.assert_allclose(r.evaluation.nodes, ref.equilibrium.nodes, atol=1e-6)
+    assert r.polish is not None and r.polish.largest_tip_move < 1e-7
 
 
 def test_lbfgs_on_the_fixed_tree_converges_or_names_the_noise_floor():
@@ -90,7 +134,8 @@ def test_bad_arguments_are_named():
     en = CoupledEnergy(s, tm, method="direct")
     for kw, name in (({"tolerance": 0.0}, "tolerance"), ({"memory": 0}, "memory"), ({"max_iterations": 0},
                      "max_iterations"), ({"block_refresh": 1.5}, "block_refresh"), ({"max_rotation": -1.0},
-                     "max_rotation")):
+                     "max_rotation"), ({"eliminate": -1}, "eliminate"), ({"eliminate": 1.5}, "eliminate"), ({"eliminate": True}, "eliminate"),
+                    ({"eliminate_share": 0.0}, "eliminate_share")):
         with pytest.raises(ValueError, match=name):
             solve_lbfgs(en, s.rest_theta, **kw)
     with pytest.raises(ValueError, match="theta0"):

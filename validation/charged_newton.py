@@ -41,11 +41,12 @@ log = logging.getLogger("charged_newton")
 
 def run(resolution: str = "coarse", newton: int | None = None, coupling: str = "newton",
         multiple: float | None = None, tolerance: float = TOLERANCE,
-        coulomb_tolerance: float = COULOMB_TOLERANCE) -> dict[str, Any]:
+        coulomb_tolerance: float = COULOMB_TOLERANCE, eliminate: int = 0) -> dict[str, Any]:
     """One solve at `resolution` (`charged_spectrum.RESOLUTIONS`); `newton` caps the Newton steps (and outer ones).
 
     `multiple` replaces the resolution's charge (times the paper's line density),
-    `tolerance` the goal on the largest fiber residual, `coulomb_tolerance` the FMM's.
+    `tolerance` the goal on the largest fiber residual, `coulomb_tolerance` the FMM's,
+    `eliminate` the L-BFGS's fibers taken out by nonlinear elimination at most.
     """
     nf, segments, default_multiple, _, _ = RESOLUTIONS[resolution]
     multiple = default_multiple if multiple is None else multiple
@@ -75,7 +76,7 @@ def run(resolution: str = "coarse", newton: int | None = None, coupling: str = "
                                max_outer=newton or 50, method=sc.coulomb.method,
                                max_iterations=(newton or 500) if coupling == "lbfgs" else sc.solver.max_iterations,
                                coulomb_tolerance=coulomb_tolerance, regularisation=sc.coulomb.regularisation,
-                               potentials=s["potentials"])
+                               potentials=s["potentials"], eliminate=eliminate)
     finally:
         logging.getLogger("hairfield.charged.newton").removeHandler(handler)
         logging.getLogger("hairfield.charged.quasinewton").removeHandler(handler)
@@ -89,7 +90,7 @@ def run(resolution: str = "coarse", newton: int | None = None, coupling: str = "
             "polish_tip_move": nw.get("polish_tip_move"), "coulomb_evaluations": cr.coulomb_evaluations,
             "newton_seconds": nw.get("seconds"), "seconds": seconds, "setup_seconds": t_setup, "history": steps,
             "newton_cap": newton or 50, "split_cap": ce.NEWTON_SPLIT_OUTER, "coupling": coupling,
-            "tolerance": tolerance, "coulomb_tolerance": coulomb_tolerance,
+            "tolerance": tolerance, "coulomb_tolerance": coulomb_tolerance, "eliminate": eliminate,
             "finish": steps[-1]["finish"] if steps else ("L-BFGS" if coupling == "lbfgs" else "Newton-CG")}
 
 
@@ -142,7 +143,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--tolerance", type=float, default=TOLERANCE, help=f"goal (default {TOLERANCE:g})")
     ap.add_argument("--coulomb-tolerance", type=float, default=COULOMB_TOLERANCE,
                     help=f"FMM tolerance (default {COULOMB_TOLERANCE:g})")
+    ap.add_argument("--eliminate", type=int, default=0,
+                    help="lbfgs: fibers taken out by nonlinear elimination at most (default 0: none)")
     a = ap.parse_args(argv)
+    if a.eliminate < 0:
+        ap.error(f"--eliminate {a.eliminate}: must be >= 0")
     for name, v in (("--tolerance", a.tolerance), ("--coulomb-tolerance", a.coulomb_tolerance)):
         if not 0 < v < 1:
             ap.error(f"{name} {v}: must be in (0, 1)")
@@ -159,7 +164,7 @@ def main(argv: list[str] | None = None) -> int:
             f"validation/charged_newton.py --resolution {a.resolution} --curvature`\n\n{text}\n")
         print(text)
         return 0
-    r = run(a.resolution, a.newton, a.coupling, a.multiple, a.tolerance, a.coulomb_tolerance)
+    r = run(a.resolution, a.newton, a.coupling, a.multiple, a.tolerance, a.coulomb_tolerance, a.eliminate)
     d = output_dir("charged_newton")
     pct = r["percentiles"] or {}
     fin = r["finish"]
@@ -182,12 +187,13 @@ def main(argv: list[str] | None = None) -> int:
              + (f" --multiple {a.multiple:g}" if a.multiple is not None else "")
              + (f" --tolerance {a.tolerance:g}" if a.tolerance != TOLERANCE else "")
              + (f" --coulomb-tolerance {a.coulomb_tolerance:g}" if a.coulomb_tolerance != COULOMB_TOLERANCE else "")
+             + (f" --eliminate {a.eliminate}" if a.eliminate else "")
              + f"`. Coupling `{r['coupling']}`. Goal: largest fiber residual <= {r['tolerance']:g} "
              f"(FMM {r['coulomb_tolerance']:g}); split for at most {r['split_cap']} outer iterations, then {fin} "
              f"(at most {r['newton_cap']} steps). Setup (head, scalp, uncharged start) {r['setup_seconds']:.0f} s, "
              "not in the time below.", "", md_table(cols, [row])]
     tag = (r["resolution"] + ("" if a.coupling == "newton" else f"_{a.coupling}")
-           + ("" if a.multiple is None else f"_{a.multiple:g}x"))
+           + ("" if a.multiple is None else f"_{a.multiple:g}x") + (f"_eliminate{a.eliminate}" if a.eliminate else ""))
     (d / f"report_{tag}.md").write_text("\n".join(lines) + "\n")
     import matplotlib
 

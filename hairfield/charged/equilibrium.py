@@ -314,6 +314,7 @@ def solve_charged(
     anderson: int | None = None,
     inner: str = "auto",
     theta0: FloatArray | None = None,
+    eliminate: int = 0,
     progress: Callable[[int, int], None] | None = None,
 ) -> ChargedResult:
     """Equilibrium of charged fibers under gravity, Coulomb forces and extra potentials.
@@ -363,12 +364,18 @@ def solve_charged(
         Start from these joint rotations (an equilibrium at a nearby charge: continuation
         in the charge, as `hairfield.pipeline.calibrate` does) instead of the uncharged
         equilibrium (split) or the rest state.
+    eliminate : int
+        The block-preconditioned L-BFGS (``lbfgs``, and the finish of ``auto``): fibers
+        taken out by nonlinear elimination at most (`hairfield.charged.quasinewton`;
+        0, the default: none).
     progress : callable, optional
         ``progress(done, total)`` over the charging steps and, within each, the outer
         iterations (split, staggered): total = steps x max_outer (steps for monolithic).
     """
     if inner not in INNER_SOLVES:
         raise ValueError(f"inner = {inner!r}: must be one of {', '.join(INNER_SOLVES)}")
+    if isinstance(eliminate, bool) or int(eliminate) != eliminate or eliminate < 0:
+        raise ValueError(f"eliminate = {eliminate!r}: must be an integer >= 0 (fibers taken out at most)")
     if coupling not in COUPLINGS:
         raise ValueError(f"coupling = {coupling!r}: must be one of {', '.join(COUPLINGS)}")
     if not 0 < relaxation <= 1:
@@ -436,7 +443,7 @@ def solve_charged(
                 if newton and not ok and np.all(np.isfinite(theta)):
                     eq, nr = _newton_finish(system, tracers, coul, potentials, theta, tolerance, method,
                                             coulomb_tolerance, max_outer if coupling == "newton" else max_iterations,
-                                            newton_info, solver=coupling)
+                                            newton_info, solver=coupling, eliminate=int(eliminate))
                     theta, residual, ok = eq.theta, nr.residual, nr.success
                     name = "Newton-CG" if coupling == "newton" else "L-BFGS"
                     crit = f"torque residual (split, then {name})" if ok else f"{coupling}: {nr.status}"
@@ -481,7 +488,8 @@ def solve_charged(
                     # this converged to 6.2e-8 in 283 evaluations (docs/notes/charged-tress.md)
                     newton_info = {"split_outer": outer, "split_residual": residual}
                     eq, nr = _newton_finish(system, tracers, coul, potentials, theta, tolerance, "direct",
-                                            coulomb_tolerance, max_iterations, newton_info, solver="lbfgs")
+                                            coulomb_tolerance, max_iterations, newton_info, solver="lbfgs",
+                                            eliminate=int(eliminate))
                     theta, residual, ok = eq.theta, nr.residual, nr.success
                     crit = "torque residual (split, then L-BFGS)" if ok else f"lbfgs: {nr.status}"
                     outer += nr.nit
@@ -564,7 +572,8 @@ def _monolithic(system: RodSystem, coul: CoulombPotential, potentials: Sequence[
 
 def _newton_finish(system: RodSystem, tracers: Any, coul: CoulombPotential, potentials: Sequence[NodePotential],
                    theta: FloatArray, tolerance: float, method: str, coulomb_tolerance: float, max_steps: int,
-                   info: dict[str, Any], solver: str = "newton") -> tuple[EquilibriumResult, Any]:
+                   info: dict[str, Any], solver: str = "newton", eliminate: int = 0
+                   ) -> tuple[EquilibriumResult, Any]:
     """A coupled solver from theta, as an `EquilibriumResult` and its `NewtonResult`.
 
     `solver`: ``"newton"`` the trust-region Newton-CG (`hairfield.charged.newton`, at most
@@ -580,7 +589,7 @@ def _newton_finish(system: RodSystem, tracers: Any, coul: CoulombPotential, pote
     energy = CoupledEnergy(system, tracers, potentials, scale=coul.scale, tolerance=coulomb_tolerance,
                            regularisation=coul.regularisation, method=engine)
     if solver == "lbfgs":
-        nr = solve_lbfgs(energy, theta, tolerance=tolerance, max_iterations=max_steps)
+        nr = solve_lbfgs(energy, theta, tolerance=tolerance, max_iterations=max_steps, eliminate=eliminate)
     else:
         nr = solve_newton(energy, theta, tolerance=tolerance, max_iterations=max_steps)
     ev = nr.evaluation

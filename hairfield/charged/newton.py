@@ -63,12 +63,13 @@ from hairfield.constants import K_COULOMB
 from hairfield.coulomb.engine import DEFAULT_REGULARISATION, close_pair_correction, evaluate
 from hairfield.coulomb.treecode import FixedTree
 from hairfield.errors import ConvergenceWarning
-from hairfield.loads.protocol import NodePotential
+from hairfield.loads.protocol import NodeLoad, NodePotential
 from hairfield.rod.statics import fiber_residual, reference_torque
 from hairfield.rod.system import RodSystem
 
 log = logging.getLogger(__name__)
 FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
 
 #: tracers up to which the Coulomb field is the float64 direct sum (exact, smooth)
 DIRECT_MAX = 40_000
@@ -684,49 +685,112 @@ class Polish:
     seconds: float
 
 
-def polish_worst(energy: CoupledEnergy, ev: Evaluation, count: int = POLISH_FIBERS,
-                 tolerance: float = POLISH_TOLERANCE) -> Polish:
-    """Re-solve the `count` worst fibers of `ev` one at a time with exact forces, the rest held.
+class _HeldField(NodeLoad):
+    """The held tracers' field on one fiber's tracers as a load: U = sum_i q_i phi_held(x_i), J.
 
-    Each fiber's own Coulomb energy is exact (float64 direct sum over its tracers), the
-    field of all other tracers at its tracers is the float64 direct sum at the state
-    (frozen as dead loads: the rest are held), and rod, gravity and the potentials are
-    those of the solve. How far its tip moves says how far the state the solver
-    returned is from the exact minimum (issue 20: at most 0.1 mm).
+    phi_held and its field by the float64 direct sum over all held tracers, following the
+    fiber's tracers as they move. Not dead loads, and not a field linearised beyond a
+    radius: on 1,024 x 50 at 30x a fiber relaxed under the field frozen at its start, or
+    under the field of the tracers beyond 2 cm linearised there, ended with a residual of
+    0.26 in the full energy (4e-2 along the L-BFGS path) against 6e-9 with this
+    (docs/notes/charged-half-scalp.md): the far field's gradient is part of its stiffness.
+    """
+
+    separable = False
+
+    def __init__(self, sub_map: Any, charges: FloatArray, sources: FloatArray, source_charges: FloatArray,
+                 regularisation: float) -> None:
+        self.map, self.q, self.a = sub_map, charges, regularisation
+        self.src, self.sq = np.ascontiguousarray(sources), np.ascontiguousarray(source_charges)
+
+    def __call__(self, nodes: FloatArray) -> tuple[float, FloatArray]:
+        """Energy (J) and its gradient with respect to the fiber's nodes (n, 3)."""
+        pos = self.map.positions(nodes)
+        phi, e = evaluate(self.src, self.sq, pos, method="direct", regularisation=self.a)
+        return float(self.q @ phi), -np.asarray(self.map.to_nodes(self.q[:, None] * e))
+
+
+def _solve_alone(energy: CoupledEnergy, theta: FloatArray, nodes: FloatArray, f: int, tolerance: float,
+                 held: bool = False) -> tuple[FloatArray, FloatArray, float]:
+    """Fiber `f` re-solved alone with exact forces, the rest held: its joints' theta, its nodes, its residual before.
+
+    Its own Coulomb energy is exact (float64 direct sum over its tracers), the field of
+    all other tracers at its tracers the float64 direct sum at `nodes`: frozen as dead
+    loads, or with `held` a `_HeldField` that follows the fiber; rod, gravity and the
+    potentials those of the solve.
     """
     from hairfield.coulomb.potential import CoulombPotential
     from hairfield.rod.statics import solve_subset
 
-    t0 = time.perf_counter()
     system, tm = energy.system, energy.tracers
+    pos = tm.positions(nodes)
+    q = energy.charges
+    part = system.subset(np.array([f], dtype=np.int64))
+    js, ns = part.joints, part.nodes
+    sub_map, tr = tm.subset(np.array([f], dtype=np.int64), np.arange(system.n_nodes)[ns])
+    others = np.ones(len(q), dtype=bool)
+    others[tr] = False
+    e_ext = evaluate(pos[others], q[others], pos[tr], method="direct", regularisation=energy.regularisation)[1]
+    f_ext = np.asarray(sub_map.to_nodes(q[tr][:, None] * e_ext))
+    own = CoulombPotential(sub_map, scale=energy.scale, method="direct", regularisation=energy.regularisation)
+    sub_nodes = nodes[ns]
+    forces = part.system.gravity_forces() + f_ext - own(sub_nodes)[1]
+    for p in energy.potentials:
+        forces = forces - p.restrict(ns)(sub_nodes)[1]
+    g = part.system.energy_gradient(theta[js], forces).grad
+    before = float(fiber_residual(part.system, g, reference_torque(part.system, forces)).max())
+    loads: list[NodeLoad] = [own]
+    dead: FloatArray | None = f_ext
+    if held:
+        loads.append(_HeldField(sub_map, q[tr], pos[others], q[others], energy.regularisation))
+        dead = None
+    with warnings.catch_warnings():  # a measurement or a relaxation: one that ends on its line search still counts
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        r = solve_subset(part, theta0=theta[js], external_forces=dead, potentials=energy.potentials,
+                         own_potentials=loads, tolerance=tolerance, max_iterations=2000, solver="equilibrium")
+    log.debug("fiber %d alone: %s after %d iterations, residual %.2e (before %.2e), %.2f s", f, r.status, r.nit,
+              r.residual, before, r.seconds)
+    return r.theta, r.nodes, before
+
+
+def polish_worst(energy: CoupledEnergy, ev: Evaluation, count: int = POLISH_FIBERS,
+                 tolerance: float = POLISH_TOLERANCE) -> Polish:
+    """Re-solve the `count` worst fibers of `ev` one at a time with exact forces, the rest held.
+
+    Each fiber as in `_solve_alone`. How far its tip moves says how far the state the
+    solver returned is from the exact minimum (issue 20: at most 0.1 mm).
+    """
+    t0 = time.perf_counter()
+    system = energy.system
     count = min(int(count), system.n_fibers)
     worst = np.argsort(ev.fiber_residual)[::-1][:count].astype(np.int64)
-    pos = tm.positions(ev.nodes)
-    q = energy.charges
     moves = np.zeros(count)
     before = np.zeros(count)
     for k, f in enumerate(worst):
-        part = system.subset(np.array([f], dtype=np.int64))
-        js, ns = part.joints, part.nodes
-        sub_map, tr = tm.subset(np.array([f], dtype=np.int64), np.arange(system.n_nodes)[ns])
-        others = np.ones(len(q), dtype=bool)
-        others[tr] = False
-        e_ext = evaluate(pos[others], q[others], pos[tr], method="direct", regularisation=energy.regularisation)[1]
-        f_ext = np.asarray(sub_map.to_nodes(q[tr][:, None] * e_ext))
-        own = CoulombPotential(sub_map, scale=energy.scale, method="direct", regularisation=energy.regularisation)
-        sub_nodes = ev.nodes[ns]
-        forces = part.system.gravity_forces() + f_ext - own(sub_nodes)[1]
-        for p in energy.potentials:
-            forces = forces - p.restrict(ns)(sub_nodes)[1]
-        g = part.system.energy_gradient(ev.theta[js], forces).grad
-        before[k] = float(fiber_residual(part.system, g, reference_torque(part.system, forces)).max())
-        with warnings.catch_warnings():  # a measurement: a polish that ends on its line search still says how far
-            warnings.simplefilter("ignore", ConvergenceWarning)
-            r = solve_subset(part, theta0=ev.theta[js], external_forces=f_ext, potentials=energy.potentials,
-                             own_potentials=[own], tolerance=tolerance, max_iterations=2000, solver="equilibrium")
-        moves[k] = float(np.linalg.norm(r.nodes[-1] - sub_nodes[-1]))
+        _, sub_nodes, before[k] = _solve_alone(energy, ev.theta, ev.nodes, int(f), tolerance)
+        start = ev.nodes[system.subset(np.array([f], dtype=np.int64)).nodes]
+        moves[k] = float(np.linalg.norm(sub_nodes[-1] - start[-1]))
     return Polish(fibers=worst, tip_moves=moves, largest_tip_move=float(moves.max()) if count else 0.0,
                   residual_before=before, seconds=time.perf_counter() - t0)
+
+
+def relax_fibers(energy: CoupledEnergy, theta: FloatArray, fibers: IntArray, tolerance: float = POLISH_TOLERANCE
+                 ) -> FloatArray:
+    """Joint rotations (J, 3): `theta` with `fibers` (K,) re-solved one after the other, each alone, the rest held.
+
+    Each fiber as in `_solve_alone` with the held tracers' field following it
+    (`_HeldField`), so that it ends at the minimum of the full energy over its own joints
+    (Gauss-Seidel over `fibers`: the later ones see the earlier ones moved). The
+    nonlinear elimination of `hairfield.charged.quasinewton.solve_lbfgs` calls it at every
+    evaluation.
+    """
+    theta = np.array(theta, dtype=np.float64)
+    system = energy.system
+    for f in fibers:
+        nodes, _ = system.positions(theta)
+        th, _, _ = _solve_alone(energy, theta, nodes, int(f), tolerance, held=True)
+        theta[system.subset(np.array([f], dtype=np.int64)).joints] = th
+    return theta
 
 
 def judge_fresh(energy: CoupledEnergy, ev: Evaluation, tolerance: float, checks: int,
@@ -894,4 +958,4 @@ def finish(energy: CoupledEnergy, ev: Evaluation, status: str, *, tolerance: flo
 
 
 __all__ = ["BlockPreconditioner", "CGStep", "block_bytes", "CoupledEnergy", "Evaluation", "NewtonResult", "finish",
-           "judge_fresh", "noise_floor", "percentiles", "solve_newton", "steihaug"]
+           "judge_fresh", "noise_floor", "percentiles", "relax_fibers", "solve_newton", "steihaug"]

@@ -31,10 +31,26 @@ learn the collective Coulomb modes that no block holds.
 - Convergence: the largest relative fiber torque residual, as `solve_newton`, judged on
   a fresh tree; the noise floor and the exact-force polish of the worst fibers at the
   end (`hairfield.charged.newton.noise_floor`, `polish_worst`).
+- Nonlinear elimination (`eliminate` > 0; off by default): the few fibers whose
+  residual stays far above the median's (on 1,024 x 50 at 30x they sit on negative
+  curvature of their own blocks, 10-1000x the median fiber's stiffness: a fiber pressed
+  onto the convex head slides off, docs/notes/charged-half-scalp.md) are taken out of
+  the L-BFGS. At every evaluation each is solved alone to its minimum with the rest held
+  (`hairfield.charged.newton.relax_fibers`, the held tracers' field following it), so
+  the L-BFGS minimises the reduced energy F(x) = min_y U(x, y) over the other fibers'
+  joints x; by the envelope theorem dF/dx = dU/dx at y*(x), the gradient with the
+  taken-out rows set to zero (Lanzkron, Rose & Wilkes 1996, SIAM J. Sci. Comput. 17,
+  "An analysis of approximate nonlinear elimination"; Cai & Li 2011, SIAM J. Sci.
+  Comput. 33, nonlinearly eliminating the "bad" components before the global step). A
+  move of those fibers is then part of every pair (s, y), which re-solving them between
+  steps was not (that variant was measured worse). The line search on the fixed tree
+  compares the reduced gradient's trapezoid: the taken-out fibers' large moves would
+  spoil the Coulomb trapezoid on the nodes.
 """
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import time
@@ -47,16 +63,19 @@ from numpy.typing import NDArray
 from hairfield.charged.newton import (
     ENERGY_ROUNDING,
     POLISH_FIBERS,
+    POLISH_TOLERANCE,
     BlockPreconditioner,
     CoupledEnergy,
     Evaluation,
     NewtonResult,
     finish,
     judge_fresh,
+    relax_fibers,
 )
 
 log = logging.getLogger(__name__)
 FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
 
 #: L-BFGS memory (pairs)
 MEMORY = 20
@@ -70,6 +89,10 @@ BLOCK_COULOMB = 1
 ARMIJO = 1e-4
 #: backtracking steps of one line search at most
 LINE_SEARCH_MAX = 12
+#: fibers taken out by nonlinear elimination at most (0: none; module docstring)
+ELIMINATE = 0
+#: a fiber is taken out when its residual exceeds this multiple of the median fiber's
+ELIMINATE_SHARE = 30.0
 
 
 def exact_change(energy: CoupledEnergy, a: Evaluation, b: Evaluation, predicted: float) -> float:
@@ -109,7 +132,8 @@ def two_loop(g: FloatArray, pairs: deque[tuple[FloatArray, FloatArray, float]],
 
 def solve_lbfgs(energy: CoupledEnergy, theta0: FloatArray, *, tolerance: float = 1e-7, max_iterations: int = 500,
                 memory: int = MEMORY, block_refresh: int = LBFGS_BLOCK_REFRESH,
-                max_rotation: float = MAX_STEP_ROTATION, check_noise: bool = True, polish: int = POLISH_FIBERS,
+                max_rotation: float = MAX_STEP_ROTATION, eliminate: int = ELIMINATE,
+                eliminate_share: float = ELIMINATE_SHARE, check_noise: bool = True, polish: int = POLISH_FIBERS,
                 progress: Callable[[int, int], None] | None = None) -> NewtonResult:
     """Minimise the total energy from theta0 (J, 3) by block-preconditioned L-BFGS (module docstring).
 
@@ -128,6 +152,11 @@ def solve_lbfgs(energy: CoupledEnergy, theta0: FloatArray, *, tolerance: float =
         Iterations between two computations of the per-fiber blocks (>= 1).
     max_rotation : float
         Largest joint rotation of a first trial step, rad (> 0).
+    eliminate : int
+        Fibers taken out by nonlinear elimination at most (>= 0; 0: none).
+    eliminate_share : float
+        At each block computation, fibers whose residual exceeds this multiple of the
+        median fiber's are taken out, worst first (> 0).
     check_noise, polish, progress
         As in `hairfield.charged.newton.solve_newton`.
 
@@ -144,11 +173,29 @@ def solve_lbfgs(energy: CoupledEnergy, theta0: FloatArray, *, tolerance: float =
             raise ValueError(f"{name} = {v!r}: must be an integer >= 1")
     if not (math.isfinite(max_rotation) and max_rotation > 0):
         raise ValueError(f"max_rotation = {max_rotation!r}: must be an angle > 0 in radians")
+    if isinstance(eliminate, bool) or int(eliminate) != eliminate or eliminate < 0:
+        raise ValueError(f"eliminate = {eliminate!r}: must be an integer >= 0 (fibers taken out at most)")
+    if not (math.isfinite(eliminate_share) and eliminate_share > 0):
+        raise ValueError(f"eliminate_share = {eliminate_share!r}: must be a finite number > 0")
     t_start = time.perf_counter()
     theta = np.array(theta0, dtype=np.float64)
     if theta.shape != (energy.system.n_joints, 3):
         raise ValueError(f"theta0 has shape {theta.shape}; expected ({energy.system.n_joints}, 3)")
     ev = energy.gradient(theta, rebuild=True)
+    system = energy.system
+    eliminated = np.zeros(0, dtype=np.int64)
+    mask = np.ones((system.n_joints, 1))  # 0 on the joints of the fibers taken out
+    relax_tolerance = POLISH_TOLERANCE
+
+    def evaluate_at(th: FloatArray) -> Evaluation:
+        # nonlinear elimination: the fibers taken out at their minimum given the rest
+        if not eliminated.size:
+            return energy.gradient(th)
+        out = energy.gradient(relax_fibers(energy, th, eliminated, tolerance=relax_tolerance))
+        log.debug("fibers taken out: residuals %s after relaxing", np.array2string(out.fiber_residual[eliminated],
+                                                                                   precision=2))
+        return out
+
     pairs: deque[tuple[FloatArray, FloatArray, float]] = deque(maxlen=int(memory))
     history: list[dict[str, object]] = []
     status = "max_iterations"
@@ -172,23 +219,43 @@ def solve_lbfgs(energy: CoupledEnergy, theta0: FloatArray, *, tolerance: float =
         if pre is None or since_blocks >= block_refresh:
             pre = BlockPreconditioner(energy, ev, coulomb_loads=bool(BLOCK_COULOMB))
             since_blocks = 0
+            if eliminated.size < eliminate:
+                new = _to_eliminate(ev.fiber_residual, eliminated, int(eliminate), eliminate_share)
+                if new.size:  # another reduced energy: the pairs of the last one no longer apply
+                    eliminated = np.concatenate([eliminated, new])
+                    for f in new:
+                        mask[system.subset(np.array([f], dtype=np.int64)).joints] = 0.0
+                    pairs.clear()
+                    ev = energy.gradient(relax_fibers(energy, ev.theta, eliminated))
+                    log.info("lbfgs %d: %d fibers taken out (%s), residual %.2e", nit, eliminated.size,
+                             new.tolist(), ev.residual)
         since_blocks += 1
         t_pre = time.perf_counter() - t0
-        d = -two_loop(ev.grad, pairs, pre.apply)
-        gd = float(np.vdot(ev.grad, d))
+        # the fibers taken out are solved to a tenth of the median fiber's residual: the
+        # reduced gradient is then exact to well below what the line search resolves
+        relax_tolerance = max(1e-2 * tolerance, 0.1 * float(np.median(ev.fiber_residual)))
+        g_red = ev.grad * mask  # the reduced energy's gradient (envelope theorem, module docstring)
+        h0 = functools.partial(_masked, pre, mask)
+        d = -two_loop(g_red, pairs, h0)
+        gd = float(np.vdot(g_red, d))
         if not gd < 0:  # not a descent direction (a stale pair): the preconditioned gradient
             pairs.clear()
-            d = -pre.apply(ev.grad)
-            gd = float(np.vdot(ev.grad, d))
+            d = -pre.apply(g_red) * mask
+            gd = float(np.vdot(g_red, d))
         rot = float(np.linalg.norm(d, axis=1).max())
         alpha = min(1.0, max_rotation / rot) if rot > 0 else 1.0
         trial: Evaluation | None = None
         backtracks = 0
         for k in range(LINE_SEARCH_MAX + 1):
             backtracks = k
-            cand = energy.gradient(ev.theta + alpha * d)
+            cand = evaluate_at(ev.theta + alpha * d)
             if np.all(np.isfinite(cand.grad)):
-                df = exact_change(energy, ev, cand, alpha * gd)
+                if eliminated.size and energy.method != "direct":
+                    # the reduced energy's change: its gradient's trapezoid (the eliminated
+                    # fibers' large moves would spoil the Coulomb trapezoid on the nodes)
+                    df = 0.5 * float(np.vdot((ev.grad + cand.grad) * mask, cand.theta - ev.theta))
+                else:
+                    df = exact_change(energy, ev, cand, alpha * gd)
                 if df <= ARMIJO * alpha * gd:
                     trial = cand
                     break
@@ -208,8 +275,8 @@ def solve_lbfgs(energy: CoupledEnergy, theta0: FloatArray, *, tolerance: float =
             pairs.clear()
         else:
             failures = 0
-            s = trial.theta - ev.theta
-            y = trial.grad - ev.grad
+            s = (trial.theta - ev.theta) * mask
+            y = (trial.grad - ev.grad) * mask
             sy = float(np.vdot(s, y))
             if sy > 1e-12 * math.sqrt(float(np.vdot(s, s)) * float(np.vdot(y, y))):
                 pairs.append((s, y, 1.0 / sy))
@@ -217,6 +284,7 @@ def solve_lbfgs(energy: CoupledEnergy, theta0: FloatArray, *, tolerance: float =
             ev = trial
         row: dict[str, object] = {"step": nit, "residual": ev.residual, "median": float(np.median(ev.fiber_residual)),
                                   "alpha": alpha, "backtracks": backtracks, "kept": kept, "memory": len(pairs),
+                                  "eliminated": int(eliminated.size),
                                   "seconds_blocks": t_pre, "seconds": time.perf_counter() - t0}
         history.append(row)
         log.info("lbfgs %d: residual %.2e (median %.2e), step %.3g, %d backtracks, pair %s, %.1f s (blocks %.1f s)",
@@ -231,6 +299,20 @@ def solve_lbfgs(energy: CoupledEnergy, theta0: FloatArray, *, tolerance: float =
             status = "converged" if ev.residual <= tolerance else "max_iterations"
     return finish(energy, ev, status, tolerance=tolerance, nit=nit, cg_iterations=0, history=history,
                   t_start=t_start, check_noise=check_noise, polish=polish, steps="L-BFGS iterations")
+
+
+def _masked(pre: BlockPreconditioner, mask: FloatArray, r: FloatArray) -> FloatArray:
+    """P^-1 r (J, 3) with the rows of the fibers taken out (mask 0) set to zero."""
+    return pre.apply(r) * mask
+
+
+def _to_eliminate(residual: FloatArray, taken: IntArray, cap: int, share: float) -> IntArray:
+    """Fibers (worst first) whose residual (F,) exceeds `share` x the median, not in `taken`, up to `cap` in all."""
+    limit = share * float(np.median(residual))
+    order = np.argsort(residual)[::-1]
+    order = order[residual[order] > limit]
+    order = order[~np.isin(order, taken)]
+    return order[: max(cap - taken.size, 0)].astype(np.int64)
 
 
 __all__ = ["exact_change", "solve_lbfgs", "two_loop"]

@@ -267,15 +267,18 @@ def test_round_trip_on_a_grounded_head_reads_the_fem(tmp_path):
     target = float(np.linalg.norm(entry["fem"]["field"]))
     coulomb = float(np.linalg.norm(entry["field"]))
     assert abs(coulomb / target - 1) > 0.05  # the grounded head changes the reading
-    # rtol 1e-4: the FEM reading is re-meshed around every equilibrium's tracers, a noise of
-    # ~3e-5 in the reading (with rtol 1e-6 the search ends on its bracket after 8 equilibria)
-    res = cal.calibrate(tiny("-2e-2 statC/cm", head=head, fem=fem), probe="fieldmeter", target=target, rtol=1e-4,
+    # rtol 1e-3 (the default): the FEM reading is re-meshed around every equilibrium's tracers,
+    # and a new mesh moves it by up to 2.1e-4 for tracers 0.2 um apart (two equilibria of
+    # -1e-8 C/m within the torque tolerance 1e-7 from different warm starts, measured
+    # 2026-12-25; 2.6e-5 on an earlier machine), about the FEM's own accuracy. With rtol 1e-4
+    # below that noise the search needed 12 equilibria and converged by chance
+    res = cal.calibrate(tiny("-2e-2 statC/cm", head=head, fem=fem), probe="fieldmeter", target=target, rtol=1e-3,
                         out=tmp_path / "cal")
     assert res.success and res.status == cal.CONVERGED, res.message
     assert res.line_density == pytest.approx(known, rel=1e-3)
-    # the answer's final run re-meshes around its (warm-started, re-converged) tracers: the FEM
-    # reading moves by ~3e-5 (measured 2.6e-5)
-    assert res.reading == pytest.approx(target, rel=1e-4)
+    # the answer's final run re-meshes around its (warm-started, re-converged) tracers: within
+    # rtol and the re-mesh noise
+    assert res.reading == pytest.approx(target, rel=1e-3 + 3e-4)
     assert res.fem is not None and np.linalg.norm(res.fem["probe"]["field"]) == pytest.approx(res.reading, rel=1e-12)
     assert res.nfev <= 6
 

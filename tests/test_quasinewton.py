@@ -134,8 +134,8 @@ def test_bad_arguments_are_named():
     en = CoupledEnergy(s, tm, method="direct")
     for kw, name in (({"tolerance": 0.0}, "tolerance"), ({"memory": 0}, "memory"), ({"max_iterations": 0},
                      "max_iterations"), ({"block_refresh": 1.5}, "block_refresh"), ({"max_rotation": -1.0},
-                     "max_rotation"), ({"eliminate": -1}, "eliminate"), ({"eliminate": 1.5}, "eliminate"), ({"eliminate": True}, "eliminate"),
-                    ({"eliminate_share": 0.0}, "eliminate_share")):
+                     "max_rotation"), ({"eliminate": -1}, "eliminate"), ({"eliminate": 1.5}, "eliminate"),
+                    ({"eliminate": True}, "eliminate"), ({"eliminate_share": 0.0}, "eliminate_share")):
         with pytest.raises(ValueError, match=name):
             solve_lbfgs(en, s.rest_theta, **kw)
     with pytest.raises(ValueError, match="theta0"):

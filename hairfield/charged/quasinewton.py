@@ -41,9 +41,9 @@ learn the collective Coulomb modes that no block holds.
   joints x; by the envelope theorem dF/dx = dU/dx at y*(x), the gradient with the
   taken-out rows set to zero (Lanzkron, Rose & Wilkes 1996, SIAM J. Sci. Comput. 17,
   "An analysis of approximate nonlinear elimination"; Cai & Li 2011, SIAM J. Sci.
-  Comput. 33, nonlinearly eliminating the "bad" components before the global step). A
-  move of those fibers is then part of every pair (s, y), which re-solving them between
-  steps was not (that variant was measured worse). The line search on the fixed tree
+  Comput. 33, nonlinearly eliminating the "bad" components before the global step). Their
+  response to a step is then inside every pair's y (the reduced gradient carries it),
+  which re-solving them between steps was not (that variant was measured worse). The line search on the fixed tree
   compares the reduced gradient's trapezoid: the taken-out fibers' large moves would
   spoil the Coulomb trapezoid on the nodes.
 """

@@ -118,6 +118,29 @@ def test_lbfgs_with_fibers_taken_out_reaches_the_same_minimum(strong_tress):
     assert r.polish is not None and r.polish.largest_tip_move < 1e-7
 
 
+def test_a_failed_relaxation_is_refused_not_hidden_by_the_mask(strong_tress, monkeypatch):
+    # relaxations that stop far above their tolerance (as a fiber solve stopped in the head's
+    # layer did) are no points of the reduced energy, and their rows of the gradient are
+    # masked: the line search refuses them (without the check the L-BFGS goes on lowering the
+    # rest and runs out of iterations with those fibers stuck)
+    import hairfield.charged.quasinewton as qn
+
+    s, tm, _ = strong_tress
+    real = qn.relax_fibers
+
+    def loose(energy, theta, fibers, tolerance=1e-9):
+        return real(energy, theta, fibers, tolerance=max(tolerance, 5e-2))
+
+    monkeypatch.setattr(qn, "relax_fibers", loose)
+    r = qn.solve_lbfgs(CoupledEnergy(s, tm, method="direct"), s.rest_theta, tolerance=1e-9, eliminate=2,
+                       eliminate_share=1.0, max_iterations=60, polish=0)
+    assert not r.success and r.status == "line search failed", r.status
+    monkeypatch.setattr(qn, "RELAX_ACCEPT", 1e30)  # the check off: the same relaxations are accepted
+    off = qn.solve_lbfgs(CoupledEnergy(s, tm, method="direct"), s.rest_theta, tolerance=1e-9, eliminate=2,
+                         eliminate_share=1.0, max_iterations=60, polish=0)
+    assert off.status != "line search failed" and off.nit > r.nit
+
+
 def test_lbfgs_on_the_fixed_tree_converges_or_names_the_noise_floor():
     s, tm = _fibers(8, 30, multiple=30.0, curl=True)
     fine = solve_lbfgs(CoupledEnergy(s, tm, method="tree", tolerance=1e-8), s.rest_theta, tolerance=1e-7)

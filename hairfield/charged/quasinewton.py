@@ -93,6 +93,9 @@ LINE_SEARCH_MAX = 12
 ELIMINATE = 0
 #: a fiber is taken out when its residual exceeds this multiple of the median fiber's
 ELIMINATE_SHARE = 30.0
+#: a relaxed fiber's residual may exceed the relaxation's tolerance by this factor at most
+#: (or reach the solve's tolerance: the fixed tree's noise is not the relaxation's failure)
+RELAX_ACCEPT = 100.0
 
 
 def exact_change(energy: CoupledEnergy, a: Evaluation, b: Evaluation, predicted: float) -> float:
@@ -187,14 +190,18 @@ def solve_lbfgs(energy: CoupledEnergy, theta0: FloatArray, *, tolerance: float =
     mask = np.ones((system.n_joints, 1))  # 0 on the joints of the fibers taken out
     relax_tolerance = POLISH_TOLERANCE
 
-    def evaluate_at(th: FloatArray) -> Evaluation:
-        # nonlinear elimination: the fibers taken out at their minimum given the rest
+    def evaluate_at(th: FloatArray) -> tuple[Evaluation, bool]:
+        # nonlinear elimination: the fibers taken out at their minimum given the rest. A
+        # relaxation that ends far above its tolerance (a fiber solve stopped in the head's
+        # layer) is no point of the reduced energy: its gradient row is hidden by the mask,
+        # so the trial is refused (measured: accepted, it took the largest residual to 2.6e2)
         if not eliminated.size:
-            return energy.gradient(th)
+            return energy.gradient(th), True
         out = energy.gradient(relax_fibers(energy, th, eliminated, tolerance=relax_tolerance))
+        worst = float(out.fiber_residual[eliminated].max())
         log.debug("fibers taken out: residuals %s after relaxing", np.array2string(out.fiber_residual[eliminated],
                                                                                    precision=2))
-        return out
+        return out, worst <= max(RELAX_ACCEPT * relax_tolerance, tolerance)
 
     pairs: deque[tuple[FloatArray, FloatArray, float]] = deque(maxlen=int(memory))
     history: list[dict[str, object]] = []
@@ -248,8 +255,8 @@ def solve_lbfgs(energy: CoupledEnergy, theta0: FloatArray, *, tolerance: float =
         backtracks = 0
         for k in range(LINE_SEARCH_MAX + 1):
             backtracks = k
-            cand = evaluate_at(ev.theta + alpha * d)
-            if np.all(np.isfinite(cand.grad)):
+            cand, relaxed = evaluate_at(ev.theta + alpha * d)
+            if np.all(np.isfinite(cand.grad)) and relaxed:
                 if eliminated.size and energy.method != "direct":
                     # the reduced energy's change: its gradient's trapezoid (the eliminated
                     # fibers' large moves would spoil the Coulomb trapezoid on the nodes)

@@ -94,9 +94,9 @@ def test_a_relaxed_fiber_is_at_the_minimum_of_the_full_energy_with_the_rest_held
     np.testing.assert_array_equal(out[held], theta[held])  # the rest held
     assert ev.fiber_residual[f] > 1e-2 and after[f] < 1e-8  # the full energy agrees: the held field follows it
     # the counter-example: the held field frozen as dead loads (the polish's model) ends elsewhere
-    dead, _, _ = _solve_alone(en, theta, ev.nodes, f, 1e-10)
+    dead = _solve_alone(en, theta, ev.nodes, tm.positions(ev.nodes), f, 1e-10)
     moved = theta.copy()
-    moved[joints] = dead
+    moved[joints] = dead.theta
     assert en.gradient(moved).fiber_residual[f] > 1e3 * after[f]
 
 

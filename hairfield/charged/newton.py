@@ -710,66 +710,96 @@ class _HeldField(NodeLoad):
         return float(self.q @ phi), -np.asarray(self.map.to_nodes(self.q[:, None] * e))
 
 
-def _solve_alone(energy: CoupledEnergy, theta: FloatArray, nodes: FloatArray, f: int, tolerance: float,
-                 held: bool = False) -> tuple[FloatArray, FloatArray, float]:
-    """Fiber `f` re-solved alone with exact forces, the rest held: its joints' theta, its nodes, its residual before.
+@dataclass(frozen=True)
+class _Alone:
+    """One fiber re-solved alone (`_solve_alone`): where it sits in the system and where it went.
+
+    Attributes
+    ----------
+    joints, nodes : slice or int arrays
+        The fiber's joints and nodes in the system (as `RodSystem.subset` gives them).
+    tracers : int array
+        Its tracers' indices.
+    theta : (j, 3) float64
+        Its joint rotations after the solve.
+    new_nodes : (n, 3) float64
+    new_tracers : (t, 3) float64
+        Its node and tracer positions after the solve.
+    before : float
+        Its residual before the solve (dead-load model; NaN with the held field, where
+        nobody reads it).
+    """
+
+    joints: slice | IntArray
+    nodes: slice | IntArray
+    tracers: IntArray
+    theta: FloatArray
+    new_nodes: FloatArray
+    new_tracers: FloatArray
+    before: float
+
+
+def _solve_alone(energy: CoupledEnergy, theta: FloatArray, nodes: FloatArray, pos: FloatArray, f: int,
+                 tolerance: float, held: bool = False) -> _Alone:
+    """Fiber `f` re-solved alone with exact forces, the rest held, from theta (J, 3), nodes (N, 3), tracers pos (M, 3).
 
     Its own Coulomb energy is exact (float64 direct sum over its tracers), the field of
-    all other tracers at its tracers the float64 direct sum at `nodes`: frozen as dead
-    loads, or with `held` a `_HeldField` that follows the fiber; rod, gravity and the
-    potentials those of the solve.
+    all other tracers at its tracers the float64 direct sum at `pos`: frozen as dead
+    loads (and its residual before the solve measured with them), or with `held` a
+    `_HeldField` that follows the fiber; rod, gravity and the potentials those of the solve.
     """
     from hairfield.coulomb.potential import CoulombPotential
     from hairfield.rod.statics import solve_subset
 
     system, tm = energy.system, energy.tracers
-    pos = tm.positions(nodes)
     q = energy.charges
     part = system.subset(np.array([f], dtype=np.int64))
     js, ns = part.joints, part.nodes
     sub_map, tr = tm.subset(np.array([f], dtype=np.int64), np.arange(system.n_nodes)[ns])
     others = np.ones(len(q), dtype=bool)
     others[tr] = False
-    e_ext = evaluate(pos[others], q[others], pos[tr], method="direct", regularisation=energy.regularisation)[1]
-    f_ext = np.asarray(sub_map.to_nodes(q[tr][:, None] * e_ext))
     own = CoulombPotential(sub_map, scale=energy.scale, method="direct", regularisation=energy.regularisation)
-    sub_nodes = nodes[ns]
-    forces = part.system.gravity_forces() + f_ext - own(sub_nodes)[1]
-    for p in energy.potentials:
-        forces = forces - p.restrict(ns)(sub_nodes)[1]
-    g = part.system.energy_gradient(theta[js], forces).grad
-    before = float(fiber_residual(part.system, g, reference_torque(part.system, forces)).max())
     loads: list[NodeLoad] = [own]
-    dead: FloatArray | None = f_ext
+    dead: FloatArray | None = None
+    before = math.nan
     if held:
         loads.append(_HeldField(sub_map, q[tr], pos[others], q[others], energy.regularisation))
-        dead = None
+    else:
+        e_ext = evaluate(pos[others], q[others], pos[tr], method="direct", regularisation=energy.regularisation)[1]
+        dead = np.asarray(sub_map.to_nodes(q[tr][:, None] * e_ext))
+        sub_nodes = nodes[ns]
+        forces = part.system.gravity_forces() + dead - own(sub_nodes)[1]
+        for p in energy.potentials:
+            forces = forces - p.restrict(ns)(sub_nodes)[1]
+        g = part.system.energy_gradient(theta[js], forces).grad
+        before = float(fiber_residual(part.system, g, reference_torque(part.system, forces)).max())
     with warnings.catch_warnings():  # a measurement or a relaxation: one that ends on its line search still counts
         warnings.simplefilter("ignore", ConvergenceWarning)
         r = solve_subset(part, theta0=theta[js], external_forces=dead, potentials=energy.potentials,
                          own_potentials=loads, tolerance=tolerance, max_iterations=2000, solver="equilibrium")
     log.debug("fiber %d alone: %s after %d iterations, residual %.2e (before %.2e), %.2f s", f, r.status, r.nit,
               r.residual, before, r.seconds)
-    return r.theta, r.nodes, before
+    return _Alone(joints=js, nodes=ns, tracers=np.asarray(tr), theta=r.theta,
+                  new_nodes=r.nodes, new_tracers=np.asarray(sub_map.positions(r.nodes)), before=before)
 
 
 def polish_worst(energy: CoupledEnergy, ev: Evaluation, count: int = POLISH_FIBERS,
                  tolerance: float = POLISH_TOLERANCE) -> Polish:
     """Re-solve the `count` worst fibers of `ev` one at a time with exact forces, the rest held.
 
-    Each fiber as in `_solve_alone`. How far its tip moves says how far the state the
-    solver returned is from the exact minimum (issue 20: at most 0.1 mm).
+    Each fiber as in `_solve_alone` (dead loads). How far its tip moves says how far the
+    state the solver returned is from the exact minimum (issue 20: at most 0.1 mm).
     """
     t0 = time.perf_counter()
-    system = energy.system
-    count = min(int(count), system.n_fibers)
+    count = min(int(count), energy.system.n_fibers)
     worst = np.argsort(ev.fiber_residual)[::-1][:count].astype(np.int64)
+    pos = energy.tracers.positions(ev.nodes)
     moves = np.zeros(count)
     before = np.zeros(count)
     for k, f in enumerate(worst):
-        _, sub_nodes, before[k] = _solve_alone(energy, ev.theta, ev.nodes, int(f), tolerance)
-        start = ev.nodes[system.subset(np.array([f], dtype=np.int64)).nodes]
-        moves[k] = float(np.linalg.norm(sub_nodes[-1] - start[-1]))
+        a = _solve_alone(energy, ev.theta, ev.nodes, pos, int(f), tolerance)
+        before[k] = a.before
+        moves[k] = float(np.linalg.norm(a.new_nodes[-1] - ev.nodes[a.nodes][-1]))
     return Polish(fibers=worst, tip_moves=moves, largest_tip_move=float(moves.max()) if count else 0.0,
                   residual_before=before, seconds=time.perf_counter() - t0)
 
@@ -785,11 +815,13 @@ def relax_fibers(energy: CoupledEnergy, theta: FloatArray, fibers: IntArray, tol
     evaluation.
     """
     theta = np.array(theta, dtype=np.float64)
-    system = energy.system
+    nodes, _ = energy.system.positions(theta)
+    pos = energy.tracers.positions(nodes)
     for f in fibers:
-        nodes, _ = system.positions(theta)
-        th, _, _ = _solve_alone(energy, theta, nodes, int(f), tolerance, held=True)
-        theta[system.subset(np.array([f], dtype=np.int64)).joints] = th
+        a = _solve_alone(energy, theta, nodes, pos, int(f), tolerance, held=True)
+        theta[a.joints] = a.theta
+        nodes[a.nodes] = a.new_nodes  # only this fiber moved: the next one sees it there
+        pos[a.tracers] = a.new_tracers
     return theta
 
 

@@ -43,9 +43,9 @@ learn the collective Coulomb modes that no block holds.
   "An analysis of approximate nonlinear elimination"; Cai & Li 2011, SIAM J. Sci.
   Comput. 33, nonlinearly eliminating the "bad" components before the global step). Their
   response to a step is then inside every pair's y (the reduced gradient carries it),
-  which re-solving them between steps was not (that variant was measured worse). The line search on the fixed tree
-  compares the reduced gradient's trapezoid: the taken-out fibers' large moves would
-  spoil the Coulomb trapezoid on the nodes.
+  which re-solving them between steps was not (that variant was measured worse). The
+  line search on the fixed tree compares the reduced gradient's trapezoid
+  (`exact_change` with the mask).
 """
 
 from __future__ import annotations
@@ -98,7 +98,8 @@ ELIMINATE_SHARE = 30.0
 RELAX_ACCEPT = 100.0
 
 
-def exact_change(energy: CoupledEnergy, a: Evaluation, b: Evaluation, predicted: float) -> float:
+def exact_change(energy: CoupledEnergy, a: Evaluation, b: Evaluation, predicted: float,
+                 mask: FloatArray | None = None) -> float:
     """U(b) - U(a), J, for the line search.
 
     Direct sum: the separable energies and the Coulomb energy 1/2 q . phi, both exact.
@@ -106,7 +107,12 @@ def exact_change(energy: CoupledEnergy, a: Evaluation, b: Evaluation, predicted:
     forces: a tree rebuilt between a and b has another error pattern in its potentials).
     Where `predicted` is within `ENERGY_ROUNDING` of the energies' size, the gradient's
     trapezoid 1/2 (g_a + g_b) . (theta_b - theta_a) (`CoupledEnergy.model_change`).
+    With `mask` (J, 1) (fibers taken out by nonlinear elimination) on the fixed tree: the
+    reduced gradient's trapezoid, since the taken-out fibers' large moves would spoil the
+    Coulomb trapezoid on the nodes (the direct sum stays exact either way).
     """
+    if energy.method != "direct" and mask is not None:
+        return 0.5 * float(np.vdot((a.grad + b.grad) * mask, b.theta - a.theta))
     if energy.method != "direct":
         return CoupledEnergy.model_change(a, b, predicted)
     ca = 0.5 * float(energy.charges @ a.potential)
@@ -185,9 +191,8 @@ def solve_lbfgs(energy: CoupledEnergy, theta0: FloatArray, *, tolerance: float =
     if theta.shape != (energy.system.n_joints, 3):
         raise ValueError(f"theta0 has shape {theta.shape}; expected ({energy.system.n_joints}, 3)")
     ev = energy.gradient(theta, rebuild=True)
-    system = energy.system
     eliminated = np.zeros(0, dtype=np.int64)
-    mask = np.ones((system.n_joints, 1))  # 0 on the joints of the fibers taken out
+    mask = np.ones((energy.system.n_joints, 1))  # 0 on the joints of the fibers taken out
     relax_tolerance = POLISH_TOLERANCE
 
     def evaluate_at(th: FloatArray) -> tuple[Evaluation, bool]:
@@ -198,10 +203,9 @@ def solve_lbfgs(energy: CoupledEnergy, theta0: FloatArray, *, tolerance: float =
         if not eliminated.size:
             return energy.gradient(th), True
         out = energy.gradient(relax_fibers(energy, th, eliminated, tolerance=relax_tolerance))
-        worst = float(out.fiber_residual[eliminated].max())
-        log.debug("fibers taken out: residuals %s after relaxing", np.array2string(out.fiber_residual[eliminated],
-                                                                                   precision=2))
-        return out, worst <= max(RELAX_ACCEPT * relax_tolerance, tolerance)
+        relaxed = out.fiber_residual[eliminated]
+        log.debug("fibers taken out: residuals %s after relaxing", relaxed)
+        return out, float(relaxed.max()) <= max(RELAX_ACCEPT * relax_tolerance, tolerance)
 
     pairs: deque[tuple[FloatArray, FloatArray, float]] = deque(maxlen=int(memory))
     history: list[dict[str, object]] = []
@@ -230,8 +234,7 @@ def solve_lbfgs(energy: CoupledEnergy, theta0: FloatArray, *, tolerance: float =
                 new = _to_eliminate(ev.fiber_residual, eliminated, int(eliminate), eliminate_share)
                 if new.size:  # another reduced energy: the pairs of the last one no longer apply
                     eliminated = np.concatenate([eliminated, new])
-                    for f in new:
-                        mask[system.subset(np.array([f], dtype=np.int64)).joints] = 0.0
+                    mask = (~np.isin(energy.system.joint_fiber, eliminated)).astype(np.float64)[:, None]
                     pairs.clear()
                     ev = energy.gradient(relax_fibers(energy, ev.theta, eliminated))
                     log.info("lbfgs %d: %d fibers taken out (%s), residual %.2e", nit, eliminated.size,
@@ -247,7 +250,7 @@ def solve_lbfgs(energy: CoupledEnergy, theta0: FloatArray, *, tolerance: float =
         gd = float(np.vdot(g_red, d))
         if not gd < 0:  # not a descent direction (a stale pair): the preconditioned gradient
             pairs.clear()
-            d = -pre.apply(g_red) * mask
+            d = -h0(g_red)
             gd = float(np.vdot(g_red, d))
         rot = float(np.linalg.norm(d, axis=1).max())
         alpha = min(1.0, max_rotation / rot) if rot > 0 else 1.0
@@ -257,12 +260,7 @@ def solve_lbfgs(energy: CoupledEnergy, theta0: FloatArray, *, tolerance: float =
             backtracks = k
             cand, relaxed = evaluate_at(ev.theta + alpha * d)
             if np.all(np.isfinite(cand.grad)) and relaxed:
-                if eliminated.size and energy.method != "direct":
-                    # the reduced energy's change: its gradient's trapezoid (the eliminated
-                    # fibers' large moves would spoil the Coulomb trapezoid on the nodes)
-                    df = 0.5 * float(np.vdot((ev.grad + cand.grad) * mask, cand.theta - ev.theta))
-                else:
-                    df = exact_change(energy, ev, cand, alpha * gd)
+                df = exact_change(energy, ev, cand, alpha * gd, mask if eliminated.size else None)
                 if df <= ARMIJO * alpha * gd:
                     trial = cand
                     break
